@@ -1,0 +1,43 @@
+cmake_minimum_required(VERSION 3.25)
+project(diffclone LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(DIFFCLONE_SANITIZE "Build with AddressSanitizer and UBSan" OFF)
+option(DIFFCLONE_BUILD_TESTS "Build the tests" ON)
+option(DIFFCLONE_BUILD_BENCH "Build the benchmarks" ON)
+
+add_compile_options(-Wall -Wextra)
+# x86-64-v3 (AVX2 + FMA) is the floor for the maths; wider kernels are picked at run time.
+set(DIFFCLONE_ARCH_FLAGS "-march=x86-64-v3" CACHE STRING "Target ISA flags for all code")
+separate_arguments(_arch_flags UNIX_COMMAND "${DIFFCLONE_ARCH_FLAGS}")
+add_compile_options(${_arch_flags})
+if(DIFFCLONE_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
+  add_link_options(-fsanitize=address,undefined)
+endif()
+
+find_package(Eigen3 3.4 REQUIRED NO_MODULE)
+find_package(absl REQUIRED)
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
+find_package(nlohmann_json 3 REQUIRED)
+find_package(ZLIB REQUIRED)
+find_package(Threads REQUIRED)
+
+# The Python used for the export and reference tools: Debian's, which has python3-torch.
+set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvision and PIL")
+
+add_subdirectory(model)
+if(DIFFCLONE_BUILD_TESTS)
+  enable_testing()
+  add_subdirectory(tests)
+endif()
+if(DIFFCLONE_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,3 @@
+add_executable(model_bench model_bench.cc)
+target_link_libraries(model_bench PRIVATE diffclone_model absl::flags absl::flags_parse
+                      absl::flags_usage)

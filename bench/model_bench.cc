@@ -1,0 +1,162 @@
+// model_bench: the inference core's speed on a weights file (scripts/bench.sh runs it next to
+// PyTorch on the same weights and prints both with the ratios). Prints figures, asserts nothing.
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <iostream>
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "model/noise.h"
+#include "model/policy.h"
+
+ABSL_FLAG(std::string, weights, "", "Weights file (.bin) to measure.");
+ABSL_FLAG(double, min_seconds, 1.0, "Minimum time spent on each measurement.");
+ABSL_FLAG(int, min_iters, 3, "Minimum repetitions of each measurement.");
+ABSL_FLAG(std::string, only, "", "Comma-separated subset: encoder,unet,chunk (default all).");
+ABSL_FLAG(bool, json, false, "Print one JSON object instead of a table.");
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+// Median wall time of fn in milliseconds after one warm-up call.
+template <typename Fn>
+double MedianMs(Fn&& fn) {
+  fn();
+  std::vector<double> times;
+  const Clock::time_point start = Clock::now();
+  while (static_cast<int>(times.size()) < absl::GetFlag(FLAGS_min_iters) ||
+         std::chrono::duration<double>(Clock::now() - start).count() <
+             absl::GetFlag(FLAGS_min_seconds)) {
+    const Clock::time_point t0 = Clock::now();
+    fn();
+    times.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+  }
+  std::nth_element(times.begin(), times.begin() + times.size() / 2, times.end());
+  return times[times.size() / 2];
+}
+
+// Multiply-adds of one U-Net step for one sample as the original computes it (every FiLM
+// Linear included), from the weight shapes and the horizon each module runs at.
+double UnetMacsPerSample(const diffclone::WeightsFile& weights, const diffclone::ModelConfig& c) {
+  const int levels = static_cast<int>(c.unet.down_dims.size());
+  const int horizon = c.layout.horizon;
+  double macs = 0;
+  for (const diffclone::TensorInfo& t : weights.tensors()) {
+    if (!absl::StartsWith(t.name, "unet.") || !absl::EndsWith(t.name, "weight")) continue;
+    const double numel = static_cast<double>(diffclone::NumElements(t.shape));
+    if (t.shape.size() == 2) {  // Linear: once per step.
+      macs += numel;
+      continue;
+    }
+    if (t.shape.size() != 3) continue;  // GroupNorm.
+    std::vector<std::string> parts = absl::StrSplit(t.name, '.');
+    int level = 0;
+    const std::string& where = parts[1];
+    int t_len = horizon;
+    if (where == "down_modules" || where == "up_modules") absl::SimpleAtoi(parts[2], &level);
+    if (where == "down_modules") {
+      t_len = horizon >> level;
+      if (parts[3] == "2") t_len /= 2;  // Downsample: output length.
+    } else if (where == "mid_modules") {
+      t_len = horizon >> (levels - 1);
+    } else if (where == "up_modules") {
+      t_len = horizon >> (levels - 1 - level);  // ConvTranspose: per input position.
+    }
+    macs += numel * t_len;
+  }
+  return macs;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage(
+      "Measures the encoder, one U-Net step and whole action chunks on a weights file:\n"
+      "  model_bench --weights full.bin [--only encoder,unet,chunk] [--json]");
+  absl::ParseCommandLine(argc, argv);
+  absl::StatusOr<std::unique_ptr<diffclone::Policy>> loaded =
+      diffclone::Policy::Load(absl::GetFlag(FLAGS_weights));
+  if (!loaded.ok()) {
+    std::cerr << "model_bench: " << loaded.status().message() << "\n";
+    return 1;
+  }
+  const diffclone::Policy& policy = **loaded;
+  const diffclone::ModelConfig& config = policy.config();
+  const std::string only = absl::GetFlag(FLAGS_only);
+  auto wanted = [&](const char* what) { return only.empty() || absl::StrContains(only, what); };
+  nlohmann::json rows = nlohmann::json::array();
+  auto report = [&](const std::string& name, int batch, double ms, double gflop) {
+    nlohmann::json row = {{"name", name}, {"batch", batch}, {"ms", ms}};
+    if (gflop > 0) row["gflops"] = gflop / (ms * 1e-3);
+    rows.push_back(row);
+    if (!absl::GetFlag(FLAGS_json)) {
+      std::printf("%-28s B=%-3d %10.2f ms", name.c_str(), batch, ms);
+      if (gflop > 0) std::printf("  %7.1f GFLOP/s", gflop / (ms * 1e-3));
+      std::printf("\n");
+      std::fflush(stdout);
+    }
+  };
+
+  diffclone::GaussianNoise rng(1);
+  if (wanted("encoder") && policy.has_encoder()) {
+    const int crop = config.encoder.crop;
+    for (int batch : {1, 8}) {
+      std::vector<float> images(int64_t{batch} * 3 * crop * crop), features(
+                                                                      int64_t{batch} *
+                                                                      config.layout.embedding_dim);
+      rng.Fill(images.data(), images.size());
+      diffclone::ResNetEncoder::Workspace ws;
+      const double ms = MedianMs(
+          [&] { policy.encoder()->Forward(images.data(), batch, crop, crop, features.data(), &ws); });
+      report(config.encoder.arch + " " + std::to_string(crop) + "x" + std::to_string(crop), batch,
+             ms, 2e-9 * policy.encoder()->MacsPerImage(crop, crop) * batch);
+    }
+  }
+  const int obs_size = policy.observation_size();
+  const int n = policy.chunk_size();
+  if (wanted("unet")) {
+    const double macs = UnetMacsPerSample(policy.weights(), config);
+    for (int batch : {1, 8, 16, 32}) {
+      std::vector<float> cond(int64_t{batch} * obs_size), x(int64_t{batch} * n), eps(x.size());
+      rng.Fill(cond.data(), cond.size());
+      rng.Fill(x.data(), x.size());
+      const diffclone::ConditionalUnet1D::CondCache cache =
+          policy.unet().PrecomputeCond(cond.data(), batch);
+      diffclone::ConditionalUnet1D::Workspace ws;
+      const double ms = MedianMs([&] {
+        policy.unet().Forward(x.data(), batch, config.layout.horizon, 37, cache, eps.data(), &ws);
+      });
+      report("unet step", batch, ms, 2e-9 * macs * batch);
+    }
+  }
+  if (wanted("chunk")) {
+    for (const auto& [kind, steps, name] :
+         {std::tuple{diffclone::SchedulerKind::kDdpm, 50, "chunk ddpm-50"},
+          std::tuple{diffclone::SchedulerKind::kDdim, 10, "chunk ddim-10"}}) {
+      for (int batch : {1, 16}) {
+        std::vector<float> obs(int64_t{batch} * obs_size), actions(int64_t{batch} * n);
+        rng.Fill(obs.data(), obs.size());
+        std::vector<diffclone::SampleNoise> noise(batch);
+        for (int b = 0; b < batch; ++b) noise[b].seed = b;
+        const double ms = MedianMs([&] {
+          absl::Status s = policy.Denoise(obs.data(), batch, {kind, steps, 0.0}, noise,
+                                          actions.data());
+          if (!s.ok()) std::cerr << s << "\n";
+        });
+        report(name, batch, ms, 0);
+      }
+    }
+  }
+  if (absl::GetFlag(FLAGS_json)) std::cout << rows.dump(1) << "\n";
+  return 0;
+}

@@ -1,0 +1,315 @@
+#include "model/layers.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone {
+namespace {
+
+using ArrayMap = Eigen::Map<Eigen::ArrayXf>;
+using ConstArrayMap = Eigen::Map<const Eigen::ArrayXf>;
+
+// Beyond this the ratio n / (n + 2) is 1 in float, so capping the exponent changes nothing.
+constexpr float kMishCap = 20.0f;
+
+absl::Status CheckPositive(const std::string& prefix, const char* what, int value) {
+  if (value >= 1) return absl::OkStatus();
+  return absl::InvalidArgumentError(absl::StrCat(prefix, ": ", what, " must be >= 1, got ", value));
+}
+
+// col[(c*K + j), b*Tout + o] = in[c, b*T + o*stride + j - pad], zero outside [0, T).
+void Im2Col(const float* in, int cin, int batch, int t, int k, int stride, int pad, int tout,
+            float* col) {
+  const int64_t nin = int64_t(batch) * t;
+  const int64_t nout = int64_t(batch) * tout;
+  for (int c = 0; c < cin; ++c) {
+    for (int j = 0; j < k; ++j) {
+      float* dst = col + (int64_t(c) * k + j) * nout;
+      const float* src = in + int64_t(c) * nin;
+      for (int b = 0; b < batch; ++b, dst += tout, src += t) {
+        if (stride == 1) {
+          const int shift = j - pad;  // dst[o] = src[o + shift]
+          const int lo = std::clamp(-shift, 0, tout);
+          const int hi = std::clamp(t - shift, lo, tout);
+          std::fill(dst, dst + lo, 0.0f);
+          std::copy(src + lo + shift, src + hi + shift, dst + lo);
+          std::fill(dst + hi, dst + tout, 0.0f);
+        } else {
+          for (int o = 0; o < tout; ++o) {
+            const int s = o * stride + j - pad;
+            dst[o] = (s >= 0 && s < t) ? src[s] : 0.0f;
+          }
+        }
+      }
+    }
+  }
+}
+
+}  // namespace
+
+float Mish(float x) {
+  const float e = std::exp(std::min(x, kMishCap));
+  const float n = e * (e + 2.0f);
+  return x * n / (n + 2.0f);
+}
+
+void MishInPlace(float* x, int64_t n) {
+  constexpr int64_t kChunk = 256;
+  Eigen::Array<float, kChunk, 1> tmp;
+  for (int64_t i = 0; i < n; i += kChunk) {
+    const int64_t len = std::min(kChunk, n - i);
+    ArrayMap a(x + i, len);
+    auto e = tmp.head(len);
+    e = a.min(kMishCap).exp();
+    e = e * (e + 2.0f);
+    a = a * e / (e + 2.0f);
+  }
+}
+
+void Gemm(const float* a, bool trans_a, int64_t m, int64_t k, const float* b, int64_t n, float* out,
+          bool accumulate) {
+  if (m == 0 || n == 0) return;
+  MatrixMapRM c(out, m, n);
+  if (k == 0) {
+    if (!accumulate) c.setZero();
+    return;
+  }
+  const ConstMatrixMapRM bm(b, k, n);
+  if (trans_a) {
+    const ConstMatrixMapRM am(a, k, m);
+    if (accumulate) {
+      c.noalias() += am.transpose() * bm;
+    } else {
+      c.noalias() = am.transpose() * bm;
+    }
+  } else {
+    const ConstMatrixMapRM am(a, m, k);
+    if (accumulate) {
+      c.noalias() += am * bm;
+    } else {
+      c.noalias() = am * bm;
+    }
+  }
+}
+
+void FillRows(const float* bias, int64_t m, int64_t n, float* out) {
+  for (int64_t r = 0; r < m; ++r) std::fill(out + r * n, out + (r + 1) * n, bias ? bias[r] : 0.f);
+}
+
+void AddRows(const float* bias, int64_t m, int64_t n, float* out) {
+  for (int64_t r = 0; r < m; ++r) ArrayMap(out + r * n, n) += bias[r];
+}
+
+// ---------------------------------------------------------------------------------------------
+// Conv1d
+
+absl::StatusOr<Conv1d> Conv1d::Load(const WeightsFile& weights, const std::string& prefix,
+                                    int in_channels, int out_channels, int kernel_size, int stride,
+                                    int padding) {
+  for (auto [what, v] : {std::pair<const char*, int>{"in_channels", in_channels},
+                         {"out_channels", out_channels},
+                         {"kernel_size", kernel_size},
+                         {"stride", stride}}) {
+    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+  }
+  Conv1d conv;
+  conv.cin_ = in_channels;
+  conv.cout_ = out_channels;
+  conv.k_ = kernel_size;
+  conv.stride_ = stride;
+  conv.pad_ = padding < 0 ? kernel_size / 2 : padding;
+  absl::StatusOr<TensorRef> w =
+      weights.Get(prefix + ".weight", {out_channels, in_channels, kernel_size});
+  if (!w.ok()) return w.status();
+  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
+  if (!b.ok()) return b.status();
+  conv.weight_ = *std::move(w);
+  conv.bias_ = *std::move(b);
+  return conv;
+}
+
+int64_t Conv1d::ScratchSize(int batch, int t) const {
+  if (k_ == 1 && stride_ == 1 && pad_ == 0) return 0;
+  return int64_t(cin_) * k_ * batch * OutputLength(t);
+}
+
+void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* out,
+                     bool accumulate) const {
+  const int tout = OutputLength(t);
+  const int64_t n = int64_t(batch) * tout;
+  const float* cols = in;
+  if (!(k_ == 1 && stride_ == 1 && pad_ == 0)) {
+    Im2Col(in, cin_, batch, t, k_, stride_, pad_, tout, scratch);
+    cols = scratch;
+  }
+  if (accumulate) {
+    AddRows(bias_.data, cout_, n, out);
+  } else {
+    FillRows(bias_.data, cout_, n, out);
+  }
+  Gemm(weight_.data, /*trans_a=*/false, cout_, int64_t(cin_) * k_, cols, n, out,
+       /*accumulate=*/true);
+}
+
+// ---------------------------------------------------------------------------------------------
+// ConvTranspose1d
+
+absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights,
+                                                      const std::string& prefix, int in_channels,
+                                                      int out_channels, int kernel_size, int stride,
+                                                      int padding) {
+  for (auto [what, v] : {std::pair<const char*, int>{"in_channels", in_channels},
+                         {"out_channels", out_channels},
+                         {"kernel_size", kernel_size},
+                         {"stride", stride}}) {
+    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+  }
+  if (padding < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(prefix, ": padding must be >= 0"));
+  }
+  ConvTranspose1d conv;
+  conv.cin_ = in_channels;
+  conv.cout_ = out_channels;
+  conv.k_ = kernel_size;
+  conv.stride_ = stride;
+  conv.pad_ = padding;
+  absl::StatusOr<TensorRef> w =
+      weights.Get(prefix + ".weight", {in_channels, out_channels, kernel_size});
+  if (!w.ok()) return w.status();
+  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
+  if (!b.ok()) return b.status();
+  conv.weight_ = *std::move(w);
+  conv.bias_ = *std::move(b);
+  return conv;
+}
+
+void ConvTranspose1d::Forward(const float* in, int batch, int t, float* scratch, float* out) const {
+  const int tout = OutputLength(t);
+  const int64_t nin = int64_t(batch) * t;
+  const int64_t nout = int64_t(batch) * tout;
+  // Z[(co*K + j), b*T + i] = sum_ci W[ci, co, j] x[ci, b*T + i]; W read as [Cin, Cout*K].
+  Gemm(weight_.data, /*trans_a=*/true, int64_t(cout_) * k_, cin_, in, nin, scratch,
+       /*accumulate=*/false);
+  FillRows(bias_.data, cout_, nout, out);
+  // col2im: input step i with tap j lands on output step i*stride - pad + j.
+  for (int co = 0; co < cout_; ++co) {
+    float* orow = out + int64_t(co) * nout;
+    for (int j = 0; j < k_; ++j) {
+      const float* zrow = scratch + (int64_t(co) * k_ + j) * nin;
+      // Valid i: 0 <= i*stride - pad + j < tout.
+      const int lo_num = pad_ - j;
+      const int hi_num = tout - 1 + pad_ - j;
+      if (hi_num < 0) continue;
+      const int i_lo = lo_num <= 0 ? 0 : (lo_num + stride_ - 1) / stride_;
+      const int i_hi = std::min(t, hi_num / stride_ + 1);  // Exclusive.
+      for (int b = 0; b < batch; ++b) {
+        float* ob = orow + int64_t(b) * tout;
+        const float* zb = zrow + int64_t(b) * t;
+        for (int i = i_lo; i < i_hi; ++i) ob[i * stride_ + j - pad_] += zb[i];
+      }
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// GroupNorm
+
+absl::StatusOr<GroupNorm> GroupNorm::Load(const WeightsFile& weights, const std::string& prefix,
+                                          int groups, int channels, float eps) {
+  if (absl::Status s = CheckPositive(prefix, "groups", groups); !s.ok()) return s;
+  if (absl::Status s = CheckPositive(prefix, "channels", channels); !s.ok()) return s;
+  if (channels % groups != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(prefix, ": channels (", channels,
+                                                   ") must be divisible by groups (", groups, ")"));
+  }
+  GroupNorm gn;
+  gn.groups_ = groups;
+  gn.channels_ = channels;
+  gn.eps_ = eps;
+  absl::StatusOr<TensorRef> w = weights.Get(prefix + ".weight", {channels});
+  if (!w.ok()) return w.status();
+  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {channels});
+  if (!b.ok()) return b.status();
+  gn.weight_ = *std::move(w);
+  gn.bias_ = *std::move(b);
+  return gn;
+}
+
+void GroupNorm::Forward(float* x, int batch, int t, bool mish) const {
+  const int cpg = channels_ / groups_;
+  const int64_t ncols = int64_t(batch) * t;
+  const double count = double(cpg) * t;
+  const float* gamma = weight_.data;
+  const float* beta = bias_.data;
+  for (int b = 0; b < batch; ++b) {
+    for (int g = 0; g < groups_; ++g) {
+      float* base = x + int64_t(g) * cpg * ncols + int64_t(b) * t;
+      double sum = 0;
+      for (int c = 0; c < cpg; ++c) sum += ConstArrayMap(base + c * ncols, t).sum();
+      const float mean = static_cast<float>(sum / count);
+      double sq = 0;
+      for (int c = 0; c < cpg; ++c) {
+        sq += (ConstArrayMap(base + c * ncols, t) - mean).square().sum();
+      }
+      const float rstd = static_cast<float>(1.0 / std::sqrt(sq / count + eps_));
+      for (int c = 0; c < cpg; ++c) {
+        const int ch = g * cpg + c;
+        const float scale = rstd * gamma[ch];
+        const float shift = beta[ch] - mean * scale;
+        ArrayMap row(base + c * ncols, t);
+        row = row * scale + shift;
+      }
+    }
+  }
+  if (mish) MishInPlace(x, channels_ * ncols);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Linear
+
+absl::StatusOr<Linear> Linear::Load(const WeightsFile& weights, const std::string& prefix,
+                                    int in_features, int out_features) {
+  if (absl::Status s = CheckPositive(prefix, "in_features", in_features); !s.ok()) return s;
+  if (absl::Status s = CheckPositive(prefix, "out_features", out_features); !s.ok()) return s;
+  Linear lin;
+  lin.in_ = in_features;
+  lin.out_ = out_features;
+  absl::StatusOr<TensorRef> w = weights.Get(prefix + ".weight", {out_features, in_features});
+  if (!w.ok()) return w.status();
+  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_features});
+  if (!b.ok()) return b.status();
+  lin.weight_ = *std::move(w);
+  lin.bias_ = *std::move(b);
+  return lin;
+}
+
+void Linear::Forward(const float* x, int batch, float* y) const {
+  for (int r = 0; r < batch; ++r) std::memcpy(y + int64_t(r) * out_, bias_.data, out_ * 4);
+  MatrixMapRM ym(y, batch, out_);
+  ym.noalias() += ConstMatrixMapRM(x, batch, in_) * weight_.matrix(out_, in_).transpose();
+}
+
+// ---------------------------------------------------------------------------------------------
+// SinusoidalPosEmb
+
+SinusoidalPosEmb::SinusoidalPosEmb(int dim) : dim_(dim) {
+  const int half = dim / 2;
+  // PyTorch: exp(arange(half) * -f) with the product and exp in float32.
+  const float neg_f = static_cast<float>(-std::log(10000.0) / (half - 1));
+  freq_.resize(half);
+  for (int j = 0; j < half; ++j) freq_[j] = std::exp(static_cast<float>(j) * neg_f);
+}
+
+void SinusoidalPosEmb::Forward(float t, float* out) const {
+  const int half = static_cast<int>(freq_.size());
+  for (int j = 0; j < half; ++j) {
+    const float arg = t * freq_[j];
+    out[j] = static_cast<float>(std::sin(double(arg)));
+    out[half + j] = static_cast<float>(std::cos(double(arg)));
+  }
+}
+
+}  // namespace diffclone

@@ -1,0 +1,241 @@
+#include "model/model_config.h"
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+
+namespace diffclone {
+namespace {
+
+using nlohmann::json;
+
+// Reads optional metadata fields with a type check; errors name the dotted path.
+class FieldReader {
+ public:
+  FieldReader(const json& object, std::string path) : object_(object), path_(std::move(path)) {}
+
+  absl::Status Int(const char* key, int* out, int min_value = 0) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_number_integer()) return Bad(key, "an integer");
+    const int64_t x = v->get<int64_t>();
+    if (x < min_value || x > (1 << 30)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("metadata field '", path_, key, "' = ", x, " is out of range"));
+    }
+    *out = static_cast<int>(x);
+    return absl::OkStatus();
+  }
+  absl::Status Double(const char* key, double* out) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_number()) return Bad(key, "a number");
+    *out = v->get<double>();
+    return absl::OkStatus();
+  }
+  absl::Status Bool(const char* key, bool* out) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_boolean()) return Bad(key, "true or false");
+    *out = v->get<bool>();
+    return absl::OkStatus();
+  }
+  absl::Status String(const char* key, std::string* out) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_string()) return Bad(key, "a string");
+    *out = v->get<std::string>();
+    return absl::OkStatus();
+  }
+  absl::Status IntList(const char* key, std::vector<int>* out) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_array() || v->empty()) return Bad(key, "a non-empty list of positive integers");
+    out->clear();
+    for (const json& e : *v) {
+      if (!e.is_number_integer() || e.get<int64_t>() < 1) {
+        return Bad(key, "a non-empty list of positive integers");
+      }
+      out->push_back(static_cast<int>(e.get<int64_t>()));
+    }
+    return absl::OkStatus();
+  }
+  absl::Status Floats3(const char* key, float out[3]) {
+    const json* v = Find(key);
+    if (v == nullptr) return absl::OkStatus();
+    if (!v->is_array() || v->size() != 3) return Bad(key, "a list of 3 numbers");
+    for (int i = 0; i < 3; ++i) {
+      if (!(*v)[i].is_number()) return Bad(key, "a list of 3 numbers");
+      out[i] = (*v)[i].get<float>();
+    }
+    return absl::OkStatus();
+  }
+  absl::Status OneOf(const char* key, const std::string& value,
+                     std::initializer_list<const char*> allowed) {
+    for (const char* a : allowed) {
+      if (value == a) return absl::OkStatus();
+    }
+    std::string list;
+    for (const char* a : allowed) absl::StrAppend(&list, list.empty() ? "" : ", ", a);
+    return absl::InvalidArgumentError(absl::StrCat("metadata field '", path_, key, "' = '", value,
+                                                   "' is not one of: ", list));
+  }
+
+ private:
+  const json* Find(const char* key) const {
+    auto it = object_.find(key);
+    return it == object_.end() || it->is_null() ? nullptr : &*it;
+  }
+  absl::Status Bad(const char* key, const char* what) const {
+    return absl::InvalidArgumentError(
+        absl::StrCat("metadata field '", path_, key, "' must be ", what));
+  }
+
+  const json& object_;
+  std::string path_;
+};
+
+#define DC_RETURN_IF_ERROR(expr)             \
+  do {                                       \
+    if (absl::Status _s = (expr); !_s.ok()) { \
+      return _s;                             \
+    }                                        \
+  } while (0)
+
+absl::StatusOr<const json*> Section(const json& metadata, const char* key, bool required) {
+  auto it = metadata.find(key);
+  if (it == metadata.end()) {
+    if (required) {
+      return absl::InvalidArgumentError(absl::StrCat("metadata section '", key, "' is missing"));
+    }
+    static const json kEmpty = json::object();
+    return &kEmpty;
+  }
+  if (!it->is_object()) {
+    return absl::InvalidArgumentError(absl::StrCat("metadata section '", key, "' is not an object"));
+  }
+  return &*it;
+}
+
+}  // namespace
+
+absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
+  ModelConfig c;
+  FieldReader top(metadata, "");
+  DC_RETURN_IF_ERROR(top.String("task", &c.task));
+  DC_RETURN_IF_ERROR(top.String("name", &c.name));
+  DC_RETURN_IF_ERROR(top.String("version", &c.version));
+  if (c.name.empty()) c.name = c.task;
+
+  absl::StatusOr<const json*> layout = Section(metadata, "layout", true);
+  if (!layout.ok()) return layout.status();
+  FieldReader l(**layout, "layout.");
+  DC_RETURN_IF_ERROR(l.Int("joint_dim", &c.layout.joint_dim, 1));
+  DC_RETURN_IF_ERROR(l.Int("embedding_dim", &c.layout.embedding_dim, 0));
+  DC_RETURN_IF_ERROR(l.Int("horizon", &c.layout.horizon, 1));
+  DC_RETURN_IF_ERROR(l.Int("action_dim", &c.layout.action_dim, 1));
+  DC_RETURN_IF_ERROR(l.Int("execute_steps", &c.layout.execute_steps, 1));
+  DC_RETURN_IF_ERROR(l.Int("image_size", &c.layout.image_size, 1));
+  DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1));
+
+  absl::StatusOr<const json*> encoder = Section(metadata, "encoder", true);
+  if (!encoder.ok()) return encoder.status();
+  FieldReader e(**encoder, "encoder.");
+  DC_RETURN_IF_ERROR(e.String("arch", &c.encoder.arch));
+  DC_RETURN_IF_ERROR(e.OneOf("arch", c.encoder.arch, {"resnet18", "resnet34", "resnet50", "none"}));
+  DC_RETURN_IF_ERROR(e.String("head", &c.encoder.head));
+  DC_RETURN_IF_ERROR(e.OneOf("head", c.encoder.head, {"none", "deltas_mlp"}));
+  DC_RETURN_IF_ERROR(e.Int("output_dim", &c.encoder.output_dim, 0));
+  DC_RETURN_IF_ERROR(e.Int("resize", &c.encoder.resize, 1));
+  DC_RETURN_IF_ERROR(e.Int("crop", &c.encoder.crop, 1));
+  DC_RETURN_IF_ERROR(e.Floats3("mean", c.encoder.mean));
+  DC_RETURN_IF_ERROR(e.Floats3("std", c.encoder.std));
+
+  absl::StatusOr<const json*> unet = Section(metadata, "unet", true);
+  if (!unet.ok()) return unet.status();
+  FieldReader u(**unet, "unet.");
+  DC_RETURN_IF_ERROR(u.Int("input_dim", &c.unet.input_dim, 1));
+  DC_RETURN_IF_ERROR(u.Int("global_cond_dim", &c.unet.global_cond_dim, 0));
+  DC_RETURN_IF_ERROR(u.Int("diffusion_step_embed_dim", &c.unet.diffusion_step_embed_dim, 2));
+  DC_RETURN_IF_ERROR(u.IntList("down_dims", &c.unet.down_dims));
+  DC_RETURN_IF_ERROR(u.Int("kernel_size", &c.unet.kernel_size, 1));
+  DC_RETURN_IF_ERROR(u.Int("n_groups", &c.unet.n_groups, 1));
+  DC_RETURN_IF_ERROR(u.Bool("cond_predict_scale", &c.unet.cond_predict_scale));
+
+  absl::StatusOr<const json*> norm = Section(metadata, "normalizer", false);
+  if (!norm.ok()) return norm.status();
+  FieldReader n(**norm, "normalizer.");
+  DC_RETURN_IF_ERROR(n.String("type", &c.normalizer.type));
+  DC_RETURN_IF_ERROR(n.OneOf("type", c.normalizer.type, {"mean_std", "min_max"}));
+
+  absl::StatusOr<const json*> sched = Section(metadata, "scheduler", true);
+  if (!sched.ok()) return sched.status();
+  FieldReader s(**sched, "scheduler.");
+  SchedulerConfig& sc = c.scheduler;
+  DC_RETURN_IF_ERROR(s.Int("num_train_timesteps", &sc.num_train_timesteps, 1));
+  DC_RETURN_IF_ERROR(s.String("beta_schedule", &sc.beta_schedule));
+  DC_RETURN_IF_ERROR(s.Double("beta_start", &sc.beta_start));
+  DC_RETURN_IF_ERROR(s.Double("beta_end", &sc.beta_end));
+  DC_RETURN_IF_ERROR(s.Bool("clip_sample", &sc.clip_sample));
+  DC_RETURN_IF_ERROR(s.Double("clip_sample_range", &sc.clip_sample_range));
+  DC_RETURN_IF_ERROR(s.String("prediction_type", &sc.prediction_type));
+  DC_RETURN_IF_ERROR(s.String("variance_type", &sc.variance_type));
+  DC_RETURN_IF_ERROR(s.String("timestep_spacing", &sc.timestep_spacing));
+  DC_RETURN_IF_ERROR(s.Int("steps_offset", &sc.steps_offset, 0));
+  DC_RETURN_IF_ERROR(s.Bool("set_alpha_to_one", &sc.set_alpha_to_one));
+  std::string kind = "ddpm";
+  DC_RETURN_IF_ERROR(s.String("default", &kind));
+  DC_RETURN_IF_ERROR(s.OneOf("default", kind, {"ddpm", "ddim"}));
+  sc.default_kind = kind == "ddim" ? SchedulerKind::kDdim : SchedulerKind::kDdpm;
+  DC_RETURN_IF_ERROR(s.Int("num_inference_steps", &sc.num_inference_steps, 1));
+  DC_RETURN_IF_ERROR(s.Double("eta", &sc.eta));
+
+  // Cross-checks: the pieces must fit together before any tensor is read.
+  const int per_step = c.layout.obs_dim();
+  if (c.unet.global_cond_dim != c.layout.n_obs_steps * per_step) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "unet.global_cond_dim = ", c.unet.global_cond_dim, " but layout gives n_obs_steps (",
+        c.layout.n_obs_steps, ") x (joint_dim ", c.layout.joint_dim, " + embedding_dim ",
+        c.layout.embedding_dim, ") = ", c.layout.n_obs_steps * per_step));
+  }
+  if (c.unet.input_dim != c.layout.action_dim) {
+    return absl::InvalidArgumentError(absl::StrCat("unet.input_dim = ", c.unet.input_dim,
+                                                   " but layout.action_dim = ",
+                                                   c.layout.action_dim));
+  }
+  if (c.encoder.arch != "none" && c.encoder.output_dim != c.layout.embedding_dim) {
+    return absl::InvalidArgumentError(absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
+                                                   " but layout.embedding_dim = ",
+                                                   c.layout.embedding_dim));
+  }
+  const int levels = static_cast<int>(c.unet.down_dims.size());
+  const int divisor = 1 << (levels - 1);
+  if (c.layout.horizon % divisor != 0) {
+    return absl::InvalidArgumentError(absl::StrCat("layout.horizon = ", c.layout.horizon,
+                                                   " must be divisible by ", divisor, " for ",
+                                                   levels, " U-Net levels"));
+  }
+  if (c.layout.execute_steps > c.layout.horizon) {
+    return absl::InvalidArgumentError(absl::StrCat("layout.execute_steps = ",
+                                                   c.layout.execute_steps, " exceeds horizon ",
+                                                   c.layout.horizon));
+  }
+  if (c.encoder.crop > c.encoder.resize) {
+    return absl::InvalidArgumentError(absl::StrCat("encoder.crop = ", c.encoder.crop,
+                                                   " exceeds encoder.resize = ", c.encoder.resize));
+  }
+  for (int g : c.unet.down_dims) {
+    if (g % c.unet.n_groups != 0) {
+      return absl::InvalidArgumentError(absl::StrCat("unet.down_dims entry ", g,
+                                                     " is not divisible by unet.n_groups = ",
+                                                     c.unet.n_groups));
+    }
+  }
+  if (c.scheduler.num_inference_steps > c.scheduler.num_train_timesteps) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("scheduler.num_inference_steps = ", c.scheduler.num_inference_steps,
+                     " exceeds num_train_timesteps = ", c.scheduler.num_train_timesteps));
+  }
+  return c;
+}
+
+}  // namespace diffclone

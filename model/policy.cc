@@ -1,0 +1,169 @@
+#include "model/policy.h"
+
+#include <cmath>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "model/noise.h"
+
+namespace diffclone {
+
+absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path) {
+  std::unique_ptr<Policy> p(new Policy());
+  absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(path);
+  if (!weights.ok()) return weights.status();
+  p->weights_ = *std::move(weights);
+  absl::StatusOr<ModelConfig> config = ParseModelConfig(p->weights_->metadata());
+  if (!config.ok()) {
+    return absl::Status(config.status().code(), absl::StrCat(path, ": ", config.status().message()));
+  }
+  p->config_ = *std::move(config);
+
+  if (p->config_.encoder.arch != "none") {
+    absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder =
+        ResNetEncoder::Load(*p->weights_, p->config_.encoder);
+    if (!encoder.ok()) return encoder.status();
+    p->encoder_ = *std::move(encoder);
+  }
+  absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> unet =
+      ConditionalUnet1D::Load(*p->weights_, p->config_.unet);
+  if (!unet.ok()) return unet.status();
+  p->unet_ = *std::move(unet);
+  if (absl::Status s = p->unet_->CheckShape(1, p->config_.layout.horizon); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
+  }
+  absl::StatusOr<Scheduler> scheduler = Scheduler::Create(p->config_.scheduler);
+  if (!scheduler.ok()) {
+    return absl::Status(scheduler.status().code(),
+                        absl::StrCat(path, ": ", scheduler.status().message()));
+  }
+  p->scheduler_.emplace(*std::move(scheduler));
+  absl::StatusOr<Normalizer> normalizer = Normalizer::Load(*p->weights_, p->config_);
+  if (!normalizer.ok()) return normalizer.status();
+  p->normalizer_.emplace(*std::move(normalizer));
+  // A tensor nobody asked for means the file and its configuration disagree.
+  if (absl::Status s = p->weights_->CheckAllUsed(); !s.ok()) return s;
+  // The time part of every FiLM term depends only on the timestep: make them all now so no
+  // request pays for it.
+  p->unet_->WarmTimestepCache(p->config_.scheduler.num_train_timesteps);
+  return p;
+}
+
+DenoiseOptions Policy::default_options() const {
+  return DenoiseOptions{config_.scheduler.default_kind, config_.scheduler.num_inference_steps,
+                        config_.scheduler.eta};
+}
+
+absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
+  const int n = config_.scheduler.num_train_timesteps;
+  if (options.num_inference_steps < 1 || options.num_inference_steps > n) {
+    return absl::InvalidArgumentError(absl::StrCat("num_inference_steps = ",
+                                                   options.num_inference_steps,
+                                                   " is outside [1, ", n, "]"));
+  }
+  if (!std::isfinite(options.eta) || options.eta < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("eta = ", options.eta, " must be finite and >= 0"));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status Policy::Encode(std::span<const RgbImageView> images, float* embeddings,
+                            ResNetEncoder::Workspace* workspace,
+                            const ParallelFor* parallel) const {
+  if (encoder_ == nullptr) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
+  }
+  const int crop = config_.encoder.crop;
+  const int64_t per_image = int64_t{3} * crop * crop;
+  std::vector<float> pixels(per_image * images.size());
+  for (size_t i = 0; i < images.size(); ++i) {
+    if (absl::Status s = Preprocess(images[i], config_.encoder, pixels.data() + i * per_image);
+        !s.ok()) {
+      return s;
+    }
+  }
+  encoder_->Forward(pixels.data(), static_cast<int>(images.size()), crop, crop, embeddings,
+                    workspace, parallel);
+  return absl::OkStatus();
+}
+
+absl::Status Policy::Denoise(const float* observations, int batch, const DenoiseOptions& options,
+                             std::span<const SampleNoise> noise, float* actions) const {
+  if (absl::Status s = ValidateOptions(options); !s.ok()) return s;
+  if (batch < 1 || static_cast<int>(noise.size()) != batch) {
+    return absl::InvalidArgumentError(absl::StrCat("batch ", batch, " with ", noise.size(),
+                                                   " noise entries"));
+  }
+  const int obs = observation_size();
+  for (int64_t i = 0; i < int64_t{batch} * obs; ++i) {
+    if (!std::isfinite(observations[i])) {
+      return absl::InvalidArgumentError(absl::StrCat("observation ", i / obs, " value ", i % obs,
+                                                     " is not finite"));
+    }
+  }
+  const int n = chunk_size();
+  const int steps = options.num_inference_steps;
+  for (int b = 0; b < batch; ++b) {
+    if (!noise[b].initial_noise.empty() && noise[b].initial_noise.size() != size_t(n)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("initial_noise has ", noise[b].initial_noise.size(), " values, expected ",
+                       n, " (horizon ", config_.layout.horizon, " x action_dim ",
+                       config_.layout.action_dim, ")"));
+    }
+    if (!noise[b].step_noise.empty() && noise[b].step_noise.size() != size_t(n) * steps) {
+      return absl::InvalidArgumentError(absl::StrCat("step_noise has ",
+                                                     noise[b].step_noise.size(),
+                                                     " values, expected ", int64_t{n} * steps));
+    }
+  }
+  absl::StatusOr<std::vector<int>> timesteps = scheduler_->Timesteps(steps);
+  if (!timesteps.ok()) return timesteps.status();
+
+  std::vector<float> cond_input(int64_t{batch} * obs);
+  normalizer_->NormalizeObservation(observations, batch, cond_input.data());
+  const ConditionalUnet1D::CondCache cond = unet_->PrecomputeCond(cond_input.data(), batch);
+
+  // x_T: injected, or the first draws of the sample's own generator; later step noise
+  // continues the same sequence.
+  std::vector<float> x(int64_t{batch} * n), eps(x.size()), z(n);
+  std::vector<GaussianNoise> rng;
+  rng.reserve(batch);
+  for (int b = 0; b < batch; ++b) {
+    rng.emplace_back(noise[b].seed);
+    if (noise[b].initial_noise.empty()) {
+      rng[b].Fill(x.data() + int64_t{b} * n, n);
+    } else {
+      std::copy(noise[b].initial_noise.begin(), noise[b].initial_noise.end(),
+                x.begin() + int64_t{b} * n);
+    }
+  }
+  const int horizon = config_.layout.horizon;
+  for (int i = 0; i < steps; ++i) {
+    const int t = (*timesteps)[i];
+    unet_->Forward(x.data(), batch, horizon, t, cond, eps.data());
+    const bool needs_noise = Scheduler::NeedsNoise(options.kind, t, options.eta);
+    for (int b = 0; b < batch; ++b) {
+      const float* zb = nullptr;
+      if (needs_noise) {
+        if (noise[b].step_noise.empty()) {
+          rng[b].Fill(z.data(), n);
+          zb = z.data();
+        } else {
+          zb = noise[b].step_noise.data() + int64_t{i} * n;
+        }
+      }
+      float* xb = x.data() + int64_t{b} * n;
+      if (absl::Status s = scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n,
+                                            xb, zb, options.eta, n, xb);
+          !s.ok()) {
+        return s;
+      }
+    }
+  }
+  normalizer_->UnnormalizeActions(x.data(), batch, actions);
+  return absl::OkStatus();
+}
+
+}  // namespace diffclone

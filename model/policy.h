@@ -1,0 +1,85 @@
+// A loaded DiffClone policy: observation (image or embedding, plus joints) -> action chunk.
+// Owns the weights file and every network built on it. All methods are const and thread-safe,
+// so one Policy serves many worker threads.
+#ifndef DIFFCLONE_MODEL_POLICY_H_
+#define DIFFCLONE_MODEL_POLICY_H_
+
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <span>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "model/model_config.h"
+#include "model/normalizer.h"
+#include "model/preprocess.h"
+#include "model/resnet.h"
+#include "model/scheduler.h"
+#include "model/unet.h"
+#include "model/weights_file.h"
+
+namespace diffclone {
+
+struct DenoiseOptions {
+  SchedulerKind kind = SchedulerKind::kDdpm;
+  int num_inference_steps = 50;
+  double eta = 0.0;  // DDIM only.
+};
+
+// One sample's randomness: a seed, or injected draws (the parity tests, reproducible clients).
+struct SampleNoise {
+  uint64_t seed = 0;
+  std::span<const float> initial_noise;  // Empty, or horizon * action_dim values: x_T.
+  // Empty, or num_inference_steps * horizon * action_dim: the z of each step, in order (the
+  // ones at steps that add no noise are ignored).
+  std::span<const float> step_noise;
+};
+
+class Policy {
+ public:
+  // Opens `path`, checks every tensor against the configuration it carries (missing,
+  // mis-shaped and unused tensors are errors naming the tensor) and builds the networks.
+  static absl::StatusOr<std::unique_ptr<Policy>> Load(const std::string& path);
+
+  const ModelConfig& config() const { return config_; }
+  const WeightsFile& weights() const { return *weights_; }
+  bool has_encoder() const { return encoder_ != nullptr; }
+  const ResNetEncoder* encoder() const { return encoder_.get(); }
+  const ConditionalUnet1D& unet() const { return *unet_; }
+  const Scheduler& scheduler() const { return *scheduler_; }
+  // horizon * action_dim: floats per action chunk.
+  int chunk_size() const { return config_.layout.horizon * config_.layout.action_dim; }
+  int observation_size() const { return config_.unet.global_cond_dim; }
+
+  // The scheduler settings used when a request does not choose.
+  DenoiseOptions default_options() const;
+  // Steps in [1, num_train_timesteps], eta finite and >= 0; errors name the field.
+  absl::Status ValidateOptions(const DenoiseOptions& options) const;
+
+  // Preprocess + encoder: embeddings [images.size(), embedding_dim].
+  absl::Status Encode(std::span<const RgbImageView> images, float* embeddings,
+                      ResNetEncoder::Workspace* workspace = nullptr,
+                      const ParallelFor* parallel = nullptr) const;
+
+  // The denoising loop for a batch that shares `options`: raw observations
+  // [batch, observation_size()] (per observation step: joints, then embedding) ->
+  // actions [batch, chunk_size()] in the robot's units. `noise` has one entry per sample.
+  absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
+                       std::span<const SampleNoise> noise, float* actions) const;
+
+ private:
+  Policy() = default;
+
+  std::unique_ptr<WeightsFile> weights_;
+  ModelConfig config_;
+  std::unique_ptr<ResNetEncoder> encoder_;
+  std::unique_ptr<ConditionalUnet1D> unet_;
+  std::optional<Scheduler> scheduler_;
+  std::optional<Normalizer> normalizer_;
+};
+
+}  // namespace diffclone
+
+#endif  // DIFFCLONE_MODEL_POLICY_H_

@@ -1,0 +1,35 @@
+"""DiffClone's inference loop (spec "Pipeline at inference"), with injected noise.
+
+float32 throughout, as PyTorch runs it; call under torch.no_grad() with the U-Net in eval mode.
+"""
+import torch
+
+from .schedulers import make_scheduler
+
+
+def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, step_noise=None,
+                   eta=0.0, horizon=16, action_dim=7):
+    """obs (B, obs_dim) raw -> actions (B, horizon, action_dim).
+
+    x_t: initial noise (B, horizon, action_dim). step_noise: (num_steps, B, horizon, action_dim),
+    the z of the i-th step (DDPM, or DDIM with eta > 0); unused at t = 0.
+    """
+    sched = make_scheduler(scheduler_config, kind)
+    sched.set_timesteps(num_steps)
+    obs_n = (obs - stats["inp_mean"]) / stats["inp_std"]
+    x = x_t.clone()
+    for i, t in enumerate(sched.timesteps):
+        eps = unet(x, t, obs_n)
+        z = None if step_noise is None else step_noise[i]
+        if kind == "ddpm":
+            x = sched.step(eps, t, x, noise=z)
+        else:
+            x = sched.step(eps, t, x, eta=eta, noise=z)
+    b = x.shape[0]
+    a = stats["out_mean"] + stats["out_std"] * x.reshape(b, horizon * action_dim)
+    return a.reshape(b, horizon, action_dim)
+
+
+def unet_outputs(unet, x, cond, timesteps):
+    """(K, B, T, C): the U-Net on x for each timestep (the same t for the whole batch)."""
+    return torch.stack([unet(x, torch.tensor(int(t)), cond) for t in timesteps])

@@ -1,0 +1,1 @@
+"""Python tests of the exporter, the .bin writer and the PyTorch reference (unittest)."""

@@ -1,0 +1,387 @@
+#include "model/resnet.h"
+
+#include <algorithm>
+#include <cstring>
+#include <limits>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone {
+namespace {
+
+constexpr char kPrefix[] = "encoder.";
+
+struct ArchSpec {
+  const char* name;
+  bool bottleneck;
+  int blocks[4];
+};
+constexpr ArchSpec kArchs[] = {
+    {"resnet18", false, {2, 2, 2, 2}},
+    {"resnet34", false, {3, 4, 6, 3}},
+    {"resnet50", true, {3, 4, 6, 3}},
+};
+
+int ConvOutSize(int in, int k, int stride, int pad) { return (in + 2 * pad - k) / stride + 1; }
+
+float* Ensure(std::vector<float>& v, size_t n) {
+  if (v.size() < n) v.resize(n);
+  return v.data();
+}
+
+// Runs fn(i) for i in [0, n) through `parallel` when it has more than one thread and there is
+// more than one task, else inline.
+void RunTasks(const ParallelFor* parallel, int n, const std::function<void(int)>& fn) {
+  if (parallel != nullptr && parallel->run && parallel->num_threads > 1 && n > 1) {
+    parallel->run(n, fn);
+  } else {
+    for (int i = 0; i < n; ++i) fn(i);
+  }
+}
+
+int NumThreads(const ParallelFor* parallel) {
+  return parallel != nullptr && parallel->run ? std::max(1, parallel->num_threads) : 1;
+}
+
+}  // namespace
+
+size_t ResNetEncoder::Workspace::bytes() const {
+  size_t n = x.capacity() + t1.capacity() + t2.capacity() + d.capacity() + pooled.capacity() +
+             hidden.capacity() + col.capacity();
+  return n * sizeof(float);
+}
+
+absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const WeightsFile& weights,
+                                                                   const EncoderConfig& config) {
+  const ArchSpec* spec = nullptr;
+  for (const ArchSpec& a : kArchs) {
+    if (config.arch == a.name) spec = &a;
+  }
+  if (spec == nullptr) {
+    return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": unsupported encoder arch \"",
+                                                   config.arch,
+                                                   "\" (expected resnet18, resnet34 or resnet50)"));
+  }
+  if (config.head != "none" && config.head != "deltas_mlp") {
+    return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": unknown encoder head \"",
+                                                   config.head,
+                                                   "\" (expected none or deltas_mlp)"));
+  }
+  std::unique_ptr<ResNetEncoder> enc(new ResNetEncoder());
+  enc->arch_ = config.arch;
+  enc->bottleneck_ = spec->bottleneck;
+  const int expansion = spec->bottleneck ? 4 : 1;
+  enc->feature_dim_ = 512 * expansion;
+
+  auto load_conv = [&](const std::string& name, int cin, int cout, int k, int stride,
+                       int pad) -> absl::StatusOr<Conv> {
+    const std::string full = kPrefix + name;
+    absl::StatusOr<TensorRef> w = weights.Get(full + ".weight", {cout, cin, k, k});
+    if (!w.ok()) return w.status();
+    absl::StatusOr<TensorRef> b = weights.Get(full + ".bias", {cout});
+    if (!b.ok()) return b.status();
+    Conv c;
+    c.cin = cin;
+    c.cout = cout;
+    c.k = k;
+    c.stride = stride;
+    c.pad = pad;
+    c.weight = w->data;
+    c.bias = b->data;
+    return c;
+  };
+
+  absl::StatusOr<Conv> stem = load_conv("conv1", 3, 64, 7, 2, 3);
+  if (!stem.ok()) return stem.status();
+  enc->stem_ = *stem;
+
+  int inplanes = 64;
+  for (int layer = 0; layer < 4; ++layer) {
+    const int planes = 64 << layer;
+    for (int i = 0; i < spec->blocks[layer]; ++i) {
+      const int stride = (i == 0 && layer > 0) ? 2 : 1;
+      const std::string name = absl::StrCat("layer", layer + 1, ".", i, ".");
+      Block block;
+      absl::StatusOr<Conv> c1, c2, c3;
+      if (spec->bottleneck) {
+        c1 = load_conv(name + "conv1", inplanes, planes, 1, 1, 0);
+        c2 = load_conv(name + "conv2", planes, planes, 3, stride, 1);
+        c3 = load_conv(name + "conv3", planes, planes * expansion, 1, 1, 0);
+      } else {
+        c1 = load_conv(name + "conv1", inplanes, planes, 3, stride, 1);
+        c2 = load_conv(name + "conv2", planes, planes, 3, 1, 1);
+        c3 = Conv{};
+      }
+      if (!c1.ok()) return c1.status();
+      if (!c2.ok()) return c2.status();
+      if (!c3.ok()) return c3.status();
+      block.conv1 = *c1;
+      block.conv2 = *c2;
+      block.conv3 = *c3;
+      if (stride != 1 || inplanes != planes * expansion) {
+        absl::StatusOr<Conv> ds =
+            load_conv(name + "downsample", inplanes, planes * expansion, 1, stride, 0);
+        if (!ds.ok()) return ds.status();
+        block.has_downsample = true;
+        block.downsample = *ds;
+      }
+      enc->blocks_.push_back(block);
+      inplanes = planes * expansion;
+    }
+  }
+
+  if (config.head == "deltas_mlp") {
+    const int d = config.output_dim;
+    if (d <= 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(weights.path(), ": encoder.output_dim must be positive, got ", d));
+    }
+    auto load_linear = [&](const std::string& name, int in, int out) -> absl::StatusOr<Linear> {
+      const std::string full = kPrefix + name;
+      absl::StatusOr<TensorRef> w = weights.Get(full + ".weight", {out, in});
+      if (!w.ok()) return w.status();
+      absl::StatusOr<TensorRef> b = weights.Get(full + ".bias", {out});
+      if (!b.ok()) return b.status();
+      Linear l;
+      l.in = in;
+      l.out = out;
+      l.weight = w->data;
+      l.bias = b->data;
+      return l;
+    };
+    absl::StatusOr<Linear> fc0 = load_linear("fc.0", enc->feature_dim_, d);
+    if (!fc0.ok()) return fc0.status();
+    absl::StatusOr<Linear> fc2 = load_linear("fc.2", d, d);
+    if (!fc2.ok()) return fc2.status();
+    enc->has_head_ = true;
+    enc->fc0_ = *fc0;
+    enc->fc2_ = *fc2;
+    enc->output_dim_ = d;
+  } else {
+    if (config.output_dim != enc->feature_dim_) {
+      return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": encoder.output_dim is ",
+                                                     config.output_dim, " but ", config.arch,
+                                                     " without a head gives ", enc->feature_dim_));
+    }
+    enc->output_dim_ = enc->feature_dim_;
+  }
+  if (absl::Status s = weights.CheckAllUsed(kPrefix); !s.ok()) return s;
+  return enc;
+}
+
+double ResNetEncoder::MacsPerImage(int height, int width) const {
+  double macs = 0;
+  auto conv = [&](const Conv& c, int& h, int& w) {
+    h = ConvOutSize(h, c.k, c.stride, c.pad);
+    w = ConvOutSize(w, c.k, c.stride, c.pad);
+    macs += double(c.cout) * c.cin * c.k * c.k * h * w;
+  };
+  int h = height, w = width;
+  conv(stem_, h, w);
+  h = ConvOutSize(h, 3, 2, 1);
+  w = ConvOutSize(w, 3, 2, 1);
+  for (const Block& b : blocks_) {
+    int h1 = h, w1 = w;
+    if (b.has_downsample) {
+      int hd = h, wd = w;
+      conv(b.downsample, hd, wd);
+    }
+    conv(b.conv1, h1, w1);
+    conv(b.conv2, h1, w1);
+    if (bottleneck_) conv(b.conv3, h1, w1);
+    h = h1;
+    w = w1;
+  }
+  if (has_head_) macs += double(fc0_.in) * fc0_.out + double(fc2_.in) * fc2_.out;
+  return macs;
+}
+
+ResNetEncoder::Act ResNetEncoder::RunConv(const Conv& conv, const float* in, const Act& g,
+                                          size_t in_cstride, size_t in_bstride, float* out,
+                                          bool residual_in_out, bool relu, Workspace& ws,
+                                          const ParallelFor* parallel) const {
+  const int k = conv.k, s = conv.stride, p = conv.pad;
+  Act o;
+  o.c = conv.cout;
+  o.b = g.b;
+  o.h = ConvOutSize(g.h, k, s, p);
+  o.w = ConvOutSize(g.w, k, s, p);
+  const int64_t n = int64_t{o.b} * o.h * o.w;
+  const int64_t kk = int64_t{conv.cin} * k * k;
+  const int threads = NumThreads(parallel);
+
+  // The GEMM's right-hand side [kk, n].
+  const float* col = in;
+  const bool direct = k == 1 && s == 1 && p == 0 && in_cstride == static_cast<size_t>(n) &&
+                      in_bstride == static_cast<size_t>(g.h) * g.w;
+  if (!direct) {
+    float* buf = Ensure(ws.col, static_cast<size_t>(kk * n));
+    const int rows_per_task = static_cast<int>((kk + threads - 1) / threads);
+    const int tasks = static_cast<int>((kk + rows_per_task - 1) / rows_per_task);
+    RunTasks(parallel, tasks, [&](int t) {
+      const int64_t r0 = int64_t{t} * rows_per_task;
+      const int64_t r1 = std::min<int64_t>(kk, r0 + rows_per_task);
+      for (int64_t r = r0; r < r1; ++r) {
+        const int c = static_cast<int>(r / (k * k));
+        const int kh = static_cast<int>(r / k % k);
+        const int kw = static_cast<int>(r % k);
+        // Output columns whose input column iw = ow * s - p + kw is inside [0, w).
+        const int ow_lo = p - kw <= 0 ? 0 : (p - kw + s - 1) / s;
+        const int t_hi = g.w - 1 + p - kw;
+        const int ow_hi = t_hi < 0 ? -1 : std::min(o.w - 1, t_hi / s);
+        float* dst = buf + r * n;
+        for (int b = 0; b < o.b; ++b) {
+          const float* plane = in + c * in_cstride + b * in_bstride;
+          for (int oh = 0; oh < o.h; ++oh, dst += o.w) {
+            const int ih = oh * s - p + kh;
+            if (ih < 0 || ih >= g.h || ow_lo > ow_hi) {
+              std::fill(dst, dst + o.w, 0.0f);
+              continue;
+            }
+            const float* src = plane + static_cast<size_t>(ih) * g.w - p + kw;
+            std::fill(dst, dst + ow_lo, 0.0f);
+            if (s == 1) {
+              std::memcpy(dst + ow_lo, src + ow_lo, sizeof(float) * (ow_hi - ow_lo + 1));
+            } else {
+              for (int ow = ow_lo; ow <= ow_hi; ++ow) dst[ow] = src[ow * s];
+            }
+            std::fill(dst + ow_hi + 1, dst + o.w, 0.0f);
+          }
+        }
+      }
+    });
+    col = buf;
+  }
+
+  // out[c0:c1, :] (+)= bias + W[c0:c1, :] * col, then ReLU; split by output channels in
+  // multiples of 16 rows.
+  int rows_per_task = (conv.cout + threads - 1) / threads;
+  rows_per_task = (rows_per_task + 15) / 16 * 16;
+  const int tasks = (conv.cout + rows_per_task - 1) / rows_per_task;
+  RunTasks(parallel, tasks, [&](int t) {
+    const int c0 = t * rows_per_task;
+    const int c1 = std::min(conv.cout, c0 + rows_per_task);
+    for (int c = c0; c < c1; ++c) {
+      float* row = out + static_cast<size_t>(c) * n;
+      const float b = conv.bias[c];
+      if (residual_in_out) {
+        for (int64_t i = 0; i < n; ++i) row[i] += b;
+      } else {
+        std::fill(row, row + n, b);
+      }
+    }
+    MatrixMapRM om(out + static_cast<size_t>(c0) * n, c1 - c0, n);
+    om.noalias() += ConstMatrixMapRM(conv.weight + static_cast<size_t>(c0) * kk, c1 - c0, kk) *
+                    ConstMatrixMapRM(col, kk, n);
+    if (relu) {
+      float* p0 = out + static_cast<size_t>(c0) * n;
+      const size_t len = static_cast<size_t>(c1 - c0) * n;
+      for (size_t i = 0; i < len; ++i) p0[i] = std::max(p0[i], 0.0f);
+    }
+  });
+  return o;
+}
+
+void ResNetEncoder::Forward(const float* images, int batch, int height, int width, float* features,
+                            Workspace* workspace, const ParallelFor* parallel) const {
+  if (batch <= 0 || height <= 0 || width <= 0) return;
+  Workspace local;
+  Workspace& ws = workspace != nullptr ? *workspace : local;
+
+  // Stem: conv1 7x7/2 + ReLU from the [B, 3, H, W] input.
+  const Act in{3, batch, height, width};
+  const size_t hw = static_cast<size_t>(height) * width;
+  Act g{stem_.cout, batch, ConvOutSize(height, 7, 2, 3), ConvOutSize(width, 7, 2, 3)};
+  RunConv(stem_, images, in, hw, 3 * hw, Ensure(ws.t1, g.size()), false, true, ws, parallel);
+
+  // Max pool 3x3/2, padding 1 (padding never wins: the window always holds a real pixel).
+  {
+    Act pg{g.c, g.b, ConvOutSize(g.h, 3, 2, 1), ConvOutSize(g.w, 3, 2, 1)};
+    const float* src = ws.t1.data();
+    float* dst = Ensure(ws.x, pg.size());
+    const int planes = g.c * g.b;
+    const int threads = NumThreads(parallel);
+    const int per_task = (planes + threads - 1) / threads;
+    RunTasks(parallel, (planes + per_task - 1) / per_task, [&](int t) {
+      for (int pl = t * per_task; pl < std::min(planes, (t + 1) * per_task); ++pl) {
+        const float* sp = src + static_cast<size_t>(pl) * g.h * g.w;
+        float* dp = dst + static_cast<size_t>(pl) * pg.h * pg.w;
+        for (int oh = 0; oh < pg.h; ++oh) {
+          const int h0 = std::max(0, oh * 2 - 1), h1 = std::min(g.h, oh * 2 + 2);
+          for (int ow = 0; ow < pg.w; ++ow) {
+            const int w0 = std::max(0, ow * 2 - 1), w1 = std::min(g.w, ow * 2 + 2);
+            float m = -std::numeric_limits<float>::infinity();
+            for (int y = h0; y < h1; ++y) {
+              for (int x = w0; x < w1; ++x) m = std::max(m, sp[y * g.w + x]);
+            }
+            dp[oh * pg.w + ow] = m;
+          }
+        }
+      }
+    });
+    g = pg;
+  }
+
+  // Residual stages; the current activation lives in ws.x.
+  for (const Block& blk : blocks_) {
+    const size_t cs = static_cast<size_t>(g.b) * g.h * g.w;
+    const size_t bs = static_cast<size_t>(g.h) * g.w;
+    auto out_geom = [&](const Conv& c, const Act& a) {
+      return Act{c.cout, a.b, ConvOutSize(a.h, c.k, c.stride, c.pad),
+                 ConvOutSize(a.w, c.k, c.stride, c.pad)};
+    };
+    // The residual: the input itself, or the downsample conv's output in ws.d.
+    Act rg = g;
+    if (blk.has_downsample) {
+      rg = out_geom(blk.downsample, g);
+      RunConv(blk.downsample, ws.x.data(), g, cs, bs, Ensure(ws.d, rg.size()), false, false, ws,
+              parallel);
+    }
+    float* residual = blk.has_downsample ? ws.d.data() : ws.x.data();
+    const Act g1 = out_geom(blk.conv1, g);
+    RunConv(blk.conv1, ws.x.data(), g, cs, bs, Ensure(ws.t1, g1.size()), false, true, ws, parallel);
+    const size_t cs1 = static_cast<size_t>(g1.b) * g1.h * g1.w;
+    const size_t bs1 = static_cast<size_t>(g1.h) * g1.w;
+    if (bottleneck_) {
+      const Act g2 = out_geom(blk.conv2, g1);
+      RunConv(blk.conv2, ws.t1.data(), g1, cs1, bs1, Ensure(ws.t2, g2.size()), false, true, ws,
+              parallel);
+      const size_t cs2 = static_cast<size_t>(g2.b) * g2.h * g2.w;
+      const size_t bs2 = static_cast<size_t>(g2.h) * g2.w;
+      RunConv(blk.conv3, ws.t2.data(), g2, cs2, bs2, residual, false, true, ws, parallel);
+    } else {
+      RunConv(blk.conv2, ws.t1.data(), g1, cs1, bs1, residual, true, true, ws, parallel);
+    }
+    if (blk.has_downsample) std::swap(ws.x, ws.d);
+    g = rg;
+  }
+
+  // Global average pool: [C][B][H*W] -> [B, C].
+  const size_t hw_out = static_cast<size_t>(g.h) * g.w;
+  float* pooled = has_head_ ? Ensure(ws.pooled, static_cast<size_t>(batch) * g.c) : features;
+  for (int c = 0; c < g.c; ++c) {
+    for (int b = 0; b < batch; ++b) {
+      const float* p = ws.x.data() + (static_cast<size_t>(c) * batch + b) * hw_out;
+      double sum = 0;
+      for (size_t i = 0; i < hw_out; ++i) sum += p[i];
+      pooled[static_cast<size_t>(b) * g.c + c] = static_cast<float>(sum / double(hw_out));
+    }
+  }
+  if (!has_head_) return;
+
+  // Deltas head: ReLU(fc2(ReLU(fc0(x)))).
+  auto linear_relu = [&](const Linear& l, const float* x, float* y) {
+    MatrixMapRM ym(y, batch, l.out);
+    ym.noalias() =
+        ConstMatrixMapRM(x, batch, l.in) * ConstMatrixMapRM(l.weight, l.out, l.in).transpose();
+    const Eigen::Map<const Eigen::RowVectorXf> bias(l.bias, l.out);
+    ym.rowwise() += bias;
+    ym = ym.cwiseMax(0.0f);
+  };
+  float* hidden = Ensure(ws.hidden, static_cast<size_t>(batch) * fc0_.out);
+  linear_relu(fc0_, pooled, hidden);
+  linear_relu(fc2_, hidden, features);
+}
+
+}  // namespace diffclone

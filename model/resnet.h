@@ -1,0 +1,119 @@
+// The visual encoder: torchvision ResNet-18/34 (BasicBlock) and ResNet-50 (Bottleneck v1.5,
+// stride in the 3x3 conv) in eval mode, with every BatchNorm folded into the convolution
+// before it at export (docs/weights-format.md), global average pooling, and optionally the
+// Deltas head (fc.0 Linear, ReLU, fc.2 Linear, ReLU).
+//
+// Activations are kept as [C][B][H][W] (channel-major over the whole batch), so every
+// convolution is one GEMM: W [Cout, Cin*k*k] times the im2col matrix [Cin*k*k, B*Ho*Wo]
+// (1x1 stride-1 convolutions use the activation itself), with bias, residual and ReLU fused
+// around it.
+#ifndef DIFFCLONE_MODEL_RESNET_H_
+#define DIFFCLONE_MODEL_RESNET_H_
+
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "model/model_config.h"
+#include "model/tensor.h"
+#include "model/weights_file.h"
+
+namespace diffclone {
+
+// Optional parallelism for Forward: `run(n, fn)` must call fn(i) for every i in [0, n),
+// possibly concurrently, and return when all calls have finished; `num_threads` is how many
+// run at once (work is split into that many tasks). An empty `run` runs inline.
+struct ParallelFor {
+  int num_threads = 1;
+  std::function<void(int n, const std::function<void(int)>& fn)> run;
+};
+
+class ResNetEncoder {
+ public:
+  // Scratch memory for Forward. Reusing one per thread avoids reallocating (and page-faulting)
+  // a few tens of MB per call; a Workspace must not be shared by concurrent calls.
+  class Workspace {
+   public:
+    Workspace() = default;
+    size_t bytes() const;
+
+   private:
+    friend class ResNetEncoder;
+    std::vector<float> x, t1, t2, d;  // Activations.
+    std::vector<float> col;           // im2col matrix.
+    std::vector<float> pooled, hidden;
+  };
+
+  // Builds the encoder named by config.arch ("resnet18", "resnet34", "resnet50") from the
+  // "encoder." tensors of `weights`, each checked for its exact shape; with
+  // config.head == "deltas_mlp" also the head (fc.0 [output_dim, features],
+  // fc.2 [output_dim, output_dim]). Fails naming the tensor when one is missing or misshapen,
+  // when config.output_dim disagrees with the architecture, or when an "encoder." tensor is
+  // left unused. `weights` must outlive the encoder.
+  static absl::StatusOr<std::unique_ptr<ResNetEncoder>> Load(const WeightsFile& weights,
+                                                             const EncoderConfig& config);
+
+  ResNetEncoder(const ResNetEncoder&) = delete;
+  ResNetEncoder& operator=(const ResNetEncoder&) = delete;
+
+  const std::string& arch() const { return arch_; }
+  // Size of one feature vector: the pooled width (512 or 2048), or the head's output.
+  int output_dim() const { return output_dim_; }
+  // Multiply-adds of one image at the given size (for benchmarks).
+  double MacsPerImage(int height, int width) const;
+
+  // images: [batch, 3, height, width] normalized (Preprocess), C order. features:
+  // [batch, output_dim]. Any height, width >= 1 works (the network is fully convolutional up
+  // to the average pool); batch <= 0 does nothing. Thread-safe: const, all scratch is in
+  // `workspace` (one made per call when null). `parallel` (may be null) splits im2col by rows
+  // and each convolution's GEMM by output channels.
+  void Forward(const float* images, int batch, int height, int width, float* features,
+               Workspace* workspace = nullptr, const ParallelFor* parallel = nullptr) const;
+
+ private:
+  struct Conv {
+    int cin = 0, cout = 0, k = 1, stride = 1, pad = 0;
+    const float* weight = nullptr;  // [cout, cin * k * k]
+    const float* bias = nullptr;    // [cout]
+  };
+  struct Block {
+    Conv conv1, conv2, conv3;  // conv3 only for bottlenecks.
+    bool has_downsample = false;
+    Conv downsample;
+  };
+  struct Linear {
+    int in = 0, out = 0;
+    const float* weight = nullptr;  // [out, in]
+    const float* bias = nullptr;    // [out]
+  };
+  // Geometry of an activation [C][B][H][W].
+  struct Act {
+    int c = 0, b = 0, h = 0, w = 0;
+    size_t size() const { return static_cast<size_t>(c) * b * h * w; }
+  };
+
+  ResNetEncoder() = default;
+
+  // out = act(conv(in) + bias [+ residual]). `in` has channel stride in_cstride and batch
+  // stride in_bstride (the internal layout has in_cstride = B*H*W, in_bstride = H*W). When
+  // `residual_in_out` is set, `out` already holds the residual and is added to. Returns the
+  // output geometry.
+  Act RunConv(const Conv& conv, const float* in, const Act& in_geom, size_t in_cstride,
+              size_t in_bstride, float* out, bool residual_in_out, bool relu, Workspace& ws,
+              const ParallelFor* parallel) const;
+
+  std::string arch_;
+  bool bottleneck_ = false;
+  Conv stem_;
+  std::vector<Block> blocks_;
+  int feature_dim_ = 0;
+  bool has_head_ = false;
+  Linear fc0_, fc2_;
+  int output_dim_ = 0;
+};
+
+}  // namespace diffclone
+
+#endif  // DIFFCLONE_MODEL_RESNET_H_

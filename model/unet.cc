@@ -1,0 +1,414 @@
+#include "model/unet.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <string>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone {
+namespace {
+
+using StridedMatrixMap = Eigen::Map<MatrixRM, 0, Eigen::OuterStride<>>;
+
+// Precondition failures of the hot path: programming errors, not request errors (requests are
+// validated with CheckShape before they get here).
+[[noreturn]] void Die(const std::string& what) {
+  std::fprintf(stderr, "ConditionalUnet1D: %s\n", what.c_str());
+  std::abort();
+}
+
+absl::Status ValidateConfig(const UnetConfig& c) {
+  auto bad = [](auto... parts) { return absl::InvalidArgumentError(absl::StrCat(parts...)); };
+  if (c.input_dim < 1) return bad("unet.input_dim must be >= 1, got ", c.input_dim);
+  if (c.global_cond_dim < 0) {
+    return bad("unet.global_cond_dim must be >= 0, got ", c.global_cond_dim);
+  }
+  if (c.diffusion_step_embed_dim < 4 || c.diffusion_step_embed_dim % 2 != 0) {
+    return bad("unet.diffusion_step_embed_dim must be even and >= 4, got ",
+               c.diffusion_step_embed_dim);
+  }
+  if (c.down_dims.empty()) return bad("unet.down_dims must not be empty");
+  if (c.down_dims.size() > 16) return bad("unet.down_dims has too many levels");
+  if (c.kernel_size < 1 || c.kernel_size % 2 == 0) {
+    return bad("unet.kernel_size must be odd and >= 1, got ", c.kernel_size);
+  }
+  if (c.n_groups < 1) return bad("unet.n_groups must be >= 1, got ", c.n_groups);
+  for (int d : c.down_dims) {
+    if (d < 1 || d % c.n_groups != 0) {
+      return bad("unet.down_dims entry ", d,
+                 " must be >= 1 and divisible by unet.n_groups = ", c.n_groups);
+    }
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+ConditionalUnet1D::ConditionalUnet1D(const UnetConfig& config)
+    : config_(config), pos_emb_(config.diffusion_step_embed_dim) {}
+
+absl::Status ConditionalUnet1D::LoadBlock(const WeightsFile& weights, const std::string& prefix,
+                                          int cin, int cout, ResBlock* rb) {
+  const int k = config_.kernel_size;
+  const int g = config_.n_groups;
+  rb->cin = cin;
+  rb->cout = cout;
+  absl::StatusOr<Conv1d> conv0 = Conv1d::Load(weights, prefix + "blocks.0.block.0", cin, cout, k);
+  if (!conv0.ok()) return conv0.status();
+  rb->conv0 = *std::move(conv0);
+  absl::StatusOr<GroupNorm> norm0 = GroupNorm::Load(weights, prefix + "blocks.0.block.1", g, cout);
+  if (!norm0.ok()) return norm0.status();
+  rb->norm0 = *std::move(norm0);
+  absl::StatusOr<Conv1d> conv1 = Conv1d::Load(weights, prefix + "blocks.1.block.0", cout, cout, k);
+  if (!conv1.ok()) return conv1.status();
+  rb->conv1 = *std::move(conv1);
+  absl::StatusOr<GroupNorm> norm1 = GroupNorm::Load(weights, prefix + "blocks.1.block.1", g, cout);
+  if (!norm1.ok()) return norm1.status();
+  rb->norm1 = *std::move(norm1);
+
+  rb->channels = config_.cond_predict_scale ? 2 * cout : cout;
+  const int cond_dim = config_.diffusion_step_embed_dim + config_.global_cond_dim;
+  absl::StatusOr<TensorRef> w =
+      weights.Get(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim});
+  if (!w.ok()) return w.status();
+  absl::StatusOr<TensorRef> b = weights.Get(prefix + "cond_encoder.1.bias", {rb->channels});
+  if (!b.ok()) return b.status();
+  rb->cond_weight = *std::move(w);
+  rb->cond_bias = *std::move(b);
+
+  rb->has_residual = cin != cout;
+  if (rb->has_residual) {
+    absl::StatusOr<Conv1d> res = Conv1d::Load(weights, prefix + "residual_conv", cin, cout, 1);
+    if (!res.ok()) return res.status();
+    rb->residual = *std::move(res);
+  }
+  rb->offset = embed_size_;
+  embed_size_ += rb->channels;
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> ConditionalUnet1D::Load(
+    const WeightsFile& weights, const UnetConfig& config) {
+  if (absl::Status s = ValidateConfig(config); !s.ok()) return s;
+  std::unique_ptr<ConditionalUnet1D> m(new ConditionalUnet1D(config));
+  const std::string p = "unet.";
+  const int dsed = config.diffusion_step_embed_dim;
+
+  absl::StatusOr<Linear> fc1 =
+      Linear::Load(weights, p + "diffusion_step_encoder.1", dsed, 4 * dsed);
+  if (!fc1.ok()) return fc1.status();
+  m->step_fc1_ = *std::move(fc1);
+  absl::StatusOr<Linear> fc2 =
+      Linear::Load(weights, p + "diffusion_step_encoder.3", 4 * dsed, dsed);
+  if (!fc2.ok()) return fc2.status();
+  m->step_fc2_ = *std::move(fc2);
+
+  // all_dims = [input_dim] + down_dims; in_out = consecutive pairs.
+  std::vector<int> dims = {config.input_dim};
+  dims.insert(dims.end(), config.down_dims.begin(), config.down_dims.end());
+  const int levels = static_cast<int>(config.down_dims.size());
+
+  m->down_.resize(levels);
+  for (int l = 0; l < levels; ++l) {
+    const std::string dp = absl::StrCat(p, "down_modules.", l, ".");
+    Level& level = m->down_[l];
+    if (absl::Status s = m->LoadBlock(weights, dp + "0.", dims[l], dims[l + 1], &level.block0);
+        !s.ok()) {
+      return s;
+    }
+    if (absl::Status s = m->LoadBlock(weights, dp + "1.", dims[l + 1], dims[l + 1], &level.block1);
+        !s.ok()) {
+      return s;
+    }
+    level.has_down = l < levels - 1;
+    if (level.has_down) {
+      absl::StatusOr<Conv1d> down =
+          Conv1d::Load(weights, dp + "2.conv", dims[l + 1], dims[l + 1], 3, 2, 1);
+      if (!down.ok()) return down.status();
+      level.down = *std::move(down);
+    }
+  }
+
+  const int mid = dims.back();
+  for (int i = 0; i < 2; ++i) {
+    if (absl::Status s =
+            m->LoadBlock(weights, absl::StrCat(p, "mid_modules.", i, "."), mid, mid, &m->mid_[i]);
+        !s.ok()) {
+      return s;
+    }
+  }
+
+  // Up module j mirrors level l = levels-1-j: RB(2*d_l -> d_{l-1}), RB(d_{l-1}), Upsample.
+  m->up_.resize(levels - 1);
+  for (int j = 0; j < levels - 1; ++j) {
+    const int l = levels - 1 - j;
+    const int dim_out = dims[l + 1], dim_in = dims[l];
+    const std::string up = absl::StrCat(p, "up_modules.", j, ".");
+    UpLevel& u = m->up_[j];
+    if (absl::Status s = m->LoadBlock(weights, up + "0.", 2 * dim_out, dim_in, &u.block0);
+        !s.ok()) {
+      return s;
+    }
+    if (absl::Status s = m->LoadBlock(weights, up + "1.", dim_in, dim_in, &u.block1); !s.ok()) {
+      return s;
+    }
+    absl::StatusOr<ConvTranspose1d> conv =
+        ConvTranspose1d::Load(weights, up + "2.conv", dim_in, dim_in, 4, 2, 1);
+    if (!conv.ok()) return conv.status();
+    u.up = *std::move(conv);
+  }
+
+  const int start = config.down_dims[0];
+  absl::StatusOr<Conv1d> fconv =
+      Conv1d::Load(weights, p + "final_conv.0.block.0", start, start, config.kernel_size);
+  if (!fconv.ok()) return fconv.status();
+  m->final_conv_ = *std::move(fconv);
+  absl::StatusOr<GroupNorm> fnorm =
+      GroupNorm::Load(weights, p + "final_conv.0.block.1", config.n_groups, start);
+  if (!fnorm.ok()) return fnorm.status();
+  m->final_norm_ = *std::move(fnorm);
+  absl::StatusOr<Conv1d> fout =
+      Conv1d::Load(weights, p + "final_conv.1", start, config.input_dim, 1);
+  if (!fout.ok()) return fout.status();
+  m->final_out_ = *std::move(fout);
+
+  if (absl::Status s = weights.CheckAllUsed(p); !s.ok()) return s;
+  return m;
+}
+
+std::vector<const ConditionalUnet1D::ResBlock*> ConditionalUnet1D::Blocks() const {
+  std::vector<const ResBlock*> blocks;
+  for (const Level& l : down_) {
+    blocks.push_back(&l.block0);
+    blocks.push_back(&l.block1);
+  }
+  blocks.push_back(&mid_[0]);
+  blocks.push_back(&mid_[1]);
+  for (const UpLevel& u : up_) {
+    blocks.push_back(&u.block0);
+    blocks.push_back(&u.block1);
+  }
+  return blocks;
+}
+
+absl::Status ConditionalUnet1D::CheckShape(int batch, int horizon) const {
+  if (batch < 1) return absl::InvalidArgumentError(absl::StrCat("batch must be >= 1, got ", batch));
+  if (horizon < 1 || horizon % horizon_multiple() != 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("horizon ", horizon, " must be a positive multiple of ", horizon_multiple(),
+                     " for ", num_levels(), " U-Net levels"));
+  }
+  return absl::OkStatus();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Conditioning terms
+
+ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* global_cond,
+                                                               int batch) const {
+  if (batch < 1) Die(absl::StrCat("PrecomputeCond: batch must be >= 1, got ", batch));
+  const int gcd = config_.global_cond_dim;
+  const int dsed = config_.diffusion_step_embed_dim;
+  if (gcd > 0 && global_cond == nullptr) Die("PrecomputeCond: global_cond is null");
+  CondCache cache;
+  cache.batch_ = batch;
+  cache.data_.resize(size_t(batch) * embed_size_);
+  std::vector<float> act(global_cond, global_cond + int64_t(batch) * gcd);
+  MishInPlace(act.data(), int64_t(act.size()));
+  const ConstMatrixMapRM mact(act.data(), batch, gcd);
+  for (const ResBlock* rb : Blocks()) {
+    StridedMatrixMap dst(cache.data_.data() + rb->offset, batch, rb->channels,
+                         Eigen::OuterStride<>(embed_size_));
+    for (int b = 0; b < batch; ++b) {
+      std::copy(rb->cond_bias.data, rb->cond_bias.data + rb->channels,
+                cache.data_.data() + b * embed_size_ + rb->offset);
+    }
+    if (gcd > 0) {
+      const ConstMatrixMapRM w = rb->cond_weight.matrix(rb->channels, dsed + gcd);
+      dst.noalias() += mact * w.rightCols(gcd).transpose();
+    }
+  }
+  return cache;
+}
+
+std::vector<float> ConditionalUnet1D::ComputeTimeTerms(int timestep) const {
+  const int dsed = config_.diffusion_step_embed_dim;
+  const int gcd = config_.global_cond_dim;
+  std::vector<float> pe(dsed), hidden(4 * dsed), temb(dsed);
+  pos_emb_.Forward(static_cast<float>(timestep), pe.data());
+  step_fc1_.Forward(pe.data(), 1, hidden.data());
+  MishInPlace(hidden.data(), int64_t(hidden.size()));
+  step_fc2_.Forward(hidden.data(), 1, temb.data());
+  MishInPlace(temb.data(), dsed);  // The cond encoder's Mish on the temb part of the cond.
+  std::vector<float> terms(embed_size_);
+  const ConstVectorMap mtemb(temb.data(), dsed);
+  for (const ResBlock* rb : Blocks()) {
+    const ConstMatrixMapRM w = rb->cond_weight.matrix(rb->channels, dsed + gcd);
+    VectorMap(terms.data() + rb->offset, rb->channels).noalias() = w.leftCols(dsed) * mtemb;
+  }
+  return terms;
+}
+
+std::shared_ptr<const std::vector<float>> ConditionalUnet1D::TimeTerms(int timestep) const {
+  {
+    std::lock_guard<std::mutex> lock(cache_mu_);
+    auto it = time_cache_.find(timestep);
+    if (it != time_cache_.end()) return it->second;
+  }
+  // Computed outside the lock; a racing thread may compute the same entry, which is harmless.
+  auto terms = std::make_shared<const std::vector<float>>(ComputeTimeTerms(timestep));
+  std::lock_guard<std::mutex> lock(cache_mu_);
+  if (time_cache_.size() >= kMaxCachedTimesteps) return terms;
+  return time_cache_.emplace(timestep, std::move(terms)).first->second;
+}
+
+void ConditionalUnet1D::WarmTimestepCache(int n) const {
+  for (int t = 0; t < n; ++t) TimeTerms(t);
+}
+
+size_t ConditionalUnet1D::TimestepCacheSize() const {
+  std::lock_guard<std::mutex> lock(cache_mu_);
+  return time_cache_.size();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Forward
+
+void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, int t,
+                                 const float* time_terms, const float* cond_terms, float* a,
+                                 float* scratch, float* out) const {
+  const int64_t n = int64_t(batch) * t;
+  const int cout = rb.cout;
+  rb.conv0.Forward(x, batch, t, scratch, a);
+  rb.norm0.Forward(a, batch, t, /*mish=*/true);
+  // FiLM: embed = time term + cond term; scale = embed[:cout], bias = embed[cout:].
+  const float* te = time_terms + rb.offset;
+  for (int b = 0; b < batch; ++b) {
+    const float* ce = cond_terms + b * embed_size_ + rb.offset;
+    for (int c = 0; c < cout; ++c) {
+      Eigen::Map<Eigen::ArrayXf> seg(a + c * n + int64_t(b) * t, t);
+      if (config_.cond_predict_scale) {
+        seg = seg * (te[c] + ce[c]) + (te[cout + c] + ce[cout + c]);
+      } else {
+        seg += te[c] + ce[c];
+      }
+    }
+  }
+  rb.conv1.Forward(a, batch, t, scratch, out);
+  rb.norm1.Forward(out, batch, t, /*mish=*/true);
+  if (rb.has_residual) {
+    rb.residual.Forward(x, batch, t, scratch, out, /*accumulate=*/true);
+  } else {
+    Eigen::Map<Eigen::ArrayXf>(out, cout * n) += Eigen::Map<const Eigen::ArrayXf>(x, cout * n);
+  }
+}
+
+void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int timestep,
+                                const CondCache& cond, float* out, Workspace* ws) const {
+  if (absl::Status s = CheckShape(batch, horizon); !s.ok()) Die(std::string(s.message()));
+  if (cond.batch_ != batch) {
+    Die(absl::StrCat("CondCache made for batch ", cond.batch_, " used with batch ", batch));
+  }
+  static thread_local Workspace local_ws;
+  if (ws == nullptr) ws = &local_ws;
+
+  const int levels = num_levels();
+  const std::vector<int>& d = config_.down_dims;
+  const int in_dim = config_.input_dim;
+  auto bt = [&](int l) { return int64_t(batch) * (horizon >> l); };
+
+  // Buffer sizes: activations, skip/concat buffers, conv scratch.
+  int64_t act = int64_t(std::max(in_dim, d[0])) * bt(0);
+  int64_t scratch_size = 0;
+  auto need = [&](int64_t s) { scratch_size = std::max(scratch_size, s); };
+  auto need_block = [&](const ResBlock& rb, int l) {
+    act = std::max(act, int64_t(rb.cout) * bt(l));
+    need(rb.conv0.ScratchSize(batch, horizon >> l));
+    need(rb.conv1.ScratchSize(batch, horizon >> l));
+  };
+  for (int l = 0; l < levels; ++l) {
+    need_block(down_[l].block0, l);
+    need_block(down_[l].block1, l);
+    if (down_[l].has_down) need(down_[l].down.ScratchSize(batch, horizon >> l));
+  }
+  need_block(mid_[0], levels - 1);
+  need_block(mid_[1], levels - 1);
+  for (int j = 0; j < levels - 1; ++j) {
+    const int l = levels - 1 - j;
+    need_block(up_[j].block0, l);
+    need_block(up_[j].block1, l);
+    need(up_[j].up.ScratchSize(batch, horizon >> l));
+  }
+  need(final_conv_.ScratchSize(batch, horizon));
+  std::vector<int64_t> skip_size(levels, 0), skip_off(levels, 0);
+  int64_t total = in_dim * bt(0) + 4 * act + scratch_size;
+  for (int l = 1; l < levels; ++l) {
+    skip_size[l] = 2 * int64_t(d[l]) * bt(l);
+    skip_off[l] = total;
+    total += skip_size[l];
+  }
+  if (ws->buffer_.size() < size_t(total)) ws->buffer_.resize(total);
+  float* base = ws->buffer_.data();
+  float* x_io = base;  // [in_dim, B*T]: the input, later the output.
+  float* p = x_io + in_dim * bt(0);
+  float* q = p + act;
+  float* r = q + act;
+  float* a = r + act;
+  float* scratch = a + act;
+  auto skip = [&](int l) { return base + skip_off[l]; };
+
+  std::shared_ptr<const std::vector<float>> time_terms = TimeTerms(timestep);
+  const float* te = time_terms->data();
+  const float* ce = cond.data_.data();
+
+  MatrixMapRM(x_io, in_dim, bt(0)) = ConstMatrixMapRM(sample, bt(0), in_dim).transpose();
+
+  // Down path. h_0 is kept in r (it is never used again: Diffusion Policy's up path pops only
+  // h_{L-1}..h_1); h_l for l >= 1 goes to the bottom half of its concat buffer skip(l).
+  const float* cur = x_io;
+  for (int l = 0; l < levels; ++l) {
+    const int t = horizon >> l;
+    const Level& level = down_[l];
+    RunBlock(level.block0, cur, batch, t, te, ce, a, scratch, p);
+    float* h = l == 0 ? r : skip(l) + int64_t(d[l]) * bt(l);
+    RunBlock(level.block1, p, batch, t, te, ce, a, scratch, h);
+    if (level.has_down) {
+      level.down.Forward(h, batch, t, scratch, q);
+      cur = q;
+    } else {
+      cur = h;
+    }
+  }
+
+  // Mid: the result goes to the top half of the deepest concat buffer (x before h in the cat).
+  const int t_mid = horizon >> (levels - 1);
+  float* mid_out = levels > 1 ? skip(levels - 1) : q;
+  RunBlock(mid_[0], cur, batch, t_mid, te, ce, a, scratch, p);
+  RunBlock(mid_[1], p, batch, t_mid, te, ce, a, scratch, mid_out);
+
+  // Up path: cat(x, h_l) is already contiguous in skip(l).
+  for (int j = 0; j < levels - 1; ++j) {
+    const int l = levels - 1 - j;
+    const int t = horizon >> l;
+    const UpLevel& u = up_[j];
+    RunBlock(u.block0, skip(l), batch, t, te, ce, a, scratch, p);
+    RunBlock(u.block1, p, batch, t, te, ce, a, scratch, q);
+    u.up.Forward(q, batch, t, scratch, l - 1 >= 1 ? skip(l - 1) : r);
+  }
+
+  const float* final_in = levels > 1 ? r : mid_out;
+  final_conv_.Forward(final_in, batch, horizon, scratch, p);
+  final_norm_.Forward(p, batch, horizon, /*mish=*/true);
+  final_out_.Forward(p, batch, horizon, scratch, x_io);
+  MatrixMapRM(out, bt(0), in_dim) = ConstMatrixMapRM(x_io, in_dim, bt(0)).transpose();
+}
+
+void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int timestep,
+                                const float* global_cond, float* out) const {
+  const CondCache cond = PrecomputeCond(global_cond, batch);
+  Forward(sample, batch, horizon, timestep, cond, out);
+}
+
+}  // namespace diffclone

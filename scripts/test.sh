@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# The README's test command: installs what is missing, builds, and runs every test.
+#   scripts/test.sh             Release build in build/, all tests (parity fixtures included).
+#   scripts/test.sh --sanitize  AddressSanitizer + UBSan build in build-asan/; reuses build/'s
+#                               fixtures and skips the full-size model cases (too slow there).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+scripts/install_deps.sh
+
+jobs=$(nproc)
+if [[ ${1:-} == --sanitize ]]; then
+  BUILD_DIR=build-asan scripts/build.sh -DCMAKE_BUILD_TYPE=RelWithDebInfo -DDIFFCLONE_SANITIZE=ON \
+    -DDIFFCLONE_BUILD_BENCH=OFF -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
+  export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
+  export GTEST_FILTER='-*Full*'
+  ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE python
+else
+  scripts/build.sh
+  ctest --test-dir build --output-on-failure -j "$jobs"
+fi

@@ -1,0 +1,31 @@
+find_package(GTest REQUIRED)
+include(GoogleTest)
+
+# Parity fixtures: random DiffClone-format checkpoints, run through the real exporter, with
+# PyTorch reference outputs. Made at test time so nothing large is stored in the repository.
+set(DIFFCLONE_TESTDATA_DIR ${CMAKE_BINARY_DIR}/testdata CACHE PATH
+    "Where the parity fixtures are made (a sanitizer build can share the Release build's)")
+set(DIFFCLONE_TESTDATA ${DIFFCLONE_TESTDATA_DIR})
+foreach(size tiny full)
+  add_test(NAME make_fixtures_${size}
+           COMMAND ${DIFFCLONE_PYTHON} ${PROJECT_SOURCE_DIR}/model/python/make_parity_fixtures.py
+                   --size ${size} --out ${DIFFCLONE_TESTDATA}/${size}
+                   --photos ${CMAKE_CURRENT_SOURCE_DIR}/data/photos)
+  set_tests_properties(make_fixtures_${size} PROPERTIES FIXTURES_SETUP fixtures_${size}
+                       LABELS "${size};python" TIMEOUT 1800)
+endforeach()
+
+# One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
+file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
+foreach(src ${DIFFCLONE_TEST_SOURCES})
+  get_filename_component(name ${src} NAME_WE)
+  add_executable(${name} ${src} test_util.cc)
+  target_link_libraries(${name} PRIVATE diffclone_model GTest::gtest GTest::gtest_main GTest::gmock ZLIB::ZLIB)
+  target_compile_definitions(${name} PRIVATE
+    DIFFCLONE_TESTDATA="${DIFFCLONE_TESTDATA}"
+    DIFFCLONE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
+    DIFFCLONE_BINARY_DIR="${CMAKE_BINARY_DIR}")
+  add_test(NAME ${name} COMMAND ${name})
+  set_tests_properties(${name} PROPERTIES FIXTURES_REQUIRED "fixtures_tiny;fixtures_full"
+                       TIMEOUT 1800)
+endforeach()

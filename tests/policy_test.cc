@@ -1,0 +1,275 @@
+// The whole sampling loop against the PyTorch reference pipeline (tests/fixtures.md), the
+// diffclone_infer CLI, and the model-level checks on inconsistent weights files.
+#include "model/policy.h"
+
+#include <cstdio>
+#include <filesystem>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "tests/test_util.h"
+
+namespace diffclone {
+namespace {
+
+using ::testing::HasSubstr;
+
+struct Reference {
+  NpyArray obs, ddim_noise, ddim_actions, ddpm_noise, ddpm_step_noise, ddpm_actions;
+};
+
+Reference LoadReference(const std::string& dir) {
+  return {testing::LoadNpy(dir + "/ref/policy_obs.npy"),
+          testing::LoadNpy(dir + "/ref/ddim_noise.npy"),
+          testing::LoadNpy(dir + "/ref/ddim_actions.npy"),
+          testing::LoadNpy(dir + "/ref/ddpm_noise.npy"),
+          testing::LoadNpy(dir + "/ref/ddpm_step_noise.npy"),
+          testing::LoadNpy(dir + "/ref/ddpm_actions.npy")};
+}
+
+// Relative error of the unnormalized chunk against the reference, in the model's own
+// (z-scored) action space so that large action means do not hide errors.
+void ExpectSamplerParity(const std::string& size, const std::string& file, double bound) {
+  const std::string dir = testing::FixtureDir(size);
+  absl::StatusOr<std::unique_ptr<Policy>> policy = Policy::Load(dir + "/" + file);
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  const Reference ref = LoadReference(dir);
+  const int batch = static_cast<int>(ref.obs.shape[0]);
+  ASSERT_EQ(ref.obs.shape[1], (*policy)->observation_size());
+  const int n = (*policy)->chunk_size();
+
+  for (bool ddim : {true, false}) {
+    SCOPED_TRACE(ddim ? "DDIM-10" : "DDPM-50");
+    const DenoiseOptions options{ddim ? SchedulerKind::kDdim : SchedulerKind::kDdpm,
+                                 ddim ? 10 : 50, 0.0};
+    const NpyArray& x_t = ddim ? ref.ddim_noise : ref.ddpm_noise;
+    const NpyArray& expected = ddim ? ref.ddim_actions : ref.ddpm_actions;
+    std::vector<SampleNoise> noise(batch);
+    std::vector<std::vector<float>> rows(batch);
+    for (int b = 0; b < batch; ++b) {
+      noise[b].initial_noise = std::span<const float>(x_t.f32).subspan(b * n, n);
+      if (!ddim) {
+        // ddpm_step_noise is [steps, batch, n]: gather this sample's rows.
+        for (int s = 0; s < 50; ++s) {
+          const float* src = ref.ddpm_step_noise.f32.data() + (int64_t{s} * batch + b) * n;
+          rows[b].insert(rows[b].end(), src, src + n);
+        }
+        noise[b].step_noise = rows[b];
+      }
+    }
+    std::vector<float> actions(int64_t{batch} * n);
+    absl::Status s = (*policy)->Denoise(ref.obs.f32.data(), batch, options, noise, actions.data());
+    ASSERT_TRUE(s.ok()) << s;
+    const double err = testing::MaxRelativeError(actions, expected.f32);
+    std::printf("[%s %s %s] max relative error %.3g\n", size.c_str(), file.c_str(),
+                ddim ? "ddim-10" : "ddpm-50", err);
+    EXPECT_LE(err, bound);
+  }
+}
+
+TEST(PolicyParity, TinySamplersMatchPyTorch) { ExpectSamplerParity("tiny", "model.bin", 1e-4); }
+TEST(PolicyParity, FullSamplersMatchPyTorch) { ExpectSamplerParity("full", "model.bin", 1e-4); }
+// Half-precision weights: reported, loosely bounded (fp32 is the exact-parity mode).
+TEST(PolicyParity, FullBf16SamplersStayClose) {
+  ExpectSamplerParity("full", "model_bf16.bin", 5e-2);
+}
+
+TEST(Policy, SeedsAreDeterministicAndDistinct) {
+  absl::StatusOr<std::unique_ptr<Policy>> policy =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  const NpyArray obs = testing::LoadNpy(testing::FixtureDir("tiny") + "/ref/policy_obs.npy");
+  const int n = (*policy)->chunk_size();
+  auto run = [&](uint64_t seed, SchedulerKind kind) {
+    std::vector<float> a(n);
+    SampleNoise noise{seed, {}, {}};
+    EXPECT_TRUE((*policy)->Denoise(obs.f32.data(), 1, {kind, 10, 0.0}, {&noise, 1}, a.data()).ok());
+    return a;
+  };
+  for (SchedulerKind kind : {SchedulerKind::kDdim, SchedulerKind::kDdpm}) {
+    EXPECT_EQ(run(3, kind), run(3, kind));
+    EXPECT_NE(run(3, kind), run(4, kind));
+  }
+  // A batch gives each sample what it would get alone.
+  std::vector<float> two_obs(obs.f32.begin(), obs.f32.begin() + 2 * (*policy)->observation_size());
+  std::vector<float> batched(2 * n);
+  SampleNoise noise[2] = {{5, {}, {}}, {6, {}, {}}};
+  ASSERT_TRUE((*policy)
+                  ->Denoise(two_obs.data(), 2, {SchedulerKind::kDdpm, 10, 0.0}, noise, batched.data())
+                  .ok());
+  std::vector<float> alone(n);
+  const float* second = two_obs.data() + (*policy)->observation_size();
+  ASSERT_TRUE((*policy)->Denoise(second, 1, {SchedulerKind::kDdpm, 10, 0.0}, {&noise[1], 1},
+                                 alone.data()).ok());
+  EXPECT_LE(testing::MaxRelativeError(std::span<const float>(batched).subspan(n), alone), 1e-5);
+}
+
+TEST(Policy, BadRequestsAreErrors) {
+  absl::StatusOr<std::unique_ptr<Policy>> policy =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  std::vector<float> obs((*policy)->observation_size(), 0.f), a((*policy)->chunk_size());
+  SampleNoise noise{};
+  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 0, 0.0}, {&noise, 1},
+                                 a.data()).message(),
+              HasSubstr("num_inference_steps = 0"));
+  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 101, 0.0}, {&noise, 1},
+                                 a.data()).message(),
+              HasSubstr("num_inference_steps = 101"));
+  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, -1.0}, {&noise, 1},
+                                 a.data()).message(),
+              HasSubstr("eta"));
+  std::vector<float> short_noise(5);
+  SampleNoise bad{0, short_noise, {}};
+  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&bad, 1},
+                                 a.data()).message(),
+              HasSubstr("initial_noise has 5 values, expected 112"));
+  obs[3] = std::nanf("");
+  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&noise, 1},
+                                 a.data()).message(),
+              HasSubstr("value 3 is not finite"));
+}
+
+class InconsistentWeights : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    bytes_ = testing::ReadFile(testing::FixtureDir("tiny") + "/model.bin");
+    ASSERT_FALSE(bytes_.empty());
+    meta_ = testing::WeightsMetadata(bytes_);
+    path_ = (std::filesystem::temp_directory_path() /
+             ("policy_test_" + std::to_string(::getpid()) + ".bin")).string();
+  }
+  void TearDown() override { std::filesystem::remove(path_); }
+  absl::Status Load(const nlohmann::json& meta) {
+    testing::WriteFile(path_, testing::WithWeightsMetadata(bytes_, meta));
+    return Policy::Load(path_).status();
+  }
+  std::string bytes_, path_;
+  nlohmann::json meta_;
+};
+
+TEST_F(InconsistentWeights, MissingTensorIsNamed) {
+  for (const char* name : {"unet.mid_modules.1.blocks.0.block.1.weight", "normalizer.out_std",
+                           "encoder.layer3.1.conv2.weight"}) {
+    nlohmann::json meta = meta_;
+    auto& tensors = meta["tensors"];
+    const size_t before = tensors.size();
+    tensors.erase(std::remove_if(tensors.begin(), tensors.end(),
+                                 [&](const nlohmann::json& t) { return t["name"] == name; }),
+                  tensors.end());
+    ASSERT_EQ(tensors.size(), before - 1) << name;
+    absl::Status s = Load(meta);
+    EXPECT_THAT(s.message(), HasSubstr(std::string("'") + name + "' is missing")) << s;
+  }
+}
+
+TEST_F(InconsistentWeights, ExtraTensorIsNamed) {
+  for (const char* name : {"unet.extra.weight", "encoder.fc.9.bias", "something.else"}) {
+    nlohmann::json meta = meta_;
+    nlohmann::json extra = meta["tensors"][0];
+    extra["name"] = name;
+    meta["tensors"].push_back(extra);
+    absl::Status s = Load(meta);
+    EXPECT_FALSE(s.ok()) << name;
+    EXPECT_THAT(s.message(), HasSubstr(name));
+  }
+}
+
+TEST_F(InconsistentWeights, ConfigShapeDisagreementNamesTensorAndShapes) {
+  nlohmann::json meta = meta_;
+  meta["unet"]["kernel_size"] = 3;
+  absl::Status s = Load(meta);
+  EXPECT_THAT(s.message(), HasSubstr("unet.down_modules.0.0.blocks.0.block.0.weight"));
+  EXPECT_THAT(s.message(), HasSubstr("expected [32, 7, 3]"));
+  meta = meta_;
+  meta["layout"]["joint_dim"] = 8;
+  EXPECT_THAT(Load(meta).message(), HasSubstr("global_cond_dim"));
+  meta = meta_;
+  meta["encoder"]["arch"] = "resnet50";
+  meta["encoder"]["output_dim"] = 2048;
+  meta["layout"]["embedding_dim"] = 2048;
+  meta["unet"]["global_cond_dim"] = 2055;
+  EXPECT_FALSE(Load(meta).ok());
+  meta = meta_;
+  meta["scheduler"]["beta_schedule"] = "cubic";
+  EXPECT_THAT(Load(meta).message(), HasSubstr("beta_schedule"));
+}
+
+// The CLI end to end: the same chunk as the library, and clear errors.
+std::string RunCli(const std::string& args, int* status) {
+  const std::string cmd = std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer " + args + " 2>&1";
+  FILE* pipe = ::popen(cmd.c_str(), "r");
+  std::string out;
+  char buf[4096];
+  while (size_t n = std::fread(buf, 1, sizeof(buf), pipe)) out.append(buf, n);
+  *status = ::pclose(pipe);
+  return out;
+}
+
+TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
+  const std::string dir = testing::FixtureDir("tiny");
+  absl::StatusOr<std::unique_ptr<Policy>> policy = Policy::Load(dir + "/model.bin");
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  const NpyArray obs = testing::LoadNpy(dir + "/ref/policy_obs.npy");
+  const NpyArray noise = testing::LoadNpy(dir + "/ref/ddim_noise.npy");
+  const NpyArray expected = testing::LoadNpy(dir + "/ref/ddim_actions.npy");
+  const LayoutConfig& layout = (*policy)->config().layout;
+  const std::string tmp = std::filesystem::temp_directory_path().string() + "/infer_" +
+                          std::to_string(::getpid());
+  // Sample 0: joints from the observation, embedding and x_T as .npy files.
+  ASSERT_TRUE(WriteNpy(tmp + "_e.npy", obs.f32.data() + layout.joint_dim, {layout.embedding_dim}).ok());
+  ASSERT_TRUE(WriteNpy(tmp + "_n.npy", noise.f32.data(), {layout.horizon, layout.action_dim}).ok());
+  std::string joints;
+  for (int j = 0; j < layout.joint_dim; ++j) {
+    char v[32];
+    std::snprintf(v, sizeof(v), "%.9g", obs.f32[j]);
+    if (j > 0) joints += ',';
+    joints += v;
+  }
+  int status = 0;
+  const std::string out = RunCli("--weights " + dir + "/model.bin --embedding " + tmp +
+                                     "_e.npy --joints " + joints + " --scheduler ddim --steps 10 "
+                                     "--initial_noise " + tmp + "_n.npy",
+                                 &status);
+  ASSERT_EQ(status, 0) << out;
+  const nlohmann::json json = nlohmann::json::parse(out);
+  std::vector<float> actions;
+  for (const auto& row : json["actions"]) {
+    ASSERT_EQ(row.size(), size_t(layout.action_dim));
+    for (float v : row) actions.push_back(v);
+  }
+  ASSERT_EQ(actions.size(), size_t(layout.horizon * layout.action_dim));
+  EXPECT_LE(testing::MaxRelativeError(
+                actions, std::span<const float>(expected.f32).first(actions.size())),
+            1e-4);
+  EXPECT_TRUE(json["timing_ms"].contains("denoise"));
+
+  // An image path runs the encoder too.
+  const std::string image = dir + "/images/" +
+                            std::filesystem::directory_iterator(dir + "/images")->path().filename().string();
+  const std::string with_image = RunCli("--weights " + dir + "/model.bin --image " + image +
+                                            " --joints " + joints + " --scheduler ddim --steps 4",
+                                        &status);
+  EXPECT_EQ(status, 0) << with_image;
+
+  EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_e.npy --joints 1,2",
+                     &status),
+              HasSubstr("--joints: got 2 values, the model takes 7"));
+  EXPECT_NE(status, 0);
+  EXPECT_THAT(RunCli("--weights /nonexistent.bin --embedding x.npy --joints 1", &status),
+              HasSubstr("/nonexistent.bin"));
+  EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_n.npy --joints " +
+                         joints,
+                     &status),
+              HasSubstr("_n.npy: shape [16, 7], expected [512]"));
+  EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --image " + tmp + "_n.npy --joints " + joints,
+                     &status),
+              HasSubstr("_n.npy"));
+  EXPECT_NE(status, 0);
+  std::filesystem::remove(tmp + "_e.npy");
+  std::filesystem::remove(tmp + "_n.npy");
+}
+
+}  // namespace
+}  // namespace diffclone

@@ -1,0 +1,301 @@
+// Image decoding and preprocessing: PIL/torchvision parity (fixtures), the size and crop rules,
+// and the decoder's error handling.
+#include "model/preprocess.h"
+
+#include <algorithm>
+#include <cstdint>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "tests/test_util.h"
+
+namespace diffclone {
+namespace {
+
+using ::testing::HasSubstr;
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  std::ostringstream ss;
+  ss << f.rdbuf();
+  return ss.str();
+}
+
+std::string PhotoPath(const std::string& name) {
+  return std::string(DIFFCLONE_SOURCE_DIR) + "/tests/data/photos/" + name;
+}
+
+// A deterministic 10x4 pattern and PIL 9.4's Image.resize(..., BILINEAR) of it, computed with
+// the Python reference stack: downscale 10x4 -> 4x3 and upscale 10x4 -> 13x7.
+RgbImage Pattern() {
+  RgbImage im;
+  im.width = 10;
+  im.height = 4;
+  for (int y = 0; y < im.height; ++y) {
+    for (int x = 0; x < im.width; ++x) {
+      for (int c = 0; c < 3; ++c) {
+        im.data.push_back(
+            static_cast<uint8_t>((y * 67 + x * 29 + c * 101 + (x * x * y) % 53) % 256));
+      }
+    }
+  }
+  return im;
+}
+
+constexpr uint8_t kPilDown4x3[] = {50,  147, 126, 118, 160, 71,  151, 113, 124, 126, 105, 133,
+                                   132, 140, 78,  161, 88,  143, 97,  146, 104, 100, 201, 52,
+                                   165, 84,  153, 99,  146, 102, 118, 176, 73,  186, 116, 132};
+constexpr uint8_t kPilUp13x7[] = {
+    0,   101, 202, 19,  120, 221, 41,  142, 135, 64,  165, 10,  86,  187, 32,  108, 209, 54,  131,
+    232, 77,  153, 185, 99,  175, 20,  121, 197, 42,  143, 220, 65,  166, 153, 87,  188, 5,   106,
+    207, 24,  125, 134, 43,  144, 154, 66,  167, 107, 90,  173, 36,  113, 126, 59,  137, 146, 83,
+    162, 172, 108, 162, 152, 133, 121, 57,  155, 146, 83,  110, 162, 99,  108, 123, 117, 127, 39,
+    140, 149, 62,  163, 26,  82,  183, 46,  106, 207, 63,  131, 185, 77,  157, 29,  103, 183, 46,
+    129, 212, 75,  158, 177, 100, 187, 34,  117, 208, 65,  148, 57,  70,  152, 16,  76,  165, 28,
+    93,  194, 57,  101, 202, 47,  121, 138, 67,  146, 119, 92,  172, 120, 118, 200, 50,  146, 136,
+    75,  176, 134, 107, 144, 126, 133, 106, 48,  149, 117, 85,  186, 56,  94,  195, 40,  103, 204,
+    49,  121, 222, 67,  139, 222, 85,  159, 87,  105, 177, 30,  131, 195, 58,  156, 225, 88,  172,
+    84,  121, 204, 54,  155, 119, 75,  176, 21,  77,  177, 23,  119, 206, 65,  134, 217, 80,  141,
+    224, 87,  149, 232, 95,  177, 114, 123, 198, 75,  144, 155, 69,  170, 89,  99,  168, 122, 131,
+    74,  91,  168, 104, 89,  190, 81,  99,  200, 45,  106, 200, 52,  154, 122, 100, 175, 112, 121,
+    189, 125, 135, 203, 140, 149, 201, 46,  147, 222, 67,  168, 141, 94,  195, 23,  124, 176, 57,
+    158, 13,  96,  197, 42,  111, 212, 57,  114, 215, 60,  124, 215, 70,  176, 70,  122, 201, 46,
+    147, 219, 64,  165, 237, 82,  183};
+
+TEST(ResizeTest, MatchesPilDownscaleExactly) {
+  absl::StatusOr<RgbImage> out = ResizeBilinearPil(Pattern(), 4, 3);
+  ASSERT_TRUE(out.ok()) << out.status();
+  EXPECT_EQ(out->width, 4);
+  EXPECT_EQ(out->height, 3);
+  EXPECT_THAT(out->data, ::testing::ElementsAreArray(kPilDown4x3));
+}
+
+TEST(ResizeTest, MatchesPilUpscaleExactly) {
+  absl::StatusOr<RgbImage> out = ResizeBilinearPil(Pattern(), 13, 7);
+  ASSERT_TRUE(out.ok()) << out.status();
+  EXPECT_THAT(out->data, ::testing::ElementsAreArray(kPilUp13x7));
+}
+
+TEST(ResizeTest, SameSizeIsIdentityAndConstantStaysConstant) {
+  const RgbImage p = Pattern();
+  absl::StatusOr<RgbImage> same = ResizeBilinearPil(p, p.width, p.height);
+  ASSERT_TRUE(same.ok());
+  EXPECT_EQ(same->data, p.data);
+
+  RgbImage flat;
+  flat.width = 37;
+  flat.height = 23;
+  flat.data.assign(37 * 23 * 3, 0);
+  for (size_t i = 0; i < flat.data.size(); ++i) flat.data[i] = uint8_t(i % 3 == 0 ? 200 : 17);
+  for (auto [w, h] : {std::pair{5, 3}, std::pair{111, 70}, std::pair{37, 1}, std::pair{1, 90}}) {
+    absl::StatusOr<RgbImage> r = ResizeBilinearPil(flat, w, h);
+    ASSERT_TRUE(r.ok());
+    for (size_t i = 0; i < r->data.size(); ++i) {
+      ASSERT_EQ(r->data[i], i % 3 == 0 ? 200 : 17) << w << "x" << h << " at " << i;
+    }
+  }
+}
+
+TEST(ResizeTest, StridedViewMatchesPacked) {
+  const RgbImage p = Pattern();
+  const int stride = p.width * 3 + 5;
+  std::vector<uint8_t> padded(static_cast<size_t>(stride) * p.height, 0xAB);
+  for (int y = 0; y < p.height; ++y) {
+    std::copy_n(&p.data[static_cast<size_t>(y) * p.width * 3], p.width * 3, &padded[y * stride]);
+  }
+  absl::StatusOr<RgbImage> a = ResizeBilinearPil(RgbImageView(padded.data(), 10, 4, stride), 13, 7);
+  ASSERT_TRUE(a.ok());
+  EXPECT_THAT(a->data, ::testing::ElementsAreArray(kPilUp13x7));
+}
+
+TEST(ResizeTest, RejectsBadArguments) {
+  EXPECT_FALSE(ResizeBilinearPil(Pattern(), 0, 5).ok());
+  EXPECT_FALSE(ResizeBilinearPil(RgbImageView(nullptr, 4, 4), 2, 2).ok());
+  const RgbImage p = Pattern();
+  EXPECT_FALSE(ResizeBilinearPil(RgbImageView(p.data.data(), 10, 4, 12), 2, 2).ok());
+}
+
+TEST(PreprocessRulesTest, TorchvisionResizeSize) {
+  auto size = [](int w, int h) {
+    const Size2 s = TorchvisionResizeSize(w, h, 256);
+    return std::pair{s.width, s.height};
+  };
+  EXPECT_EQ(size(640, 480), std::pair(341, 256));
+  EXPECT_EQ(size(480, 640), std::pair(256, 341));
+  EXPECT_EQ(size(320, 240), std::pair(341, 256));
+  EXPECT_EQ(size(256, 256), std::pair(256, 256));
+  EXPECT_EQ(size(100, 50), std::pair(512, 256));
+  EXPECT_EQ(size(7, 5), std::pair(358, 256));      // 358.4 truncated.
+  EXPECT_EQ(size(451, 300), std::pair(384, 256));  // 384.85 truncated, not rounded.
+}
+
+TEST(PreprocessRulesTest, CenterCropOffsetsRoundHalfToEven) {
+  EXPECT_EQ(CenterCropOffset(256, 224), 16);
+  EXPECT_EQ(CenterCropOffset(341, 224), 58);  // 58.5 -> 58.
+  EXPECT_EQ(CenterCropOffset(229, 224), 2);   // 2.5 -> 2.
+  EXPECT_EQ(CenterCropOffset(231, 224), 4);   // 3.5 -> 4.
+  EXPECT_EQ(CenterCropOffset(224, 224), 0);
+  EXPECT_EQ(CenterCropOffset(200, 224), -12);  // Padded: 24 // 2 before.
+  EXPECT_EQ(CenterCropOffset(201, 224), -11);  // 23 // 2.
+}
+
+TEST(PreprocessRulesTest, CropOf640x480IsTop16Left58) {
+  // A 640x480 image whose columns and rows are marked: after Resize(256) (341x256) and
+  // CenterCrop(224), the crop starts at resized column 58 and row 16.
+  RgbImage im;
+  im.width = 640;
+  im.height = 480;
+  im.data.resize(640 * 480 * 3);
+  for (int y = 0; y < 480; ++y) {
+    for (int x = 0; x < 640; ++x) {
+      uint8_t* p = &im.data[(static_cast<size_t>(y) * 640 + x) * 3];
+      p[0] = static_cast<uint8_t>(x % 256);
+      p[1] = static_cast<uint8_t>(y % 256);
+      p[2] = static_cast<uint8_t>((x + y) % 256);
+    }
+  }
+  absl::StatusOr<RgbImage> resized = ResizeBilinearPil(im, 341, 256);
+  ASSERT_TRUE(resized.ok());
+  EncoderConfig config;
+  std::vector<float> pre(3 * 224 * 224);
+  ASSERT_TRUE(PreprocessUnnormalized(im, config, pre.data()).ok());
+  for (int c = 0; c < 3; ++c) {
+    for (int y : {0, 100, 223}) {
+      for (int x : {0, 57, 223}) {
+        const uint8_t expected = resized->data[((y + 16) * 341 + (x + 58)) * 3 + c];
+        EXPECT_EQ(pre[(c * 224 + y) * 224 + x], expected / 255.0f) << c << " " << y << " " << x;
+      }
+    }
+  }
+}
+
+TEST(PreprocessRulesTest, NormalizeAndSmallInputs) {
+  const RgbImage p = Pattern();  // 10x4: upsampled to 640x256, cropped.
+  EncoderConfig config;
+  std::vector<float> pre(3 * 224 * 224), norm(3 * 224 * 224);
+  ASSERT_TRUE(PreprocessUnnormalized(p, config, pre.data()).ok());
+  ASSERT_TRUE(Preprocess(p, config, norm.data()).ok());
+  for (size_t i = 0; i < pre.size(); i += 997) {
+    const int c = static_cast<int>(i / (224 * 224));
+    EXPECT_EQ(norm[i], (pre[i] - config.mean[c]) / config.std[c]);
+    EXPECT_GE(pre[i], 0.0f);
+    EXPECT_LE(pre[i], 1.0f);
+  }
+  // A crop larger than the resized image is zero-padded, as torchvision's CenterCrop.
+  config.resize = 8;
+  config.crop = 12;
+  std::vector<float> small(3 * 12 * 12);
+  ASSERT_TRUE(PreprocessUnnormalized(p, config, small.data()).ok());  // 20x8 -> crop 12x12.
+  EXPECT_EQ(small[0], 0.0f);  // Row 0 is padding (top offset -2).
+  EXPECT_FALSE(Preprocess(RgbImageView(p.data.data(), 0, 4), EncoderConfig(), norm.data()).ok());
+}
+
+TEST(DecodeTest, DecodesShippedPhotos) {
+  for (const char* name : {"astronaut.jpg", "chelsea.jpg", "coffee.jpg", "rocket.jpg"}) {
+    const std::string bytes = ReadFile(PhotoPath(name));
+    ASSERT_FALSE(bytes.empty()) << name;
+    absl::StatusOr<ImageHeader> header = ProbeImage(bytes);
+    ASSERT_TRUE(header.ok()) << header.status();
+    absl::StatusOr<RgbImage> image = DecodeImage(bytes);
+    ASSERT_TRUE(image.ok()) << image.status();
+    EXPECT_EQ(image->width, header->width);
+    EXPECT_EQ(image->height, header->height);
+    EXPECT_EQ(image->data.size(), size_t(image->width) * image->height * 3);
+  }
+}
+
+TEST(DecodeTest, ErrorsNameTheProblem) {
+  absl::StatusOr<RgbImage> empty = DecodeImage("");
+  ASSERT_FALSE(empty.ok());
+  EXPECT_THAT(empty.status().message(), HasSubstr("empty"));
+
+  absl::StatusOr<RgbImage> garbage = DecodeImage("GIF89a this is not a photo");
+  ASSERT_FALSE(garbage.ok());
+  EXPECT_THAT(garbage.status().message(), HasSubstr("unsupported image format"));
+
+  const std::string jpeg = ReadFile(PhotoPath("chelsea.jpg"));
+  ASSERT_GT(jpeg.size(), 1000u);
+  absl::StatusOr<RgbImage> header_only = DecodeImage(jpeg.substr(0, 12));
+  ASSERT_FALSE(header_only.ok());
+  EXPECT_THAT(header_only.status().message(), HasSubstr("JPEG"));
+
+  // Header intact, entropy-coded data replaced by garbage and cut short.
+  std::string broken = jpeg.substr(0, jpeg.size() / 3);
+  absl::StatusOr<ImageHeader> probe = ProbeImage(broken);
+  ASSERT_TRUE(probe.ok()) << probe.status();
+  for (size_t i = broken.size() / 2; i < broken.size(); ++i) broken[i] = char(0xFF);
+  // libjpeg may recover from a damaged scan by padding; either the decode fails or it yields
+  // an image of the header's size.
+  absl::StatusOr<RgbImage> damaged = DecodeImage(broken);
+  if (damaged.ok()) {
+    EXPECT_EQ(damaged->width, probe->width);
+  } else {
+    EXPECT_THAT(damaged.status().message(), HasSubstr("JPEG"));
+  }
+
+  // A PNG signature and IHDR claiming 100000 x 100000 pixels: refused before decoding.
+  std::string png("\x89PNG\r\n\x1a\n", 8);
+  png += std::string("\x00\x00\x00\x0dIHDR", 8);
+  png += std::string("\x00\x01\x86\xa0\x00\x01\x86\xa0\x08\x02\x00\x00\x00", 13);
+  png += std::string(4, '\0');
+  absl::StatusOr<RgbImage> huge = DecodeImage(png);
+  ASSERT_FALSE(huge.ok());
+  EXPECT_THAT(huge.status().message(), HasSubstr("too large"));
+
+  // The pixel limit is a parameter.
+  absl::StatusOr<RgbImage> limited = DecodeImage(jpeg, 1000);
+  ASSERT_FALSE(limited.ok());
+  EXPECT_THAT(limited.status().message(), HasSubstr("too large"));
+
+  // A small valid header with a corrupt body.
+  std::string png_small("\x89PNG\r\n\x1a\n", 8);
+  png_small += std::string("\x00\x00\x00\x0dIHDR", 8);
+  png_small += std::string("\x00\x00\x00\x10\x00\x00\x00\x10\x08\x02\x00\x00\x00", 13);
+  png_small += std::string("\x12\x34\x56\x78garbage-garbage-garbage");
+  absl::StatusOr<RgbImage> bad_png = DecodeImage(png_small);
+  ASSERT_FALSE(bad_png.ok());
+  EXPECT_THAT(bad_png.status().message(), HasSubstr("corrupt PNG"));
+}
+
+// torchvision parity on the fixture images: decode + Resize(256) + CenterCrop(224) + ToTensor
+// against ref/pre_<name>.npy made by PIL and torchvision.
+TEST(PreprocessParityTest, MatchesTorchvisionOnFixtureImages) {
+  namespace fs = std::filesystem;
+  const std::string dir = testing::FixtureDir("tiny");
+  ASSERT_TRUE(fs::is_directory(dir + "/images")) << "missing fixtures: " << dir << "/images";
+  int count = 0;
+  double worst = 0;
+  std::vector<fs::path> files;
+  for (const auto& entry : fs::directory_iterator(dir + "/images")) files.push_back(entry.path());
+  std::sort(files.begin(), files.end());
+  for (const fs::path& path : files) {
+    const std::string name = path.stem().string();
+    absl::StatusOr<RgbImage> image = DecodeImage(ReadFile(path.string()));
+    ASSERT_TRUE(image.ok()) << path << ": " << image.status();
+    const NpyArray ref = testing::LoadNpy(dir + "/ref/pre_" + name + ".npy");
+    ASSERT_EQ(ref.shape, (Shape{3, 224, 224})) << name;
+    std::vector<float> pre(3 * 224 * 224);
+    ASSERT_TRUE(PreprocessUnnormalized(*image, EncoderConfig(), pre.data()).ok());
+    const double err = testing::MaxAbsError(pre, ref.f32);
+    size_t differing = 0;
+    for (size_t i = 0; i < pre.size(); ++i) differing += pre[i] != ref.f32[i];
+    std::printf("  %-24s %4dx%-4d max abs error %.6f (%.2f/255), %zu of %zu values differ\n",
+                path.filename().c_str(), image->width, image->height, err, err * 255, differing,
+                pre.size());
+    EXPECT_LE(err, 2.0 / 255) << name;
+    worst = std::max(worst, err);
+    ++count;
+  }
+  EXPECT_GE(count, 4) << "expected several fixture images in " << dir << "/images";
+  ::testing::Test::RecordProperty("max_abs_error_x255", std::to_string(worst * 255));
+}
+
+}  // namespace
+}  // namespace diffclone

@@ -1,0 +1,306 @@
+// The visual encoder against PyTorch (tests/fixtures.md): ResNet-18 and its Deltas variant
+// (tiny), ResNet-50 (full). Each image is checked twice: C++ decode + preprocess + encoder
+// (the whole path), and the encoder alone on the reference's own [0, 1] input (ref/pre_*.npy),
+// which isolates the encoder's error from any preprocessing difference.
+#include "model/resnet.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <condition_variable>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <mutex>
+#include <span>
+#include <sstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "model/model_config.h"
+#include "model/preprocess.h"
+#include "model/weights_file.h"
+#include "tests/test_util.h"
+
+namespace diffclone {
+namespace {
+
+namespace fs = std::filesystem;
+using ::testing::HasSubstr;
+
+constexpr double kBound = 1e-3;
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  std::ostringstream ss;
+  ss << f.rdbuf();
+  return ss.str();
+}
+
+struct Loaded {
+  std::unique_ptr<WeightsFile> weights;
+  EncoderConfig config;
+  std::unique_ptr<ResNetEncoder> encoder;
+};
+
+// Opens `file` and builds its encoder; fails the test (fatally) on error.
+void LoadEncoder(const std::string& file, Loaded* out) {
+  absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(file);
+  ASSERT_TRUE(weights.ok()) << weights.status();
+  absl::StatusOr<ModelConfig> config = ParseModelConfig((*weights)->metadata());
+  ASSERT_TRUE(config.ok()) << config.status();
+  absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder =
+      ResNetEncoder::Load(**weights, config->encoder);
+  ASSERT_TRUE(encoder.ok()) << encoder.status();
+  out->weights = *std::move(weights);
+  out->config = config->encoder;
+  out->encoder = *std::move(encoder);
+}
+
+std::vector<fs::path> FixtureImages(const std::string& dir) {
+  std::vector<fs::path> files;
+  if (fs::is_directory(dir + "/images")) {
+    for (const auto& entry : fs::directory_iterator(dir + "/images")) {
+      files.push_back(entry.path());
+    }
+  }
+  std::sort(files.begin(), files.end());
+  return files;
+}
+
+// A small persistent thread pool behind ParallelFor: the caller runs tasks too.
+class TestPool {
+ public:
+  explicit TestPool(int threads) : threads_(threads) {
+    for (int i = 1; i < threads; ++i) workers_.emplace_back([this] { Loop(); });
+  }
+  ~TestPool() {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      stop_ = true;
+    }
+    wake_.notify_all();
+    for (std::thread& t : workers_) t.join();
+  }
+  ParallelFor parallel() {
+    ParallelFor p;
+    p.num_threads = threads_;
+    p.run = [this](int n, const std::function<void(int)>& fn) { Run(n, fn); };
+    return p;
+  }
+
+ private:
+  void Run(int n, const std::function<void(int)>& fn) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      fn_ = &fn;
+      n_ = n;
+      next_ = 0;
+      pending_ = n;
+      ++generation_;
+    }
+    wake_.notify_all();
+    Work();
+    std::unique_lock<std::mutex> lock(mu_);
+    done_.wait(lock, [this] { return pending_ == 0; });
+  }
+  // Takes tasks of the current job until none is left.
+  void Work() {
+    while (true) {
+      const std::function<void(int)>* fn;
+      int i;
+      {
+        std::lock_guard<std::mutex> lock(mu_);
+        if (next_ >= n_) return;
+        i = next_++;
+        fn = fn_;
+      }
+      (*fn)(i);
+      std::lock_guard<std::mutex> lock(mu_);
+      if (--pending_ == 0) done_.notify_all();
+    }
+  }
+  void Loop() {
+    int64_t seen = 0;
+    while (true) {
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        wake_.wait(lock, [&] { return stop_ || generation_ != seen; });
+        if (stop_) return;
+        seen = generation_;
+      }
+      Work();
+    }
+  }
+
+  const int threads_;
+  std::vector<std::thread> workers_;
+  std::mutex mu_;
+  std::condition_variable wake_, done_;
+  const std::function<void(int)>* fn_ = nullptr;
+  int n_ = 0, next_ = 0, pending_ = 0;
+  int64_t generation_ = 0;
+  bool stop_ = false;
+};
+
+// Runs every fixture image of `size` through `encoder_file`, comparing with
+// ref/<ref_prefix>features_<name>.npy.
+void CheckParity(const std::string& size, const std::string& encoder_file,
+                 const std::string& ref_prefix) {
+  const std::string dir = testing::FixtureDir(size);
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(dir + "/" + encoder_file, &m));
+  const int crop = m.config.crop;
+  const int dim = m.encoder->output_dim();
+  const std::vector<fs::path> images = FixtureImages(dir);
+  ASSERT_GE(images.size(), 4u) << "expected several fixture images in " << dir << "/images";
+
+  ResNetEncoder::Workspace ws;
+  double worst_full = 0, worst_encoder = 0;
+  std::vector<float> batch_input, batch_expected;
+  for (const fs::path& path : images) {
+    const std::string name = path.stem().string();
+    const NpyArray expected =
+        testing::LoadNpy(dir + "/ref/" + ref_prefix + "features_" + name + ".npy");
+    ASSERT_EQ(expected.shape, (Shape{dim})) << name;
+
+    // (a) The whole C++ path: decode, preprocess, encode.
+    absl::StatusOr<RgbImage> image = DecodeImage(ReadFile(path.string()));
+    ASSERT_TRUE(image.ok()) << path << ": " << image.status();
+    std::vector<float> input(3 * crop * crop);
+    ASSERT_TRUE(Preprocess(*image, m.config, input.data()).ok());
+    std::vector<float> features(dim);
+    m.encoder->Forward(input.data(), 1, crop, crop, features.data(), &ws);
+    const double err_full = testing::MaxRelativeError(features, expected.f32);
+
+    // (b) The encoder alone, on the reference's preprocessing, normalized here.
+    NpyArray pre = testing::LoadNpy(dir + "/ref/pre_" + name + ".npy");
+    ASSERT_EQ(pre.shape, (Shape{3, crop, crop})) << name;
+    NormalizeChw(m.config, crop, crop, pre.f32.data());
+    std::vector<float> features_ref_input(dim);
+    m.encoder->Forward(pre.f32.data(), 1, crop, crop, features_ref_input.data());
+    const double err_encoder = testing::MaxRelativeError(features_ref_input, expected.f32);
+
+    std::printf("  %-8s %-24s rel error: full path %.3g, encoder on ref input %.3g\n",
+                m.encoder->arch().c_str(), path.filename().c_str(), err_full, err_encoder);
+    EXPECT_LE(err_full, kBound) << name;
+    EXPECT_LE(err_encoder, kBound) << name;
+    worst_full = std::max(worst_full, err_full);
+    worst_encoder = std::max(worst_encoder, err_encoder);
+    batch_input.insert(batch_input.end(), pre.f32.begin(), pre.f32.end());
+    batch_expected.insert(batch_expected.end(), features_ref_input.begin(),
+                          features_ref_input.end());
+  }
+  ::testing::Test::RecordProperty("max_rel_error_full_path", std::to_string(worst_full));
+  ::testing::Test::RecordProperty("max_rel_error_encoder", std::to_string(worst_encoder));
+
+  // The whole set as one batch, split over threads, equals the images one at a time.
+  const int batch = static_cast<int>(images.size());
+  std::vector<float> batched(static_cast<size_t>(batch) * dim);
+  TestPool pool(3);
+  const ParallelFor parallel = pool.parallel();
+  m.encoder->Forward(batch_input.data(), batch, crop, crop, batched.data(), &ws, &parallel);
+  const double err_batch = testing::MaxRelativeError(batched, batch_expected);
+  std::printf("  batch of %d on 3 threads vs one at a time: rel error %.3g\n", batch, err_batch);
+  EXPECT_LE(err_batch, 1e-5);
+}
+
+TEST(ResNetTest, ResNet18MatchesPyTorch) { CheckParity("tiny", "model.bin", ""); }
+
+TEST(ResNetTest, ResNet18DeltasHeadMatchesPyTorch) {
+  CheckParity("tiny", "model_deltas.bin", "deltas_");
+}
+
+TEST(ResNetTest, FullResNet50MatchesPyTorch) { CheckParity("full", "model.bin", ""); }
+
+TEST(ResNetTest, NonSquareAndSmallInputsRun) {
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("tiny") + "/model.bin", &m));
+  for (auto [h, w] : {std::pair{1, 1}, std::pair{17, 45}, std::pair{64, 31}}) {
+    std::vector<float> input(2 * 3 * h * w);
+    for (size_t i = 0; i < input.size(); ++i) input[i] = float((i * 7919) % 101) / 50.0f - 1.0f;
+    std::vector<float> batched(2 * m.encoder->output_dim());
+    m.encoder->Forward(input.data(), 2, h, w, batched.data());
+    // Each image of the batch equals itself run alone.
+    std::vector<float> single(m.encoder->output_dim());
+    m.encoder->Forward(input.data() + 3 * h * w, 1, h, w, single.data());
+    const std::span<const float> second(batched.data() + m.encoder->output_dim(),
+                                        m.encoder->output_dim());
+    EXPECT_LE(testing::MaxRelativeError(second, single), 1e-5) << h << "x" << w;
+    for (float v : batched) ASSERT_TRUE(std::isfinite(v) && v >= 0) << h << "x" << w;
+  }
+}
+
+TEST(ResNetTest, LoadRejectsConfigsThatDisagreeWithTheWeights) {
+  const std::string file = testing::FixtureDir("tiny") + "/model.bin";
+  auto load = [&](const std::function<void(EncoderConfig&)>& edit) -> absl::Status {
+    absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(file);
+    if (!weights.ok()) return weights.status();
+    absl::StatusOr<ModelConfig> config = ParseModelConfig((*weights)->metadata());
+    if (!config.ok()) return config.status();
+    EncoderConfig enc = config->encoder;
+    edit(enc);
+    return ResNetEncoder::Load(**weights, enc).status();
+  };
+  ASSERT_TRUE(load([](EncoderConfig&) {}).ok());
+  // ResNet-34 needs layer1.2, which a ResNet-18 file lacks.
+  absl::Status deeper = load([](EncoderConfig& c) { c.arch = "resnet34"; });
+  EXPECT_FALSE(deeper.ok());
+  EXPECT_THAT(deeper.message(), HasSubstr("encoder.layer1.2"));
+  // ResNet-50's 1x1 conv1 does not fit the file's 3x3.
+  absl::Status wider = load([](EncoderConfig& c) {
+    c.arch = "resnet50";
+    c.output_dim = 2048;
+  });
+  EXPECT_FALSE(wider.ok());
+  EXPECT_THAT(wider.message(), HasSubstr("encoder.layer1.0.conv1"));
+  absl::Status dim = load([](EncoderConfig& c) { c.output_dim = 2048; });
+  EXPECT_FALSE(dim.ok());
+  EXPECT_THAT(dim.message(), HasSubstr("output_dim"));
+  absl::Status head = load([](EncoderConfig& c) { c.head = "deltas_mlp"; });
+  EXPECT_FALSE(head.ok());
+  EXPECT_THAT(head.message(), HasSubstr("encoder.fc.0"));
+  EXPECT_FALSE(load([](EncoderConfig& c) { c.arch = "vit"; }).ok());
+
+  // A Deltas file read without its head leaves encoder.fc.* unused.
+  absl::StatusOr<std::unique_ptr<WeightsFile>> deltas =
+      WeightsFile::Open(testing::FixtureDir("tiny") + "/model_deltas.bin");
+  ASSERT_TRUE(deltas.ok()) << deltas.status();
+  EncoderConfig no_head;
+  no_head.arch = "resnet18";
+  no_head.output_dim = 512;
+  absl::Status unused = ResNetEncoder::Load(**deltas, no_head).status();
+  EXPECT_FALSE(unused.ok());
+  EXPECT_THAT(unused.message(), HasSubstr("encoder.fc"));
+}
+
+// A quick timing, not a benchmark: ResNet-50 at 224x224, batch 1, one thread and two.
+TEST(ResNetTest, FullResNet50Timing) {
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("full") + "/model.bin", &m));
+  std::vector<float> input(3 * 224 * 224, 0.1f), features(m.encoder->output_dim());
+  ResNetEncoder::Workspace ws;
+  TestPool pool(2);
+  const ParallelFor two = pool.parallel();
+  for (const ParallelFor* p : {static_cast<const ParallelFor*>(nullptr), &two}) {
+    m.encoder->Forward(input.data(), 1, 224, 224, features.data(), &ws, p);  // Warm-up.
+    double best = 1e30;
+    for (int i = 0; i < 5; ++i) {
+      const auto t0 = std::chrono::steady_clock::now();
+      m.encoder->Forward(input.data(), 1, 224, 224, features.data(), &ws, p);
+      best = std::min(
+          best,
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    }
+    const double gflop = 2 * m.encoder->MacsPerImage(224, 224) / 1e9;
+    std::printf("  resnet50 224x224 B=1, %d thread(s): best %.1f ms (%.2f GFLOP, %.0f GFLOP/s)\n",
+                p == nullptr ? 1 : p->num_threads, best, gflop, gflop / best * 1e3);
+  }
+}
+
+}  // namespace
+}  // namespace diffclone

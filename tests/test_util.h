@@ -1,0 +1,36 @@
+// Helpers shared by the parity tests.
+#ifndef DIFFCLONE_TESTS_TEST_UTIL_H_
+#define DIFFCLONE_TESTS_TEST_UTIL_H_
+
+#include <span>
+#include <string>
+#include <string_view>
+
+#include <nlohmann/json.hpp>
+
+#include "model/npy.h"
+
+namespace diffclone::testing {
+
+// DIFFCLONE_TESTDATA/<size>: "tiny" or "full" (tests/fixtures.md).
+std::string FixtureDir(std::string_view size);
+// Loads `path`; fails the current test (ADD_FAILURE) and returns an empty array on error.
+NpyArray LoadNpy(const std::string& path);
+// max |actual - expected| / max |expected|: the relative error the parity bounds use.
+double MaxRelativeError(std::span<const float> actual, std::span<const float> expected);
+// max |actual - expected|.
+double MaxAbsError(std::span<const float> actual, std::span<const float> expected);
+
+// A whole file's bytes ("" when it cannot be read).
+std::string ReadFile(const std::string& path);
+void WriteFile(const std::string& path, const std::string& bytes);
+
+// The metadata JSON of a weights file's bytes.
+nlohmann::json WeightsMetadata(const std::string& weights_bytes);
+// The same tensor data under new metadata, re-serialized with valid checksums: what a buggy or
+// hostile exporter could write, to reach the checks behind the checksums.
+std::string WithWeightsMetadata(const std::string& weights_bytes, const nlohmann::json& meta);
+
+}  // namespace diffclone::testing
+
+#endif  // DIFFCLONE_TESTS_TEST_UTIL_H_

@@ -1,0 +1,211 @@
+// The weights file reader against corrupt, truncated and inconsistent files. Every case must
+// be an error that names what is wrong, never a crash.
+#include "model/weights_file.h"
+
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <random>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "model/model_config.h"
+#include "tests/test_util.h"
+
+namespace diffclone {
+namespace {
+
+using ::testing::HasSubstr;
+
+class WeightsFileTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    source_ = testing::FixtureDir("tiny") + "/model.bin";
+    bytes_ = testing::ReadFile(source_);
+    ASSERT_GT(bytes_.size(), 64u) << "fixture missing: " << source_;
+    dir_ = std::filesystem::temp_directory_path() /
+           ("weights_file_test_" + std::to_string(::getpid()));
+    std::filesystem::create_directories(dir_);
+  }
+  void TearDown() override { std::filesystem::remove_all(dir_); }
+
+  std::string Write(const std::string& name, const std::string& bytes) {
+    const std::string path = (dir_ / name).string();
+    testing::WriteFile(path, bytes);
+    return path;
+  }
+
+  absl::Status OpenStatus(const std::string& bytes) {
+    return WeightsFile::Open(Write("case.bin", bytes)).status();
+  }
+
+  uint64_t U64(size_t offset) const {
+    uint64_t v;
+    std::memcpy(&v, bytes_.data() + offset, 8);
+    return v;
+  }
+
+  std::string WithMetadata(const nlohmann::json& meta) const {
+    return testing::WithWeightsMetadata(bytes_, meta);
+  }
+  nlohmann::json Metadata() const { return testing::WeightsMetadata(bytes_); }
+
+  std::string source_;
+  std::string bytes_;
+  std::filesystem::path dir_;
+};
+
+TEST_F(WeightsFileTest, OpensTheExportedFileAndParsesItsConfig) {
+  absl::StatusOr<std::unique_ptr<WeightsFile>> file = WeightsFile::Open(source_);
+  ASSERT_TRUE(file.ok()) << file.status();
+  EXPECT_GT((*file)->tensors().size(), 100u);
+  absl::StatusOr<ModelConfig> config = ParseModelConfig((*file)->metadata());
+  ASSERT_TRUE(config.ok()) << config.status();
+  EXPECT_EQ(config->layout.horizon, 16);
+  EXPECT_EQ(config->layout.action_dim, 7);
+  EXPECT_EQ(config->unet.global_cond_dim, config->layout.obs_dim());
+  for (const TensorInfo& t : (*file)->tensors()) {
+    EXPECT_EQ(reinterpret_cast<uintptr_t>((*file)->RawData(t)) % 64, 0u) << t.name;
+  }
+}
+
+TEST_F(WeightsFileTest, MissingFileNamesThePath) {
+  absl::Status s = WeightsFile::Open((dir_ / "nope.bin").string()).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kNotFound);
+  EXPECT_THAT(s.message(), HasSubstr("nope.bin"));
+}
+
+TEST_F(WeightsFileTest, EveryTruncationIsAnError) {
+  const size_t data_offset = U64(32);
+  for (size_t len : {size_t(0), size_t(7), size_t(63), size_t(64), size_t(100), data_offset - 1,
+                     data_offset, data_offset + 1000, bytes_.size() / 2, bytes_.size() - 1}) {
+    absl::Status s = OpenStatus(bytes_.substr(0, len));
+    EXPECT_FALSE(s.ok()) << "length " << len;
+    if (len >= 64) {
+      EXPECT_THAT(s.message(), HasSubstr("truncated")) << len << ": " << s;
+    }
+  }
+  absl::Status longer = OpenStatus(bytes_ + "x");
+  EXPECT_THAT(longer.message(), HasSubstr("trailing bytes"));
+}
+
+TEST_F(WeightsFileTest, HeaderFieldsAreChecked) {
+  std::string magic = bytes_;
+  magic[0] = 'X';
+  EXPECT_THAT(OpenStatus(magic).message(), HasSubstr("wrong magic"));
+  std::string version = bytes_;
+  version[8] = 2;
+  EXPECT_THAT(OpenStatus(version).message(), HasSubstr("version 2"));
+  std::string header = bytes_;
+  header[20] ^= 1;
+  EXPECT_THAT(OpenStatus(header).message(), HasSubstr("header checksum"));
+}
+
+TEST_F(WeightsFileTest, BitFlipsAnywhereAreCaught) {
+  std::mt19937 rng(7);
+  const uint64_t meta_offset = U64(16), data_offset = U64(32);
+  for (int i = 0; i < 60; ++i) {
+    std::string flipped = bytes_;
+    const size_t at = std::uniform_int_distribution<size_t>(0, bytes_.size() - 1)(rng);
+    flipped[at] ^= char(1 << (i % 8));
+    absl::Status s = OpenStatus(flipped);
+    ASSERT_FALSE(s.ok()) << "flip at " << at;
+    if (at >= 64 + U64(24) && at < data_offset) {
+      EXPECT_THAT(s.message(), HasSubstr("padding")) << at;
+    } else if (at >= data_offset) {
+      EXPECT_THAT(s.message(), HasSubstr("data checksum")) << at;
+    } else if (at >= meta_offset) {
+      EXPECT_THAT(s.message(), HasSubstr("metadata checksum")) << at;
+    }
+  }
+}
+
+TEST_F(WeightsFileTest, TensorTableIsChecked) {
+  const nlohmann::json meta = Metadata();
+  ASSERT_TRUE(WeightsFile::Open(Write("same.bin", WithMetadata(meta))).ok());
+
+  nlohmann::json bad_dtype = meta;
+  bad_dtype["tensors"][0]["dtype"] = "f64";
+  EXPECT_THAT(OpenStatus(WithMetadata(bad_dtype)).message(), HasSubstr("unknown dtype 'f64'"));
+
+  nlohmann::json bad_bytes = meta;
+  bad_bytes["tensors"][1]["nbytes"] = 12;
+  const std::string name1 = meta["tensors"][1]["name"];
+  absl::Status s = OpenStatus(WithMetadata(bad_bytes));
+  EXPECT_THAT(s.message(), HasSubstr(name1));
+  EXPECT_THAT(s.message(), HasSubstr("nbytes 12"));
+
+  nlohmann::json outside = meta;
+  outside["tensors"][2]["offset"] = U64(40) + 64 * 1024;
+  EXPECT_THAT(OpenStatus(WithMetadata(outside)).message(), HasSubstr("outside the data region"));
+
+  nlohmann::json misaligned = meta;
+  misaligned["tensors"][2]["offset"] = meta["tensors"][2]["offset"].get<uint64_t>() + 4;
+  EXPECT_THAT(OpenStatus(WithMetadata(misaligned)).message(), HasSubstr("not 64-byte aligned"));
+
+  nlohmann::json duplicate = meta;
+  duplicate["tensors"].push_back(meta["tensors"][0]);
+  EXPECT_THAT(OpenStatus(WithMetadata(duplicate)).message(), HasSubstr("appears twice"));
+
+  EXPECT_THAT(OpenStatus(WithMetadata(nlohmann::json::array())).message(),
+              HasSubstr("not a JSON object"));
+}
+
+TEST_F(WeightsFileTest, GetChecksNamesAndShapes) {
+  absl::StatusOr<std::unique_ptr<WeightsFile>> file = WeightsFile::Open(source_);
+  ASSERT_TRUE(file.ok()) << file.status();
+  const TensorInfo& first = (*file)->tensors().front();
+  absl::StatusOr<TensorRef> ok = (*file)->Get(first.name, first.shape);
+  ASSERT_TRUE(ok.ok()) << ok.status();
+  Shape wrong = first.shape;
+  wrong[0] += 1;
+  absl::Status s = (*file)->Get(first.name, wrong).status();
+  EXPECT_THAT(s.message(), HasSubstr(first.name));
+  EXPECT_THAT(s.message(), HasSubstr("expected " + ShapeString(wrong)));
+  EXPECT_THAT(s.message(), HasSubstr("has shape " + ShapeString(first.shape)));
+  EXPECT_EQ((*file)->Get("unet.nope", {1}).status().code(), absl::StatusCode::kNotFound);
+  absl::Status unused = (*file)->CheckAllUsed();
+  EXPECT_THAT(unused.message(), HasSubstr("unexpected tensor"));
+  EXPECT_THAT(std::string(unused.message()), ::testing::Not(HasSubstr(first.name + ",")));
+}
+
+TEST_F(WeightsFileTest, HalfPrecisionFilesWidenToTheSameValues) {
+  absl::StatusOr<std::unique_ptr<WeightsFile>> f32 = WeightsFile::Open(source_);
+  absl::StatusOr<std::unique_ptr<WeightsFile>> f16 =
+      WeightsFile::Open(testing::FixtureDir("tiny") + "/model_f16.bin");
+  absl::StatusOr<std::unique_ptr<WeightsFile>> bf16 =
+      WeightsFile::Open(testing::FixtureDir("tiny") + "/model_bf16.bin");
+  ASSERT_TRUE(f32.ok() && f16.ok() && bf16.ok());
+  int checked = 0;
+  for (const TensorInfo& t : (*f32)->tensors()) {
+    const TensorInfo* h = (*f16)->Find(t.name);
+    ASSERT_NE(h, nullptr) << t.name;
+    if (h->dtype == DType::kF32) continue;
+    ++checked;
+    TensorRef a = *(*f32)->Get(t.name, t.shape);
+    TensorRef b = *(*f16)->Get(t.name, t.shape);
+    TensorRef c = *(*bf16)->Get(t.name, t.shape);
+    for (int64_t i = 0; i < a.numel(); ++i) {
+      ASSERT_NEAR(b.data[i], a.data[i], std::abs(a.data[i]) * 1e-3 + 1e-7) << t.name << "[" << i << "]";
+      ASSERT_NEAR(c.data[i], a.data[i], std::abs(a.data[i]) * 8e-3 + 1e-30) << t.name << "[" << i << "]";
+    }
+  }
+  EXPECT_GT(checked, 10);
+}
+
+TEST(HalfConversion, KnownValues) {
+  EXPECT_EQ(HalfToFloat(0x3c00), 1.0f);
+  EXPECT_EQ(HalfToFloat(0xc000), -2.0f);
+  EXPECT_EQ(HalfToFloat(0x7bff), 65504.0f);
+  EXPECT_EQ(HalfToFloat(0x0001), std::ldexp(1.0f, -24));
+  EXPECT_EQ(HalfToFloat(0x0200), std::ldexp(1.0f, -15));
+  EXPECT_TRUE(std::isinf(HalfToFloat(0x7c00)));
+  EXPECT_TRUE(std::isnan(HalfToFloat(0x7e00)));
+  EXPECT_EQ(BFloat16ToFloat(0x3f80), 1.0f);
+  EXPECT_EQ(BFloat16ToFloat(0xc0a0), -5.0f);
+}
+
+}  // namespace
+}  // namespace diffclone
