@@ -29,3 +29,9 @@ foreach(src ${DIFFCLONE_TEST_SOURCES})
   set_tests_properties(${name} PROPERTIES FIXTURES_REQUIRED "fixtures_tiny;fixtures_full"
                        TIMEOUT 1800)
 endforeach()
+
+# The Python side: exporter, reference modules, weights-format writer, safe loading.
+add_test(NAME python_tests
+         COMMAND ${DIFFCLONE_PYTHON} -m unittest discover -s ${PROJECT_SOURCE_DIR}/model/python/tests
+                 -t ${PROJECT_SOURCE_DIR}/model/python)
+set_tests_properties(python_tests PROPERTIES LABELS python TIMEOUT 1200)

@@ -18,9 +18,9 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import weights_format  # noqa: E402
-from diffclone_ref import encoders, infer, run_config, safe_load, schedulers  # noqa: E402
+from diffclone_ref import checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
 
-NORMALIZER_KEYS = ("inp_mean", "inp_std", "out_mean", "out_std")
+NORMALIZER_KEYS = checkpoints.NORMALIZER_KEYS
 EXPORTER = "model/python/export.py"
 UNET_ORDER = ("input_dim", "global_cond_dim", "diffusion_step_embed_dim", "down_dims",
               "kernel_size", "n_groups", "cond_predict_scale")
@@ -109,200 +109,171 @@ def export_time():
     return now.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def load_decoder(path):
-    try:
-        agent = safe_load.load_torch_file(path)
-    except Exception as e:  # noqa: BLE001 (any load failure is reported the same way)
-        raise ExportError(f"{path}: cannot read as a weights-only torch file: {e}") from None
-    if not isinstance(agent, dict) or not isinstance(agent.get("decoder"), dict):
-        got = sorted(map(str, agent))[:10] if isinstance(agent, dict) else type(agent).__name__
-        raise ExportError(f"{path}: expected DiffClone's {{'decoder': state_dict, ...}}, got {got}")
-    return agent["decoder"]
+def non_tensors(sd, what):
+    return [f"{what}: {k} is a {type(v).__name__}, not a tensor" for k, v in sd.items()
+            if not isinstance(v, torch.Tensor)]
 
 
-def load_stats(path):
-    try:
-        stats = safe_load.load_tensor_pickle(path)
-    except safe_load.UnsafePickleError as e:
-        raise ExportError(f"{path}: {e}") from None
-    except Exception as e:  # noqa: BLE001
-        raise ExportError(f"{path}: cannot unpickle: {e}") from None
-    if not isinstance(stats, dict):
-        raise ExportError(f"{path}: expected a dict of tensors, got {type(stats).__name__}")
-    missing = [k for k in NORMALIZER_KEYS if k not in stats]
-    if missing:
-        raise ExportError(f"{path}: missing stats {missing}")
-    return {k: torch.as_tensor(stats[k]).float().flatten() for k in NORMALIZER_KEYS}
+class Agent:
+    """The checked contents of Agent.pth (+ stats): U-Net config and weights, normalizer."""
 
+    def __init__(self, args, cfg, errors, notes):
+        hydra_unet = run_config.unet_settings(cfg)
+        self.decoder = checkpoints.load_decoder(args.agent)
+        errors += non_tensors(self.decoder, args.agent)
+        shapes = infer.shapes_of(self.decoder)
+        unet_shapes = {k[len("model."):]: s for k, s in shapes.items() if k.startswith("model.")}
+        # Shapes decide; the config fills in what they cannot tell (n_groups) and must agree.
+        self.ucfg = ucfg = infer.infer_unet_config(unet_shapes, hydra_unet)
+        for key, want in hydra_unet.items():
+            have = ucfg[key]
+            if key != "n_groups" and (list(have) if key == "down_dims" else have) != \
+                    (list(want) if key == "down_dims" else want):
+                errors.append(f"{args.config}: unet.{key} is {want}, the checkpoint has {have}")
+        try:
+            self.expected = {"model." + k: s for k, s in infer.unet_shapes(ucfg).items()}
+        except (ValueError, RuntimeError) as e:
+            raise ExportError(f"inferred U-Net {ucfg} cannot be built: {e}") from None
 
-def extract_encoder_state(path):
-    """torchvision-named state dict from any of the supported encoder files, plus notes."""
-    try:
-        obj = safe_load.load_torch_file(path)
-    except Exception as e:  # noqa: BLE001
-        raise ExportError(f"{path}: cannot read as a weights-only torch file: {e}") from None
-    if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
-        obj = obj["state_dict"]
-    if not isinstance(obj, dict):
-        raise ExportError(f"{path}: expected a state dict, got {type(obj).__name__}")
-    notes = []
-    q = "module.encoder_q."
-    if any(k.startswith(q) for k in obj):
-        obj = {k[len(q):]: v for k, v in obj.items() if k.startswith(q) and not k.startswith(q + "fc")}
-        notes.append("MoCo checkpoint: using module.encoder_q.* without its fc head")
-    elif obj and all(k.startswith("module.") for k in obj):
-        obj = {k[len("module."):]: v for k, v in obj.items()}
-        notes.append("stripped the DataParallel prefix module.")
-    if ("fc.weight" in obj or "fc.bias" in obj) and "fc.0.weight" not in obj:
-        obj = {k: v for k, v in obj.items() if k not in ("fc.weight", "fc.bias")}
-        notes.append("dropped the classification fc (DiffClone uses fc = Identity)")
-    return obj, notes
+        self.stats = checkpoints.load_stats(args.stats) if args.stats else None
+        self.norm = {}
+        for k in NORMALIZER_KEYS:
+            if isinstance(self.decoder.get(k), torch.Tensor):
+                self.norm[k] = self.decoder[k].detach().float().flatten()
+            elif self.stats is not None:
+                self.norm[k] = self.stats[k]
+                notes.append(f"{k} taken from {args.stats} (not in the decoder)")
 
+        gcd, input_dim = ucfg["global_cond_dim"], ucfg["input_dim"]
+        n_obs = run_config.lookup(cfg, "n_obs_steps")
+        if n_obs is None:  # inp_mean holds one step's stats
+            per_step = self.norm["inp_mean"].numel() if "inp_mean" in self.norm else gcd
+            n_obs = gcd // per_step if per_step and gcd % per_step == 0 else 1
+        horizon = run_config.lookup(cfg, "H")
+        if horizon is None:  # out_mean holds horizon * action_dim values
+            horizon = self.norm["out_mean"].numel() // input_dim if "out_mean" in self.norm else 16
+        self.n_obs, self.horizon = int(n_obs), int(horizon)
+        if self.n_obs < 1 or gcd % self.n_obs:
+            raise ExportError(f"global_cond_dim {gcd} is not a multiple of n_obs_steps {n_obs}")
+        self.obs_dim = gcd // self.n_obs
 
-def split_tensors(sd, what):
-    """({key: shape} of tensors, [problem lines for non-tensor values])."""
-    bad = [f"{what}: {k} is a {type(v).__name__}, not a tensor" for k, v in sd.items()
-           if not isinstance(v, torch.Tensor)]
-    return infer.shapes_of(sd), bad
-
-
-def build(args):
-    cfg = run_config.load(args.config) if args.config else {}
-    run_config.check_agent_type(cfg)
-    hydra_unet = run_config.unet_settings(cfg)
-    errors, notes = [], []
-
-    # --- Agent: U-Net + normalizer -------------------------------------------------------
-    decoder = load_decoder(args.agent)
-    dec_shapes, bad = split_tensors(decoder, args.agent)
-    errors += bad
-    unet_shapes = {k[len("model."):]: s for k, s in dec_shapes.items() if k.startswith("model.")}
-    ucfg = infer.infer_unet_config(unet_shapes, hydra_unet)
-    for key, value in hydra_unet.items():
-        have = list(ucfg[key]) if key == "down_dims" else ucfg[key]
-        want = list(value) if key == "down_dims" else value
-        if key != "n_groups" and have != want:
-            errors.append(f"{args.config}: unet.{key} is {want}, the checkpoint has {have}")
-    try:
-        expected = {"model." + k: s for k, s in infer.unet_shapes(ucfg).items()}
-    except (ValueError, RuntimeError) as e:
-        raise ExportError(f"inferred U-Net {ucfg} cannot be built: {e}") from None
-
-    stats = load_stats(args.stats) if args.stats else None
-    norm = {}
-    for k in NORMALIZER_KEYS:
-        if isinstance(decoder.get(k), torch.Tensor):
-            norm[k] = decoder[k].detach().float().flatten()
-        elif stats is not None:
-            norm[k] = stats[k]
-            notes.append(f"{k} taken from {args.stats} (not in the decoder)")
-
-    gcd, input_dim = ucfg["global_cond_dim"], ucfg["input_dim"]
-    n_obs = run_config.lookup(cfg, "n_obs_steps")
-    if n_obs is None:
-        per_step = norm["inp_mean"].numel() if "inp_mean" in norm else gcd
-        n_obs = gcd // per_step if per_step and gcd % per_step == 0 else 1
-    n_obs = int(n_obs)
-    horizon = run_config.lookup(cfg, "H")
-    if horizon is None:
-        horizon = norm["out_mean"].numel() // input_dim if "out_mean" in norm else 16
-    horizon = int(horizon)
-    if n_obs < 1 or gcd % n_obs:
-        raise ExportError(f"global_cond_dim {gcd} is not a multiple of n_obs_steps {n_obs}")
-    obs_dim = gcd // n_obs
-    norm_expected = {"inp_mean": (obs_dim,), "inp_std": (obs_dim,),
-                     "out_mean": (horizon * input_dim,), "out_std": (horizon * input_dim,)}
-    # A stat is expected in the decoder unless it was missing there and --stats supplied it.
-    expected.update({k: s for k, s in norm_expected.items() if k in decoder or k not in norm})
-    missing, unexpected, misshaped = infer.compare(expected, dec_shapes)
-    for k, s in norm_expected.items():  # stats taken from --stats are checked too
-        if k not in decoder and k in norm and tuple(norm[k].shape) != s:
-            misshaped.append((f"{k} (from {args.stats})", s, tuple(norm[k].shape)))
-    desc = ", ".join(f"{k}={ucfg[k]}" for k in UNET_ORDER)
-    listing = infer.format_problems(
-        f"{args.agent}: decoder does not match ConditionalUnet1D({desc}), horizon {horizon}, "
-        f"n_obs_steps {n_obs}", missing, unexpected, misshaped)
-    if listing:
-        errors.append(listing)
-
-    # --- Encoder -------------------------------------------------------------------------
-    if args.encoder == "none":
-        arch, head, enc_sd = "none", "none", {}
-        emb_dim = args.embedding_dim or 2048
-    else:
-        enc_sd, enc_notes = extract_encoder_state(args.encoder)
-        notes += [f"{args.encoder}: {n}" for n in enc_notes]
-        enc_shapes, bad = split_tensors(enc_sd, args.encoder)
-        errors += bad
-        arch, head = infer.infer_encoder_arch(enc_shapes)
-        emb_dim = encoders.output_dim(arch)
-        exp_enc = infer.encoder_shapes(arch, head)
+        norm_shapes = {"inp_mean": (self.obs_dim,), "inp_std": (self.obs_dim,),
+                       "out_mean": (self.horizon * input_dim,), "out_std": (self.horizon * input_dim,)}
+        # A stat is expected in the decoder unless it was missing there and --stats supplied it.
+        for k, s in norm_shapes.items():
+            if k in self.decoder or k not in self.norm:
+                self.expected[k] = s
+        missing, unexpected, misshaped = infer.compare(self.expected, shapes)
+        for k, s in norm_shapes.items():
+            if k not in self.decoder and k in self.norm and tuple(self.norm[k].shape) != s:
+                misshaped.append((f"{k} (from {args.stats})", s, tuple(self.norm[k].shape)))
+        desc = ", ".join(f"{k}={ucfg[k]}" for k in UNET_ORDER)
         listing = infer.format_problems(
-            f"{args.encoder}: does not match torchvision {arch} (head {head})",
-            *infer.compare(exp_enc, enc_shapes, optional=("num_batches_tracked",)))
+            f"{args.agent}: decoder does not match ConditionalUnet1D({desc}), horizon "
+            f"{self.horizon}, n_obs_steps {self.n_obs}", missing, unexpected, misshaped)
         if listing:
             errors.append(listing)
-        enc_sd = {k: enc_sd[k] for k in exp_enc if k in enc_sd}  # reference order
 
-    if errors:
-        raise ExportError("\n".join(errors))
-
-    # --- Consistency of the pieces -------------------------------------------------------
-    joint_dim = obs_dim - emb_dim
-    if joint_dim <= 0:
-        errors.append(f"observation size {obs_dim} (global_cond_dim {gcd} / n_obs_steps {n_obs}) "
-                      f"leaves no room for joints next to the {emb_dim}-d embedding of {arch}")
-    factor = 2 ** (len(ucfg["down_dims"]) - 1)
-    if horizon % factor:
-        errors.append(f"horizon {horizon} is not divisible by {factor} (U-Net downsampling)")
-    in_dim, out_dim = run_config.lookup(cfg, "in_dim"), run_config.lookup(cfg, "out_dim")
-    if in_dim is not None and int(in_dim) != obs_dim:
-        errors.append(f"{args.config}: in_dim {in_dim}, but the checkpoint's observation has {obs_dim}")
-    if out_dim is not None and int(out_dim) not in (input_dim, horizon * input_dim):
-        errors.append(f"{args.config}: out_dim {out_dim}, expected {input_dim} or {horizon * input_dim}")
-    for k in ("inp_std", "out_std"):
-        v = norm[k]
-        if not torch.all(torch.isfinite(v)) or not torch.all(v > 0):
-            errors.append(f"{k}: every std must be finite and > 0 (min {v.min().item()})")
-    if stats is not None:
+    def check_values(self, args, errors):
+        for k in ("inp_std", "out_std"):
+            v = self.norm[k]
+            if not torch.all(torch.isfinite(v)) or not torch.all(v > 0):
+                errors.append(f"{k}: every std must be finite and > 0 (min {v.min().item()})")
+        if self.stats is None:
+            return
         for k in NORMALIZER_KEYS:
-            if k in decoder and tuple(stats[k].shape) != tuple(norm[k].shape):
-                errors.append(f"{args.stats}: {k} has shape {list(stats[k].shape)}, "
-                              f"the decoder {list(norm[k].shape)}")
-            elif k in decoder and not torch.allclose(stats[k], norm[k], rtol=1e-6, atol=1e-7):
-                diff = (stats[k] - norm[k]).abs().max().item()
+            if k not in self.decoder:
+                continue
+            if tuple(self.stats[k].shape) != tuple(self.norm[k].shape):
+                errors.append(f"{args.stats}: {k} has shape {list(self.stats[k].shape)}, "
+                              f"the decoder {list(self.norm[k].shape)}")
+            elif not torch.allclose(self.stats[k], self.norm[k], rtol=1e-6, atol=1e-7):
+                diff = (self.stats[k] - self.norm[k]).abs().max().item()
                 errors.append(f"{args.stats}: {k} disagrees with the decoder's (max |diff| {diff:g})")
-    execute = (args.execute_steps if args.execute_steps is not None
-               else run_config.lookup(cfg, "execute_steps", 8))
-    if not 1 <= int(execute) <= horizon:
-        errors.append(f"execute_steps {execute} must be in [1, horizon {horizon}]")
 
+
+class Encoder:
+    """The checked visual encoder: arch, head, embedding size, torchvision state dict."""
+
+    def __init__(self, args, errors, notes):
+        if args.encoder == "none":
+            self.arch, self.head, self.state = "none", "none", {}
+            self.dim = args.embedding_dim or 2048
+            return
+        sd, enc_notes = checkpoints.load_encoder_state(args.encoder)
+        notes += [f"{args.encoder}: {n}" for n in enc_notes]
+        errors += non_tensors(sd, args.encoder)
+        shapes = infer.shapes_of(sd)
+        self.arch, self.head = infer.infer_encoder_arch(shapes)
+        self.dim = encoders.output_dim(self.arch)
+        expected = infer.encoder_shapes(self.arch, self.head)
+        listing = infer.format_problems(
+            f"{args.encoder}: does not match torchvision {self.arch} (head {self.head})",
+            *infer.compare(expected, shapes, optional=("num_batches_tracked",)))
+        if listing:
+            errors.append(listing)
+        self.state = {k: sd[k] for k in expected if k in sd}  # reference order
+
+    def folded(self):
+        return encoders.fold_state_dict(self.state)
+
+
+def scheduler_config(args, cfg, errors):
     sched = run_config.scheduler_settings(cfg)
     if args.scheduler_steps is not None:
         sched["num_inference_steps"] = args.scheduler_steps
     if args.scheduler_default is not None:
         sched["default"] = args.scheduler_default
-    try:
+    try:  # both samplers must accept the settings, whichever a request picks
         for kind in ("ddpm", "ddim"):
             schedulers.make_scheduler(sched, kind).set_timesteps(sched["num_inference_steps"])
     except ValueError as e:
         errors.append(f"scheduler: {e}")
+    return sched
+
+
+def build(args):
+    """-> (metadata, [(name, array, dtype)], notes); raises ExportError listing every problem."""
+    cfg = run_config.load(args.config) if args.config else {}
+    run_config.check_agent_type(cfg)
+    errors, notes = [], []
+    agent = Agent(args, cfg, errors, notes)
+    enc = Encoder(args, errors, notes)
     if errors:
         raise ExportError("\n".join(errors))
 
-    # --- Tensors -------------------------------------------------------------------------
-    def dtype_for(array):
+    ucfg, horizon = agent.ucfg, agent.horizon
+    joint_dim = agent.obs_dim - enc.dim
+    if joint_dim <= 0:
+        errors.append(f"observation size {agent.obs_dim} (global_cond_dim / n_obs_steps) leaves "
+                      f"no room for joints next to the {enc.dim}-d embedding of {enc.arch}")
+    factor = 2 ** (len(ucfg["down_dims"]) - 1)
+    if horizon % factor:
+        errors.append(f"horizon {horizon} is not divisible by {factor} (U-Net downsampling)")
+    in_dim, out_dim = run_config.lookup(cfg, "in_dim"), run_config.lookup(cfg, "out_dim")
+    if in_dim is not None and int(in_dim) != agent.obs_dim:
+        errors.append(f"{args.config}: in_dim {in_dim}, the checkpoint's observation has {agent.obs_dim}")
+    action_dim = ucfg["input_dim"]
+    if out_dim is not None and int(out_dim) not in (action_dim, horizon * action_dim):
+        errors.append(f"{args.config}: out_dim {out_dim}, expected {action_dim} or {horizon * action_dim}")
+    agent.check_values(args, errors)
+    execute = (args.execute_steps if args.execute_steps is not None
+               else run_config.lookup(cfg, "execute_steps", 8))
+    if not 1 <= int(execute) <= horizon:
+        errors.append(f"execute_steps {execute} must be in [1, horizon {horizon}]")
+    sched = scheduler_config(args, cfg, errors)
+    if errors:
+        raise ExportError("\n".join(errors))
+
+    def dtype_for(array):  # weights of rank >= 2 take --dtype; biases, GroupNorm stay f32
         return args.dtype if np.ndim(array) >= 2 else "f32"
 
-    tensors = []
-    for name, array in encoders.fold_state_dict(enc_sd).items():
-        tensors.append(("encoder." + name, array, dtype_for(array)))
-    for key in expected:
+    tensors = [("encoder." + n, a, dtype_for(a)) for n, a in enc.folded().items()]
+    for key in agent.expected:
         if key.startswith("model."):
-            array = decoder[key].detach().float().numpy()
+            array = agent.decoder[key].detach().float().numpy()
             tensors.append(("unet." + key[len("model."):], array, dtype_for(array)))
-    for k in NORMALIZER_KEYS:
-        tensors.append(("normalizer." + k, norm[k].numpy(), "f32"))
+    tensors += [("normalizer." + k, agent.norm[k].numpy(), "f32") for k in NORMALIZER_KEYS]
 
     sources = [("agent", args.agent), ("stats", args.stats), ("config", args.config),
                ("encoder", None if args.encoder == "none" else args.encoder)]
@@ -315,10 +286,10 @@ def build(args):
             "exporter": EXPORTER, "export_time": export_time(), "dtype": args.dtype,
             "sources": [{"role": r, "path": p, "sha256": sha256(p)} for r, p in sources if p],
         },
-        "layout": {"joint_dim": joint_dim, "embedding_dim": emb_dim, "horizon": horizon,
-                   "action_dim": input_dim, "execute_steps": int(execute),
-                   "image_size": encoders.CROP, "n_obs_steps": n_obs},
-        "encoder": {"arch": arch, "head": head, "output_dim": emb_dim,
+        "layout": {"joint_dim": joint_dim, "embedding_dim": enc.dim, "horizon": horizon,
+                   "action_dim": action_dim, "execute_steps": int(execute),
+                   "image_size": encoders.CROP, "n_obs_steps": agent.n_obs},
+        "encoder": {"arch": enc.arch, "head": enc.head, "output_dim": enc.dim,
                     "resize": encoders.RESIZE, "crop": encoders.CROP,
                     "mean": encoders.IMAGENET_MEAN, "std": encoders.IMAGENET_STD},
         "unet": {k: (list(ucfg[k]) if k == "down_dims" else ucfg[k]) for k in UNET_ORDER},
@@ -339,7 +310,8 @@ def main(argv=None):
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)
-    except (ExportError, run_config.RunConfigError, weights_format.WeightsFormatError) as e:
+    except (ExportError, checkpoints.CheckpointError, run_config.RunConfigError,
+            weights_format.WeightsFormatError, OSError) as e:
         print(f"export.py: error: {e}", file=sys.stderr)
         return 1
     for n in notes:
