@@ -3,6 +3,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <vector>
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define DIFFCLONE_SMALL_N_GEMM 1
+#endif
 
 #include "absl/strings/str_cat.h"
 
@@ -14,6 +20,9 @@ using ConstArrayMap = Eigen::Map<const Eigen::ArrayXf>;
 
 // Beyond this the ratio n / (n + 2) is 1 in float, so capping the exponent changes nothing.
 constexpr float kMishCap = 20.0f;
+
+// Up to this many columns Gemm uses its own small-N kernel instead of Eigen's.
+constexpr int64_t kSmallGemmColumns = 8;
 
 absl::Status CheckPositive(const std::string& prefix, const char* what, int value) {
   if (value >= 1) return absl::OkStatus();
@@ -48,12 +57,67 @@ void Im2Col(const float* in, int cin, int batch, int t, int k, int stride, int p
   }
 }
 
+#ifdef DIFFCLONE_SMALL_N_GEMM
+// out += A * B for few columns (batch 1 at the deep levels: N = B*T is 4..8), where Eigen's
+// GEBP kernel, built for wide panels, streams the weights at a fraction of memory bandwidth.
+// Dot-product form on B^T: an MR x NR tile of 8-lane accumulators over K, one pass over A.
+inline float HorizontalSum(__m256 v) {
+  __m128 lo = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  lo = _mm_add_ps(lo, _mm_movehl_ps(lo, lo));
+  lo = _mm_add_ss(lo, _mm_movehdup_ps(lo));
+  return _mm_cvtss_f32(lo);
+}
+
+template <int MR, int NR>
+void DotTile(const float* a, int64_t k, const float* bt, float* out, int64_t ldo) {
+  __m256 acc[MR][NR];
+  for (int r = 0; r < MR; ++r)
+    for (int c = 0; c < NR; ++c) acc[r][c] = _mm256_setzero_ps();
+  int64_t i = 0;
+  for (; i + 8 <= k; i += 8) {
+    __m256 av[MR];
+    for (int r = 0; r < MR; ++r) av[r] = _mm256_loadu_ps(a + r * k + i);
+    for (int c = 0; c < NR; ++c) {
+      const __m256 b = _mm256_loadu_ps(bt + c * k + i);
+      for (int r = 0; r < MR; ++r) acc[r][c] = _mm256_fmadd_ps(av[r], b, acc[r][c]);
+    }
+  }
+  for (int r = 0; r < MR; ++r) {
+    for (int c = 0; c < NR; ++c) {
+      float sum = HorizontalSum(acc[r][c]);
+      for (int64_t j = i; j < k; ++j) sum += a[r * k + j] * bt[c * k + j];
+      out[r * ldo + c] += sum;
+    }
+  }
+}
+
+template <int MR>
+void DotRows(const float* a, int64_t k, const float* bt, int64_t n, float* out) {
+  int64_t c = 0;
+  for (; c + 4 <= n; c += 4) DotTile<MR, 4>(a, k, bt + c * k, out + c, n);
+  for (; c + 2 <= n; c += 2) DotTile<MR, 2>(a, k, bt + c * k, out + c, n);
+  for (; c < n; ++c) DotTile<MR, 1>(a, k, bt + c * k, out + c, n);
+}
+
+void SmallNGemmAccumulate(const float* a, int64_t m, int64_t k, const float* b, int64_t n,
+                          float* out) {
+  thread_local std::vector<float> bt;
+  bt.resize(size_t(k) * n);
+  for (int64_t i = 0; i < k; ++i) {
+    for (int64_t j = 0; j < n; ++j) bt[j * k + i] = b[i * n + j];
+  }
+  int64_t r = 0;
+  for (; r + 3 <= m; r += 3) DotRows<3>(a + r * k, k, bt.data(), n, out + r * n);
+  for (; r < m; ++r) DotRows<1>(a + r * k, k, bt.data(), n, out + r * n);
+}
+#endif
+
 }  // namespace
 
 float Mish(float x) {
   const float e = std::exp(std::min(x, kMishCap));
   const float n = e * (e + 2.0f);
-  return x * n / (n + 2.0f);
+  return x * (n / (n + 2.0f));  // Ratio first: x * n could overflow.
 }
 
 void MishInPlace(float* x, int64_t n) {
@@ -65,7 +129,7 @@ void MishInPlace(float* x, int64_t n) {
     auto e = tmp.head(len);
     e = a.min(kMishCap).exp();
     e = e * (e + 2.0f);
-    a = a * e / (e + 2.0f);
+    a = a * (e / (e + 2.0f));
   }
 }
 
@@ -77,6 +141,13 @@ void Gemm(const float* a, bool trans_a, int64_t m, int64_t k, const float* b, in
     if (!accumulate) c.setZero();
     return;
   }
+#ifdef DIFFCLONE_SMALL_N_GEMM
+  if (!trans_a && n <= kSmallGemmColumns && k >= 8) {
+    if (!accumulate) c.setZero();
+    SmallNGemmAccumulate(a, m, k, b, n, out);
+    return;
+  }
+#endif
   const ConstMatrixMapRM bm(b, k, n);
   if (trans_a) {
     const ConstMatrixMapRM am(a, k, m);

@@ -15,7 +15,7 @@
 
 namespace diffclone {
 
-// x * tanh(softplus(x)), computed as x * n / (n + 2) with n = e^x (e^x + 2), which equals
+// x * tanh(softplus(x)), computed as x * (n / (n + 2)) with n = e^x (e^x + 2), which equals
 // tanh(log1p(e^x)) and is safe for any x (the exponent is capped where the ratio is 1).
 float Mish(float x);
 void MishInPlace(float* x, int64_t n);

@@ -6,7 +6,13 @@
 //   Linear(Mish([temb(t); obs])) = W_t Mish(temb(t)) + (W_o Mish(obs) + b)
 // where W_t / W_o are the first step_dim / last global_cond_dim columns of the weight. The obs
 // term is per request (PrecomputeCond, reused over all denoising steps); the time term depends
-// only on the integer timestep and is cached inside the model (see TimeTerms).
+// only on the integer timestep and is cached inside the model.
+//
+// The time-term cache is filled lazily, one entry per distinct timestep, under a mutex (one
+// uncontended lock per Forward). It is not precomputed at load because the U-Net does not know
+// the scheduler's num_train_timesteps and a DDIM request touches only a few steps; an entry
+// costs embed_size floats (full model: 14,336 floats = 56 KB, 5.6 MB for all 100 steps) and
+// about 7 MFLOP once. WarmTimestepCache(N) fills it ahead so no request pays for it.
 #ifndef DIFFCLONE_MODEL_UNET_H_
 #define DIFFCLONE_MODEL_UNET_H_
 

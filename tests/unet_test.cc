@@ -31,6 +31,65 @@ namespace {
 
 using ::testing::HasSubstr;
 
+std::vector<float> RandomVector(size_t n, uint32_t seed, float scale = 1.0f) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> d(0.0f, scale);
+  std::vector<float> v(n);
+  for (float& x : v) x = d(rng);
+  return v;
+}
+
+// --- Layer primitives ---------------------------------------------------------------------------
+
+TEST(LayersTest, GemmMatchesNaive) {
+  // Covers the small-N kernel (tile and K remainders) and Eigen's path, plain and transposed.
+  for (bool trans_a : {false, true}) {
+    for (int m : {1, 2, 3, 5, 7}) {
+      for (int k : {1, 7, 8, 9, 35}) {
+        for (int n : {1, 2, 3, 4, 5, 7, 8, 9, 17}) {
+          const std::vector<float> a = RandomVector(size_t(m) * k, m * 100 + k);
+          const std::vector<float> b = RandomVector(size_t(k) * n, n * 7 + k);
+          for (bool accumulate : {false, true}) {
+            std::vector<float> out = RandomVector(size_t(m) * n, 5);
+            std::vector<double> expect(out.begin(), out.end());
+            for (int i = 0; i < m; ++i)
+              for (int j = 0; j < n; ++j) {
+                double s = accumulate ? expect[i * n + j] : 0.0;
+                for (int l = 0; l < k; ++l) {
+                  const float av = trans_a ? a[size_t(l) * m + i] : a[size_t(i) * k + l];
+                  s += double(av) * b[size_t(l) * n + j];
+                }
+                expect[i * n + j] = s;
+              }
+            Gemm(a.data(), trans_a, m, k, b.data(), n, out.data(), accumulate);
+            for (size_t i = 0; i < out.size(); ++i) {
+              ASSERT_NEAR(out[i], expect[i], 1e-4 * (1 + std::abs(expect[i])))
+                  << "m=" << m << " k=" << k << " n=" << n << " trans_a=" << trans_a
+                  << " accumulate=" << accumulate << " i=" << i;
+            }
+          }
+        }
+      }
+    }
+  }
+}
+
+TEST(LayersTest, MishIsSafeForLargeInputs) {
+  auto ref = [](double x) { return x * std::tanh(std::log1p(std::exp(x))); };
+  std::vector<float> xs = {-1000.f, -100.f, -20.f, -5.f, -1.f, -1e-3f, 0.f,  1e-3f, 0.5f,
+                           1.f,     3.f,    19.f,  20.f, 21.f, 50.f,   1e4f, 1e30f};
+  std::vector<float> vec = xs;
+  MishInPlace(vec.data(), int64_t(vec.size()));
+  for (size_t i = 0; i < xs.size(); ++i) {
+    const double x = xs[i];
+    const double expect = x > 700 ? x : ref(x);
+    EXPECT_NEAR(Mish(xs[i]), expect, 1e-6 * (1 + std::abs(expect))) << x;
+    EXPECT_NEAR(vec[i], expect, 1e-6 * (1 + std::abs(expect))) << x;
+    EXPECT_TRUE(std::isfinite(vec[i])) << x;
+  }
+  EXPECT_FLOAT_EQ(Mish(1.0f), 0.86509836f);
+}
+
 // --- A synthetic weights file -----------------------------------------------------------------
 
 struct Param {
@@ -344,19 +403,13 @@ class TempDir {
   std::filesystem::path path_;
 };
 
-std::vector<float> RandomVector(size_t n, uint32_t seed, float scale = 1.0f) {
-  std::mt19937 rng(seed);
-  std::normal_distribution<float> d(0.0f, scale);
-  std::vector<float> v(n);
-  for (float& x : v) x = d(rng);
-  return v;
-}
-
 struct SyntheticCase {
   const char* name;
   UnetConfig config;
   int batch, horizon;
 };
+
+void PrintTo(const SyntheticCase& c, std::ostream* os) { *os << c.name; }
 
 class SyntheticTest : public ::testing::TestWithParam<SyntheticCase> {};
 
@@ -665,18 +718,22 @@ TEST(UnetParityTest, FullStepTiming) {
     std::vector<float> out(x.size());
     ConditionalUnet1D::Workspace ws;
     f.unet->Forward(x.data(), batch, f.horizon, 10, cond, out.data(), &ws);  // Warm-up.
-    const int reps = batch == 1 ? 20 : 5;
-    const auto start = std::chrono::steady_clock::now();
+    // The minimum over repetitions: the least disturbed by other load on the machine.
+    const int reps = batch == 1 ? 30 : 8;
+    double best = 1e30, sum = 0;
     for (int r = 0; r < reps; ++r) {
+      const auto start = std::chrono::steady_clock::now();
       f.unet->Forward(x.data(), batch, f.horizon, 2 * r, cond, out.data(), &ws);
+      const double ms =
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
+              .count();
+      best = std::min(best, ms);
+      sum += ms;
     }
-    const double ms =
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-            .count() /
-        reps;
+    const double ms = best;
     for (float v : out) ASSERT_TRUE(std::isfinite(v));
-    std::cout << "full U-Net step, batch " << batch << ", horizon " << f.horizon << ": " << ms
-              << " ms\n";
+    std::cout << "full U-Net step, batch " << batch << ", horizon " << f.horizon << ": min " << ms
+              << " ms, mean " << sum / reps << " ms\n";
   }
 }
 
