@@ -6,7 +6,7 @@ target_link_libraries(diffclone_model
   PUBLIC Eigen3::Eigen absl::status absl::statusor absl::strings absl::str_format absl::span
          ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads
   PRIVATE ZLIB::ZLIB)
-target_include_directories(diffclone_model PUBLIC ${OpenCV_INCLUDE_DIRS})
+target_include_directories(diffclone_model SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
 add_executable(diffclone_infer tools/diffclone_infer.cc)
 target_link_libraries(diffclone_infer PRIVATE diffclone_model absl::flags absl::flags_parse

@@ -5,13 +5,11 @@
 #include <cstring>
 #include <string>
 
-// OpenCV 4.6's headers mix enum types in arithmetic, which C++20 deprecates.
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wdeprecated-enum-enum-conversion"
+// OpenCV's include directory is a SYSTEM one (model/CMakeLists.txt): its 4.6 headers mix enum
+// types in arithmetic, which C++20 deprecates.
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#pragma GCC diagnostic pop
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -120,7 +118,7 @@ Coefficients PrecomputeCoefficients(int in_size, int out_size) {
   const float in0 = 0.0f;
   const float in1 = static_cast<float>(in_size);
   const double scale = static_cast<double>(in1 - in0) / out_size;
-  const double filterscale = 1.0;
+  const double filterscale = scale < 1.0 ? 1.0 : scale;
   const double support = kSupport * filterscale;
   Coefficients c;
   c.ksize = static_cast<int>(std::ceil(support)) * 2 + 1;
@@ -354,7 +352,7 @@ Size2 TorchvisionResizeSize(int width, int height, int size) {
 int CenterCropOffset(int in_size, int crop_size) {
   if (crop_size > in_size) return -((crop_size - in_size) / 2);
   // round((in - crop) / 2.0), half to even: the halves are exact in double.
-  return static_cast<int>(std::round((in_size - crop_size) / 2.0));
+  return static_cast<int>(std::nearbyint((in_size - crop_size) / 2.0));
 }
 
 absl::Status PreprocessUnnormalized(const RgbImageView& image, const EncoderConfig& config,

@@ -211,75 +211,105 @@ ResNetEncoder::Act ResNetEncoder::RunConv(const Conv& conv, const float* in, con
   const int64_t kk = int64_t{conv.cin} * k * k;
   const int threads = NumThreads(parallel);
 
-  // The GEMM's right-hand side [kk, n].
-  const float* col = in;
+  // The GEMM's right-hand side [kk, n]: the input itself for 1x1 stride-1 convolutions, else
+  // the im2col matrix.
   const bool direct = k == 1 && s == 1 && p == 0 && in_cstride == static_cast<size_t>(n) &&
                       in_bstride == static_cast<size_t>(g.h) * g.w;
-  if (!direct) {
-    float* buf = Ensure(ws.col, static_cast<size_t>(kk * n));
-    const int rows_per_task = static_cast<int>((kk + threads - 1) / threads);
-    const int tasks = static_cast<int>((kk + rows_per_task - 1) / rows_per_task);
-    RunTasks(parallel, tasks, [&](int t) {
-      const int64_t r0 = int64_t{t} * rows_per_task;
-      const int64_t r1 = std::min<int64_t>(kk, r0 + rows_per_task);
-      for (int64_t r = r0; r < r1; ++r) {
-        const int c = static_cast<int>(r / (k * k));
-        const int kh = static_cast<int>(r / k % k);
-        const int kw = static_cast<int>(r % k);
-        // Output columns whose input column iw = ow * s - p + kw is inside [0, w).
-        const int ow_lo = p - kw <= 0 ? 0 : (p - kw + s - 1) / s;
-        const int t_hi = g.w - 1 + p - kw;
-        const int ow_hi = t_hi < 0 ? -1 : std::min(o.w - 1, t_hi / s);
-        float* dst = buf + r * n;
-        for (int b = 0; b < o.b; ++b) {
-          const float* plane = in + c * in_cstride + b * in_bstride;
-          for (int oh = 0; oh < o.h; ++oh, dst += o.w) {
-            const int ih = oh * s - p + kh;
-            if (ih < 0 || ih >= g.h || ow_lo > ow_hi) {
-              std::fill(dst, dst + o.w, 0.0f);
-              continue;
-            }
-            const float* src = plane + static_cast<size_t>(ih) * g.w - p + kw;
-            std::fill(dst, dst + ow_lo, 0.0f);
-            if (s == 1) {
-              std::memcpy(dst + ow_lo, src + ow_lo, sizeof(float) * (ow_hi - ow_lo + 1));
-            } else {
-              for (int ow = ow_lo; ow <= ow_hi; ++ow) dst[ow] = src[ow * s];
-            }
-            std::fill(dst + ow_hi + 1, dst + o.w, 0.0f);
-          }
-        }
-      }
-    });
-    col = buf;
-  }
+  float* col = direct ? nullptr : Ensure(ws.col, static_cast<size_t>(kk * n));
+  const float* rhs = direct ? in : col;
 
-  // out[c0:c1, :] (+)= bias + W[c0:c1, :] * col, then ReLU; split by output channels in
-  // multiples of 16 rows.
-  int rows_per_task = (conv.cout + threads - 1) / threads;
-  rows_per_task = (rows_per_task + 15) / 16 * 16;
-  const int tasks = (conv.cout + rows_per_task - 1) / rows_per_task;
-  RunTasks(parallel, tasks, [&](int t) {
-    const int c0 = t * rows_per_task;
-    const int c1 = std::min(conv.cout, c0 + rows_per_task);
+  // Rows [r0, r1), columns [n0, n1) of the im2col matrix. Row r is (c, kh, kw); column
+  // (b * Ho + oh) * Wo + ow reads input pixel (oh * s - p + kh, ow * s - p + kw), 0 outside.
+  auto im2col = [&](int64_t r0, int64_t r1, int64_t n0, int64_t n1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      const int c = static_cast<int>(r / (k * k));
+      const int kh = static_cast<int>(r / k % k);
+      const int kw = static_cast<int>(r % k);
+      // Output columns whose input column is inside [0, w).
+      const int ow_lo = p - kw <= 0 ? 0 : (p - kw + s - 1) / s;
+      const int t_hi = g.w - 1 + p - kw;
+      const int ow_hi1 = t_hi < 0 ? 0 : std::min(o.w, t_hi / s + 1);  // One past the last.
+      float* row = col + r * n;
+      for (int64_t j = n0; j < n1;) {
+        const int64_t q = j / o.w;  // b * Ho + oh
+        const int b = static_cast<int>(q / o.h);
+        const int oh = static_cast<int>(q % o.h);
+        const int a = static_cast<int>(j - q * o.w);
+        const int e = static_cast<int>(std::min<int64_t>(o.w, n1 - q * o.w));
+        float* dst = row + q * o.w;
+        const int ih = oh * s - p + kh;
+        const int lo = std::max(a, ow_lo), hi = std::min(e, ow_hi1);
+        if (ih < 0 || ih >= g.h || lo >= hi) {
+          std::fill(dst + a, dst + e, 0.0f);
+        } else {
+          const float* src =
+              in + c * in_cstride + b * in_bstride + static_cast<size_t>(ih) * g.w - p + kw;
+          std::fill(dst + a, dst + lo, 0.0f);
+          if (s == 1) {
+            std::memcpy(dst + lo, src + lo, sizeof(float) * (hi - lo));
+          } else {
+            for (int ow = lo; ow < hi; ++ow) dst[ow] = src[ow * s];
+          }
+          std::fill(dst + hi, dst + e, 0.0f);
+        }
+        j = q * o.w + e;
+      }
+    }
+  };
+
+  // out[c0:c1, n0:n1] = act(bias + [residual] + W[c0:c1, :] * rhs[:, n0:n1]).
+  auto gemm = [&](int c0, int c1, int64_t n0, int64_t n1) {
+    const int64_t nc = n1 - n0;
     for (int c = c0; c < c1; ++c) {
-      float* row = out + static_cast<size_t>(c) * n;
+      float* row = out + static_cast<size_t>(c) * n + n0;
       const float b = conv.bias[c];
       if (residual_in_out) {
-        for (int64_t i = 0; i < n; ++i) row[i] += b;
+        for (int64_t i = 0; i < nc; ++i) row[i] += b;
       } else {
-        std::fill(row, row + n, b);
+        std::fill(row, row + nc, b);
       }
     }
-    MatrixMapRM om(out + static_cast<size_t>(c0) * n, c1 - c0, n);
+    using Strided = Eigen::OuterStride<>;
+    Eigen::Map<MatrixRM, 0, Strided> om(out + static_cast<size_t>(c0) * n + n0, c1 - c0, nc,
+                                        Strided(n));
     om.noalias() += ConstMatrixMapRM(conv.weight + static_cast<size_t>(c0) * kk, c1 - c0, kk) *
-                    ConstMatrixMapRM(col, kk, n);
+                    Eigen::Map<const MatrixRM, 0, Strided>(rhs + n0, kk, nc, Strided(n));
     if (relu) {
-      float* p0 = out + static_cast<size_t>(c0) * n;
-      const size_t len = static_cast<size_t>(c1 - c0) * n;
-      for (size_t i = 0; i < len; ++i) p0[i] = std::max(p0[i], 0.0f);
+      for (int c = c0; c < c1; ++c) {
+        float* row = out + static_cast<size_t>(c) * n + n0;
+        for (int64_t i = 0; i < nc; ++i) row[i] = std::max(row[i], 0.0f);
+      }
     }
-  });
+  };
+
+  if (threads == 1) {
+    if (!direct) im2col(0, kk, 0, n);
+    gemm(0, conv.cout, 0, n);
+    return o;
+  }
+  // Each task packs its own copy of the operand it shares with the others: split the columns
+  // (sharing the weights) when the weights are the smaller operand, else the output channels
+  // (sharing the im2col matrix, which is then built first, split by rows).
+  if (conv.cout <= n) {
+    int64_t per_task = (n + threads - 1) / threads;
+    per_task = (per_task + 15) / 16 * 16;
+    const int tasks = static_cast<int>((n + per_task - 1) / per_task);
+    RunTasks(parallel, tasks, [&](int t) {
+      const int64_t n0 = t * per_task, n1 = std::min(n, n0 + per_task);
+      if (!direct) im2col(0, kk, n0, n1);
+      gemm(0, conv.cout, n0, n1);
+    });
+  } else {
+    if (!direct) {
+      const int64_t per_task = (kk + threads - 1) / threads;
+      RunTasks(parallel, static_cast<int>((kk + per_task - 1) / per_task),
+               [&](int t) { im2col(t * per_task, std::min(kk, (t + 1) * per_task), 0, n); });
+    }
+    int per_task = (conv.cout + threads - 1) / threads;
+    per_task = (per_task + 15) / 16 * 16;
+    RunTasks(parallel, (conv.cout + per_task - 1) / per_task,
+             [&](int t) { gemm(t * per_task, std::min(conv.cout, (t + 1) * per_task), 0, n); });
+  }
   return o;
 }
 
@@ -349,7 +379,7 @@ void ResNetEncoder::Forward(const float* images, int batch, int height, int widt
               parallel);
       const size_t cs2 = static_cast<size_t>(g2.b) * g2.h * g2.w;
       const size_t bs2 = static_cast<size_t>(g2.h) * g2.w;
-      RunConv(blk.conv3, ws.t2.data(), g2, cs2, bs2, residual, false, true, ws, parallel);
+      RunConv(blk.conv3, ws.t2.data(), g2, cs2, bs2, residual, true, true, ws, parallel);
     } else {
       RunConv(blk.conv2, ws.t1.data(), g1, cs1, bs1, residual, true, true, ws, parallel);
     }
