@@ -17,18 +17,12 @@
 
 #include "absl/status/statusor.h"
 #include "model/model_config.h"
+#include "model/parallel.h"
 #include "model/tensor.h"
 #include "model/weights_file.h"
 
 namespace diffclone {
 
-// Optional parallelism for Forward: `run(n, fn)` must call fn(i) for every i in [0, n),
-// possibly concurrently, and return when all calls have finished; `num_threads` is how many
-// run at once (work is split into that many tasks). An empty `run` runs inline.
-struct ParallelFor {
-  int num_threads = 1;
-  std::function<void(int n, const std::function<void(int)>& fn)> run;
-};
 
 class ResNetEncoder {
  public:

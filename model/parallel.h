@@ -1,0 +1,75 @@
+// Fork-join parallelism for the maths. The machines this runs on have few cores, and a
+// U-Net step at batch 1 is ~50 GEMMs of a fraction of a millisecond each, so the pool is built
+// for low fork latency: workers spin briefly on an epoch counter before sleeping.
+#ifndef DIFFCLONE_MODEL_PARALLEL_H_
+#define DIFFCLONE_MODEL_PARALLEL_H_
+
+#include <atomic>
+#include <condition_variable>
+#include <functional>
+#include <mutex>
+#include <thread>
+#include <vector>
+
+namespace diffclone {
+
+// How a kernel may split its work: `run(n, fn)` calls fn(i) for every i in [0, n), possibly
+// concurrently, and returns when all calls have finished; `num_threads` is how many run at
+// once (split work into that many tasks). An empty `run` runs inline.
+struct ParallelFor {
+  int num_threads = 1;
+  std::function<void(int n, const std::function<void(int)>& fn)> run;
+
+  void operator()(int n, const std::function<void(int)>& fn) const {
+    if (run && n > 1) {
+      run(n, fn);
+    } else {
+      for (int i = 0; i < n; ++i) fn(i);
+    }
+  }
+};
+
+// Threads available to a ParallelFor (null or empty means 1).
+inline int ParallelThreads(const ParallelFor* parallel) {
+  return parallel != nullptr && parallel->run ? std::max(1, parallel->num_threads) : 1;
+}
+
+// A fixed pool: num_threads - 1 workers plus the calling thread. One Run at a time (callers
+// serialize through the pool's mutex); fn must not call Run on the same pool.
+class ThreadPool {
+ public:
+  explicit ThreadPool(int num_threads);
+  ~ThreadPool();
+  ThreadPool(const ThreadPool&) = delete;
+  ThreadPool& operator=(const ThreadPool&) = delete;
+
+  int num_threads() const { return static_cast<int>(workers_.size()) + 1; }
+  void Run(int n, const std::function<void(int)>& fn);
+  // A ParallelFor view of this pool (valid while the pool lives).
+  ParallelFor AsParallelFor();
+
+ private:
+  // One Run's work. Lives on Run's stack; Run returns only after every task is done and no
+  // worker still holds it.
+  struct Job {
+    const std::function<void(int)>* fn = nullptr;
+    int n = 0;
+    std::atomic<int> next{0};
+    std::atomic<int> remaining{0};
+  };
+  void WorkerLoop();
+  void Drain(Job& job);
+
+  std::vector<std::thread> workers_;
+  std::mutex run_mu_;  // Serializes Run calls.
+  std::mutex mu_;      // Guards job_, attached_ changes and stop_.
+  std::condition_variable wake_, done_;
+  std::atomic<uint64_t> epoch_{0};  // Bumped for each new job (and at shutdown).
+  Job* job_ = nullptr;
+  std::atomic<int> attached_{0};  // Workers currently holding job_.
+  bool stop_ = false;
+};
+
+}  // namespace diffclone
+
+#endif  // DIFFCLONE_MODEL_PARALLEL_H_
