@@ -111,13 +111,13 @@ int main(int argc, char** argv) {
   if (wanted("encoder") && policy.has_encoder()) {
     const int crop = config.encoder.crop;
     for (int batch : {1, 8}) {
-      std::vector<float> images(int64_t{batch} * 3 * crop * crop), features(
-                                                                      int64_t{batch} *
-                                                                      config.layout.embedding_dim);
+      std::vector<float> images(int64_t{batch} * 3 * crop * crop),
+          features(int64_t{batch} * config.layout.embedding_dim);
       rng.Fill(images.data(), images.size());
       diffclone::ResNetEncoder::Workspace ws;
-      const double ms = MedianMs(
-          [&] { policy.encoder()->Forward(images.data(), batch, crop, crop, features.data(), &ws); });
+      const double ms = MedianMs([&] {
+        policy.encoder()->Forward(images.data(), batch, crop, crop, features.data(), &ws);
+      });
       report(config.encoder.arch + " " + std::to_string(crop) + "x" + std::to_string(crop), batch,
              ms, 2e-9 * policy.encoder()->MacsPerImage(crop, crop) * batch);
     }
@@ -149,8 +149,8 @@ int main(int argc, char** argv) {
         std::vector<diffclone::SampleNoise> noise(batch);
         for (int b = 0; b < batch; ++b) noise[b].seed = b;
         const double ms = MedianMs([&] {
-          absl::Status s = policy.Denoise(obs.data(), batch, {kind, steps, 0.0}, noise,
-                                          actions.data());
+          absl::Status s =
+              policy.Denoise(obs.data(), batch, {kind, steps, 0.0}, noise, actions.data());
           if (!s.ok()) std::cerr << s << "\n";
         });
         report(name, batch, ms, 0);

@@ -76,8 +76,8 @@ class FieldReader {
     }
     std::string list;
     for (const char* a : allowed) absl::StrAppend(&list, list.empty() ? "" : ", ", a);
-    return absl::InvalidArgumentError(absl::StrCat("metadata field '", path_, key, "' = '", value,
-                                                   "' is not one of: ", list));
+    return absl::InvalidArgumentError(
+        absl::StrCat("metadata field '", path_, key, "' = '", value, "' is not one of: ", list));
   }
 
  private:
@@ -94,11 +94,11 @@ class FieldReader {
   std::string path_;
 };
 
-#define DC_RETURN_IF_ERROR(expr)             \
-  do {                                       \
+#define DC_RETURN_IF_ERROR(expr)              \
+  do {                                        \
     if (absl::Status _s = (expr); !_s.ok()) { \
-      return _s;                             \
-    }                                        \
+      return _s;                              \
+    }                                         \
   } while (0)
 
 absl::StatusOr<const json*> Section(const json& metadata, const char* key, bool required) {
@@ -111,7 +111,8 @@ absl::StatusOr<const json*> Section(const json& metadata, const char* key, bool 
     return &kEmpty;
   }
   if (!it->is_object()) {
-    return absl::InvalidArgumentError(absl::StrCat("metadata section '", key, "' is not an object"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("metadata section '", key, "' is not an object"));
   }
   return &*it;
 }
@@ -198,14 +199,13 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
         c.layout.embedding_dim, ") = ", c.layout.n_obs_steps * per_step));
   }
   if (c.unet.input_dim != c.layout.action_dim) {
-    return absl::InvalidArgumentError(absl::StrCat("unet.input_dim = ", c.unet.input_dim,
-                                                   " but layout.action_dim = ",
-                                                   c.layout.action_dim));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "unet.input_dim = ", c.unet.input_dim, " but layout.action_dim = ", c.layout.action_dim));
   }
   if (c.encoder.arch != "none" && c.encoder.output_dim != c.layout.embedding_dim) {
-    return absl::InvalidArgumentError(absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
-                                                   " but layout.embedding_dim = ",
-                                                   c.layout.embedding_dim));
+    return absl::InvalidArgumentError(
+        absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
+                     " but layout.embedding_dim = ", c.layout.embedding_dim));
   }
   const int levels = static_cast<int>(c.unet.down_dims.size());
   const int divisor = 1 << (levels - 1);
@@ -215,9 +215,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
                                                    levels, " U-Net levels"));
   }
   if (c.layout.execute_steps > c.layout.horizon) {
-    return absl::InvalidArgumentError(absl::StrCat("layout.execute_steps = ",
-                                                   c.layout.execute_steps, " exceeds horizon ",
-                                                   c.layout.horizon));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "layout.execute_steps = ", c.layout.execute_steps, " exceeds horizon ", c.layout.horizon));
   }
   if (c.encoder.crop > c.encoder.resize) {
     return absl::InvalidArgumentError(absl::StrCat("encoder.crop = ", c.encoder.crop,
@@ -225,9 +224,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   }
   for (int g : c.unet.down_dims) {
     if (g % c.unet.n_groups != 0) {
-      return absl::InvalidArgumentError(absl::StrCat("unet.down_dims entry ", g,
-                                                     " is not divisible by unet.n_groups = ",
-                                                     c.unet.n_groups));
+      return absl::InvalidArgumentError(absl::StrCat(
+          "unet.down_dims entry ", g, " is not divisible by unet.n_groups = ", c.unet.n_groups));
     }
   }
   if (c.scheduler.num_inference_steps > c.scheduler.num_train_timesteps) {

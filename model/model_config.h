@@ -51,7 +51,7 @@ struct SchedulerConfig {
   double beta_end = 0.02;
   bool clip_sample = true;
   double clip_sample_range = 1.0;
-  std::string prediction_type = "epsilon";   // epsilon | sample
+  std::string prediction_type = "epsilon";    // epsilon | sample
   std::string variance_type = "fixed_small";  // the only one DiffClone uses
   std::string timestep_spacing = "leading";   // leading | trailing | linspace
   int steps_offset = 0;

@@ -15,7 +15,8 @@ absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path) {
   p->weights_ = *std::move(weights);
   absl::StatusOr<ModelConfig> config = ParseModelConfig(p->weights_->metadata());
   if (!config.ok()) {
-    return absl::Status(config.status().code(), absl::StrCat(path, ": ", config.status().message()));
+    return absl::Status(config.status().code(),
+                        absl::StrCat(path, ": ", config.status().message()));
   }
   p->config_ = *std::move(config);
 
@@ -57,9 +58,8 @@ DenoiseOptions Policy::default_options() const {
 absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
   const int n = config_.scheduler.num_train_timesteps;
   if (options.num_inference_steps < 1 || options.num_inference_steps > n) {
-    return absl::InvalidArgumentError(absl::StrCat("num_inference_steps = ",
-                                                   options.num_inference_steps,
-                                                   " is outside [1, ", n, "]"));
+    return absl::InvalidArgumentError(absl::StrCat(
+        "num_inference_steps = ", options.num_inference_steps, " is outside [1, ", n, "]"));
   }
   if (!std::isfinite(options.eta) || options.eta < 0) {
     return absl::InvalidArgumentError(
@@ -93,28 +93,26 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
                              std::span<const SampleNoise> noise, float* actions) const {
   if (absl::Status s = ValidateOptions(options); !s.ok()) return s;
   if (batch < 1 || static_cast<int>(noise.size()) != batch) {
-    return absl::InvalidArgumentError(absl::StrCat("batch ", batch, " with ", noise.size(),
-                                                   " noise entries"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("batch ", batch, " with ", noise.size(), " noise entries"));
   }
   const int obs = observation_size();
   for (int64_t i = 0; i < int64_t{batch} * obs; ++i) {
     if (!std::isfinite(observations[i])) {
-      return absl::InvalidArgumentError(absl::StrCat("observation ", i / obs, " value ", i % obs,
-                                                     " is not finite"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("observation ", i / obs, " value ", i % obs, " is not finite"));
     }
   }
   const int n = chunk_size();
   const int steps = options.num_inference_steps;
   for (int b = 0; b < batch; ++b) {
     if (!noise[b].initial_noise.empty() && noise[b].initial_noise.size() != size_t(n)) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("initial_noise has ", noise[b].initial_noise.size(), " values, expected ",
-                       n, " (horizon ", config_.layout.horizon, " x action_dim ",
-                       config_.layout.action_dim, ")"));
+      return absl::InvalidArgumentError(absl::StrCat(
+          "initial_noise has ", noise[b].initial_noise.size(), " values, expected ", n,
+          " (horizon ", config_.layout.horizon, " x action_dim ", config_.layout.action_dim, ")"));
     }
     if (!noise[b].step_noise.empty() && noise[b].step_noise.size() != size_t(n) * steps) {
-      return absl::InvalidArgumentError(absl::StrCat("step_noise has ",
-                                                     noise[b].step_noise.size(),
+      return absl::InvalidArgumentError(absl::StrCat("step_noise has ", noise[b].step_noise.size(),
                                                      " values, expected ", int64_t{n} * steps));
     }
   }
@@ -155,8 +153,8 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
         }
       }
       float* xb = x.data() + int64_t{b} * n;
-      if (absl::Status s = scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n,
-                                            xb, zb, options.eta, n, xb);
+      if (absl::Status s = scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n, xb,
+                                            zb, options.eta, n, xb);
           !s.ok()) {
         return s;
       }

@@ -99,8 +99,8 @@ absl::StatusOr<std::unique_ptr<WeightsFile>> WeightsFile::Open(const std::string
   file->map_size_ = static_cast<size_t>(st.st_size);
   if (file->map_size_ < kWeightsHeaderSize) {
     return absl::InvalidArgumentError(absl::StrCat(path, ": truncated: ", file->map_size_,
-                                                   " bytes, shorter than the ",
-                                                   kWeightsHeaderSize, "-byte header"));
+                                                   " bytes, shorter than the ", kWeightsHeaderSize,
+                                                   "-byte header"));
   }
   void* m = ::mmap(nullptr, file->map_size_, PROT_READ, MAP_PRIVATE, file->fd_, 0);
   if (m == MAP_FAILED) {
@@ -122,7 +122,8 @@ WeightsFile::~WeightsFile() {
 absl::Status WeightsFile::Parse() {
   const std::byte* h = map_;
   if (std::memcmp(h, kWeightsMagic, sizeof(kWeightsMagic)) != 0) {
-    return absl::InvalidArgumentError("wrong magic: not a DiffClone weights file (expected 'DIFFCLON')");
+    return absl::InvalidArgumentError(
+        "wrong magic: not a DiffClone weights file (expected 'DIFFCLON')");
   }
   const uint32_t version = ReadLE<uint32_t>(h + 8);
   if (version != kWeightsFormatVersion) {
@@ -132,8 +133,8 @@ absl::Status WeightsFile::Parse() {
   }
   const uint32_t header_crc = ReadLE<uint32_t>(h + 60);
   if (const uint32_t actual = Crc32(h, 60); actual != header_crc) {
-    return absl::DataLossError(absl::StrCat("header checksum mismatch: stored ", header_crc,
-                                            ", computed ", actual));
+    return absl::DataLossError(
+        absl::StrCat("header checksum mismatch: stored ", header_crc, ", computed ", actual));
   }
   const uint32_t header_size = ReadLE<uint32_t>(h + 12);
   const uint64_t meta_offset = ReadLE<uint64_t>(h + 16);
@@ -154,19 +155,19 @@ absl::Status WeightsFile::Parse() {
                                                    " bytes (truncated?)"));
   }
   if (data_offset % kWeightsAlignment != 0 || data_offset < meta_offset + meta_size) {
-    return absl::InvalidArgumentError(absl::StrCat("data offset ", data_offset,
-                                                   " is not 64-byte aligned after the metadata"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("data offset ", data_offset, " is not 64-byte aligned after the metadata"));
   }
   if (data_size > file_size || data_offset > file_size - data_size ||
       data_offset + data_size != file_size) {
     return absl::InvalidArgumentError(
-        absl::StrCat("file size ", file_size, " bytes, header says ", data_offset, " + ",
-                     data_size, " = ", data_offset + data_size,
+        absl::StrCat("file size ", file_size, " bytes, header says ", data_offset, " + ", data_size,
+                     " = ", data_offset + data_size,
                      data_offset + data_size > file_size ? " (truncated)" : " (trailing bytes)"));
   }
   if (const uint32_t actual = Crc32(map_ + meta_offset, meta_size); actual != meta_crc) {
-    return absl::DataLossError(absl::StrCat("metadata checksum mismatch: stored ", meta_crc,
-                                            ", computed ", actual));
+    return absl::DataLossError(
+        absl::StrCat("metadata checksum mismatch: stored ", meta_crc, ", computed ", actual));
   }
   for (uint64_t i = meta_offset + meta_size; i < data_offset; ++i) {
     if (map_[i] != std::byte{0}) {
@@ -244,13 +245,14 @@ absl::StatusOr<const TensorInfo*> WeightsFile::GetRaw(std::string_view name,
                                                       const Shape& expected) const {
   const TensorInfo* info = Find(name);
   if (info == nullptr) {
-    return absl::NotFoundError(absl::StrCat(path_, ": tensor '", std::string(name), "' is missing (expected shape ",
-                                            ShapeString(expected), ")"));
+    return absl::NotFoundError(absl::StrCat(path_, ": tensor '", std::string(name),
+                                            "' is missing (expected shape ", ShapeString(expected),
+                                            ")"));
   }
   if (info->shape != expected) {
-    return absl::InvalidArgumentError(absl::StrCat(path_, ": tensor '", std::string(name), "' has shape ",
-                                                   ShapeString(info->shape), ", expected ",
-                                                   ShapeString(expected)));
+    return absl::InvalidArgumentError(absl::StrCat(path_, ": tensor '", std::string(name),
+                                                   "' has shape ", ShapeString(info->shape),
+                                                   ", expected ", ShapeString(expected)));
   }
   std::lock_guard<std::mutex> lock(mu_);
   used_.emplace(name);
@@ -284,11 +286,10 @@ absl::Status WeightsFile::CheckAllUsed(std::string_view prefix) const {
     if (t.name.starts_with(prefix) && !used_.contains(t.name)) extra.push_back(t.name);
   }
   if (extra.empty()) return absl::OkStatus();
-  return absl::InvalidArgumentError(
-      absl::StrCat(path_, ": ", extra.size(), " unexpected tensor(s) not used by the model: ",
-                   absl::StrJoin(extra.begin(), extra.begin() + std::min<size_t>(extra.size(), 10),
-                                 ", "),
-                   extra.size() > 10 ? ", ..." : ""));
+  return absl::InvalidArgumentError(absl::StrCat(
+      path_, ": ", extra.size(), " unexpected tensor(s) not used by the model: ",
+      absl::StrJoin(extra.begin(), extra.begin() + std::min<size_t>(extra.size(), 10), ", "),
+      extra.size() > 10 ? ", ..." : ""));
 }
 
 }  // namespace diffclone

@@ -41,8 +41,8 @@ void ExpectSamplerParity(const std::string& size, const std::string& file, doubl
 
   for (bool ddim : {true, false}) {
     SCOPED_TRACE(ddim ? "DDIM-10" : "DDPM-50");
-    const DenoiseOptions options{ddim ? SchedulerKind::kDdim : SchedulerKind::kDdpm,
-                                 ddim ? 10 : 50, 0.0};
+    const DenoiseOptions options{ddim ? SchedulerKind::kDdim : SchedulerKind::kDdpm, ddim ? 10 : 50,
+                                 0.0};
     const NpyArray& x_t = ddim ? ref.ddim_noise : ref.ddpm_noise;
     const NpyArray& expected = ddim ? ref.ddim_actions : ref.ddpm_actions;
     std::vector<SampleNoise> noise(batch);
@@ -95,13 +95,16 @@ TEST(Policy, SeedsAreDeterministicAndDistinct) {
   std::vector<float> two_obs(obs.f32.begin(), obs.f32.begin() + 2 * (*policy)->observation_size());
   std::vector<float> batched(2 * n);
   SampleNoise noise[2] = {{5, {}, {}}, {6, {}, {}}};
-  ASSERT_TRUE((*policy)
-                  ->Denoise(two_obs.data(), 2, {SchedulerKind::kDdpm, 10, 0.0}, noise, batched.data())
-                  .ok());
+  ASSERT_TRUE(
+      (*policy)
+          ->Denoise(two_obs.data(), 2, {SchedulerKind::kDdpm, 10, 0.0}, noise, batched.data())
+          .ok());
   std::vector<float> alone(n);
   const float* second = two_obs.data() + (*policy)->observation_size();
-  ASSERT_TRUE((*policy)->Denoise(second, 1, {SchedulerKind::kDdpm, 10, 0.0}, {&noise[1], 1},
-                                 alone.data()).ok());
+  ASSERT_TRUE(
+      (*policy)
+          ->Denoise(second, 1, {SchedulerKind::kDdpm, 10, 0.0}, {&noise[1], 1}, alone.data())
+          .ok());
   EXPECT_LE(testing::MaxRelativeError(std::span<const float>(batched).subspan(n), alone), 1e-5);
 }
 
@@ -111,23 +114,28 @@ TEST(Policy, BadRequestsAreErrors) {
   ASSERT_TRUE(policy.ok()) << policy.status();
   std::vector<float> obs((*policy)->observation_size(), 0.f), a((*policy)->chunk_size());
   SampleNoise noise{};
-  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 0, 0.0}, {&noise, 1},
-                                 a.data()).message(),
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 0, 0.0}, {&noise, 1}, a.data())
+                  .message(),
               HasSubstr("num_inference_steps = 0"));
-  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 101, 0.0}, {&noise, 1},
-                                 a.data()).message(),
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 101, 0.0}, {&noise, 1}, a.data())
+                  .message(),
               HasSubstr("num_inference_steps = 101"));
-  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, -1.0}, {&noise, 1},
-                                 a.data()).message(),
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, -1.0}, {&noise, 1}, a.data())
+                  .message(),
               HasSubstr("eta"));
   std::vector<float> short_noise(5);
   SampleNoise bad{0, short_noise, {}};
-  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&bad, 1},
-                                 a.data()).message(),
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&bad, 1}, a.data())
+                  .message(),
               HasSubstr("initial_noise has 5 values, expected 112"));
   obs[3] = std::nanf("");
-  EXPECT_THAT((*policy)->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&noise, 1},
-                                 a.data()).message(),
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&noise, 1}, a.data())
+                  .message(),
               HasSubstr("value 3 is not finite"));
 }
 
@@ -138,7 +146,8 @@ class InconsistentWeights : public ::testing::Test {
     ASSERT_FALSE(bytes_.empty());
     meta_ = testing::WeightsMetadata(bytes_);
     path_ = (std::filesystem::temp_directory_path() /
-             ("policy_test_" + std::to_string(::getpid()) + ".bin")).string();
+             ("policy_test_" + std::to_string(::getpid()) + ".bin"))
+                .string();
   }
   void TearDown() override { std::filesystem::remove(path_); }
   absl::Status Load(const nlohmann::json& meta) {
@@ -198,7 +207,8 @@ TEST_F(InconsistentWeights, ConfigShapeDisagreementNamesTensorAndShapes) {
 
 // The CLI end to end: the same chunk as the library, and clear errors.
 std::string RunCli(const std::string& args, int* status) {
-  const std::string cmd = std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer " + args + " 2>&1";
+  const std::string cmd =
+      std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer " + args + " 2>&1";
   FILE* pipe = ::popen(cmd.c_str(), "r");
   std::string out;
   char buf[4096];
@@ -215,10 +225,11 @@ TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
   const NpyArray noise = testing::LoadNpy(dir + "/ref/ddim_noise.npy");
   const NpyArray expected = testing::LoadNpy(dir + "/ref/ddim_actions.npy");
   const LayoutConfig& layout = (*policy)->config().layout;
-  const std::string tmp = std::filesystem::temp_directory_path().string() + "/infer_" +
-                          std::to_string(::getpid());
+  const std::string tmp =
+      std::filesystem::temp_directory_path().string() + "/infer_" + std::to_string(::getpid());
   // Sample 0: joints from the observation, embedding and x_T as .npy files.
-  ASSERT_TRUE(WriteNpy(tmp + "_e.npy", obs.f32.data() + layout.joint_dim, {layout.embedding_dim}).ok());
+  ASSERT_TRUE(
+      WriteNpy(tmp + "_e.npy", obs.f32.data() + layout.joint_dim, {layout.embedding_dim}).ok());
   ASSERT_TRUE(WriteNpy(tmp + "_n.npy", noise.f32.data(), {layout.horizon, layout.action_dim}).ok());
   std::string joints;
   for (int j = 0; j < layout.joint_dim; ++j) {
@@ -228,10 +239,12 @@ TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
     joints += v;
   }
   int status = 0;
-  const std::string out = RunCli("--weights " + dir + "/model.bin --embedding " + tmp +
-                                     "_e.npy --joints " + joints + " --scheduler ddim --steps 10 "
-                                     "--initial_noise " + tmp + "_n.npy",
-                                 &status);
+  const std::string out =
+      RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_e.npy --joints " + joints +
+                 " --scheduler ddim --steps 10 "
+                 "--initial_noise " +
+                 tmp + "_n.npy",
+             &status);
   ASSERT_EQ(status, 0) << out;
   const nlohmann::json json = nlohmann::json::parse(out);
   std::vector<float> actions;
@@ -240,29 +253,30 @@ TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
     for (float v : row) actions.push_back(v);
   }
   ASSERT_EQ(actions.size(), size_t(layout.horizon * layout.action_dim));
-  EXPECT_LE(testing::MaxRelativeError(
-                actions, std::span<const float>(expected.f32).first(actions.size())),
+  EXPECT_LE(testing::MaxRelativeError(actions,
+                                      std::span<const float>(expected.f32).first(actions.size())),
             1e-4);
   EXPECT_TRUE(json["timing_ms"].contains("denoise"));
 
   // An image path runs the encoder too.
-  const std::string image = dir + "/images/" +
-                            std::filesystem::directory_iterator(dir + "/images")->path().filename().string();
+  const std::string image =
+      dir + "/images/" +
+      std::filesystem::directory_iterator(dir + "/images")->path().filename().string();
   const std::string with_image = RunCli("--weights " + dir + "/model.bin --image " + image +
                                             " --joints " + joints + " --scheduler ddim --steps 4",
                                         &status);
   EXPECT_EQ(status, 0) << with_image;
 
-  EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_e.npy --joints 1,2",
-                     &status),
-              HasSubstr("--joints: got 2 values, the model takes 7"));
+  EXPECT_THAT(
+      RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_e.npy --joints 1,2", &status),
+      HasSubstr("--joints: got 2 values, the model takes 7"));
   EXPECT_NE(status, 0);
   EXPECT_THAT(RunCli("--weights /nonexistent.bin --embedding x.npy --joints 1", &status),
               HasSubstr("/nonexistent.bin"));
-  EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_n.npy --joints " +
-                         joints,
-                     &status),
-              HasSubstr("_n.npy: shape [16, 7], expected [512]"));
+  EXPECT_THAT(
+      RunCli("--weights " + dir + "/model.bin --embedding " + tmp + "_n.npy --joints " + joints,
+             &status),
+      HasSubstr("_n.npy: shape [16, 7], expected [512]"));
   EXPECT_THAT(RunCli("--weights " + dir + "/model.bin --image " + tmp + "_n.npy --joints " + joints,
                      &status),
               HasSubstr("_n.npy"));

@@ -87,4 +87,29 @@ std::string WithWeightsMetadata(const std::string& bytes, const nlohmann::json& 
   return out;
 }
 
+std::string BuildWeightsFile(
+    nlohmann::json meta, const std::vector<std::pair<std::string, std::vector<float>>>& tensors) {
+  std::string data;
+  meta["tensors"] = nlohmann::json::array();
+  for (const auto& [name, values] : tensors) {
+    data.resize((data.size() + 63) / 64 * 64, '\0');
+    meta["tensors"].push_back({{"name", name},
+                               {"dtype", "f32"},
+                               {"shape", {values.size()}},
+                               {"offset", data.size()},
+                               {"nbytes", values.size() * 4}});
+    data.append(reinterpret_cast<const char*>(values.data()), values.size() * 4);
+  }
+  // A skeleton header whose data region WithWeightsMetadata copies, then the real metadata.
+  std::string skeleton(64, '\0');
+  std::memcpy(skeleton.data(), "DIFFCLON", 8);
+  const uint32_t version = 1, header = 64;
+  std::memcpy(skeleton.data() + 8, &version, 4);
+  std::memcpy(skeleton.data() + 12, &header, 4);
+  const uint64_t offset = 64, size = data.size();
+  std::memcpy(skeleton.data() + 32, &offset, 8);
+  std::memcpy(skeleton.data() + 40, &size, 8);
+  return WithWeightsMetadata(skeleton + data, meta);
+}
+
 }  // namespace diffclone::testing

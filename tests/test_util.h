@@ -5,6 +5,8 @@
 #include <span>
 #include <string>
 #include <string_view>
+#include <utility>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -30,6 +32,11 @@ nlohmann::json WeightsMetadata(const std::string& weights_bytes);
 // The same tensor data under new metadata, re-serialized with valid checksums: what a buggy or
 // hostile exporter could write, to reach the checks behind the checksums.
 std::string WithWeightsMetadata(const std::string& weights_bytes, const nlohmann::json& meta);
+
+// A complete weights file from metadata (without "tensors") and f32 tensors, laid out as the
+// exporter does: for unit tests that need a model no exporter writes.
+std::string BuildWeightsFile(
+    nlohmann::json meta, const std::vector<std::pair<std::string, std::vector<float>>>& tensors);
 
 }  // namespace diffclone::testing
 

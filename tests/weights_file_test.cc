@@ -188,8 +188,10 @@ TEST_F(WeightsFileTest, HalfPrecisionFilesWidenToTheSameValues) {
     TensorRef b = *(*f16)->Get(t.name, t.shape);
     TensorRef c = *(*bf16)->Get(t.name, t.shape);
     for (int64_t i = 0; i < a.numel(); ++i) {
-      ASSERT_NEAR(b.data[i], a.data[i], std::abs(a.data[i]) * 1e-3 + 1e-7) << t.name << "[" << i << "]";
-      ASSERT_NEAR(c.data[i], a.data[i], std::abs(a.data[i]) * 8e-3 + 1e-30) << t.name << "[" << i << "]";
+      ASSERT_NEAR(b.data[i], a.data[i], std::abs(a.data[i]) * 1e-3 + 1e-7)
+          << t.name << "[" << i << "]";
+      ASSERT_NEAR(c.data[i], a.data[i], std::abs(a.data[i]) * 8e-3 + 1e-30)
+          << t.name << "[" << i << "]";
     }
   }
   EXPECT_GT(checked, 10);

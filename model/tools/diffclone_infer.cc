@@ -22,7 +22,8 @@ ABSL_FLAG(std::string, weights, "", "Policy weights file (.bin, made by model/py
 ABSL_FLAG(std::string, image, "", "Camera image (JPEG or PNG). Either this or --embedding.");
 ABSL_FLAG(std::string, embedding, "",
           "Precomputed image embedding: .npy float32, embedding_dim values (C order).");
-ABSL_FLAG(std::string, joints, "", "Joint positions in radians, comma-separated (joint_dim values).");
+ABSL_FLAG(std::string, joints, "",
+          "Joint positions in radians, comma-separated (joint_dim values).");
 ABSL_FLAG(std::string, scheduler, "", "ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "Denoising steps (default: the model's).");
 ABSL_FLAG(double, eta, 0.0, "DDIM eta (0 = deterministic).");
@@ -53,9 +54,9 @@ absl::StatusOr<std::vector<float>> ReadNpyValues(const std::string& flag, const 
     return absl::InvalidArgumentError(absl::StrCat("--", flag, " ", path, ": must be float32"));
   }
   if (diffclone::NumElements(array->shape) != diffclone::NumElements(expected)) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "--", flag, " ", path, ": shape ", diffclone::ShapeString(array->shape), ", expected ",
-        diffclone::ShapeString(expected)));
+    return absl::InvalidArgumentError(
+        absl::StrCat("--", flag, " ", path, ": shape ", diffclone::ShapeString(array->shape),
+                     ", expected ", diffclone::ShapeString(expected)));
   }
   return std::move(array->f32);
 }
@@ -91,7 +92,8 @@ int main(int argc, char** argv) {
   }
 
   std::vector<float> joints;
-  for (absl::string_view part : absl::StrSplit(absl::GetFlag(FLAGS_joints), ',', absl::SkipEmpty())) {
+  for (absl::string_view part :
+       absl::StrSplit(absl::GetFlag(FLAGS_joints), ',', absl::SkipEmpty())) {
     float v;
     if (!absl::SimpleAtof(part, &v) || !std::isfinite(v)) {
       return Fail(absl::StrCat("--joints: '", part, "' is not a finite number"));
@@ -133,11 +135,13 @@ int main(int argc, char** argv) {
     const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
     Clock::time_point t0 = Clock::now();
     absl::StatusOr<diffclone::RgbImage> image = diffclone::DecodeImage(bytes);
-    if (!image.ok()) return Fail(absl::StrCat("--image ", image_path, ": ", image.status().message()));
+    if (!image.ok())
+      return Fail(absl::StrCat("--image ", image_path, ": ", image.status().message()));
     decode_ms = MsSince(t0);
     t0 = Clock::now();
     const diffclone::RgbImageView view(*image);
-    if (absl::Status s = policy.Encode({&view, 1}, observation.data() + layout.joint_dim); !s.ok()) {
+    if (absl::Status s = policy.Encode({&view, 1}, observation.data() + layout.joint_dim);
+        !s.ok()) {
       return Fail(absl::StrCat("--image ", image_path, ": ", s.message()));
     }
     encode_ms = MsSince(t0);
@@ -179,8 +183,11 @@ int main(int argc, char** argv) {
   out["scheduler"] = options.kind == diffclone::SchedulerKind::kDdim ? "ddim" : "ddpm";
   out["steps"] = options.num_inference_steps;
   out["seed"] = absl::GetFlag(FLAGS_seed);
-  out["timing_ms"] = {{"load", load_ms},     {"decode", decode_ms},   {"encode", encode_ms},
-                      {"denoise", denoise_ms}, {"total", MsSince(start)}};
+  out["timing_ms"] = {{"load", load_ms},
+                      {"decode", decode_ms},
+                      {"encode", encode_ms},
+                      {"denoise", denoise_ms},
+                      {"total", MsSince(start)}};
   std::cout << out.dump() << "\n";
   return 0;
 }

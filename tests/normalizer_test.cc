@@ -1,0 +1,114 @@
+// Both normalizer kinds on weights files built for the purpose (the exporter writes mean_std
+// only; min_max is what Diffusion Policy's own checkpoints carry).
+#include "model/normalizer.h"
+
+#include <filesystem>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "tests/test_util.h"
+
+namespace diffclone {
+namespace {
+
+using ::testing::HasSubstr;
+
+nlohmann::json SmallMetadata(const std::string& type) {
+  return {{"format", "diffclone-weights"},
+          {"layout",
+           {{"joint_dim", 2},
+            {"embedding_dim", 1},
+            {"horizon", 2},
+            {"action_dim", 2},
+            {"execute_steps", 1},
+            {"n_obs_steps", 2}}},
+          {"encoder", {{"arch", "none"}}},
+          {"unet", {{"input_dim", 2}, {"global_cond_dim", 6}, {"down_dims", {8}}}},
+          {"normalizer", {{"type", type}}},
+          {"scheduler", nlohmann::json::object()}};
+}
+
+class NormalizerTest : public ::testing::Test {
+ protected:
+  absl::StatusOr<Normalizer> Load(
+      const nlohmann::json& meta,
+      const std::vector<std::pair<std::string, std::vector<float>>>& t) {
+    path_ = (std::filesystem::temp_directory_path() /
+             ("normalizer_test_" + std::to_string(::getpid()) + ".bin"))
+                .string();
+    testing::WriteFile(path_, testing::BuildWeightsFile(meta, t));
+    absl::StatusOr<std::unique_ptr<WeightsFile>> file = WeightsFile::Open(path_);
+    if (!file.ok()) return file.status();
+    file_ = *std::move(file);
+    absl::StatusOr<ModelConfig> config = ParseModelConfig(file_->metadata());
+    if (!config.ok()) return config.status();
+    return Normalizer::Load(*file_, *config);
+  }
+  void TearDown() override { std::filesystem::remove(path_); }
+  std::string path_;
+  std::unique_ptr<WeightsFile> file_;
+};
+
+TEST_F(NormalizerTest, MeanStdTilesObservationStepsAndUnnormalizesTheFlatChunk) {
+  absl::StatusOr<Normalizer> n =
+      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2, 3}},
+                                       {"normalizer.inp_std", {2, 4, 0.5}},
+                                       {"normalizer.out_mean", {0, 1, 2, 3}},
+                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  ASSERT_TRUE(n.ok()) << n.status();
+  // Two samples of two observation steps of (2 joints + 1 embedding value).
+  const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
+  float out[12];
+  n->NormalizeObservation(obs, 2, out);
+  EXPECT_THAT(out, ::testing::ElementsAre(1, 1, 2, 0, 0, 0, 2, 0, 1, -1, 2, -2));
+  const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
+  float a[8];
+  n->UnnormalizeActions(x, 2, a);
+  EXPECT_THAT(a, ::testing::ElementsAre(1, 3, 5, 7, -1, 1, 3.5, 11));
+}
+
+TEST_F(NormalizerTest, MinMaxIsLinearPerFeatureAndInvertsForActions) {
+  absl::StatusOr<Normalizer> n =
+      Load(SmallMetadata("min_max"), {{"normalizer.obs.scale", {2, 0.5, 1}},
+                                      {"normalizer.obs.offset", {-1, 0, 1}},
+                                      {"normalizer.action.scale", {2, 4}},
+                                      {"normalizer.action.offset", {1, -1}}});
+  ASSERT_TRUE(n.ok()) << n.status();
+  const float obs[6] = {1, 4, 0, 0, -2, 3};
+  float out[6];
+  n->NormalizeObservation(obs, 1, out);
+  EXPECT_THAT(out, ::testing::ElementsAre(1, 2, 1, -1, -1, 4));
+  // Actions: the inverse, (y - offset) / scale per action dimension over the horizon.
+  const float y[4] = {3, 7, 1, -1};
+  float a[4];
+  n->UnnormalizeActions(y, 1, a);
+  EXPECT_THAT(a, ::testing::ElementsAre(1, 2, 0, 0));
+}
+
+TEST_F(NormalizerTest, BadStatisticsAreNamed) {
+  absl::StatusOr<Normalizer> zero =
+      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2, 3}},
+                                       {"normalizer.inp_std", {2, 0, 1}},
+                                       {"normalizer.out_mean", {0, 1, 2, 3}},
+                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  EXPECT_THAT(zero.status().message(), HasSubstr("'normalizer.inp_std'[1] is 0"));
+  absl::StatusOr<Normalizer> nan =
+      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, std::nanf(""), 3}},
+                                       {"normalizer.inp_std", {2, 1, 1}},
+                                       {"normalizer.out_mean", {0, 1, 2, 3}},
+                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  EXPECT_THAT(nan.status().message(), HasSubstr("'normalizer.inp_mean'[1] is not finite"));
+  absl::StatusOr<Normalizer> shape =
+      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2}},
+                                       {"normalizer.inp_std", {2, 1, 1}},
+                                       {"normalizer.out_mean", {0, 1, 2, 3}},
+                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  EXPECT_THAT(shape.status().message(),
+              HasSubstr("'normalizer.inp_mean' has shape [2], expected [3]"));
+  absl::StatusOr<Normalizer> missing = Load(SmallMetadata("min_max"), {});
+  EXPECT_THAT(missing.status().message(), HasSubstr("'normalizer.obs.scale' is missing"));
+}
+
+}  // namespace
+}  // namespace diffclone
