@@ -29,6 +29,19 @@ find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(nlohmann_json 3 REQUIRED)
 find_package(ZLIB REQUIRED)
 find_package(Threads REQUIRED)
+# oneDNN (Debian's libdnnl-dev, what PyTorch uses on CPU) runs the encoder's convolutions; it
+# ships a CMake config. Without it the encoder falls back to its Eigen path.
+option(DIFFCLONE_WITH_DNNL "Use oneDNN for the encoder when found" ON)
+if(DIFFCLONE_WITH_DNNL)
+  find_package(dnnl CONFIG)
+  if(dnnl_FOUND)
+    # Debian's oneDNN uses OpenMP threads; the encoder sets their count per call through the
+    # OpenMP API, so it links libgomp (without -fopenmp, which would also thread Eigen).
+    find_package(OpenMP REQUIRED COMPONENTS CXX)
+  else()
+    message(STATUS "oneDNN not found: the encoder uses Eigen (scripts/install_deps.sh)")
+  endif()
+endif()
 
 # The Python used for the export and reference tools: Debian's, which has python3-torch.
 set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvision and PIL")

@@ -4,7 +4,9 @@
 #include <chrono>
 #include <cstdio>
 #include <iostream>
+#include <memory>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -16,6 +18,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
 #include "model/noise.h"
+#include "model/parallel.h"
 #include "model/policy.h"
 
 ABSL_FLAG(std::string, weights, "", "Weights file (.bin) to measure.");
@@ -23,6 +26,10 @@ ABSL_FLAG(double, min_seconds, 1.0, "Minimum time spent on each measurement.");
 ABSL_FLAG(int, min_iters, 3, "Minimum repetitions of each measurement.");
 ABSL_FLAG(std::string, only, "", "Comma-separated subset: encoder,unet,chunk (default all).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of a table.");
+ABSL_FLAG(int, threads, 0,
+          "Threads for the encoder rows and the U-Net/chunk maths (0: all CPUs, as "
+          "torch_bench.py's default).");
+ABSL_FLAG(bool, bf16, false, "Also measure the encoder's bf16 speed mode.");
 
 namespace {
 
@@ -84,8 +91,12 @@ int main(int argc, char** argv) {
       "Measures the encoder, one U-Net step and whole action chunks on a weights file:\n"
       "  model_bench --weights full.bin [--only encoder,unet,chunk] [--json]");
   absl::ParseCommandLine(argc, argv);
+  diffclone::PolicyOptions options;
+  options.num_threads = absl::GetFlag(FLAGS_threads) > 0
+                            ? absl::GetFlag(FLAGS_threads)
+                            : std::max(1, int(std::thread::hardware_concurrency()));
   absl::StatusOr<std::unique_ptr<diffclone::Policy>> loaded =
-      diffclone::Policy::Load(absl::GetFlag(FLAGS_weights));
+      diffclone::Policy::Load(absl::GetFlag(FLAGS_weights), options);
   if (!loaded.ok()) {
     std::cerr << "model_bench: " << loaded.status().message() << "\n";
     return 1;
@@ -110,16 +121,36 @@ int main(int argc, char** argv) {
   diffclone::GaussianNoise rng(1);
   if (wanted("encoder") && policy.has_encoder()) {
     const int crop = config.encoder.crop;
-    for (int batch : {1, 8}) {
-      std::vector<float> images(int64_t{batch} * 3 * crop * crop),
-          features(int64_t{batch} * config.layout.embedding_dim);
-      rng.Fill(images.data(), images.size());
-      diffclone::ResNetEncoder::Workspace ws;
-      const double ms = MedianMs([&] {
-        policy.encoder()->Forward(images.data(), batch, crop, crop, features.data(), &ws);
-      });
-      report(config.encoder.arch + " " + std::to_string(crop) + "x" + std::to_string(crop), batch,
-             ms, 2e-9 * policy.encoder()->MacsPerImage(crop, crop) * batch);
+    int threads = absl::GetFlag(FLAGS_threads);
+    if (threads <= 0) threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+    diffclone::ThreadPool pool(threads);
+    const diffclone::ParallelFor parallel = pool.AsParallelFor();
+    std::vector<std::pair<std::string, const diffclone::ResNetEncoder*>> encoders = {
+        {"", policy.encoder()}};
+    std::unique_ptr<diffclone::ResNetEncoder> bf16;
+    if (absl::GetFlag(FLAGS_bf16)) {
+      absl::StatusOr<std::unique_ptr<diffclone::ResNetEncoder>> e = diffclone::ResNetEncoder::Load(
+          policy.weights(), config.encoder, diffclone::ResNetEncoder::Options{.bf16 = true});
+      if (!e.ok()) {
+        std::cerr << "model_bench: " << e.status().message() << "\n";
+        return 1;
+      }
+      bf16 = *std::move(e);
+      encoders.emplace_back(" bf16", bf16.get());
+    }
+    for (const auto& [suffix, encoder] : encoders) {
+      for (int batch : {1, 8}) {
+        std::vector<float> images(int64_t{batch} * 3 * crop * crop),
+            features(int64_t{batch} * config.layout.embedding_dim);
+        rng.Fill(images.data(), images.size());
+        diffclone::ResNetEncoder::Workspace ws;
+        const double ms = MedianMs([&] {
+          encoder->Forward(images.data(), batch, crop, crop, features.data(), &ws, &parallel);
+        });
+        report(
+            config.encoder.arch + " " + std::to_string(crop) + "x" + std::to_string(crop) + suffix,
+            batch, ms, 2e-9 * encoder->MacsPerImage(crop, crop) * batch);
+      }
     }
   }
   const int obs_size = policy.observation_size();
@@ -131,10 +162,11 @@ int main(int argc, char** argv) {
       rng.Fill(cond.data(), cond.size());
       rng.Fill(x.data(), x.size());
       const diffclone::ConditionalUnet1D::CondCache cache =
-          policy.unet().PrecomputeCond(cond.data(), batch);
+          policy.unet().PrecomputeCond(cond.data(), batch, policy.parallel());
       diffclone::ConditionalUnet1D::Workspace ws;
       const double ms = MedianMs([&] {
-        policy.unet().Forward(x.data(), batch, config.layout.horizon, 37, cache, eps.data(), &ws);
+        policy.unet().Forward(x.data(), batch, config.layout.horizon, 37, cache, eps.data(), &ws,
+                              policy.parallel());
       });
       report("unet step", batch, ms, 2e-9 * macs * batch);
     }

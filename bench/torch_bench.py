@@ -65,8 +65,8 @@ def main():
             if any(k.startswith(prefix) for k in sd):
                 sd = {k[len(prefix):]: v for k, v in sd.items()
                       if k.startswith(prefix) and not k.startswith(prefix + "fc")}
-            arch = infer.infer_encoder_arch(infer.shapes_of(sd))
-            enc = encoders.build_encoder(arch).eval()
+            arch, head = infer.infer_encoder_arch(infer.shapes_of(sd))
+            enc = encoders.build_encoder(arch, head).eval()
             enc.load_state_dict(sd)
             for b in (1, 8):
                 x = torch.randn(b, 3, 224, 224)

@@ -192,12 +192,12 @@ absl::StatusOr<Conv1d> Conv1d::Load(const WeightsFile& weights, const std::strin
   conv.k_ = kernel_size;
   conv.stride_ = stride;
   conv.pad_ = padding < 0 ? kernel_size / 2 : padding;
-  absl::StatusOr<TensorRef> w =
-      weights.Get(prefix + ".weight", {out_channels, in_channels, kernel_size});
+  absl::StatusOr<const TensorInfo*> w =
+      weights.GetRaw(prefix + ".weight", {out_channels, in_channels, kernel_size});
   if (!w.ok()) return w.status();
   absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
   if (!b.ok()) return b.status();
-  conv.weight_ = *std::move(w);
+  conv.weight_ = MakeWeightMatrix(weights, **w, out_channels, int64_t(in_channels) * kernel_size);
   conv.bias_ = *std::move(b);
   return conv;
 }
@@ -207,8 +207,8 @@ int64_t Conv1d::ScratchSize(int batch, int t) const {
   return int64_t(cin_) * k_ * batch * OutputLength(t);
 }
 
-void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* out,
-                     bool accumulate) const {
+void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* out, bool accumulate,
+                     const ParallelFor* parallel) const {
   const int tout = OutputLength(t);
   const int64_t n = int64_t(batch) * tout;
   const float* cols = in;
@@ -221,8 +221,7 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
   } else {
     FillRows(bias_.data, cout_, n, out);
   }
-  Gemm(weight_.data, /*trans_a=*/false, cout_, int64_t(cin_) * k_, cols, n, out,
-       /*accumulate=*/true);
+  GemmAccumulate(weight_, cols, n, out, parallel);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -247,23 +246,35 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
   conv.k_ = kernel_size;
   conv.stride_ = stride;
   conv.pad_ = padding;
-  absl::StatusOr<TensorRef> w =
-      weights.Get(prefix + ".weight", {in_channels, out_channels, kernel_size});
+  absl::StatusOr<const TensorInfo*> w =
+      weights.GetRaw(prefix + ".weight", {in_channels, out_channels, kernel_size});
   if (!w.ok()) return w.status();
   absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
   if (!b.ok()) return b.status();
-  conv.weight_ = *std::move(w);
+  // W^T[(co*K + j), ci] = W[ci, co, j]: rows of W^T are the columns of W read as [in, out*K].
+  const int64_t rows = int64_t(out_channels) * kernel_size;
+  const int elem = DTypeSize((*w)->dtype);
+  const std::byte* src = weights.RawData(**w);
+  auto wt = std::make_shared<std::vector<std::byte>>(size_t(rows) * in_channels * elem);
+  for (int64_t r = 0; r < rows; ++r) {
+    for (int ci = 0; ci < in_channels; ++ci) {
+      std::memcpy(wt->data() + (r * in_channels + ci) * elem, src + (ci * rows + r) * elem, elem);
+    }
+  }
+  conv.weight_ = WeightMatrix{wt->data(), (*w)->dtype, rows, in_channels, in_channels};
+  conv.weight_t_ = std::move(wt);
   conv.bias_ = *std::move(b);
   return conv;
 }
 
-void ConvTranspose1d::Forward(const float* in, int batch, int t, float* scratch, float* out) const {
+void ConvTranspose1d::Forward(const float* in, int batch, int t, float* scratch, float* out,
+                              const ParallelFor* parallel) const {
   const int tout = OutputLength(t);
   const int64_t nin = int64_t(batch) * t;
   const int64_t nout = int64_t(batch) * tout;
-  // Z[(co*K + j), b*T + i] = sum_ci W[ci, co, j] x[ci, b*T + i]; W read as [Cin, Cout*K].
-  Gemm(weight_.data, /*trans_a=*/true, int64_t(cout_) * k_, cin_, in, nin, scratch,
-       /*accumulate=*/false);
+  // Z[(co*K + j), b*T + i] = sum_ci W[ci, co, j] x[ci, b*T + i].
+  std::fill(scratch, scratch + int64_t(cout_) * k_ * nin, 0.0f);
+  GemmAccumulate(weight_, in, nin, scratch, parallel);
   FillRows(bias_.data, cout_, nout, out);
   // col2im: input step i with tap j lands on output step i*stride - pad + j.
   for (int co = 0; co < cout_; ++co) {

@@ -5,11 +5,15 @@
 #ifndef DIFFCLONE_MODEL_LAYERS_H_
 #define DIFFCLONE_MODEL_LAYERS_H_
 
+#include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "model/gemm.h"
+#include "model/parallel.h"
 #include "model/tensor.h"
 #include "model/weights_file.h"
 
@@ -30,7 +34,7 @@ void FillRows(const float* bias, int64_t m, int64_t n, float* out);
 void AddRows(const float* bias, int64_t m, int64_t n, float* out);
 
 // torch.nn.Conv1d(in, out, kernel_size, stride, padding) with zero padding per batch item.
-// weight [out, in, K] is used as the row-major matrix [out, in*K].
+// weight [out, in, K] is used as the row-major matrix [out, in*K], in its stored dtype.
 class Conv1d {
  public:
   // padding < 0 means kernel_size / 2. Fetches `prefix.weight` and `prefix.bias`.
@@ -46,20 +50,22 @@ class Conv1d {
   int64_t ScratchSize(int batch, int t) const;
 
   // in [Cin, B*T] -> out [Cout, B*Tout]. accumulate: out += conv(in) instead of out = conv(in).
-  // `out` must not overlap `in` or `scratch`.
+  // `out` must not overlap `in` or `scratch`. `parallel` (may be null) splits the GEMM's rows.
   void Forward(const float* in, int batch, int t, float* scratch, float* out,
-               bool accumulate = false) const;
+               bool accumulate = false, const ParallelFor* parallel = nullptr) const;
 
-  const TensorRef& weight() const { return weight_; }
+  const WeightMatrix& weight() const { return weight_; }
   const TensorRef& bias() const { return bias_; }
 
  private:
-  TensorRef weight_, bias_;
+  WeightMatrix weight_;
+  TensorRef bias_;
   int cin_ = 0, cout_ = 0, k_ = 1, stride_ = 1, pad_ = 0;
 };
 
 // torch.nn.ConvTranspose1d(in, out, kernel_size, stride, padding), weight [in, out, K]. Computed
-// as Z = W^T X (the weight read in place as [in, out*K]) then col2im: no zero-stuffed input.
+// as Z = W^T X then col2im: no zero-stuffed input. W^T [out*K, in] is made once at load, in the
+// stored dtype (the full model's two are 5 MB in f32), so every GEMM reads weights row-major.
 class ConvTranspose1d {
  public:
   static absl::StatusOr<ConvTranspose1d> Load(const WeightsFile& weights, const std::string& prefix,
@@ -69,10 +75,13 @@ class ConvTranspose1d {
   int OutputLength(int t) const { return (t - 1) * stride_ - 2 * pad_ + k_; }
   int64_t ScratchSize(int batch, int t) const { return int64_t(cout_) * k_ * batch * t; }
   // in [Cin, B*T] -> out [Cout, B*OutputLength(T)].
-  void Forward(const float* in, int batch, int t, float* scratch, float* out) const;
+  void Forward(const float* in, int batch, int t, float* scratch, float* out,
+               const ParallelFor* parallel = nullptr) const;
 
  private:
-  TensorRef weight_, bias_;
+  std::shared_ptr<const std::vector<std::byte>> weight_t_;  // Owns weight_'s memory.
+  WeightMatrix weight_;                                     // W^T [out*K, in].
+  TensorRef bias_;
   int cin_ = 0, cout_ = 0, k_ = 1, stride_ = 1, pad_ = 0;
 };
 

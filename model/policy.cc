@@ -8,8 +8,13 @@
 
 namespace diffclone {
 
-absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path) {
+absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
+                                                     const PolicyOptions& options) {
   std::unique_ptr<Policy> p(new Policy());
+  if (options.num_threads > 1) {
+    p->pool_ = std::make_unique<ThreadPool>(options.num_threads);
+    p->parallel_ = p->pool_->AsParallelFor();
+  }
   absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(path);
   if (!weights.ok()) return weights.status();
   p->weights_ = *std::move(weights);
@@ -71,6 +76,7 @@ absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
 absl::Status Policy::Encode(std::span<const RgbImageView> images, float* embeddings,
                             ResNetEncoder::Workspace* workspace,
                             const ParallelFor* parallel) const {
+  if (parallel == nullptr) parallel = &parallel_;
   if (encoder_ == nullptr) {
     return absl::FailedPreconditionError(
         absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
@@ -90,7 +96,9 @@ absl::Status Policy::Encode(std::span<const RgbImageView> images, float* embeddi
 }
 
 absl::Status Policy::Denoise(const float* observations, int batch, const DenoiseOptions& options,
-                             std::span<const SampleNoise> noise, float* actions) const {
+                             std::span<const SampleNoise> noise, float* actions,
+                             const ParallelFor* parallel) const {
+  if (parallel == nullptr) parallel = &parallel_;
   if (absl::Status s = ValidateOptions(options); !s.ok()) return s;
   if (batch < 1 || static_cast<int>(noise.size()) != batch) {
     return absl::InvalidArgumentError(
@@ -121,7 +129,8 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
 
   std::vector<float> cond_input(int64_t{batch} * obs);
   normalizer_->NormalizeObservation(observations, batch, cond_input.data());
-  const ConditionalUnet1D::CondCache cond = unet_->PrecomputeCond(cond_input.data(), batch);
+  const ConditionalUnet1D::CondCache cond =
+      unet_->PrecomputeCond(cond_input.data(), batch, parallel);
 
   // x_T: injected, or the first draws of the sample's own generator; later step noise
   // continues the same sequence.
@@ -140,7 +149,7 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
   const int horizon = config_.layout.horizon;
   for (int i = 0; i < steps; ++i) {
     const int t = (*timesteps)[i];
-    unet_->Forward(x.data(), batch, horizon, t, cond, eps.data());
+    unet_->Forward(x.data(), batch, horizon, t, cond, eps.data(), /*ws=*/nullptr, parallel);
     const bool needs_noise = Scheduler::NeedsNoise(options.kind, t, options.eta);
     for (int b = 0; b < batch; ++b) {
       const float* zb = nullptr;

@@ -14,6 +14,7 @@
 #include "absl/status/statusor.h"
 #include "model/model_config.h"
 #include "model/normalizer.h"
+#include "model/parallel.h"
 #include "model/preprocess.h"
 #include "model/resnet.h"
 #include "model/scheduler.h"
@@ -37,11 +38,18 @@ struct SampleNoise {
   std::span<const float> step_noise;
 };
 
+struct PolicyOptions {
+  // Threads for one Denoise's U-Net GEMMs (a pool the Policy owns; 1 = the calling thread
+  // only). Concurrent Denoise calls share the pool: their parallel sections take turns.
+  int num_threads = 1;
+};
+
 class Policy {
  public:
   // Opens `path`, checks every tensor against the configuration it carries (missing,
   // mis-shaped and unused tensors are errors naming the tensor) and builds the networks.
-  static absl::StatusOr<std::unique_ptr<Policy>> Load(const std::string& path);
+  static absl::StatusOr<std::unique_ptr<Policy>> Load(const std::string& path,
+                                                      const PolicyOptions& options = {});
 
   const ModelConfig& config() const { return config_; }
   const WeightsFile& weights() const { return *weights_; }
@@ -61,13 +69,17 @@ class Policy {
   // Preprocess + encoder: embeddings [images.size(), embedding_dim].
   absl::Status Encode(std::span<const RgbImageView> images, float* embeddings,
                       ResNetEncoder::Workspace* workspace = nullptr,
-                      const ParallelFor* parallel = nullptr) const;
+                      const ParallelFor* parallel = nullptr) const;  // Null: own pool.
 
   // The denoising loop for a batch that shares `options`: raw observations
   // [batch, observation_size()] (per observation step: joints, then embedding) ->
   // actions [batch, chunk_size()] in the robot's units. `noise` has one entry per sample.
+  // `parallel` splits the maths; null means the Policy's own pool (PolicyOptions).
   absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
-                       std::span<const SampleNoise> noise, float* actions) const;
+                       std::span<const SampleNoise> noise, float* actions,
+                       const ParallelFor* parallel = nullptr) const;
+  // The Policy's pool as a ParallelFor (num_threads 1 and no pool when PolicyOptions said 1).
+  const ParallelFor* parallel() const { return &parallel_; }
 
  private:
   Policy() = default;
@@ -78,6 +90,8 @@ class Policy {
   std::unique_ptr<ConditionalUnet1D> unet_;
   std::optional<Scheduler> scheduler_;
   std::optional<Normalizer> normalizer_;
+  std::unique_ptr<ThreadPool> pool_;
+  ParallelFor parallel_;
 };
 
 }  // namespace diffclone

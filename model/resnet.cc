@@ -1,11 +1,22 @@
 #include "model/resnet.h"
 
 #include <algorithm>
+#include <array>
+#include <cstdint>
 #include <cstring>
 #include <limits>
+#include <map>
+#include <mutex>
+#include <unordered_map>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
+
+#ifdef DIFFCLONE_HAVE_DNNL
+#include <omp.h>
+
+#include "oneapi/dnnl/dnnl.hpp"
+#endif
 
 namespace diffclone {
 namespace {
@@ -46,14 +57,298 @@ int NumThreads(const ParallelFor* parallel) {
 
 }  // namespace
 
+#ifdef DIFFCLONE_HAVE_DNNL
+// ---------------------------------------------------------------------------------------------
+// oneDNN backend.
+//
+// A Plan is the network for one (batch, height, width, threads): a list of primitives reading
+// and writing "slots" of the Workspace's buffer. Plans are immutable once built, so concurrent
+// Forward calls share them; each call brings its own buffers, scratchpad (user mode) and stream.
+
+namespace {
+using dnnl::memory;
+using Tag = memory::format_tag;
+using Dt = memory::data_type;
+
+// Activation slots: the current activation, the two bottleneck temporaries, the downsample
+// output (the residual), and a temporary for layout changes (and the final plain output).
+enum Slot { kIn = 0, kX, kT1, kT2, kD, kR, kNumSlots };
+constexpr size_t kAlign = 64;  // oneDNN's kernels want cache-line aligned buffers.
+
+size_t AlignUp(size_t n) { return (n + kAlign - 1) / kAlign * kAlign; }
+}  // namespace
+
+struct ResNetEncoder::Dnnl {
+  struct Step {
+    dnnl::primitive prim;
+    int src = kIn, dst = kX;
+    memory::desc src_md, dst_md, scratch_md;
+    memory weights, bias;  // Convolutions only.
+  };
+  struct Plan {
+    std::vector<Step> steps;
+    size_t offset[kNumSlots] = {};  // Byte offsets into the Workspace buffer (kIn: unused).
+    size_t scratch_offset = 0, bytes = 0;
+    int out_slot = kR, out_c = 0, out_h = 0, out_w = 0;  // Final plain [B][C][H][W] f32.
+  };
+
+  dnnl::engine engine{dnnl::engine::kind::cpu, 0};
+  Dt dt = Dt::f32;
+
+  // Guards plans and reordered. Held while a plan is built (first use of a shape: JIT
+  // compilation, tens of ms), which the other callers then share.
+  std::mutex mu;
+  // By (batch, height, width, threads); null when oneDNN cannot run that shape. One entry per
+  // shape ever seen: a server sees its crop size at a handful of batch sizes.
+  std::map<std::array<int, 4>, std::shared_ptr<const Plan>> plans;
+  // Per conv (by its address), the weights and bias reordered into each layout a primitive
+  // asked for: built once, shared by every plan that uses that layout.
+  std::map<const void*, std::vector<memory>> reordered;
+
+  // `user` in the layout `md`, reordered once and cached.
+  memory Reordered(memory user, const memory::desc& md) {
+    if (user.get_desc() == md) return user;
+    std::vector<memory>& cache = reordered[user.get_data_handle()];
+    for (const memory& m : cache) {
+      if (m.get_desc() == md) return m;
+    }
+    memory m(md, engine);
+    dnnl::stream s(engine);
+    dnnl::reorder(user, m).execute(s, user, m);
+    s.wait();
+    cache.push_back(m);
+    return m;
+  }
+
+  std::shared_ptr<const Plan> Build(const ResNetEncoder& enc, int batch, int height, int width);
+};
+
+std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
+    const ResNetEncoder& enc, int batch, int height, int width) {
+  auto plan = std::make_shared<Plan>();
+  size_t slot_bytes[kNumSlots] = {};
+  size_t scratch_bytes = 0;
+  const memory::dim b = batch;
+
+  auto add = [&](dnnl::primitive prim, int src, const memory::desc& src_md, int dst,
+                 const memory::desc& dst_md, const memory::desc& scratch_md) -> Step& {
+    Step st;
+    st.prim = std::move(prim);
+    st.src = src;
+    st.dst = dst;
+    st.src_md = src_md;
+    st.dst_md = dst_md;
+    st.scratch_md = scratch_md;
+    slot_bytes[dst] = std::max(slot_bytes[dst], dst_md.get_size());
+    scratch_bytes = std::max(scratch_bytes, scratch_md.get_size());
+    plan->steps.push_back(std::move(st));
+    return plan->steps.back();
+  };
+  // Brings (slot, md) into layout `want`, through kR when it differs.
+  auto ensure = [&](int& slot, memory::desc& md, const memory::desc& want) {
+    if (md == want) return;
+    dnnl::primitive_attr attr;
+    attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+    dnnl::reorder::primitive_desc pd(engine, md, engine, want, attr);
+    add(dnnl::reorder(pd), slot, md, kR, want, pd.scratchpad_desc());
+    slot = kR;
+    md = want;
+  };
+
+  // out = act(conv(src) + bias [+ out]). dst_md: the residual's layout when summing, else
+  // chosen by oneDNN. Returns the output layout.
+  auto conv = [&](const Conv& c, int src, memory::desc src_md, int dst,
+                  const memory::desc* residual_md, bool relu) -> memory::desc {
+    const memory::dims in = src_md.dims();
+    const memory::dim oh = ConvOutSize(static_cast<int>(in[2]), c.k, c.stride, c.pad);
+    const memory::dim ow = ConvOutSize(static_cast<int>(in[3]), c.k, c.stride, c.pad);
+    const memory::desc w_user({c.cout, c.cin, c.k, c.k}, Dt::f32, Tag::oihw);
+    const memory::desc b_md({c.cout}, Dt::f32, Tag::x);
+    dnnl::post_ops po;
+    if (residual_md != nullptr) po.append_sum(1.0f);
+    if (relu) po.append_eltwise(1.0f, dnnl::algorithm::eltwise_relu, 0.0f, 0.0f);
+    dnnl::primitive_attr attr;
+    attr.set_post_ops(po);
+    attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+    const memory::desc dst_md =
+        residual_md != nullptr ? *residual_md : memory::desc({b, c.cout, oh, ow}, dt, Tag::any);
+    const memory::dims strides{c.stride, c.stride}, pad{c.pad, c.pad};
+    // Winograd for 3x3 stride-1 (a quarter of ResNet-50's time saved at the same ~1e-5 error
+    // against PyTorch as direct); oneDNN has it for f32 on AVX-512 only, else direct.
+    auto make = [&](const memory::desc& s) {
+      auto pd_for = [&](dnnl::algorithm alg) {
+        dnnl::convolution_forward::desc d(dnnl::prop_kind::forward_inference, alg, s,
+                                          memory::desc({c.cout, c.cin, c.k, c.k}, dt, Tag::any),
+                                          b_md, dst_md, strides, pad, pad);
+        return dnnl::convolution_forward::primitive_desc(d, attr, engine);
+      };
+      if (c.k == 3 && c.stride == 1 && dt == Dt::f32) {
+        try {
+          return pd_for(dnnl::algorithm::convolution_winograd);
+        } catch (const dnnl::error&) {
+        }
+      }
+      return pd_for(dnnl::algorithm::convolution_direct);
+    };
+    // The layout the activation already has, unless only a slow (reference or im2col-GEMM)
+    // implementation takes it: then the one oneDNN prefers, reordered to.
+    dnnl::convolution_forward::primitive_desc pd;
+    bool have = false;
+    if (src_md.data_type() == dt) {
+      try {
+        pd = make(src_md);
+        const std::string impl = pd.impl_info_str();
+        have = impl.find("ref") == std::string::npos && impl.find("gemm") == std::string::npos;
+      } catch (const dnnl::error&) {
+      }
+    }
+    if (!have) {
+      pd = make(memory::desc(in, dt, Tag::any));
+      ensure(src, src_md, pd.src_desc());
+    }
+    Step& st =
+        add(dnnl::convolution_forward(pd), src, src_md, dst, pd.dst_desc(), pd.scratchpad_desc());
+    st.weights = Reordered(memory(w_user, engine, const_cast<float*>(c.weight)), pd.weights_desc());
+    st.bias = Reordered(memory(b_md, engine, const_cast<float*>(c.bias)), pd.bias_desc());
+    return pd.dst_desc();
+  };
+
+  try {
+    int x = kX, d = kD;
+    memory::desc md({b, 3, height, width}, Dt::f32, Tag::nchw);
+    md = conv(enc.stem_, kIn, md, kT1, nullptr, true);
+    {  // Max pool 3x3/2, padding 1 (oneDNN never picks a padded element, as PyTorch).
+      const memory::dims in = md.dims();
+      const memory::dim oh = ConvOutSize(static_cast<int>(in[2]), 3, 2, 1);
+      const memory::dim ow = ConvOutSize(static_cast<int>(in[3]), 3, 2, 1);
+      dnnl::pooling_forward::desc pdesc(
+          dnnl::prop_kind::forward_inference, dnnl::algorithm::pooling_max, md,
+          memory::desc({b, in[1], oh, ow}, dt, Tag::any), {2, 2}, {3, 3}, {1, 1}, {1, 1});
+      dnnl::primitive_attr attr;
+      attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+      dnnl::pooling_forward::primitive_desc pd(pdesc, attr, engine);
+      add(dnnl::pooling_forward(pd), kT1, md, x, pd.dst_desc(), pd.scratchpad_desc());
+      md = pd.dst_desc();
+    }
+    for (const Block& blk : enc.blocks_) {
+      memory::desc res_md = md;
+      int res = x;
+      if (blk.has_downsample) {
+        res_md = conv(blk.downsample, x, md, d, nullptr, false);
+        res = d;
+      }
+      const memory::desc m1 = conv(blk.conv1, x, md, kT1, nullptr, true);
+      if (enc.bottleneck_) {
+        const memory::desc m2 = conv(blk.conv2, kT1, m1, kT2, nullptr, true);
+        md = conv(blk.conv3, kT2, m2, res, &res_md, true);
+      } else {
+        md = conv(blk.conv2, kT1, m1, res, &res_md, true);
+      }
+      if (blk.has_downsample) std::swap(x, d);
+    }
+    // The last activation as plain f32 [B][C][H][W] for the average pool.
+    const memory::dims out = md.dims();
+    int src = x;
+    ensure(src, md, memory::desc(out, Dt::f32, Tag::nchw));
+    plan->out_slot = src;
+    plan->out_c = static_cast<int>(out[1]);
+    plan->out_h = static_cast<int>(out[2]);
+    plan->out_w = static_cast<int>(out[3]);
+  } catch (const dnnl::error&) {
+    return nullptr;  // The Eigen path runs this shape.
+  }
+  size_t off = 0;
+  for (int s = kX; s < kNumSlots; ++s) {
+    plan->offset[s] = off;
+    off += AlignUp(slot_bytes[s]);
+  }
+  plan->scratch_offset = off;
+  plan->bytes = off + AlignUp(scratch_bytes);
+  return plan;
+}
+
+ResNetEncoder::ResNetEncoder() : dnnl_(std::make_unique<Dnnl>()) {}
+
+bool ResNetEncoder::ForwardDnnl(const float* images, int batch, int height, int width,
+                                float* pooled, Workspace& ws, int threads) const {
+  // oneDNN's OpenMP threads for this call. The count is a per-thread setting, so concurrent
+  // callers do not disturb each other; each gets its own OpenMP team.
+  struct OmpThreads {
+    int saved = omp_get_max_threads();
+    explicit OmpThreads(int n) { omp_set_num_threads(n); }
+    ~OmpThreads() { omp_set_num_threads(saved); }
+  } omp_threads(threads);
+
+  std::shared_ptr<const Dnnl::Plan> plan;
+  {
+    std::lock_guard<std::mutex> lock(dnnl_->mu);
+    // Kernels split their work for the thread count they were built with.
+    const std::array<int, 4> key{batch, height, width, threads};
+    auto it = dnnl_->plans.find(key);
+    if (it == dnnl_->plans.end()) {
+      it = dnnl_->plans.emplace(key, dnnl_->Build(*this, batch, height, width)).first;
+    }
+    plan = it->second;
+  }
+  if (plan == nullptr) return false;
+
+  std::vector<float>& buf = ws.dnnl;
+  if (buf.size() * sizeof(float) < plan->bytes + kAlign) {
+    buf.resize((plan->bytes + kAlign) / sizeof(float) + 1);
+  }
+  char* base = reinterpret_cast<char*>(AlignUp(reinterpret_cast<uintptr_t>(buf.data())));
+  auto slot = [&](int s) -> void* {
+    return s == kIn ? static_cast<void*>(const_cast<float*>(images)) : base + plan->offset[s];
+  };
+  dnnl::stream stream(dnnl_->engine);
+  for (const Dnnl::Step& st : plan->steps) {
+    std::unordered_map<int, memory> args{
+        {DNNL_ARG_SRC, memory(st.src_md, dnnl_->engine, slot(st.src))},
+        {DNNL_ARG_DST, memory(st.dst_md, dnnl_->engine, slot(st.dst))}};
+    if (st.weights) {
+      args.emplace(DNNL_ARG_WEIGHTS, st.weights);
+      args.emplace(DNNL_ARG_BIAS, st.bias);
+    }
+    if (st.scratch_md.get_size() > 0) {
+      args.emplace(DNNL_ARG_SCRATCHPAD,
+                   memory(st.scratch_md, dnnl_->engine, base + plan->scratch_offset));
+    }
+    st.prim.execute(stream, args);
+  }
+  stream.wait();
+
+  // Global average pool: [B][C][H*W] -> [B, C].
+  const float* out = static_cast<const float*>(slot(plan->out_slot));
+  const size_t hw = static_cast<size_t>(plan->out_h) * plan->out_w;
+  for (size_t i = 0; i < static_cast<size_t>(batch) * plan->out_c; ++i) {
+    double sum = 0;
+    for (size_t j = 0; j < hw; ++j) sum += out[i * hw + j];
+    pooled[i] = static_cast<float>(sum / double(hw));
+  }
+  return true;
+}
+
+#else  // No oneDNN.
+
+struct ResNetEncoder::Dnnl {};
+ResNetEncoder::ResNetEncoder() = default;
+bool ResNetEncoder::ForwardDnnl(const float*, int, int, int, float*, Workspace&, int) const {
+  return false;
+}
+
+#endif  // DIFFCLONE_HAVE_DNNL
+
+ResNetEncoder::~ResNetEncoder() = default;
+
 size_t ResNetEncoder::Workspace::bytes() const {
   size_t n = x.capacity() + t1.capacity() + t2.capacity() + d.capacity() + pooled.capacity() +
-             hidden.capacity() + col.capacity();
+             hidden.capacity() + col.capacity() + dnnl.capacity();
   return n * sizeof(float);
 }
 
 absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const WeightsFile& weights,
-                                                                   const EncoderConfig& config) {
+                                                                   const EncoderConfig& config,
+                                                                   const Options& options) {
   const ArchSpec* spec = nullptr;
   for (const ArchSpec& a : kArchs) {
     if (config.arch == a.name) spec = &a;
@@ -73,6 +368,11 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
   enc->bottleneck_ = spec->bottleneck;
   const int expansion = spec->bottleneck ? 4 : 1;
   enc->feature_dim_ = 512 * expansion;
+#ifdef DIFFCLONE_HAVE_DNNL
+  enc->dnnl_->dt = options.bf16 ? dnnl::memory::data_type::bf16 : dnnl::memory::data_type::f32;
+#else
+  (void)options;
+#endif
 
   auto load_conv = [&](const std::string& name, int cin, int cout, int k, int stride,
                        int pad) -> absl::StatusOr<Conv> {
@@ -318,7 +618,16 @@ void ResNetEncoder::Forward(const float* images, int batch, int height, int widt
   if (batch <= 0 || height <= 0 || width <= 0) return;
   Workspace local;
   Workspace& ws = workspace != nullptr ? *workspace : local;
+  float* pooled =
+      has_head_ ? Ensure(ws.pooled, static_cast<size_t>(batch) * feature_dim_) : features;
+  if (!ForwardDnnl(images, batch, height, width, pooled, ws, NumThreads(parallel))) {
+    ForwardEigen(images, batch, height, width, pooled, ws, parallel);
+  }
+  if (has_head_) Head(pooled, batch, features, ws);
+}
 
+void ResNetEncoder::ForwardEigen(const float* images, int batch, int height, int width,
+                                 float* pooled, Workspace& ws, const ParallelFor* parallel) const {
   // Stem: conv1 7x7/2 + ReLU from the [B, 3, H, W] input.
   const Act in{3, batch, height, width};
   const size_t hw = static_cast<size_t>(height) * width;
@@ -389,7 +698,6 @@ void ResNetEncoder::Forward(const float* images, int batch, int height, int widt
 
   // Global average pool: [C][B][H*W] -> [B, C].
   const size_t hw_out = static_cast<size_t>(g.h) * g.w;
-  float* pooled = has_head_ ? Ensure(ws.pooled, static_cast<size_t>(batch) * g.c) : features;
   for (int c = 0; c < g.c; ++c) {
     for (int b = 0; b < batch; ++b) {
       const float* p = ws.x.data() + (static_cast<size_t>(c) * batch + b) * hw_out;
@@ -398,8 +706,9 @@ void ResNetEncoder::Forward(const float* images, int batch, int height, int widt
       pooled[static_cast<size_t>(b) * g.c + c] = static_cast<float>(sum / double(hw_out));
     }
   }
-  if (!has_head_) return;
+}
 
+void ResNetEncoder::Head(const float* pooled, int batch, float* features, Workspace& ws) const {
   // Deltas head: ReLU(fc2(ReLU(fc0(x)))).
   auto linear_relu = [&](const Linear& l, const float* x, float* y) {
     MatrixMapRM ym(y, batch, l.out);

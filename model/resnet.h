@@ -3,10 +3,14 @@
 // before it at export (docs/weights-format.md), global average pooling, and optionally the
 // Deltas head (fc.0 Linear, ReLU, fc.2 Linear, ReLU).
 //
-// Activations are kept as [C][B][H][W] (channel-major over the whole batch), so every
-// convolution is one GEMM: W [Cout, Cin*k*k] times the im2col matrix [Cin*k*k, B*Ho*Wo]
-// (1x1 stride-1 convolutions use the activation itself), with bias, residual and ReLU fused
-// around it.
+// Two backends compute the same network. With oneDNN (built when libdnnl is found, the
+// default): one oneDNN convolution primitive per layer, bias + ReLU and the residual sum fused
+// as post-ops, activations in oneDNN's blocked layouts (nChw16c) between layers, weights
+// reordered into the primitives' layouts once. Primitives are built per (batch, height, width,
+// threads) at first use and cached. Without oneDNN (or when it cannot handle a shape): Eigen,
+// activations kept as [C][B][H][W] (channel-major over the whole batch), so every convolution
+// is one GEMM: W [Cout, Cin*k*k] times the im2col matrix [Cin*k*k, B*Ho*Wo] (1x1 stride-1
+// convolutions use the activation itself), with bias, residual and ReLU fused around it.
 #ifndef DIFFCLONE_MODEL_RESNET_H_
 #define DIFFCLONE_MODEL_RESNET_H_
 
@@ -23,9 +27,16 @@
 
 namespace diffclone {
 
-
 class ResNetEncoder {
  public:
+  struct Options {
+    // Speed mode: oneDNN convolutions on bf16 activations and weights (AVX512-BF16, f32
+    // accumulation; bias, average pool and head in f32), about twice as fast. Features then
+    // differ from PyTorch's fp32 by up to ~7e-2 of their largest value (tests/resnet_test.cc
+    // reports it); fp32, the default, is the parity mode (~1e-5). Ignored without oneDNN.
+    bool bf16 = false;
+  };
+
   // Scratch memory for Forward. Reusing one per thread avoids reallocating (and page-faulting)
   // a few tens of MB per call; a Workspace must not be shared by concurrent calls.
   class Workspace {
@@ -38,6 +49,7 @@ class ResNetEncoder {
     std::vector<float> x, t1, t2, d;  // Activations.
     std::vector<float> col;           // im2col matrix.
     std::vector<float> pooled, hidden;
+    std::vector<float> dnnl;  // oneDNN activations and scratchpad, 64-byte aligned inside.
   };
 
   // Builds the encoder named by config.arch ("resnet18", "resnet34", "resnet50") from the
@@ -47,8 +59,14 @@ class ResNetEncoder {
   // when config.output_dim disagrees with the architecture, or when an "encoder." tensor is
   // left unused. `weights` must outlive the encoder.
   static absl::StatusOr<std::unique_ptr<ResNetEncoder>> Load(const WeightsFile& weights,
-                                                             const EncoderConfig& config);
+                                                             const EncoderConfig& config,
+                                                             const Options& options);
+  static absl::StatusOr<std::unique_ptr<ResNetEncoder>> Load(const WeightsFile& weights,
+                                                             const EncoderConfig& config) {
+    return Load(weights, config, Options());
+  }
 
+  ~ResNetEncoder();
   ResNetEncoder(const ResNetEncoder&) = delete;
   ResNetEncoder& operator=(const ResNetEncoder&) = delete;
 
@@ -61,8 +79,10 @@ class ResNetEncoder {
   // images: [batch, 3, height, width] normalized (Preprocess), C order. features:
   // [batch, output_dim]. Any height, width >= 1 works (the network is fully convolutional up
   // to the average pool); batch <= 0 does nothing. Thread-safe: const, all scratch is in
-  // `workspace` (one made per call when null). `parallel` (may be null) splits im2col by rows
-  // and each convolution's GEMM by output channels.
+  // `workspace` (one made per call when null). `parallel` (may be null: one thread) gives the
+  // thread count. oneDNN runs on its own OpenMP threads, that many per call (only
+  // parallel->num_threads is used); the Eigen path splits im2col by rows and each
+  // convolution's GEMM by output channels through parallel->run.
   void Forward(const float* images, int batch, int height, int width, float* features,
                Workspace* workspace = nullptr, const ParallelFor* parallel = nullptr) const;
 
@@ -88,7 +108,17 @@ class ResNetEncoder {
     size_t size() const { return static_cast<size_t>(c) * b * h * w; }
   };
 
-  ResNetEncoder() = default;
+  struct Dnnl;  // oneDNN engine, reordered weights and the per-shape primitive cache.
+
+  ResNetEncoder();
+  // The oneDNN path; false when oneDNN is not built in or cannot run this shape.
+  // Writes the pooled features [batch, feature_dim].
+  bool ForwardDnnl(const float* images, int batch, int height, int width, float* pooled,
+                   Workspace& ws, int threads) const;
+  void ForwardEigen(const float* images, int batch, int height, int width, float* pooled,
+                    Workspace& ws, const ParallelFor* parallel) const;
+  // The Deltas head on pooled [batch, feature_dim] into features [batch, output_dim].
+  void Head(const float* pooled, int batch, float* features, Workspace& ws) const;
 
   // out = act(conv(in) + bias [+ residual]). `in` has channel stride in_cstride and batch
   // stride in_bstride (the internal layout has in_cstride = B*H*W, in_bstride = H*W). When
@@ -106,6 +136,7 @@ class ResNetEncoder {
   bool has_head_ = false;
   Linear fc0_, fc2_;
   int output_dim_ = 0;
+  std::unique_ptr<Dnnl> dnnl_;  // Null without oneDNN.
 };
 
 }  // namespace diffclone

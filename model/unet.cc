@@ -10,8 +10,6 @@
 namespace diffclone {
 namespace {
 
-using StridedMatrixMap = Eigen::Map<MatrixRM, 0, Eigen::OuterStride<>>;
-
 // Precondition failures of the hot path: programming errors, not request errors (requests are
 // validated with CheckShape before they get here).
 [[noreturn]] void Die(const std::string& what) {
@@ -70,12 +68,12 @@ absl::Status ConditionalUnet1D::LoadBlock(const WeightsFile& weights, const std:
 
   rb->channels = config_.cond_predict_scale ? 2 * cout : cout;
   const int cond_dim = config_.diffusion_step_embed_dim + config_.global_cond_dim;
-  absl::StatusOr<TensorRef> w =
-      weights.Get(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim});
+  absl::StatusOr<const TensorInfo*> w =
+      weights.GetRaw(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim});
   if (!w.ok()) return w.status();
   absl::StatusOr<TensorRef> b = weights.Get(prefix + "cond_encoder.1.bias", {rb->channels});
   if (!b.ok()) return b.status();
-  rb->cond_weight = *std::move(w);
+  rb->cond_weight = MakeWeightMatrix(weights, **w, rb->channels, cond_dim);
   rb->cond_bias = *std::move(b);
 
   rb->has_residual = cin != cout;
@@ -206,8 +204,8 @@ absl::Status ConditionalUnet1D::CheckShape(int batch, int horizon) const {
 // ---------------------------------------------------------------------------------------------
 // Conditioning terms
 
-ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* global_cond,
-                                                               int batch) const {
+ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* global_cond, int batch,
+                                                               const ParallelFor* parallel) const {
   if (batch < 1) Die(absl::StrCat("PrecomputeCond: batch must be >= 1, got ", batch));
   const int gcd = config_.global_cond_dim;
   const int dsed = config_.diffusion_step_embed_dim;
@@ -215,19 +213,22 @@ ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* glob
   CondCache cache;
   cache.batch_ = batch;
   cache.data_.resize(size_t(batch) * embed_size_);
-  std::vector<float> act(global_cond, global_cond + int64_t(batch) * gcd);
-  MishInPlace(act.data(), int64_t(act.size()));
-  const ConstMatrixMapRM mact(act.data(), batch, gcd);
+  // Mish(obs)^T [gcd, batch]: the GEMMs' right-hand side, so each block's W_o (its last gcd
+  // columns, read in place in the stored dtype) is streamed once for the whole batch.
+  std::vector<float> act_t(int64_t(gcd) * batch);
+  for (int b = 0; b < batch; ++b) {
+    for (int i = 0; i < gcd; ++i) act_t[int64_t(i) * batch + b] = global_cond[int64_t(b) * gcd + i];
+  }
+  MishInPlace(act_t.data(), int64_t(act_t.size()));
+  std::vector<float> terms;  // [channels, batch]
   for (const ResBlock* rb : Blocks()) {
-    StridedMatrixMap dst(cache.data_.data() + rb->offset, batch, rb->channels,
-                         Eigen::OuterStride<>(embed_size_));
-    for (int b = 0; b < batch; ++b) {
-      std::copy(rb->cond_bias.data, rb->cond_bias.data + rb->channels,
-                cache.data_.data() + b * embed_size_ + rb->offset);
-    }
+    terms.assign(size_t(rb->channels) * batch, 0.0f);
     if (gcd > 0) {
-      const ConstMatrixMapRM w = rb->cond_weight.matrix(rb->channels, dsed + gcd);
-      dst.noalias() += mact * w.rightCols(gcd).transpose();
+      GemmAccumulate(rb->cond_weight.Cols(dsed, gcd), act_t.data(), batch, terms.data(), parallel);
+    }
+    for (int b = 0; b < batch; ++b) {
+      float* dst = cache.data_.data() + int64_t(b) * embed_size_ + rb->offset;
+      for (int c = 0; c < rb->channels; ++c) dst[c] = rb->cond_bias.data[c] + terms[c * batch + b];
     }
   }
   return cache;
@@ -235,18 +236,15 @@ ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* glob
 
 std::vector<float> ConditionalUnet1D::ComputeTimeTerms(int timestep) const {
   const int dsed = config_.diffusion_step_embed_dim;
-  const int gcd = config_.global_cond_dim;
   std::vector<float> pe(dsed), hidden(4 * dsed), temb(dsed);
   pos_emb_.Forward(static_cast<float>(timestep), pe.data());
   step_fc1_.Forward(pe.data(), 1, hidden.data());
   MishInPlace(hidden.data(), int64_t(hidden.size()));
   step_fc2_.Forward(hidden.data(), 1, temb.data());
   MishInPlace(temb.data(), dsed);  // The cond encoder's Mish on the temb part of the cond.
-  std::vector<float> terms(embed_size_);
-  const ConstVectorMap mtemb(temb.data(), dsed);
+  std::vector<float> terms(embed_size_, 0.0f);
   for (const ResBlock* rb : Blocks()) {
-    const ConstMatrixMapRM w = rb->cond_weight.matrix(rb->channels, dsed + gcd);
-    VectorMap(terms.data() + rb->offset, rb->channels).noalias() = w.leftCols(dsed) * mtemb;
+    GemmAccumulate(rb->cond_weight.Cols(0, dsed), temb.data(), 1, terms.data() + rb->offset);
   }
   return terms;
 }
@@ -278,10 +276,10 @@ size_t ConditionalUnet1D::TimestepCacheSize() const {
 
 void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, int t,
                                  const float* time_terms, const float* cond_terms, float* a,
-                                 float* scratch, float* out) const {
+                                 float* scratch, float* out, const ParallelFor* parallel) const {
   const int64_t n = int64_t(batch) * t;
   const int cout = rb.cout;
-  rb.conv0.Forward(x, batch, t, scratch, a);
+  rb.conv0.Forward(x, batch, t, scratch, a, /*accumulate=*/false, parallel);
   rb.norm0.Forward(a, batch, t, /*mish=*/true);
   // FiLM: embed = time term + cond term; scale = embed[:cout], bias = embed[cout:].
   const float* te = time_terms + rb.offset;
@@ -296,17 +294,18 @@ void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, 
       }
     }
   }
-  rb.conv1.Forward(a, batch, t, scratch, out);
+  rb.conv1.Forward(a, batch, t, scratch, out, /*accumulate=*/false, parallel);
   rb.norm1.Forward(out, batch, t, /*mish=*/true);
   if (rb.has_residual) {
-    rb.residual.Forward(x, batch, t, scratch, out, /*accumulate=*/true);
+    rb.residual.Forward(x, batch, t, scratch, out, /*accumulate=*/true, parallel);
   } else {
     Eigen::Map<Eigen::ArrayXf>(out, cout * n) += Eigen::Map<const Eigen::ArrayXf>(x, cout * n);
   }
 }
 
 void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int timestep,
-                                const CondCache& cond, float* out, Workspace* ws) const {
+                                const CondCache& cond, float* out, Workspace* ws,
+                                const ParallelFor* parallel) const {
   if (absl::Status s = CheckShape(batch, horizon); !s.ok()) Die(std::string(s.message()));
   if (cond.batch_ != batch) {
     Die(absl::StrCat("CondCache made for batch ", cond.batch_, " used with batch ", batch));
@@ -371,11 +370,11 @@ void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int
   for (int l = 0; l < levels; ++l) {
     const int t = horizon >> l;
     const Level& level = down_[l];
-    RunBlock(level.block0, cur, batch, t, te, ce, a, scratch, p);
+    RunBlock(level.block0, cur, batch, t, te, ce, a, scratch, p, parallel);
     float* h = l == 0 ? r : skip(l) + int64_t(d[l]) * bt(l);
-    RunBlock(level.block1, p, batch, t, te, ce, a, scratch, h);
+    RunBlock(level.block1, p, batch, t, te, ce, a, scratch, h, parallel);
     if (level.has_down) {
-      level.down.Forward(h, batch, t, scratch, q);
+      level.down.Forward(h, batch, t, scratch, q, /*accumulate=*/false, parallel);
       cur = q;
     } else {
       cur = h;
@@ -385,23 +384,23 @@ void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int
   // Mid: the result goes to the top half of the deepest concat buffer (x before h in the cat).
   const int t_mid = horizon >> (levels - 1);
   float* mid_out = levels > 1 ? skip(levels - 1) : q;
-  RunBlock(mid_[0], cur, batch, t_mid, te, ce, a, scratch, p);
-  RunBlock(mid_[1], p, batch, t_mid, te, ce, a, scratch, mid_out);
+  RunBlock(mid_[0], cur, batch, t_mid, te, ce, a, scratch, p, parallel);
+  RunBlock(mid_[1], p, batch, t_mid, te, ce, a, scratch, mid_out, parallel);
 
   // Up path: cat(x, h_l) is already contiguous in skip(l).
   for (int j = 0; j < levels - 1; ++j) {
     const int l = levels - 1 - j;
     const int t = horizon >> l;
     const UpLevel& u = up_[j];
-    RunBlock(u.block0, skip(l), batch, t, te, ce, a, scratch, p);
-    RunBlock(u.block1, p, batch, t, te, ce, a, scratch, q);
-    u.up.Forward(q, batch, t, scratch, l - 1 >= 1 ? skip(l - 1) : r);
+    RunBlock(u.block0, skip(l), batch, t, te, ce, a, scratch, p, parallel);
+    RunBlock(u.block1, p, batch, t, te, ce, a, scratch, q, parallel);
+    u.up.Forward(q, batch, t, scratch, l - 1 >= 1 ? skip(l - 1) : r, parallel);
   }
 
   const float* final_in = levels > 1 ? r : mid_out;
-  final_conv_.Forward(final_in, batch, horizon, scratch, p);
+  final_conv_.Forward(final_in, batch, horizon, scratch, p, /*accumulate=*/false, parallel);
   final_norm_.Forward(p, batch, horizon, /*mish=*/true);
-  final_out_.Forward(p, batch, horizon, scratch, x_io);
+  final_out_.Forward(p, batch, horizon, scratch, x_io, /*accumulate=*/false, parallel);
   MatrixMapRM(out, bt(0), in_dim) = ConstMatrixMapRM(x_io, in_dim, bt(0)).transpose();
 }
 

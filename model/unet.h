@@ -26,6 +26,7 @@
 #include "absl/status/statusor.h"
 #include "model/layers.h"
 #include "model/model_config.h"
+#include "model/parallel.h"
 #include "model/weights_file.h"
 
 namespace diffclone {
@@ -67,14 +68,16 @@ class ConditionalUnet1D {
   absl::Status CheckShape(int batch, int horizon) const;
 
   // global_cond [batch, global_cond_dim] row-major (may be null when global_cond_dim is 0).
-  CondCache PrecomputeCond(const float* global_cond, int batch) const;
+  // `parallel` (may be null, here and in Forward) splits the GEMMs' rows over threads.
+  CondCache PrecomputeCond(const float* global_cond, int batch,
+                           const ParallelFor* parallel = nullptr) const;
 
   // sample, out: [batch, horizon, input_dim] row-major (PyTorch's (B, T, C) layout); out may
   // equal sample. `cond` must come from PrecomputeCond with the same batch. Thread-safe: many
   // threads may call Forward on one model at once. With ws == nullptr a thread-local
   // Workspace is used. Preconditions (CheckShape, cond.batch() == batch) abort when violated.
   void Forward(const float* sample, int batch, int horizon, int timestep, const CondCache& cond,
-               float* out, Workspace* ws = nullptr) const;
+               float* out, Workspace* ws = nullptr, const ParallelFor* parallel = nullptr) const;
   // Convenience: PrecomputeCond + Forward.
   void Forward(const float* sample, int batch, int horizon, int timestep, const float* global_cond,
                float* out) const;
@@ -92,10 +95,10 @@ class ConditionalUnet1D {
     GroupNorm norm0, norm1;
     bool has_residual = false;
     Conv1d residual;
-    TensorRef cond_weight;  // [channels, step_dim + global_cond_dim]
-    TensorRef cond_bias;    // [channels]
-    int channels = 0;       // 2*cout with FiLM scale, else cout.
-    int64_t offset = 0;     // Column of this block's terms in the [*, embed_size] caches.
+    WeightMatrix cond_weight;  // [channels, step_dim + global_cond_dim], stored dtype.
+    TensorRef cond_bias;       // [channels]
+    int channels = 0;          // 2*cout with FiLM scale, else cout.
+    int64_t offset = 0;        // Column of this block's terms in the [*, embed_size] caches.
   };
   struct Level {
     ResBlock block0, block1;
@@ -117,7 +120,8 @@ class ConditionalUnet1D {
   std::vector<float> ComputeTimeTerms(int timestep) const;
 
   void RunBlock(const ResBlock& rb, const float* x, int batch, int t, const float* time_terms,
-                const float* cond_terms, float* a, float* scratch, float* out) const;
+                const float* cond_terms, float* a, float* scratch, float* out,
+                const ParallelFor* parallel) const;
 
   UnetConfig config_;
   Linear step_fc1_, step_fc2_;

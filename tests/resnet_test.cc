@@ -48,13 +48,14 @@ struct Loaded {
 };
 
 // Opens `file` and builds its encoder; fails the test (fatally) on error.
-void LoadEncoder(const std::string& file, Loaded* out) {
+void LoadEncoder(const std::string& file, Loaded* out,
+                 const ResNetEncoder::Options& options = ResNetEncoder::Options()) {
   absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(file);
   ASSERT_TRUE(weights.ok()) << weights.status();
   absl::StatusOr<ModelConfig> config = ParseModelConfig((*weights)->metadata());
   ASSERT_TRUE(config.ok()) << config.status();
   absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder =
-      ResNetEncoder::Load(**weights, config->encoder);
+      ResNetEncoder::Load(**weights, config->encoder, options);
   ASSERT_TRUE(encoder.ok()) << encoder.status();
   out->weights = *std::move(weights);
   out->config = config->encoder;
@@ -206,7 +207,8 @@ void CheckParity(const std::string& size, const std::string& encoder_file,
   m.encoder->Forward(batch_input.data(), batch, crop, crop, batched.data(), &ws, &parallel);
   const double err_batch = testing::MaxRelativeError(batched, batch_expected);
   std::printf("  batch of %d on 3 threads vs one at a time: rel error %.3g\n", batch, err_batch);
-  EXPECT_LE(err_batch, 1e-5);
+  // Not bitwise: oneDNN picks its kernels (Winograd tile sizes, blockings) per batch size.
+  EXPECT_LE(err_batch, 5e-5);
 }
 
 TEST(ResNetTest, ResNet18MatchesPyTorch) { CheckParity("tiny", "model.bin", ""); }
@@ -216,6 +218,53 @@ TEST(ResNetTest, ResNet18DeltasHeadMatchesPyTorch) {
 }
 
 TEST(ResNetTest, FullResNet50MatchesPyTorch) { CheckParity("full", "model.bin", ""); }
+
+// The bf16 speed mode (oneDNN builds; fp32 otherwise) is not a parity mode: its error against
+// PyTorch's fp32 features is reported and bounded loosely, to catch a broken path.
+TEST(ResNetTest, FullResNet50Bf16SpeedModeIsClose) {
+  const std::string dir = testing::FixtureDir("full");
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(
+      LoadEncoder(dir + "/model.bin", &m, ResNetEncoder::Options{.bf16 = true}));
+  const int crop = m.config.crop;
+  double worst = 0;
+  for (const fs::path& path : FixtureImages(dir)) {
+    const std::string name = path.stem().string();
+    const NpyArray expected = testing::LoadNpy(dir + "/ref/features_" + name + ".npy");
+    NpyArray pre = testing::LoadNpy(dir + "/ref/pre_" + name + ".npy");
+    NormalizeChw(m.config, crop, crop, pre.f32.data());
+    std::vector<float> features(m.encoder->output_dim());
+    m.encoder->Forward(pre.f32.data(), 1, crop, crop, features.data());
+    worst = std::max(worst, testing::MaxRelativeError(features, expected.f32));
+  }
+  std::printf("  resnet50 bf16 vs PyTorch fp32: max rel error %.3g\n", worst);
+  ::testing::Test::RecordProperty("max_rel_error_bf16", std::to_string(worst));
+  EXPECT_LE(worst, 0.1);
+}
+
+// Server workers call Forward concurrently on one encoder, each with its own workspace; the
+// first calls also race to build the per-shape primitives.
+TEST(ResNetTest, ConcurrentForwardCallsAgree) {
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("tiny") + "/model.bin", &m));
+  const int h = 48, w = 40, dim = m.encoder->output_dim();
+  std::vector<float> input(2 * 3 * h * w);
+  for (size_t i = 0; i < input.size(); ++i) input[i] = float((i * 7919) % 101) / 50.0f - 1.0f;
+  std::vector<std::vector<float>> results(4, std::vector<float>(2 * dim));
+  std::vector<std::thread> threads;
+  for (int t = 0; t < 4; ++t) {
+    threads.emplace_back([&, t] {
+      ResNetEncoder::Workspace ws;
+      for (int rep = 0; rep < 3; ++rep) {
+        m.encoder->Forward(input.data(), 2, h, w, results[t].data(), &ws);
+      }
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  std::vector<float> expected(2 * dim);
+  m.encoder->Forward(input.data(), 2, h, w, expected.data());
+  for (int t = 0; t < 4; ++t) EXPECT_EQ(results[t], expected) << "thread " << t;
+}
 
 TEST(ResNetTest, NonSquareAndSmallInputsRun) {
   Loaded m;

@@ -1,0 +1,169 @@
+#include "model/gemm.h"
+
+#include <algorithm>
+#include <cstdlib>
+#include <cstring>
+#include <vector>
+
+#include "model/gemm_avx512.h"
+#include "model/layers.h"
+
+namespace diffclone {
+namespace {
+
+// Up to this many columns the dot-product kernel wins: each weight row is used for so few
+// columns that the product is a weight stream, and the broadcast kernel would spend its
+// registers on partial vectors.
+constexpr int64_t kDotMaxColumns = 16;
+// Below this many multiply-adds a product runs on the calling thread: waking a worker costs a
+// few microseconds.
+constexpr int64_t kMinParallelMacs = 1 << 17;
+// Tasks per thread: the pool hands them out dynamically, which evens out a busy sibling.
+constexpr int kTasksPerThread = 4;
+// Floats' bytes the portable path widens at a time (a block of rows, at least one).
+constexpr int64_t kWidenBytes = 1 << 20;
+
+int ElemTypeOf(DType d) {
+  switch (d) {
+    case DType::kF16:
+      return gemm_avx512::kF16;
+    case DType::kBF16:
+      return gemm_avx512::kBF16;
+    case DType::kF32:
+      break;
+  }
+  return gemm_avx512::kF32;
+}
+
+bool DetectAvx512() {
+  const char* env = std::getenv("DIFFCLONE_GEMM");
+  if (env != nullptr && std::strcmp(env, "portable") == 0) return false;
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512vl");
+}
+
+// Row i of a widened into dst[0, cols).
+void WidenRow(const WeightMatrix& a, int64_t i, float* dst) {
+  const int64_t off = i * a.ld;
+  if (a.dtype == DType::kF32) {
+    std::memcpy(dst, static_cast<const float*>(a.data) + off, a.cols * sizeof(float));
+    return;
+  }
+  const uint16_t* src = static_cast<const uint16_t*>(a.data) + off;
+  if (a.dtype == DType::kF16) {
+    for (int64_t c = 0; c < a.cols; ++c) dst[c] = HalfToFloat(src[c]);
+  } else {
+    for (int64_t c = 0; c < a.cols; ++c) dst[c] = BFloat16ToFloat(src[c]);
+  }
+}
+
+// Rows [m0, m1) on the portable path: f32 with packed rows goes to Gemm in place (the exact
+// pre-existing maths); anything else is widened a block of rows at a time.
+void PortableRows(const WeightMatrix& a, int64_t m0, int64_t m1, const float* b, int64_t n,
+                  float* out) {
+  const int64_t k = a.cols;
+  if (a.dtype == DType::kF32 && a.ld == k) {
+    Gemm(static_cast<const float*>(a.data) + m0 * k, /*trans_a=*/false, m1 - m0, k, b, n,
+         out + m0 * n, /*accumulate=*/true);
+    return;
+  }
+  thread_local std::vector<float> widened;
+  const int64_t block = std::max<int64_t>(1, kWidenBytes / int64_t(sizeof(float)) / k);
+  for (int64_t r0 = m0; r0 < m1; r0 += block) {
+    const int64_t rows = std::min(block, m1 - r0);
+    widened.resize(size_t(rows * k));
+    for (int64_t r = 0; r < rows; ++r) WidenRow(a, r0 + r, widened.data() + r * k);
+    Gemm(widened.data(), /*trans_a=*/false, rows, k, b, n, out + r0 * n, /*accumulate=*/true);
+  }
+}
+
+}  // namespace
+
+WeightMatrix WeightMatrix::Cols(int64_t first, int64_t count) const {
+  WeightMatrix sub = *this;
+  sub.data = static_cast<const std::byte*>(data) + first * DTypeSize(dtype);
+  sub.cols = count;
+  return sub;
+}
+
+float WeightMatrix::At(int64_t r, int64_t c) const {
+  const int64_t i = r * ld + c;
+  switch (dtype) {
+    case DType::kF16:
+      return HalfToFloat(static_cast<const uint16_t*>(data)[i]);
+    case DType::kBF16:
+      return BFloat16ToFloat(static_cast<const uint16_t*>(data)[i]);
+    case DType::kF32:
+      break;
+  }
+  return static_cast<const float*>(data)[i];
+}
+
+WeightMatrix MakeWeightMatrix(const WeightsFile& weights, const TensorInfo& info, int64_t rows,
+                              int64_t cols) {
+  return WeightMatrix{weights.RawData(info), info.dtype, rows, cols, cols};
+}
+
+bool GemmUsesAvx512() {
+  static const bool avx512 = DetectAvx512();
+  return avx512;
+}
+
+void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
+                    const ParallelFor* parallel, GemmKernel kernel) {
+  const int64_t m = a.rows, k = a.cols;
+  if (m == 0 || n == 0 || k == 0) return;
+  const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
+  const bool dot = avx512 && n <= kDotMaxColumns;
+
+  // B^T for the dot kernel, made once and shared read-only by every task.
+  // Its rows are padded to an odd number of cache lines: a row stride that is a multiple of
+  // 4 KB (K = 1024, 2048, 5120 floats...) would put every row in the same L1 sets.
+  thread_local std::vector<float> bt_buffer;
+  const float* bt = nullptr;
+  const int64_t ldbt = ((k + 15) / 16 | 1) * 16;
+  if (dot) {
+    bt_buffer.resize(size_t(n * ldbt));
+    for (int64_t i = 0; i < k; ++i)
+      for (int64_t j = 0; j < n; ++j) bt_buffer[j * ldbt + i] = b[i * n + j];
+    bt = bt_buffer.data();
+  }
+  // The broadcast kernel's packed B panel, likewise shared (64-byte aligned for its loads).
+  thread_local std::vector<float> panel_buffer;
+  const float* panel = nullptr;
+  if (avx512 && !dot) {
+    panel_buffer.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
+    float* aligned = panel_buffer.data();
+    while (reinterpret_cast<uintptr_t>(aligned) % 64 != 0) ++aligned;
+    gemm_avx512::PackPanel(b, k, n, aligned);
+    panel = aligned;
+  }
+
+  auto rows = [&](int64_t m0, int64_t m1) {
+    if (!avx512) {
+      PortableRows(a, m0, m1, b, n, out);
+    } else if (dot) {
+      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, bt, ldbt, n, out);
+    } else {
+      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, panel, n, out);
+    }
+  };
+
+  const int threads = ParallelThreads(parallel);
+  if (threads <= 1 || m * k * n < kMinParallelMacs) {
+    rows(0, m);
+    return;
+  }
+  // Task boundaries on multiples of 30 rows keep every kernel's row blocks (3, 5, 6) whole.
+  constexpr int64_t kGrain = 30;
+  const int64_t grains = (m + kGrain - 1) / kGrain;
+  const int64_t tasks = std::min<int64_t>(grains, int64_t(threads) * kTasksPerThread);
+  const int64_t per_task = (grains + tasks - 1) / tasks * kGrain;
+  (*parallel)(static_cast<int>((m + per_task - 1) / per_task), [&](int t) {
+    const int64_t m0 = t * per_task;
+    rows(m0, std::min(m, m0 + per_task));
+  });
+}
+
+}  // namespace diffclone

@@ -1,0 +1,54 @@
+// The weight-times-activation product every U-Net layer runs: out[M, N] += W[M, K] * X[K, N],
+// with W read in place in its stored type (f32, f16 or bf16: half weights stay half in memory,
+// so a batch-1 step streams half the bytes) and X, out float32. Accumulation is always fp32.
+//
+// Two kernels, chosen at run time:
+//  - AVX-512 (model/gemm_avx512.cc), used when the CPU has avx512f/bw/vl: a dot-product kernel
+//    for few columns (batch 1: N = B*T is 4..16, where the weights are streamed once and the
+//    product is memory-bound) and a register-blocked broadcast kernel for wide panels.
+//  - Portable (AVX2 at the x86-64-v3 floor): f32 weights go straight to layers.h's Gemm (the
+//    pre-existing exact path); half weights are widened a block of rows at a time first.
+// Both split the output rows over a ParallelFor.
+#ifndef DIFFCLONE_MODEL_GEMM_H_
+#define DIFFCLONE_MODEL_GEMM_H_
+
+#include <cstddef>
+#include <cstdint>
+
+#include "model/parallel.h"
+#include "model/weights_file.h"
+
+namespace diffclone {
+
+// A row-major matrix view in a stored dtype; row r starts `ld` elements after row r-1.
+struct WeightMatrix {
+  const void* data = nullptr;
+  DType dtype = DType::kF32;
+  int64_t rows = 0, cols = 0, ld = 0;
+
+  // Columns [first, first + count) of this matrix (same rows and ld).
+  WeightMatrix Cols(int64_t first, int64_t count) const;
+  float At(int64_t r, int64_t c) const;  // Slow: for tests and references.
+};
+
+// The stored tensor `info` of `weights` as a [rows, cols] matrix (rows * cols must equal its
+// element count; the caller has shape-checked it).
+WeightMatrix MakeWeightMatrix(const WeightsFile& weights, const TensorInfo& info, int64_t rows,
+                              int64_t cols);
+
+enum class GemmKernel {
+  kAuto,      // AVX-512 when the CPU has it, unless DIFFCLONE_GEMM=portable is set.
+  kPortable,  // Always the portable path (tests, and comparing the two).
+};
+
+// True when kAuto picks the AVX-512 kernels on this machine.
+bool GemmUsesAvx512();
+
+// out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
+// (may be null) splits the rows of out. out must not overlap b.
+void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
+                    const ParallelFor* parallel = nullptr, GemmKernel kernel = GemmKernel::kAuto);
+
+}  // namespace diffclone
+
+#endif  // DIFFCLONE_MODEL_GEMM_H_

@@ -1,0 +1,273 @@
+// AVX-512 GEMM kernels: out += A * B with A in f32, f16 or bf16 (widened in registers) and B,
+// out in float32. This file alone is compiled with -mavx512f/bw/vl (model/CMakeLists.txt) and
+// is entered only after gemm.cc has checked the CPU. Everything here has internal linkage and
+// no standard-library header is included, so no AVX-512 code can leak into shared inline or
+// template instances (see gemm_avx512.h).
+#include "model/gemm_avx512.h"
+
+// GCC 12's _mm512_undefined_ps() and friends self-initialize, which -Wuninitialized reports at
+// every inlined intrinsic that uses them (cvtph, extract, reduce). The pragma must precede the
+// header because the diagnostics are located there.
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#include <immintrin.h>
+
+namespace diffclone::gemm_avx512 {
+namespace {
+
+inline int64_t Min(int64_t a, int64_t b) { return a < b ? a : b; }
+inline __mmask16 TailMask(int64_t count) { return static_cast<__mmask16>((1u << count) - 1); }
+
+// 16 elements of A as floats: full and masked (tail) loads, per stored type.
+struct F32 {
+  using T = float;
+  static __m512 Load(const T* p) { return _mm512_loadu_ps(p); }
+  static __m512 Load(const T* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
+};
+struct F16 {
+  using T = uint16_t;
+  static __m512 Load(const T* p) {
+    return _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)));
+  }
+  static __m512 Load(const T* p, __mmask16 m) {
+    return _mm512_cvtph_ps(_mm256_maskz_loadu_epi16(m, p));
+  }
+};
+struct BF16 {  // bfloat16 is the top half of a float: widen and shift.
+  using T = uint16_t;
+  static __m512 Widen(__m256i v) {
+    return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
+  }
+  static __m512 Load(const T* p) {
+    return Widen(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)));
+  }
+  static __m512 Load(const T* p, __mmask16 m) { return Widen(_mm256_maskz_loadu_epi16(m, p)); }
+};
+
+// ---------------------------------------------------------------------------------------------
+// Dot-product kernel (few columns). An MR x NR tile of out is MR*NR 16-lane dot products over
+// K: each A row is read once per tile, straight from the weights, and B^T (N x K floats, at
+// most a few hundred KB) stays in cache. This is the batch-1 path, bound by the weight stream.
+
+template <class E, int MR, int NR>
+void DotTile(const typename E::T* a, int64_t lda, int64_t k, const float* bt, int64_t ldb,
+             float* out, int64_t ldo) {
+  __m512 acc[MR][NR];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+      _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) acc[r][c] = _mm512_setzero_ps();
+  int64_t i = 0;
+  for (; i + 16 <= k; i += 16) {
+    __m512 av[MR];
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) av[r] = E::Load(a + r * lda + i);
+    _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
+      const __m512 b = _mm512_loadu_ps(bt + c * ldb + i);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
+          _mm512_fmadd_ps(av[r], b, acc[r][c]);
+    }
+  }
+  if (i < k) {
+    const __mmask16 m = TailMask(k - i);
+    __m512 av[MR];
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) av[r] = E::Load(a + r * lda + i, m);
+    _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
+      const __m512 b = _mm512_maskz_loadu_ps(m, bt + c * ldb + i);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
+          _mm512_fmadd_ps(av[r], b, acc[r][c]);
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+      _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) out[r * ldo + c] +=
+      _mm512_reduce_add_ps(acc[r][c]);
+}
+
+// MR rows against every column: 8-wide tiles, then 4, then single columns.
+template <class E, int MR>
+void DotRowBlock(const typename E::T* a, int64_t lda, int64_t k, const float* bt, int64_t ldb,
+                 int64_t n, float* out) {
+  int64_t c = 0;
+  if constexpr (MR <= 3) {
+    for (; c + 8 <= n; c += 8) DotTile<E, MR, 8>(a, lda, k, bt + c * ldb, ldb, out + c, n);
+  }
+  for (; c + 4 <= n; c += 4) DotTile<E, MR, 4>(a, lda, k, bt + c * ldb, ldb, out + c, n);
+  for (; c < n; ++c) DotTile<E, MR, 1>(a, lda, k, bt + c * ldb, ldb, out + c, n);
+}
+
+// Row blocks of 3 when 8-column tiles apply (24 accumulators), else of 5 (4 columns: 20).
+template <class E>
+void DotRowsT(const void* av, int64_t lda, int64_t k, int64_t m0, int64_t m1, const float* bt,
+              int64_t ldb, int64_t n, float* out) {
+  const typename E::T* a = static_cast<const typename E::T*>(av);
+  int64_t r = m0;
+  if (n >= 8) {
+    for (; r + 3 <= m1; r += 3) DotRowBlock<E, 3>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+  } else {
+    for (; r + 5 <= m1; r += 5) DotRowBlock<E, 5>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+    for (; r + 3 <= m1; r += 3) DotRowBlock<E, 3>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+  }
+  for (; r < m1; ++r) DotRowBlock<E, 1>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Broadcast kernel (wide panels). For a block of kKc steps of K, MR rows of A are widened and
+// packed k-major (pack[kk * MR + r]); each MR x (16*NV) tile of out is then kept in registers
+// while every k broadcasts MR values of A against NV vectors of a B row. B's kKc x N panel is
+// reused by every row block from L2 (the two SMT threads share it).
+
+constexpr int kMr = 6;        // Rows per tile: 6 x 4 accumulators + 4 B vectors + 1 broadcast.
+constexpr int kNv = 4;        // 16-float vectors per tile row (64 columns).
+constexpr int64_t kKc = 256;  // K block: a 256 x 256-column B panel is 256 KB.
+
+// pb: kc rows of 64 floats (one 64-column strip of the packed B panel, zero-padded past n).
+template <int MR, int NV>
+void BroadcastTile(const float* pa, int64_t kc, const float* pb, float* c, int64_t ldc,
+                   __mmask16 last) {
+  __m512 acc[MR][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v) acc[r][v] =
+        _mm512_loadu_ps(c + r * ldc + 16 * v);
+    acc[r][NV - 1] = _mm512_maskz_loadu_ps(last, c + r * ldc + 16 * (NV - 1));
+  }
+  for (int64_t kk = 0; kk < kc; ++kk) {
+    __m512 bv[NV];
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] =
+        _mm512_load_ps(pb + kk * 16 * kNv + 16 * v);
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+      const __m512 av = _mm512_set1_ps(pa[kk * MR + r]);
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
+          _mm512_fmadd_ps(av, bv[v], acc[r][v]);
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v)
+        _mm512_storeu_ps(c + r * ldc + 16 * v, acc[r][v]);
+    _mm512_mask_storeu_ps(c + r * ldc + 16 * (NV - 1), last, acc[r][NV - 1]);
+  }
+}
+
+using TileFn = void (*)(const float*, int64_t, const float*, float*, int64_t, __mmask16);
+
+template <int MR>
+TileFn TileFor(int nv) {
+  switch (nv) {
+    case 1:
+      return BroadcastTile<MR, 1>;
+    case 2:
+      return BroadcastTile<MR, 2>;
+    case 3:
+      return BroadcastTile<MR, 3>;
+    default:
+      return BroadcastTile<MR, 4>;
+  }
+}
+
+TileFn TileFor(int mr, int nv) {
+  switch (mr) {
+    case 1:
+      return TileFor<1>(nv);
+    case 2:
+      return TileFor<2>(nv);
+    case 3:
+      return TileFor<3>(nv);
+    case 4:
+      return TileFor<4>(nv);
+    case 5:
+      return TileFor<5>(nv);
+    default:
+      return TileFor<6>(nv);
+  }
+}
+
+// pack[kk * mr + r] = a[r, kk] for r < mr, kk < kc, widened to float (a scatter per 16).
+template <class E>
+void PackRows(const typename E::T* a, int64_t lda, int mr, int64_t kc, float* pack) {
+  const __m512i index =
+      _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+                         _mm512_set1_epi32(mr));
+  for (int r = 0; r < mr; ++r) {
+    const typename E::T* row = a + r * lda;
+    int64_t i = 0;
+    for (; i + 16 <= kc; i += 16)
+      _mm512_i32scatter_ps(pack + i * mr + r, index, E::Load(row + i), 4);
+    if (i < kc) {
+      const __mmask16 m = TailMask(kc - i);
+      _mm512_mask_i32scatter_ps(pack + i * mr + r, m, index, E::Load(row + i, m), 4);
+    }
+  }
+}
+
+template <class E>
+void BroadcastRowsT(const void* av, int64_t lda, int64_t k, int64_t m0, int64_t m1, const float* pb,
+                    int64_t n, float* out) {
+  const typename E::T* a = static_cast<const typename E::T*>(av);
+  alignas(64) float pack[kKc * kMr];
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
+  for (int64_t k0 = 0; k0 < k; k0 += kKc) {
+    const int64_t kc = Min(kKc, k - k0);
+    const float* panel = pb + k0 * npad;
+    for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
+      const int mr = static_cast<int>(Min(kMr, m1 - r0));
+      PackRows<E>(a + r0 * lda + k0, lda, mr, kc, pack);
+      for (int64_t j = 0; j < n; j += kStrip) {
+        const int64_t cols = Min(kStrip, n - j);
+        const int nv = static_cast<int>((cols + 15) / 16);
+        const __mmask16 last = TailMask(cols - 16 * (nv - 1));
+        TileFor(mr, nv)(pack, kc, panel + j * kc, out + r0 * n + j, n, last);
+      }
+    }
+  }
+}
+
+}  // namespace
+
+int64_t PackedPanelFloats(int64_t k, int64_t n) {
+  return k * ((n + 16 * kNv - 1) / (16 * kNv)) * 16 * kNv;
+}
+
+void PackPanel(const float* b, int64_t k, int64_t n, float* pb) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
+  for (int64_t k0 = 0; k0 < k; k0 += kKc) {
+    const int64_t kc = Min(kKc, k - k0);
+    float* panel = pb + k0 * npad;
+    for (int64_t j = 0; j < npad; j += kStrip) {
+      float* strip = panel + j * kc;
+      for (int64_t kk = 0; kk < kc; ++kk) {
+        const float* src = b + (k0 + kk) * n + j;
+        for (int64_t v = 0; v < kStrip; v += 16) {
+          const int64_t left = n - j - v;
+          const __m512 x = left >= 16 ? _mm512_loadu_ps(src + v)
+                           : left > 0 ? _mm512_maskz_loadu_ps(TailMask(left), src + v)
+                                      : _mm512_setzero_ps();
+          _mm512_store_ps(strip + kk * kStrip + v, x);
+        }
+      }
+    }
+  }
+}
+
+void DotRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+             const float* bt, int64_t ldb, int64_t n, float* out) {
+  switch (type) {
+    case kF16:
+      return DotRowsT<F16>(a, lda, k, m0, m1, bt, ldb, n, out);
+    case kBF16:
+      return DotRowsT<BF16>(a, lda, k, m0, m1, bt, ldb, n, out);
+    default:
+      return DotRowsT<F32>(a, lda, k, m0, m1, bt, ldb, n, out);
+  }
+}
+
+void BroadcastRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+                   const float* pb, int64_t n, float* out) {
+  switch (type) {
+    case kF16:
+      return BroadcastRowsT<F16>(a, lda, k, m0, m1, pb, n, out);
+    case kBF16:
+      return BroadcastRowsT<BF16>(a, lda, k, m0, m1, pb, n, out);
+    default:
+      return BroadcastRowsT<F32>(a, lda, k, m0, m1, pb, n, out);
+  }
+}
+
+}  // namespace diffclone::gemm_avx512
