@@ -5,6 +5,7 @@
 #include <iostream>
 #include <iterator>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <nlohmann/json.hpp>
@@ -28,7 +29,7 @@ ABSL_FLAG(std::string, scheduler, "", "ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "Denoising steps (default: the model's).");
 ABSL_FLAG(double, eta, 0.0, "DDIM eta (0 = deterministic).");
 ABSL_FLAG(uint64_t, seed, 0, "Seed of the sampling noise.");
-ABSL_FLAG(int, threads, 1, "Threads for the denoising maths.");
+ABSL_FLAG(int, threads, 0, "Threads for the encoder and denoising maths (0: one per CPU).");
 ABSL_FLAG(std::string, initial_noise, "",
           "Inject x_T: .npy float32 of shape (horizon, action_dim), e.g. (16, 7).");
 ABSL_FLAG(std::string, step_noise, "",
@@ -82,7 +83,10 @@ int main(int argc, char** argv) {
   }
 
   absl::StatusOr<std::unique_ptr<diffclone::Policy>> loaded = diffclone::Policy::Load(
-      weights_path, diffclone::PolicyOptions{.num_threads = absl::GetFlag(FLAGS_threads)});
+      weights_path,
+      diffclone::PolicyOptions{.num_threads = absl::GetFlag(FLAGS_threads) > 0
+                                                  ? absl::GetFlag(FLAGS_threads)
+                                                  : int(std::thread::hardware_concurrency())});
   if (!loaded.ok()) return Fail(std::string(loaded.status().message()));
   const diffclone::Policy& policy = **loaded;
   const diffclone::ModelConfig& config = policy.config();
