@@ -43,6 +43,24 @@ bool DetectAvx512() {
          __builtin_cpu_supports("avx512vl");
 }
 
+// bf16 weights at few columns multiply bf16-rounded activations (VDPBF16PS, twice the fp32 FMA
+// rate) unless DIFFCLONE_BF16_DOT=0: bf16 files are a speed mode, whose weights already carry
+// bf16's 2^-9 rounding; fp32 and f16 weights never take this path.
+bool DetectBf16Dot() {
+  if (!GemmUsesAvx512()) return false;
+  const char* env = std::getenv("DIFFCLONE_BF16_DOT");
+  if (env != nullptr && std::strcmp(env, "0") == 0) return false;
+  return __builtin_cpu_supports("avx512bf16");
+}
+
+// Round to nearest even, as VDPBF16PS's own conversions do (activations are finite).
+uint16_t FloatToBf16(float f) {
+  uint32_t u;
+  std::memcpy(&u, &f, sizeof(u));
+  u += 0x7fffu + ((u >> 16) & 1u);
+  return static_cast<uint16_t>(u >> 16);
+}
+
 // Row i of a widened into dst[0, cols).
 void WidenRow(const WeightMatrix& a, int64_t i, float* dst) {
   const int64_t off = i * a.ld;
@@ -110,12 +128,18 @@ bool GemmUsesAvx512() {
   return avx512;
 }
 
+bool GemmRoundsBf16Activations() {
+  static const bool bf16_dot = DetectBf16Dot();
+  return bf16_dot;
+}
+
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
                     const ParallelFor* parallel, GemmKernel kernel) {
   const int64_t m = a.rows, k = a.cols;
   if (m == 0 || n == 0 || k == 0) return;
   const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
   const bool dot = avx512 && n <= kDotMaxColumns;
+  const bool bf16_dot = dot && a.dtype == DType::kBF16 && GemmRoundsBf16Activations();
 
   // B^T for the dot kernel, made once and shared read-only by every task.
   // Its rows are padded to an odd number of cache lines: a row stride that is a multiple of
@@ -123,7 +147,17 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
   thread_local std::vector<float> bt_buffer;
   const float* bt = nullptr;
   const int64_t ldbt = ((k + 15) / 16 | 1) * 16;
-  if (dot) {
+  // The bf16 kernel's B^T, rounded; its row stride likewise an odd number of cache lines.
+  thread_local std::vector<uint16_t> bt16_buffer;
+  const int64_t ldbt16 = ((k + 31) / 32 | 1) * 32;
+  const uint16_t* bt16 = nullptr;  // Tasks must use this pointer: on a worker, the name
+                                   // bt16_buffer would be that thread's own (empty) buffer.
+  if (bf16_dot) {
+    bt16_buffer.resize(size_t(n * ldbt16));
+    for (int64_t i = 0; i < k; ++i)
+      for (int64_t j = 0; j < n; ++j) bt16_buffer[j * ldbt16 + i] = FloatToBf16(b[i * n + j]);
+    bt16 = bt16_buffer.data();
+  } else if (dot) {
     bt_buffer.resize(size_t(n * ldbt));
     for (int64_t i = 0; i < k; ++i)
       for (int64_t j = 0; j < n; ++j) bt_buffer[j * ldbt + i] = b[i * n + j];
@@ -143,6 +177,9 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
   auto rows = [&](int64_t m0, int64_t m1) {
     if (!avx512) {
       PortableRows(a, m0, m1, b, n, out);
+    } else if (bf16_dot) {
+      gemm_avx512::DotRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, bt16, ldbt16,
+                               n, out);
     } else if (dot) {
       gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, bt, ldbt, n, out);
     } else {

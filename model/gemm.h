@@ -44,6 +44,10 @@ enum class GemmKernel {
 // True when kAuto picks the AVX-512 kernels on this machine.
 bool GemmUsesAvx512();
 
+// True when kAuto multiplies bf16 weights at few columns (n <= 16) by b rounded to bf16
+// (VDPBF16PS), as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0; accumulation stays fp32.
+bool GemmRoundsBf16Activations();
+
 // out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
 // (may be null) splits the rows of out. out must not overlap b.
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,

@@ -49,6 +49,12 @@ struct BF16 {  // bfloat16 is the top half of a float: widen and shift.
 // K: each A row is read once per tile, straight from the weights, and B^T (N x K floats, at
 // most a few hundred KB) stays in cache. This is the batch-1 path, bound by the weight stream.
 
+// How far ahead of its loads each weight row is prefetched. The hardware prefetcher alone
+// keeps too few lines in flight for 3..5 concurrent row streams per thread: measured here, a
+// streaming read reaches ~17 GB/s on two threads without and ~23 GB/s with 4 KB lookahead.
+// Past a row's end the prefetch touches the next rows, which are read next anyway.
+constexpr int kPrefetchBytes = 4096;
+
 template <class E, int MR, int NR>
 void DotTile(const typename E::T* a, int64_t lda, int64_t k, const float* bt, int64_t ldb,
              float* out, int64_t ldo) {
@@ -58,7 +64,10 @@ void DotTile(const typename E::T* a, int64_t lda, int64_t k, const float* bt, in
   int64_t i = 0;
   for (; i + 16 <= k; i += 16) {
     __m512 av[MR];
-    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) av[r] = E::Load(a + r * lda + i);
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+      _mm_prefetch(reinterpret_cast<const char*>(a + r * lda + i) + kPrefetchBytes, _MM_HINT_T0);
+      av[r] = E::Load(a + r * lda + i);
+    }
     _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
       const __m512 b = _mm512_loadu_ps(bt + c * ldb + i);
       _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
@@ -105,6 +114,60 @@ void DotRowsT(const void* av, int64_t lda, int64_t k, int64_t m0, int64_t m1, co
     for (; r + 3 <= m1; r += 3) DotRowBlock<E, 3>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
   }
   for (; r < m1; ++r) DotRowBlock<E, 1>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+}
+
+// ---------------------------------------------------------------------------------------------
+// bf16 dot-product kernel: bf16 weights against bf16-rounded activations with VDPBF16PS, which
+// does 32 multiply-adds (pairs of bf16 products into 16 fp32 lanes) per instruction. The fp32
+// kernel above is bound by the core's FMA rate at batch 1 (one 512-bit FMA per cycle on this
+// class of CPU, ~100 GFLOP/s, while a step is ~0.65 GFLOP), not by the weight stream; this one
+// halves the instructions per weight and needs no widening of A. Accumulation stays fp32.
+#define DIFFCLONE_BF16_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16")))
+
+template <int MR, int NR>
+DIFFCLONE_BF16_TARGET void DpTile(const uint16_t* a, int64_t lda, int64_t k, const uint16_t* bt,
+                                  int64_t ldb, float* out, int64_t ldo) {
+  __m512 acc[MR][NR];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+      _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) acc[r][c] = _mm512_setzero_ps();
+  int64_t i = 0;
+  for (; i + 32 <= k; i += 32) {
+    __m512i av[MR];
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+      _mm_prefetch(reinterpret_cast<const char*>(a + r * lda + i) + kPrefetchBytes, _MM_HINT_T0);
+      av[r] = _mm512_loadu_si512(a + r * lda + i);
+    }
+    _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
+      const __m512i b = _mm512_loadu_si512(bt + c * ldb + i);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
+          _mm512_dpbf16_ps(acc[r][c], (__m512bh)av[r], (__m512bh)b);
+    }
+  }
+  if (i < k) {  // Both sides masked: a zero times stale padding could otherwise be NaN.
+    const __mmask32 m = static_cast<__mmask32>((uint64_t(1) << (k - i)) - 1);
+    __m512i av[MR];
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) av[r] =
+        _mm512_maskz_loadu_epi16(m, a + r * lda + i);
+    _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
+      const __m512i b = _mm512_maskz_loadu_epi16(m, bt + c * ldb + i);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
+          _mm512_dpbf16_ps(acc[r][c], (__m512bh)av[r], (__m512bh)b);
+    }
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+      _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) out[r * ldo + c] +=
+      _mm512_reduce_add_ps(acc[r][c]);
+}
+
+template <int MR>
+DIFFCLONE_BF16_TARGET void DpRowBlock(const uint16_t* a, int64_t lda, int64_t k, const uint16_t* bt,
+                                      int64_t ldb, int64_t n, float* out) {
+  int64_t c = 0;
+  if constexpr (MR <= 3) {
+    for (; c + 8 <= n; c += 8) DpTile<MR, 8>(a, lda, k, bt + c * ldb, ldb, out + c, n);
+  }
+  for (; c + 4 <= n; c += 4) DpTile<MR, 4>(a, lda, k, bt + c * ldb, ldb, out + c, n);
+  for (; c < n; ++c) DpTile<MR, 1>(a, lda, k, bt + c * ldb, ldb, out + c, n);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -218,6 +281,19 @@ void BroadcastRowsT(const void* av, int64_t lda, int64_t k, int64_t m0, int64_t 
   }
 }
 
+// Row blocks as in DotRowsT: 3 rows x 8 columns (24 accumulators), else 5 x 4.
+DIFFCLONE_BF16_TARGET void DpRows(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+                                  const uint16_t* bt, int64_t ldb, int64_t n, float* out) {
+  int64_t r = m0;
+  if (n >= 8) {
+    for (; r + 3 <= m1; r += 3) DpRowBlock<3>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+  } else {
+    for (; r + 5 <= m1; r += 5) DpRowBlock<5>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+    for (; r + 3 <= m1; r += 3) DpRowBlock<3>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+  }
+  for (; r < m1; ++r) DpRowBlock<1>(a + r * lda, lda, k, bt, ldb, n, out + r * n);
+}
+
 }  // namespace
 
 int64_t PackedPanelFloats(int64_t k, int64_t n) {
@@ -256,6 +332,11 @@ void DotRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_
     default:
       return DotRowsT<F32>(a, lda, k, m0, m1, bt, ldb, n, out);
   }
+}
+
+void DotRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+                 const uint16_t* bt, int64_t ldb, int64_t n, float* out) {
+  DpRows(a, lda, k, m0, m1, bt, ldb, n, out);
 }
 
 void BroadcastRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_t m1,

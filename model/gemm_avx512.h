@@ -17,6 +17,10 @@ enum ElemType : int { kF32 = 0, kF16 = 1, kBF16 = 2 };
 // BroadcastRows takes b[k, n] as PackPanel made it: for wide panels.
 void DotRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_t m1,
              const float* bt, int64_t ldb, int64_t n, float* out);
+// DotRows for bf16 a against bt[n, k] rounded to bf16 (row stride ldb elements), on VDPBF16PS:
+// only where the CPU has avx512_bf16.
+void DotRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+                 const uint16_t* bt, int64_t ldb, int64_t n, float* out);
 void BroadcastRows(const void* a, int type, int64_t lda, int64_t k, int64_t m0, int64_t m1,
                    const float* pb, int64_t n, float* out);
 

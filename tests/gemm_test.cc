@@ -63,14 +63,26 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
   std::vector<float> b(size_t(k * n)), out(size_t(m * n));
   for (float& v : b) v = d(rng);
   for (float& v : out) v = d(rng);
+  // Where the kernel multiplies bf16 weights by bf16-rounded activations (gemm.h), the
+  // reference uses the same rounded b: this checks the kernel's sums, not the rounding.
+  std::vector<float> bref = b;
+  if (dtype == DType::kBF16 && kernel == GemmKernel::kAuto && n <= 16 &&
+      GemmRoundsBf16Activations()) {
+    for (float& v : bref) {
+      uint32_t u;
+      std::memcpy(&u, &v, sizeof(u));
+      u = (u + 0x7fffu + ((u >> 16) & 1u)) & 0xffff0000u;
+      std::memcpy(&v, &u, sizeof(u));
+    }
+  }
   std::vector<double> expect(out.begin(), out.end());
   double scale = 0;
   for (int64_t i = 0; i < m; ++i) {
     for (int64_t j = 0; j < n; ++j) {
       double s = 0, mag = 0;
       for (int64_t l = 0; l < k; ++l) {
-        s += double(a.At(i, l)) * b[l * n + j];
-        mag += std::abs(double(a.At(i, l)) * b[l * n + j]);
+        s += double(a.At(i, l)) * bref[l * n + j];
+        mag += std::abs(double(a.At(i, l)) * bref[l * n + j]);
       }
       expect[i * n + j] += s;
       scale = std::max(scale, mag);
