@@ -1,5 +1,9 @@
 #!/usr/bin/env python3
-"""Joins model_bench's and torch_bench's JSON rows into one markdown table with the ratios."""
+"""Joins model_bench's and torch_bench's JSON rows into one markdown table with the ratios.
+
+Arguments: ours_f32.json ours_bf16.json torch.json [torch.json ...]. With several PyTorch runs
+(different thread settings) each row takes PyTorch's fastest.
+"""
 import json
 import sys
 
@@ -10,7 +14,12 @@ def load(path):
 
 
 def main():
-    ours_f32, ours_bf16, torch_rows = (load(p) for p in sys.argv[1:4])
+    ours_f32, ours_bf16 = load(sys.argv[1]), load(sys.argv[2])
+    torch_rows = {}
+    for path in sys.argv[3:]:
+        for key, row in load(path).items():
+            if key not in torch_rows or row["ms"] < torch_rows[key]["ms"]:
+                torch_rows[key] = row
     print("| measurement | batch | PyTorch ms | ours f32 ms | speed-up | ours bf16 ms | speed-up | ours f32 GFLOP/s |")
     print("|---|---|---|---|---|---|---|---|")
     for key, mine in ours_f32.items():

@@ -16,7 +16,7 @@ import time
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "model", "python"))
-from diffclone_ref import encoders, infer, pipeline, safe_load  # noqa: E402
+from diffclone_ref import encoders, infer, pipeline, safe_load, schedulers  # noqa: E402
 from diffclone_ref.unet import ConditionalUnet1D  # noqa: E402
 
 
@@ -79,8 +79,7 @@ def main():
                 report("unet step", b, median_ms(lambda: unet(x, t, cond), args.min_seconds,
                                                  args.min_iters))
         if wanted("chunk"):
-            sched_cfg = {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
-                         "clip_sample": True, "prediction_type": "epsilon"}
+            sched_cfg = dict(schedulers.DIFFCLONE_SCHEDULER)
             for kind, steps in (("ddpm", 50), ("ddim", 10)):
                 for b in (1, 16):
                     obs = torch.randn(b, obs_dim)
