@@ -218,7 +218,13 @@ absl::Status WeightsFile::Parse() {
     }
     info.offset = entry["offset"].get<uint64_t>();
     info.nbytes = entry["nbytes"].get<uint64_t>();
-    const uint64_t expected_bytes = uint64_t(NumElements(info.shape)) * DTypeSize(info.dtype);
+    // The shape is untrusted: multiply with overflow checks before anything trusts the count.
+    uint64_t expected_bytes = DTypeSize(info.dtype);
+    for (int64_t d : info.shape) {
+      if (__builtin_mul_overflow(expected_bytes, uint64_t(d), &expected_bytes)) {
+        return bad(absl::StrCat("shape ", ShapeString(info.shape), " is too large"));
+      }
+    }
     if (info.nbytes != expected_bytes) {
       return bad(absl::StrCat("nbytes ", info.nbytes, " but shape ", ShapeString(info.shape),
                               " of ", DTypeName(info.dtype), " needs ", expected_bytes));

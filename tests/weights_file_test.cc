@@ -137,6 +137,10 @@ TEST_F(WeightsFileTest, TensorTableIsChecked) {
   EXPECT_THAT(s.message(), HasSubstr(name1));
   EXPECT_THAT(s.message(), HasSubstr("nbytes 12"));
 
+  nlohmann::json huge = meta;
+  huge["tensors"][1]["shape"] = {int64_t{1} << 40, int64_t{1} << 40};
+  EXPECT_THAT(OpenStatus(WithMetadata(huge)).message(), HasSubstr("is too large"));
+
   nlohmann::json outside = meta;
   outside["tensors"][2]["offset"] = U64(40) + 64 * 1024;
   EXPECT_THAT(OpenStatus(WithMetadata(outside)).message(), HasSubstr("outside the data region"));
