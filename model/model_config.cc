@@ -8,19 +8,26 @@ namespace {
 
 using nlohmann::json;
 
+constexpr size_t kMaxUnetLevels = 16;
+// The U-Net caches the time terms of every training timestep (ConditionalUnet1D).
+constexpr int kMaxTrainTimesteps = 4096;
+
 // Reads optional metadata fields with a type check; errors name the dotted path.
 class FieldReader {
  public:
   FieldReader(const json& object, std::string path) : object_(object), path_(std::move(path)) {}
 
-  absl::Status Int(const char* key, int* out, int min_value = 0) {
+  // Every size a file can set is bounded, so no product of them overflows and no table it
+  // sizes can be absurd (the file is untrusted input).
+  absl::Status Int(const char* key, int* out, int min_value = 0, int max_value = 1 << 16) {
     const json* v = Find(key);
     if (v == nullptr) return absl::OkStatus();
     if (!v->is_number_integer()) return Bad(key, "an integer");
     const int64_t x = v->get<int64_t>();
-    if (x < min_value || x > (1 << 30)) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("metadata field '", path_, key, "' = ", x, " is out of range"));
+    if (x < min_value || x > max_value) {
+      return absl::InvalidArgumentError(absl::StrCat("metadata field '", path_, key, "' = ", x,
+                                                     " is outside [", min_value, ", ", max_value,
+                                                     "]"));
     }
     *out = static_cast<int>(x);
     return absl::OkStatus();
@@ -49,11 +56,12 @@ class FieldReader {
   absl::Status IntList(const char* key, std::vector<int>* out) {
     const json* v = Find(key);
     if (v == nullptr) return absl::OkStatus();
-    if (!v->is_array() || v->empty()) return Bad(key, "a non-empty list of positive integers");
+    if (!v->is_array() || v->empty()) return Bad(key, "a list of 1 to 16 integers in [1, 65536]");
     out->clear();
     for (const json& e : *v) {
-      if (!e.is_number_integer() || e.get<int64_t>() < 1) {
-        return Bad(key, "a non-empty list of positive integers");
+      if (!e.is_number_integer() || e.get<int64_t>() < 1 || e.get<int64_t>() > (1 << 16) ||
+          out->size() >= kMaxUnetLevels) {
+        return Bad(key, "a list of 1 to 16 integers in [1, 65536]");
       }
       out->push_back(static_cast<int>(e.get<int64_t>()));
     }
@@ -130,13 +138,13 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   absl::StatusOr<const json*> layout = Section(metadata, "layout", true);
   if (!layout.ok()) return layout.status();
   FieldReader l(**layout, "layout.");
-  DC_RETURN_IF_ERROR(l.Int("joint_dim", &c.layout.joint_dim, 1));
+  DC_RETURN_IF_ERROR(l.Int("joint_dim", &c.layout.joint_dim, 1, 1024));
   DC_RETURN_IF_ERROR(l.Int("embedding_dim", &c.layout.embedding_dim, 0));
-  DC_RETURN_IF_ERROR(l.Int("horizon", &c.layout.horizon, 1));
-  DC_RETURN_IF_ERROR(l.Int("action_dim", &c.layout.action_dim, 1));
+  DC_RETURN_IF_ERROR(l.Int("horizon", &c.layout.horizon, 1, 4096));
+  DC_RETURN_IF_ERROR(l.Int("action_dim", &c.layout.action_dim, 1, 1024));
   DC_RETURN_IF_ERROR(l.Int("execute_steps", &c.layout.execute_steps, 1));
   DC_RETURN_IF_ERROR(l.Int("image_size", &c.layout.image_size, 1));
-  DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1));
+  DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
 
   absl::StatusOr<const json*> encoder = Section(metadata, "encoder", true);
   if (!encoder.ok()) return encoder.status();
@@ -154,11 +162,11 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   absl::StatusOr<const json*> unet = Section(metadata, "unet", true);
   if (!unet.ok()) return unet.status();
   FieldReader u(**unet, "unet.");
-  DC_RETURN_IF_ERROR(u.Int("input_dim", &c.unet.input_dim, 1));
-  DC_RETURN_IF_ERROR(u.Int("global_cond_dim", &c.unet.global_cond_dim, 0));
-  DC_RETURN_IF_ERROR(u.Int("diffusion_step_embed_dim", &c.unet.diffusion_step_embed_dim, 2));
+  DC_RETURN_IF_ERROR(u.Int("input_dim", &c.unet.input_dim, 1, 1024));
+  DC_RETURN_IF_ERROR(u.Int("global_cond_dim", &c.unet.global_cond_dim, 0, 1 << 24));
+  DC_RETURN_IF_ERROR(u.Int("diffusion_step_embed_dim", &c.unet.diffusion_step_embed_dim, 4));
   DC_RETURN_IF_ERROR(u.IntList("down_dims", &c.unet.down_dims));
-  DC_RETURN_IF_ERROR(u.Int("kernel_size", &c.unet.kernel_size, 1));
+  DC_RETURN_IF_ERROR(u.Int("kernel_size", &c.unet.kernel_size, 1, 63));
   DC_RETURN_IF_ERROR(u.Int("n_groups", &c.unet.n_groups, 1));
   DC_RETURN_IF_ERROR(u.Bool("cond_predict_scale", &c.unet.cond_predict_scale));
 
@@ -172,7 +180,7 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   if (!sched.ok()) return sched.status();
   FieldReader s(**sched, "scheduler.");
   SchedulerConfig& sc = c.scheduler;
-  DC_RETURN_IF_ERROR(s.Int("num_train_timesteps", &sc.num_train_timesteps, 1));
+  DC_RETURN_IF_ERROR(s.Int("num_train_timesteps", &sc.num_train_timesteps, 1, kMaxTrainTimesteps));
   DC_RETURN_IF_ERROR(s.String("beta_schedule", &sc.beta_schedule));
   DC_RETURN_IF_ERROR(s.Double("beta_start", &sc.beta_start));
   DC_RETURN_IF_ERROR(s.Double("beta_end", &sc.beta_end));
@@ -187,8 +195,17 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(s.String("default", &kind));
   DC_RETURN_IF_ERROR(s.OneOf("default", kind, {"ddpm", "ddim"}));
   sc.default_kind = kind == "ddim" ? SchedulerKind::kDdim : SchedulerKind::kDdpm;
-  DC_RETURN_IF_ERROR(s.Int("num_inference_steps", &sc.num_inference_steps, 1));
+  DC_RETURN_IF_ERROR(s.Int("num_inference_steps", &sc.num_inference_steps, 1, kMaxTrainTimesteps));
   DC_RETURN_IF_ERROR(s.Double("eta", &sc.eta));
+  if (!(sc.eta >= 0 && sc.eta <= 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("metadata field 'scheduler.eta' = ", sc.eta, " is outside [0, 1]"));
+  }
+  if (c.unet.diffusion_step_embed_dim % 2 != 0) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "metadata field 'unet.diffusion_step_embed_dim' = ", c.unet.diffusion_step_embed_dim,
+        " must be even (sin and cos halves)"));
+  }
 
   // Cross-checks: the pieces must fit together before any tensor is read.
   const int per_step = c.layout.obs_dim();

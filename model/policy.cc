@@ -66,9 +66,9 @@ absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
     return absl::InvalidArgumentError(absl::StrCat(
         "num_inference_steps = ", options.num_inference_steps, " is outside [1, ", n, "]"));
   }
-  if (!std::isfinite(options.eta) || options.eta < 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("eta = ", options.eta, " must be finite and >= 0"));
+  // Above 1 DDIM's direction term takes the square root of a negative number.
+  if (!(options.eta >= 0 && options.eta <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("eta = ", options.eta, " is outside [0, 1]"));
   }
   return absl::OkStatus();
 }

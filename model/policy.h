@@ -63,7 +63,7 @@ class Policy {
 
   // The scheduler settings used when a request does not choose.
   DenoiseOptions default_options() const;
-  // Steps in [1, num_train_timesteps], eta finite and >= 0; errors name the field.
+  // Steps in [1, num_train_timesteps], eta in [0, 1]; errors name the field.
   absl::Status ValidateOptions(const DenoiseOptions& options) const;
 
   // Preprocess + encoder: embeddings [images.size(), embedding_dim].

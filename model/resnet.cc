@@ -616,7 +616,9 @@ ResNetEncoder::Act ResNetEncoder::RunConv(const Conv& conv, const float* in, con
 void ResNetEncoder::Forward(const float* images, int batch, int height, int width, float* features,
                             Workspace* workspace, const ParallelFor* parallel) const {
   if (batch <= 0 || height <= 0 || width <= 0) return;
-  Workspace local;
+  // Without a caller's workspace, each thread keeps its own: a fresh one is tens of MB of
+  // allocation and page faults per call.
+  static thread_local Workspace local;
   Workspace& ws = workspace != nullptr ? *workspace : local;
   float* pooled =
       has_head_ ? Ensure(ws.pooled, static_cast<size_t>(batch) * feature_dim_) : features;

@@ -79,7 +79,7 @@ class ResNetEncoder {
   // images: [batch, 3, height, width] normalized (Preprocess), C order. features:
   // [batch, output_dim]. Any height, width >= 1 works (the network is fully convolutional up
   // to the average pool); batch <= 0 does nothing. Thread-safe: const, all scratch is in
-  // `workspace` (one made per call when null). `parallel` (may be null: one thread) gives the
+  // `workspace` (a thread-local one when null). `parallel` (may be null: one thread) gives the
   // thread count. oneDNN runs on its own OpenMP threads, that many per call (only
   // parallel->num_threads is used); the Eigen path splits im2col by rows and each
   // convolution's GEMM by output channels through parallel->run.

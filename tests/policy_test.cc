@@ -123,6 +123,10 @@ TEST(Policy, BadRequestsAreErrors) {
                   .message(),
               HasSubstr("num_inference_steps = 101"));
   EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 1.5}, {&noise, 1}, a.data())
+                  .message(),
+              HasSubstr("eta = 1.5 is outside [0, 1]"));
+  EXPECT_THAT((*policy)
                   ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, -1.0}, {&noise, 1}, a.data())
                   .message(),
               HasSubstr("eta"));
@@ -200,6 +204,19 @@ TEST_F(InconsistentWeights, ConfigShapeDisagreementNamesTensorAndShapes) {
   meta["layout"]["embedding_dim"] = 2048;
   meta["unet"]["global_cond_dim"] = 2055;
   EXPECT_FALSE(Load(meta).ok());
+  // Hostile sizes: bounded before any product of them is formed or any table sized.
+  meta = meta_;
+  meta["layout"]["horizon"] = 1 << 30;
+  EXPECT_THAT(Load(meta).message(), HasSubstr("'layout.horizon' = 1073741824 is outside"));
+  meta = meta_;
+  meta["scheduler"]["num_train_timesteps"] = 1 << 30;
+  EXPECT_THAT(Load(meta).message(), HasSubstr("'scheduler.num_train_timesteps'"));
+  meta = meta_;
+  meta["unet"]["down_dims"] = std::vector<int>(40, 8);
+  EXPECT_THAT(Load(meta).message(), HasSubstr("unet.down_dims"));
+  meta = meta_;
+  meta["scheduler"]["eta"] = 2.0;
+  EXPECT_THAT(Load(meta).message(), HasSubstr("'scheduler.eta' = 2 is outside [0, 1]"));
   meta = meta_;
   meta["scheduler"]["beta_schedule"] = "cubic";
   EXPECT_THAT(Load(meta).message(), HasSubstr("beta_schedule"));

@@ -4,6 +4,7 @@
 #include <fstream>
 #include <iostream>
 #include <iterator>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -27,7 +28,8 @@ ABSL_FLAG(std::string, joints, "",
           "Joint positions in radians, comma-separated (joint_dim values).");
 ABSL_FLAG(std::string, scheduler, "", "ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "Denoising steps (default: the model's).");
-ABSL_FLAG(double, eta, 0.0, "DDIM eta (0 = deterministic).");
+ABSL_FLAG(std::optional<double>, eta, std::nullopt,
+          "DDIM eta in [0, 1] (0 = deterministic; default: the model's).");
 ABSL_FLAG(uint64_t, seed, 0, "Seed of the sampling noise.");
 ABSL_FLAG(int, threads, 0, "Threads for the encoder and denoising maths (0: one per CPU).");
 ABSL_FLAG(std::string, initial_noise, "",
@@ -55,7 +57,10 @@ absl::StatusOr<std::vector<float>> ReadNpyValues(const std::string& flag, const 
   if (array->f32.empty() && diffclone::NumElements(array->shape) > 0) {
     return absl::InvalidArgumentError(absl::StrCat("--", flag, " ", path, ": must be float32"));
   }
-  if (diffclone::NumElements(array->shape) != diffclone::NumElements(expected)) {
+  // A 1-D embedding may also come as (1, N): only the element count must match for it.
+  const bool same = expected.size() == 1 ? diffclone::NumElements(array->shape) == expected[0]
+                                         : array->shape == expected;
+  if (!same) {
     return absl::InvalidArgumentError(
         absl::StrCat("--", flag, " ", path, ": shape ", diffclone::ShapeString(array->shape),
                      ", expected ", diffclone::ShapeString(expected)));
@@ -121,7 +126,7 @@ int main(int argc, char** argv) {
     return Fail(absl::StrCat("--scheduler: '", scheduler, "' is not ddpm or ddim"));
   }
   if (absl::GetFlag(FLAGS_steps) != 0) options.num_inference_steps = absl::GetFlag(FLAGS_steps);
-  options.eta = absl::GetFlag(FLAGS_eta);
+  if (absl::GetFlag(FLAGS_eta).has_value()) options.eta = *absl::GetFlag(FLAGS_eta);
   if (absl::Status s = policy.ValidateOptions(options); !s.ok()) {
     return Fail(absl::StrCat("--steps/--eta: ", s.message()));
   }
