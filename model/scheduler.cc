@@ -96,8 +96,9 @@ absl::StatusOr<Scheduler> Scheduler::Create(const SchedulerConfig& config) {
   }
   for (int i = 0; i < n; ++i) {
     if (!(s.betas_[i] > 0.0f && s.betas_[i] < 1.0f)) {
-      return Invalid("scheduler.beta_start/beta_end (", config.beta_start, ", ", config.beta_end,
-                     ") give beta[", i, "] = ", s.betas_[i], ", outside (0, 1)");
+      return Invalid("scheduler.beta_schedule '", config.beta_schedule, "' with beta_start ",
+                     config.beta_start, ", beta_end ", config.beta_end, " gives beta[", i,
+                     "] = ", s.betas_[i], ", outside (0, 1)");
     }
   }
   s.alphas_.resize(n);

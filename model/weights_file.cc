@@ -158,12 +158,16 @@ absl::Status WeightsFile::Parse() {
     return absl::InvalidArgumentError(
         absl::StrCat("data offset ", data_offset, " is not 64-byte aligned after the metadata"));
   }
-  if (data_size > file_size || data_offset > file_size - data_size ||
-      data_offset + data_size != file_size) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("file size ", file_size, " bytes, header says ", data_offset, " + ", data_size,
-                     " = ", data_offset + data_size,
-                     data_offset + data_size > file_size ? " (truncated)" : " (trailing bytes)"));
+  // Compared without forming data_offset + data_size, which a bogus header could overflow.
+  if (data_size > file_size || data_offset > file_size - data_size) {
+    return absl::InvalidArgumentError(absl::StrCat("file size ", file_size,
+                                                   " bytes, header says data at ", data_offset,
+                                                   " of ", data_size, " bytes (truncated)"));
+  }
+  if (data_offset + data_size != file_size) {
+    return absl::InvalidArgumentError(absl::StrCat("file size ", file_size, " bytes, header says ",
+                                                   data_offset, " + ", data_size, " = ",
+                                                   data_offset + data_size, " (trailing bytes)"));
   }
   if (const uint32_t actual = Crc32(map_ + meta_offset, meta_size); actual != meta_crc) {
     return absl::DataLossError(
