@@ -29,6 +29,18 @@ absl::Status CheckPositive(const std::string& prefix, const char* what, int valu
   return absl::InvalidArgumentError(absl::StrCat(prefix, ": ", what, " must be >= 1, got ", value));
 }
 
+// The dimensions both convolution kinds take, each >= 1.
+absl::Status CheckConvDims(const std::string& prefix, int in_channels, int out_channels,
+                           int kernel_size, int stride) {
+  for (auto [what, v] : {std::pair<const char*, int>{"in_channels", in_channels},
+                         {"out_channels", out_channels},
+                         {"kernel_size", kernel_size},
+                         {"stride", stride}}) {
+    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+  }
+  return absl::OkStatus();
+}
+
 // col[(c*K + j), b*Tout + o] = in[c, b*T + o*stride + j - pad], zero outside [0, T).
 void Im2Col(const float* in, int cin, int batch, int t, int k, int stride, int pad, int tout,
             float* col) {
@@ -180,11 +192,9 @@ void AddRows(const float* bias, int64_t m, int64_t n, float* out) {
 absl::StatusOr<Conv1d> Conv1d::Load(const WeightsFile& weights, const std::string& prefix,
                                     int in_channels, int out_channels, int kernel_size, int stride,
                                     int padding) {
-  for (auto [what, v] : {std::pair<const char*, int>{"in_channels", in_channels},
-                         {"out_channels", out_channels},
-                         {"kernel_size", kernel_size},
-                         {"stride", stride}}) {
-    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+  if (absl::Status s = CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride);
+      !s.ok()) {
+    return s;
   }
   Conv1d conv;
   conv.cin_ = in_channels;
@@ -231,11 +241,9 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
                                                       const std::string& prefix, int in_channels,
                                                       int out_channels, int kernel_size, int stride,
                                                       int padding) {
-  for (auto [what, v] : {std::pair<const char*, int>{"in_channels", in_channels},
-                         {"out_channels", out_channels},
-                         {"kernel_size", kernel_size},
-                         {"stride", stride}}) {
-    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+  if (absl::Status s = CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride);
+      !s.ok()) {
+    return s;
   }
   if (padding < 0) {
     return absl::InvalidArgumentError(absl::StrCat(prefix, ": padding must be >= 0"));
