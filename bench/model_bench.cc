@@ -30,6 +30,7 @@ ABSL_FLAG(int, threads, 0,
           "Threads for the encoder rows and the U-Net/chunk maths (0: all CPUs, as "
           "torch_bench.py's default).");
 ABSL_FLAG(bool, bf16, false, "Also measure the encoder's bf16 speed mode.");
+ABSL_FLAG(std::string, unet_batches, "1,8,16,32", "Batch sizes of the U-Net step rows.");
 
 namespace {
 
@@ -157,7 +158,17 @@ int main(int argc, char** argv) {
   const int n = policy.chunk_size();
   if (wanted("unet")) {
     const double macs = UnetMacsPerSample(policy.weights(), config);
-    for (int batch : {1, 8, 16, 32}) {
+    std::vector<int> batches;
+    for (absl::string_view part :
+         absl::StrSplit(absl::GetFlag(FLAGS_unet_batches), ',', absl::SkipEmpty())) {
+      int b;
+      if (!absl::SimpleAtoi(part, &b) || b < 1 || b > 4096) {
+        std::cerr << "model_bench: --unet_batches: '" << part << "' is not a batch size\n";
+        return 1;
+      }
+      batches.push_back(b);
+    }
+    for (int batch : batches) {
       std::vector<float> cond(int64_t{batch} * obs_size), x(int64_t{batch} * n), eps(x.size());
       rng.Fill(cond.data(), cond.size());
       rng.Fill(x.data(), x.size());

@@ -15,6 +15,7 @@ namespace {
 // columns that the product is a weight stream, and the broadcast kernel would spend its
 // registers on partial vectors.
 constexpr int64_t kDotMaxColumns = 16;
+
 // Below this many multiply-adds a product runs on the calling thread: waking a worker costs a
 // few microseconds.
 constexpr int64_t kMinParallelMacs = 1 << 17;
@@ -133,60 +134,44 @@ bool GemmRoundsBf16Activations() {
   return bf16_dot;
 }
 
-void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
-                    const ParallelFor* parallel, GemmKernel kernel) {
-  const int64_t m = a.rows, k = a.cols;
-  if (m == 0 || n == 0 || k == 0) return;
+TransposedB::Layout TransposedB::For(const WeightMatrix& a, int64_t n, GemmKernel kernel) {
   const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
-  const bool dot = avx512 && n <= kDotMaxColumns;
-  const bool bf16_dot = dot && a.dtype == DType::kBF16 && GemmRoundsBf16Activations();
-
-  // B^T for the dot kernel, made once and shared read-only by every task.
-  // Its rows are padded to an odd number of cache lines: a row stride that is a multiple of
-  // 4 KB (K = 1024, 2048, 5120 floats...) would put every row in the same L1 sets.
-  thread_local std::vector<float> bt_buffer;
-  const float* bt = nullptr;
-  const int64_t ldbt = ((k + 15) / 16 | 1) * 16;
-  // The bf16 kernel's B^T, rounded; its row stride likewise an odd number of cache lines.
-  thread_local std::vector<uint16_t> bt16_buffer;
-  const int64_t ldbt16 = ((k + 31) / 32 | 1) * 32;
-  const uint16_t* bt16 = nullptr;  // Tasks must use this pointer: on a worker, the name
-                                   // bt16_buffer would be that thread's own (empty) buffer.
-  if (bf16_dot) {
-    bt16_buffer.resize(size_t(n * ldbt16));
-    for (int64_t i = 0; i < k; ++i)
-      for (int64_t j = 0; j < n; ++j) bt16_buffer[j * ldbt16 + i] = FloatToBf16(b[i * n + j]);
-    bt16 = bt16_buffer.data();
-  } else if (dot) {
-    bt_buffer.resize(size_t(n * ldbt));
-    for (int64_t i = 0; i < k; ++i)
-      for (int64_t j = 0; j < n; ++j) bt_buffer[j * ldbt + i] = b[i * n + j];
-    bt = bt_buffer.data();
+  if (!avx512) return Layout::kNone;
+  if (a.dtype == DType::kBF16 && n <= kGemmBf16DotMaxColumns && GemmRoundsBf16Activations()) {
+    return Layout::kBf16;
   }
-  // The broadcast kernel's packed B panel, likewise shared (64-byte aligned for its loads).
-  thread_local std::vector<float> panel_buffer;
-  const float* panel = nullptr;
-  if (avx512 && !dot) {
-    panel_buffer.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
-    float* aligned = panel_buffer.data();
-    while (reinterpret_cast<uintptr_t>(aligned) % 64 != 0) ++aligned;
-    gemm_avx512::PackPanel(b, k, n, aligned);
-    panel = aligned;
+  return n <= kDotMaxColumns ? Layout::kF32 : Layout::kNone;
+}
+
+// Row strides are padded to an odd number of cache lines: a stride that is a multiple of 4 KB
+// (K = 1024, 2048, 5120 floats...) would put every row in the same L1 sets.
+void TransposedB::Reset(Layout layout, int64_t k, int64_t n) {
+  layout_ = layout;
+  k_ = k;
+  n_ = n;
+  if (layout == Layout::kBf16) {
+    stride_ = ((k + 31) / 32 | 1) * 32;
+    bf16_.resize(size_t(n * stride_));
+  } else {
+    stride_ = ((k + 15) / 16 | 1) * 16;
+    f32_.resize(size_t(n * stride_));
   }
+}
 
-  auto rows = [&](int64_t m0, int64_t m1) {
-    if (!avx512) {
-      PortableRows(a, m0, m1, b, n, out);
-    } else if (bf16_dot) {
-      gemm_avx512::DotRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, bt16, ldbt16,
-                               n, out);
-    } else if (dot) {
-      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, bt, ldbt, n, out);
-    } else {
-      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, panel, n, out);
-    }
-  };
+void TransposedB::SetRow(int64_t j, const float* values) {
+  if (layout_ == Layout::kBf16) {
+    uint16_t* row = bf16_.data() + j * stride_;
+    for (int64_t i = 0; i < k_; ++i) row[i] = FloatToBf16(values[i]);
+  } else {
+    std::memcpy(f32_.data() + j * stride_, values, size_t(k_) * sizeof(float));
+  }
+}
 
+namespace {
+
+// Splits the rows of out over `parallel` and runs rows(m0, m1) on each part.
+template <typename Rows>
+void SplitRows(int64_t m, int64_t k, int64_t n, const ParallelFor* parallel, const Rows& rows) {
   const int threads = ParallelThreads(parallel);
   if (threads <= 1 || m * k * n < kMinParallelMacs) {
     rows(0, m);
@@ -200,6 +185,65 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
   (*parallel)(static_cast<int>((m + per_task - 1) / per_task), [&](int t) {
     const int64_t m0 = t * per_task;
     rows(m0, std::min(m, m0 + per_task));
+  });
+}
+
+}  // namespace
+
+void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, float* out,
+                              const ParallelFor* parallel) {
+  const int64_t m = a.rows, k = a.cols, n = bt.n();
+  if (m == 0 || n == 0 || k == 0) return;
+  if (bt.layout() == TransposedB::Layout::kBf16) {
+    const uint16_t* b16 = bt.bf16();  // Tasks run on other threads: capture data, not names.
+    SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+      gemm_avx512::DotRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, b16,
+                               bt.stride(), n, out);
+    });
+  } else {
+    const float* b32 = bt.f32();
+    SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, b32, bt.stride(), n,
+                           out);
+    });
+  }
+}
+
+void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
+                    const ParallelFor* parallel, GemmKernel kernel) {
+  const int64_t m = a.rows, k = a.cols;
+  if (m == 0 || n == 0 || k == 0) return;
+  const TransposedB::Layout layout = TransposedB::For(a, n, kernel);
+  if (layout != TransposedB::Layout::kNone) {
+    // B^T made on this thread; thread_local so repeated products reuse the storage.
+    thread_local TransposedB bt;
+    thread_local std::vector<float> column;
+    bt.Reset(layout, k, n);
+    column.resize(size_t(k));
+    for (int64_t j = 0; j < n; ++j) {
+      for (int64_t i = 0; i < k; ++i) column[i] = b[i * n + j];
+      bt.SetRow(j, column.data());
+    }
+    GemmAccumulateTransposed(a, bt, out, parallel);
+    return;
+  }
+  const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
+  // The broadcast kernel's packed B panel, shared by every task (64-byte aligned for its loads).
+  thread_local std::vector<float> panel_buffer;
+  const float* panel = nullptr;
+  if (avx512) {
+    panel_buffer.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
+    float* aligned = panel_buffer.data();
+    while (reinterpret_cast<uintptr_t>(aligned) % 64 != 0) ++aligned;
+    gemm_avx512::PackPanel(b, k, n, aligned);
+    panel = aligned;
+  }
+  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+    if (avx512) {
+      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, panel, n, out);
+    } else {
+      PortableRows(a, m0, m1, b, n, out);
+    }
   });
 }
 

@@ -14,6 +14,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <vector>
 
 #include "model/parallel.h"
 #include "model/weights_file.h"
@@ -44,14 +45,56 @@ enum class GemmKernel {
 // True when kAuto picks the AVX-512 kernels on this machine.
 bool GemmUsesAvx512();
 
-// True when kAuto multiplies bf16 weights at few columns (n <= 16) by b rounded to bf16
-// (VDPBF16PS), as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0; accumulation stays fp32.
+// True when kAuto multiplies bf16 weights by b rounded to bf16 (VDPBF16PS) for products of
+// up to kGemmBf16DotMaxColumns columns, as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0;
+// accumulation stays fp32.
 bool GemmRoundsBf16Activations();
+// VDPBF16PS does two multiply-adds per lane per instruction, so its dot kernel stays ahead of
+// the fp32 broadcast kernel up to this width (measured at U-Net B=16: 214 against 106
+// GFLOP/s); its rounded B^T (n x K bf16) is then a few MB at most.
+inline constexpr int64_t kGemmBf16DotMaxColumns = 512;
 
 // out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
 // (may be null) splits the rows of out. out must not overlap b.
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
                     const ParallelFor* parallel = nullptr, GemmKernel kernel = GemmKernel::kAuto);
+
+// The dot kernels read B transposed: n rows of K values, float or rounded to bf16. A producer
+// that can write those rows directly (a convolution's receptive fields) fills a TransposedB
+// and calls GemmAccumulateTransposed, saving GemmAccumulate's own pass over B: at batch 1 that
+// pass ran on one thread while the other waited, a sixth of a U-Net step.
+class TransposedB {
+ public:
+  enum class Layout { kNone, kF32, kBf16 };
+
+  // The layout GemmAccumulate would use for a times n columns: kNone = it wants B row-major.
+  static Layout For(const WeightMatrix& a, int64_t n, GemmKernel kernel = GemmKernel::kAuto);
+
+  // Sizes the storage (kept across calls) for n rows of k values; rows past k are zero.
+  void Reset(Layout layout, int64_t k, int64_t n);
+  // Row j's k values, stored (rounded to bf16 in the kBf16 layout).
+  void SetRow(int64_t j, const float* values);
+  // For kF32 producers that write row j in place (k floats).
+  float* MutableF32Row(int64_t j) { return f32_.data() + j * stride_; }
+
+  Layout layout() const { return layout_; }
+  int64_t k() const { return k_; }
+  int64_t n() const { return n_; }
+  int64_t stride() const { return stride_; }
+  const float* f32() const { return f32_.data(); }
+  const uint16_t* bf16() const { return bf16_.data(); }
+
+ private:
+  Layout layout_ = Layout::kNone;
+  int64_t k_ = 0, n_ = 0, stride_ = 0;
+  std::vector<float> f32_;
+  std::vector<uint16_t> bf16_;
+};
+
+// out[M, N] += a[M, K] * B, with B given by bt (made for this a: bt.layout() == For(a, n),
+// not kNone; bt.k() == K).
+void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, float* out,
+                              const ParallelFor* parallel = nullptr);
 
 }  // namespace diffclone
 

@@ -21,11 +21,13 @@ inline __mmask16 TailMask(int64_t count) { return static_cast<__mmask16>((1u << 
 // 16 elements of A as floats: full and masked (tail) loads, per stored type.
 struct F32 {
   using T = float;
+  static constexpr bool kInPlace = true;
   static __m512 Load(const T* p) { return _mm512_loadu_ps(p); }
   static __m512 Load(const T* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
 };
 struct F16 {
   using T = uint16_t;
+  static constexpr bool kInPlace = false;
   static __m512 Load(const T* p) {
     return _mm512_cvtph_ps(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)));
   }
@@ -35,6 +37,7 @@ struct F16 {
 };
 struct BF16 {  // bfloat16 is the top half of a float: widen and shift.
   using T = uint16_t;
+  static constexpr bool kInPlace = false;
   static __m512 Widen(__m256i v) {
     return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(v), 16));
   }
@@ -171,8 +174,9 @@ DIFFCLONE_BF16_TARGET void DpRowBlock(const uint16_t* a, int64_t lda, int64_t k,
 }
 
 // ---------------------------------------------------------------------------------------------
-// Broadcast kernel (wide panels). For a block of kKc steps of K, MR rows of A are widened and
-// packed k-major (pack[kk * MR + r]); each MR x (16*NV) tile of out is then kept in registers
+// Broadcast kernel (wide panels). For a block of kKc steps of K, MR rows of A are read in place
+// (f32) or widened and packed k-major (pack[kk * MR + r]; measured, the scatter that packs f32
+// rows cost a third of the B=16 step); each MR x (16*NV) tile of out is then kept in registers
 // while every k broadcasts MR values of A against NV vectors of a B row. B's kKc x N panel is
 // reused by every row block from L2 (the two SMT threads share it).
 
@@ -181,9 +185,13 @@ constexpr int kNv = 4;        // 16-float vectors per tile row (64 columns).
 constexpr int64_t kKc = 256;  // K block: a 256 x 256-column B panel is 256 KB.
 
 // pb: kc rows of 64 floats (one 64-column strip of the packed B panel, zero-padded past n).
+// A's value for row r and step kk is pa[r * sr + kk * sk]: the packed layout (sr = 1, sk = MR)
+// or f32 weights in place (sr = lda, sk = 1), which broadcasts straight from the weight rows.
 template <int MR, int NV>
-void BroadcastTile(const float* pa, int64_t kc, const float* pb, float* c, int64_t ldc,
-                   __mmask16 last) {
+void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const float* pb, float* c,
+                   int64_t ldc, __mmask16 last) {
+  const float* rows[MR];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) rows[r] = pa + r * sr;
   __m512 acc[MR][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
     _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v) acc[r][v] =
@@ -195,7 +203,7 @@ void BroadcastTile(const float* pa, int64_t kc, const float* pb, float* c, int64
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] =
         _mm512_load_ps(pb + kk * 16 * kNv + 16 * v);
     _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
-      const __m512 av = _mm512_set1_ps(pa[kk * MR + r]);
+      const __m512 av = _mm512_set1_ps(rows[r][kk * sk]);
       _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
           _mm512_fmadd_ps(av, bv[v], acc[r][v]);
     }
@@ -207,7 +215,8 @@ void BroadcastTile(const float* pa, int64_t kc, const float* pb, float* c, int64
   }
 }
 
-using TileFn = void (*)(const float*, int64_t, const float*, float*, int64_t, __mmask16);
+using TileFn = void (*)(const float*, int64_t, int64_t, int64_t, const float*, float*, int64_t,
+                        __mmask16);
 
 template <int MR>
 TileFn TileFor(int nv) {
@@ -270,12 +279,24 @@ void BroadcastRowsT(const void* av, int64_t lda, int64_t k, int64_t m0, int64_t 
     const float* panel = pb + k0 * npad;
     for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
       const int mr = static_cast<int>(Min(kMr, m1 - r0));
-      PackRows<E>(a + r0 * lda + k0, lda, mr, kc, pack);
+      // f32 rows are broadcast in place; half rows are widened into the pack first.
+      const float* pa;
+      int64_t sr, sk;
+      if constexpr (E::kInPlace) {
+        pa = reinterpret_cast<const float*>(a + r0 * lda + k0);
+        sr = lda;
+        sk = 1;
+      } else {
+        PackRows<E>(a + r0 * lda + k0, lda, mr, kc, pack);
+        pa = pack;
+        sr = 1;
+        sk = mr;
+      }
       for (int64_t j = 0; j < n; j += kStrip) {
         const int64_t cols = Min(kStrip, n - j);
         const int nv = static_cast<int>((cols + 15) / 16);
         const __mmask16 last = TailMask(cols - 16 * (nv - 1));
-        TileFor(mr, nv)(pack, kc, panel + j * kc, out + r0 * n + j, n, last);
+        TileFor(mr, nv)(pa, sr, sk, kc, panel + j * kc, out + r0 * n + j, n, last);
       }
     }
   }

@@ -221,15 +221,42 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
                      const ParallelFor* parallel) const {
   const int tout = OutputLength(t);
   const int64_t n = int64_t(batch) * tout;
-  const float* cols = in;
-  if (!(k_ == 1 && stride_ == 1 && pad_ == 0)) {
-    Im2Col(in, cin_, batch, t, k_, stride_, pad_, tout, scratch);
-    cols = scratch;
-  }
   if (accumulate) {
     AddRows(bias_.data, cout_, n, out);
   } else {
     FillRows(bias_.data, cout_, n, out);
+  }
+  const TransposedB::Layout layout = TransposedB::For(weight_, n);
+  if (layout != TransposedB::Layout::kNone) {
+    // The dot kernels' B^T straight from the input: row b*Tout + o is output o's receptive
+    // field, [c * K + j] = in[c, b*T + o*stride + j - pad] (zero outside [0, T)).
+    thread_local TransposedB bt;
+    thread_local std::vector<float> field;
+    const int64_t kdim = int64_t(cin_) * k_, nin = int64_t(batch) * t;
+    bt.Reset(layout, kdim, n);
+    field.resize(size_t(kdim));
+    for (int b = 0; b < batch; ++b) {
+      for (int o = 0; o < tout; ++o) {
+        const int64_t j = int64_t(b) * tout + o;
+        float* row = layout == TransposedB::Layout::kF32 ? bt.MutableF32Row(j) : field.data();
+        const int s0 = o * stride_ - pad_;
+        const int lo = std::clamp(-s0, 0, k_), hi = std::clamp(t - s0, lo, k_);
+        const float* src = in + int64_t(b) * t + s0;
+        for (int c = 0; c < cin_; ++c, row += k_, src += nin) {
+          for (int i = 0; i < lo; ++i) row[i] = 0.0f;
+          for (int i = lo; i < hi; ++i) row[i] = src[i];
+          for (int i = hi; i < k_; ++i) row[i] = 0.0f;
+        }
+        if (layout == TransposedB::Layout::kBf16) bt.SetRow(j, field.data());
+      }
+    }
+    GemmAccumulateTransposed(weight_, bt, out, parallel);
+    return;
+  }
+  const float* cols = in;
+  if (!(k_ == 1 && stride_ == 1 && pad_ == 0)) {
+    Im2Col(in, cin_, batch, t, k_, stride_, pad_, tout, scratch);
+    cols = scratch;
   }
   GemmAccumulate(weight_, cols, n, out, parallel);
 }

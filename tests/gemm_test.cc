@@ -66,7 +66,7 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
   // Where the kernel multiplies bf16 weights by bf16-rounded activations (gemm.h), the
   // reference uses the same rounded b: this checks the kernel's sums, not the rounding.
   std::vector<float> bref = b;
-  if (dtype == DType::kBF16 && kernel == GemmKernel::kAuto && n <= 16 &&
+  if (dtype == DType::kBF16 && kernel == GemmKernel::kAuto && n <= kGemmBf16DotMaxColumns &&
       GemmRoundsBf16Activations()) {
     for (float& v : bref) {
       uint32_t u;
@@ -93,6 +93,12 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
     ASSERT_NEAR(out[i], expect[i], 1e-5 * (1 + scale))
         << "dtype=" << DTypeName(dtype) << " m=" << m << " k=" << k << " n=" << n << " pad=" << pad
         << " kernel=" << int(kernel) << " at " << i;
+  }
+}
+
+TEST(GemmTest, Bf16OnBothSidesOfTheDotKernelWidth) {
+  for (int64_t n : {kGemmBf16DotMaxColumns, kGemmBf16DotMaxColumns + 1}) {
+    ExpectMatches(DType::kBF16, /*m=*/7, /*k=*/33, n, /*pad=*/1, GemmKernel::kAuto, nullptr);
   }
 }
 
