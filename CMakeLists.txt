@@ -43,10 +43,20 @@ if(DIFFCLONE_WITH_DNNL)
   endif()
 endif()
 
+# The network side: gRPC 1.51 + Protobuf 3.21 (CMake configs from Debian), cpp-httplib for
+# the metrics endpoint (pkg-config only).
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+
 # The Python used for the export and reference tools: Debian's, which has python3-torch.
 set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvision and PIL")
 
 add_subdirectory(model)
+add_subdirectory(proto)
+add_subdirectory(server)
+add_subdirectory(client)
 if(DIFFCLONE_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)

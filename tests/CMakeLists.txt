@@ -15,12 +15,18 @@ foreach(size tiny full)
                        LABELS "${size};python" TIMEOUT 1800)
 endforeach()
 
+# Libraries beyond the model core, per test (the rest link diffclone_model only).
+set(DIFFCLONE_TEST_LIBS_metrics_test diffclone_metrics)
+set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
+set(DIFFCLONE_TEST_LIBS_server_test diffclone_server_core diffclone_loadgen_core PkgConfig::HTTPLIB)
+
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
 file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
 foreach(src ${DIFFCLONE_TEST_SOURCES})
   get_filename_component(name ${src} NAME_WE)
   add_executable(${name} ${src} test_util.cc)
-  target_link_libraries(${name} PRIVATE diffclone_model GTest::gtest GTest::gtest_main GTest::gmock ZLIB::ZLIB)
+  target_link_libraries(${name} PRIVATE diffclone_model ${DIFFCLONE_TEST_LIBS_${name}} GTest::gtest
+                        GTest::gtest_main GTest::gmock ZLIB::ZLIB)
   target_compile_definitions(${name} PRIVATE
     DIFFCLONE_TESTDATA="${DIFFCLONE_TESTDATA}"
     DIFFCLONE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"

@@ -191,10 +191,10 @@ def scheduler_cases():
 
 # --- main -----------------------------------------------------------------------------------
 
-def run_export(ck, out, encoder, dtype, name):
+def run_export(ck, out, encoder, dtype, name, task="pour"):
     cmd = [sys.executable, os.path.join(HERE, "export.py"), "--agent", f"{ck}/Agent.pth",
            "--stats", f"{ck}/policy_stats.pkl", "--config", f"{ck}/hydra.yaml",
-           "--encoder", encoder, "--out", out, "--dtype", dtype, "--task", "pour", "--name", name]
+           "--encoder", encoder, "--out", out, "--dtype", dtype, "--task", task, "--name", name]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -318,6 +318,9 @@ def build(size, out, photos):
         for dt in ("bf16", "f16"):
             jobs.append((f"model_{dt}.bin", run_export(ck, f"{out}/model_{dt}.bin", enc_file, dt,
                                                        f"parity-{size}-{dt}")))
+        if size == "tiny":  # A second task, for serving two models side by side.
+            jobs.append(("model_scoop.bin", run_export(ck, f"{out}/model_scoop.bin", enc_file,
+                                                       "f16", "parity-tiny-scoop", task="scoop")))
         if deltas is not None:
             jobs.append(("model_deltas.bin", run_export(ck, f"{out}/model_deltas.bin",
                                                         f"{ck}/deltas_encoder.pth", "f32",

@@ -1,0 +1,382 @@
+// diffclone_loadgen: a ghz-compatible load generator for the diffclone.v1.Policy service.
+#include <signal.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <fstream>
+#include <iostream>
+#include <iterator>
+#include <memory>
+#include <optional>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <google/protobuf/util/json_util.h>
+#include <grpcpp/client_context.h>
+#include <nlohmann/json.hpp>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/strings/str_cat.h"
+#include "absl/time/time.h"
+#include "client/loadgen/flag_check.h"
+#include "client/loadgen/ghz_report.h"
+#include "client/loadgen/load_runner.h"
+#include "client/loadgen/request_builder.h"
+#include "diffclone/v1/policy.grpc.pb.h"
+
+ABSL_FLAG(std::string, target, "",
+          "Server address, HOST:PORT (any gRPC target). Required; a single positional "
+          "HOST:PORT, as ghz takes it, works too. Plaintext (ghz's --insecure).");
+ABSL_FLAG(std::string, call, "Act",
+          "Act or Control; ghz's full names diffclone.v1.Policy.Act / "
+          "diffclone.v1.Policy.Control (also with '/') are accepted.");
+ABSL_FLAG(int, c, 50, "Concurrency: workers, each making calls back to back (as ghz's -c).");
+ABSL_FLAG(int64_t, n, 200, "Total calls to make, over all workers (as ghz's -n). Ignored with -z.");
+ABSL_FLAG(absl::Duration, z, absl::ZeroDuration(),
+          "Duration, e.g. 10s or 2m: make calls for this long instead of -n. No call starts "
+          "after it; calls in flight finish and count (ghz's --duration-stop=wait).");
+ABSL_FLAG(double, rps, 0,
+          "Global limit on call starts per second over all workers (0: none). Calls follow a "
+          "fixed schedule; when all workers are busy, late calls start as soon as one frees.");
+ABSL_FLAG(std::optional<absl::Duration>, t, std::nullopt,
+          "Per-call timeout, as ghz's -t: 20s when neither -t nor --timeout is given; 0: none.");
+ABSL_FLAG(std::optional<absl::Duration>, timeout, std::nullopt, "Same as -t.");
+ABSL_FLAG(absl::Duration, connect_timeout, absl::Seconds(10),
+          "How long to wait for the connections before giving up (exit status 1).");
+ABSL_FLAG(int64_t, skipFirst, 0,
+          "Leave the first N calls to complete out of the report (warm-up), as ghz's "
+          "--skipFirst.");
+ABSL_FLAG(int, connections, 1,
+          "TCP connections (channels), 1..-c; worker i uses connection i mod N.");
+ABSL_FLAG(int64_t, stream_call_count, 0,
+          "Control only: calls made on one stream before the worker closes it and opens a new "
+          "one (0: one stream per worker for the whole run).");
+ABSL_FLAG(std::string, model, "", "Model name (default: the server's default model).");
+ABSL_FLAG(std::string, image, "",
+          "JPEG or PNG file sent as the observation's image bytes on every call (decoded by "
+          "the server). Without it, a zero image embedding is sent.");
+ABSL_FLAG(std::string, joints, "",
+          "Joint positions in radians, comma-separated, joint_dim values (default: zeros).");
+ABSL_FLAG(bool, embedding_zeros, false,
+          "Send a zero image embedding (embedding_dim zeros): the default without --image; "
+          "excludes --image.");
+ABSL_FLAG(int, steps, 0, "Denoising steps (0: the model's default).");
+ABSL_FLAG(std::string, scheduler, "", "ddpm or ddim (default: the model's).");
+ABSL_FLAG(int, samples, 1,
+          "Action chunks per observation (num_samples): each call reads them all.");
+ABSL_FLAG(std::optional<uint64_t>, seed, std::nullopt,
+          "Noise seed sent with every call (unset: the server draws one per request).");
+ABSL_FLAG(std::string, format, "text",
+          "text (ghz's summary), json (ghz's JSON report) or pretty (the same, indented).");
+ABSL_FLAG(std::string, output, "", "Write the report to this file instead of stdout.");
+
+namespace {
+
+namespace lg = diffclone::loadgen;
+namespace v1 = diffclone::v1;
+
+constexpr int kExitUnreachable = 1;
+constexpr int kExitUsage = 2;
+
+constexpr char kUsage[] = R"(ghz-compatible load generator for the diffclone.v1.Policy service.
+
+  diffclone_loadgen --target HOST:PORT [--call Act|Control] [-c 50] [-n 200 | -z 10s]
+                    [--rps R] [-t 20s] [--image FILE | --embedding_zeros] [--format json]
+
+What a call is (the unit that -n counts, --rps paces and the latencies measure):
+  Act      one Act RPC: the observation sent, all --samples action chunks received, the
+           final status read. Same as a ghz call of diffclone.v1.Policy.Act, except that an
+           OK status with a chunk count other than --samples counts as Unknown.
+  Control  one observation -> chunks round trip on the worker's long-lived Control stream:
+           the request written, its --samples responses read. This is the latency a robot
+           sees in closed loop, not the whole-stream time ghz reports for a bidi RPC. Each
+           worker keeps one stream for the run (--stream_call_count N: reopens it after N
+           calls). Opening a stream counts in the first call on it; closing is not timed.
+           A failed call ends its stream and the next call opens a new one. -t bounds each
+           call; a call over it is cancelled (with its stream) and counts as DeadlineExceeded.
+           A response for another request than the one in flight counts as Internal, a stream
+           the server ends before all chunks arrive as Unknown.
+
+The request: the model's shape comes from GetModelInfo; joints default to zeros and, without
+--image, the observation is a zero image embedding. The same request is sent on every call.
+
+The report follows ghz: count, average, rps and the status/error distributions include failed
+calls; fastest, slowest, the histogram and the percentiles (nearest rank, over OK calls) do
+not. rps = count / total, total being the run's wall time. --format json writes ghz's JSON
+(durations in ns, histogram marks in s) plus batchSizeDistribution (responses by the server
+batch size that computed them) and serverTimingsMs (mean queue/decode/encode/denoise/total).
+
+Exit status: 0 when the run completed (failed calls are in the report), 1 when the server
+could not be reached (no connection, or GetModelInfo failed) or the report could not be
+written, 2 on bad usage (flags, or a request the model cannot take).)";
+
+std::atomic<bool> g_cancel{false};
+
+void OnSigint(int) { g_cancel.store(true); }
+
+void InstallSigintHandler() {
+  struct sigaction action = {};
+  action.sa_handler = OnSigint;
+  sigemptyset(&action.sa_mask);
+  // A second Ctrl-C kills the process, for when the calls in flight take too long.
+  action.sa_flags = SA_RESETHAND;
+  sigaction(SIGINT, &action, nullptr);
+}
+
+int UsageError(absl::string_view message) {
+  std::cerr << "diffclone_loadgen: " << message << "\n";
+  return kExitUsage;
+}
+
+int Unreachable(absl::string_view message) {
+  std::cerr << "diffclone_loadgen: " << message << "\n";
+  return kExitUnreachable;
+}
+
+absl::StatusOr<std::string> ReadFileBytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::InvalidArgumentError(absl::StrCat("--image: cannot read ", path));
+  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+}
+
+// What the command line asked for, checked.
+struct Settings {
+  std::string target;
+  lg::LoadOptions load;
+  int connections = 1;
+  lg::RequestSpec request;
+  std::string image_path;
+  std::string format;
+  std::string output;
+};
+
+absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional) {
+  Settings s;
+  s.target = absl::GetFlag(FLAGS_target);
+  if (positional.size() > 2) {
+    return absl::InvalidArgumentError("expected at most one positional argument (HOST:PORT)");
+  }
+  if (positional.size() == 2) {
+    if (!s.target.empty()) {
+      return absl::InvalidArgumentError("give the server either as --target or as HOST:PORT");
+    }
+    s.target = positional[1];
+  }
+  if (s.target.empty()) return absl::InvalidArgumentError("--target HOST:PORT is required");
+
+  absl::StatusOr<lg::CallKind> call = lg::ParseCallKind(absl::GetFlag(FLAGS_call));
+  if (!call.ok()) return call.status();
+  lg::LoadOptions& o = s.load;
+  o.call = *call;
+
+  o.concurrency = absl::GetFlag(FLAGS_c);
+  if (o.concurrency < 1) return absl::InvalidArgumentError("-c must be at least 1");
+  o.duration = absl::GetFlag(FLAGS_z);
+  if (o.duration < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("-z must not be negative");
+  }
+  const int64_t n = absl::GetFlag(FLAGS_n);
+  if (o.duration == absl::ZeroDuration() && n < 1) {
+    return absl::InvalidArgumentError("-n must be at least 1");
+  }
+  o.total = n < 0 ? 0 : static_cast<uint64_t>(n);
+  o.rps = absl::GetFlag(FLAGS_rps);
+  if (!(o.rps >= 0) || !std::isfinite(o.rps)) {
+    return absl::InvalidArgumentError("--rps must be a finite number >= 0");
+  }
+
+  const std::optional<absl::Duration> t = absl::GetFlag(FLAGS_t);
+  const std::optional<absl::Duration> timeout = absl::GetFlag(FLAGS_timeout);
+  if (t && timeout && *t != *timeout) {
+    return absl::InvalidArgumentError("-t and --timeout are the same flag; give one");
+  }
+  o.timeout = t ? *t : timeout ? *timeout : absl::Seconds(20);
+  if (o.timeout < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("-t must not be negative");
+  }
+  o.connect_timeout = absl::GetFlag(FLAGS_connect_timeout);
+  if (o.connect_timeout <= absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("--connect_timeout must be positive");
+  }
+
+  const int64_t skip = absl::GetFlag(FLAGS_skipFirst);
+  if (skip < 0) return absl::InvalidArgumentError("--skipFirst must not be negative");
+  if (o.duration == absl::ZeroDuration() && skip >= n) {
+    return absl::InvalidArgumentError("--skipFirst must be less than -n");
+  }
+  o.skip_first = static_cast<uint64_t>(skip);
+
+  s.connections = absl::GetFlag(FLAGS_connections);
+  if (s.connections < 1 || s.connections > o.concurrency) {
+    return absl::InvalidArgumentError("--connections must be between 1 and -c");
+  }
+  const int64_t per_stream = absl::GetFlag(FLAGS_stream_call_count);
+  if (per_stream < 0) return absl::InvalidArgumentError("--stream_call_count must not be negative");
+  if (per_stream > 0 && o.call != lg::CallKind::kControl) {
+    return absl::InvalidArgumentError("--stream_call_count applies to --call Control only");
+  }
+  o.stream_call_count = static_cast<uint64_t>(per_stream);
+
+  lg::RequestSpec& r = s.request;
+  r.model = absl::GetFlag(FLAGS_model);
+  s.image_path = absl::GetFlag(FLAGS_image);
+  r.embedding_zeros = absl::GetFlag(FLAGS_embedding_zeros);
+  if (!s.image_path.empty() && r.embedding_zeros) {
+    return absl::InvalidArgumentError("--image and --embedding_zeros exclude each other");
+  }
+  if (!s.image_path.empty()) {
+    absl::StatusOr<std::string> bytes = ReadFileBytes(s.image_path);
+    if (!bytes.ok()) return bytes.status();
+    if (!lg::IsJpegOrPng(*bytes)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--image: ", s.image_path, " is not a JPEG or PNG file"));
+    }
+    r.image = *std::move(bytes);
+  }
+  if (const std::string joints = absl::GetFlag(FLAGS_joints); !joints.empty()) {
+    absl::StatusOr<std::vector<float>> values = lg::ParseJoints(joints);
+    if (!values.ok()) return values.status();
+    r.joints = *std::move(values);
+  }
+  const int steps = absl::GetFlag(FLAGS_steps);
+  if (steps < 0) return absl::InvalidArgumentError("--steps must not be negative");
+  r.num_inference_steps = static_cast<uint32_t>(steps);
+  absl::StatusOr<v1::Scheduler> scheduler = lg::ParseScheduler(absl::GetFlag(FLAGS_scheduler));
+  if (!scheduler.ok()) return scheduler.status();
+  r.scheduler = *scheduler;
+  const int samples = absl::GetFlag(FLAGS_samples);
+  if (samples < 1) return absl::InvalidArgumentError("--samples must be at least 1");
+  r.num_samples = static_cast<uint32_t>(samples);
+  r.seed = absl::GetFlag(FLAGS_seed);
+
+  s.format = absl::GetFlag(FLAGS_format);
+  if (s.format == "summary") s.format = "text";
+  if (s.format != "text" && s.format != "json" && s.format != "pretty") {
+    return absl::InvalidArgumentError("--format must be text, json or pretty");
+  }
+  s.output = absl::GetFlag(FLAGS_output);
+  return s;
+}
+
+// ghz's "options" object, with ghz's key names, plus what only this tool has.
+nlohmann::ordered_json OptionsJson(const Settings& s) {
+  const lg::LoadOptions& o = s.load;
+  nlohmann::ordered_json j;
+  j["call"] = std::string(lg::CallName(o.call));
+  j["host"] = s.target;
+  j["insecure"] = true;
+  if (o.rps > 0) j["rps"] = o.rps;
+  j["concurrency"] = o.concurrency;
+  if (o.duration == absl::ZeroDuration()) j["total"] = o.total;
+  j["connections"] = s.connections;
+  if (o.duration > absl::ZeroDuration()) j["duration"] = absl::ToInt64Nanoseconds(o.duration);
+  j["timeout"] = absl::ToInt64Nanoseconds(o.timeout);
+  j["dial-timeout"] = absl::ToInt64Nanoseconds(o.connect_timeout);
+  if (o.skip_first > 0) j["skipFirst"] = o.skip_first;
+  if (o.stream_call_count > 0) j["stream-call-count"] = o.stream_call_count;
+  // The request as ghz would show its -d data, less the bulk: the image is named by its file
+  // and the (zero) embedding by its length.
+  v1::ActRequest shown = o.request;
+  shown.mutable_observation()->clear_image();
+  shown.mutable_observation()->clear_embedding();
+  std::string data;
+  if (google::protobuf::util::MessageToJsonString(shown, &data).ok()) {
+    j["data"] = nlohmann::ordered_json::parse(data, nullptr, false);
+  }
+  if (!s.image_path.empty()) {
+    j["image-file"] = s.image_path;
+    j["image-bytes"] = o.request.observation().image().size();
+  } else {
+    j["zero-embedding"] = o.request.observation().embedding_size();
+  }
+  j["binary"] = false;
+  j["CPUs"] = std::thread::hardware_concurrency();
+  return j;
+}
+
+int Run(int argc, char** argv) {
+  absl::SetProgramUsageMessage(kUsage);
+  if (lg::WantsHelp(argc, argv)) {
+    std::cout << lg::HelpText(kUsage, "diffclone_loadgen.cc");
+    return 0;
+  }
+  if (absl::Status s = lg::CheckCommandLine(argc, argv); !s.ok()) return UsageError(s.message());
+  const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  absl::StatusOr<Settings> settings = SettingsFromFlags(positional);
+  if (!settings.ok()) return UsageError(settings.status().message());
+  Settings& s = *settings;
+
+  // Opened before the run so a bad path does not cost a whole run.
+  std::ofstream file;
+  if (!s.output.empty()) {
+    file.open(s.output, std::ios::binary | std::ios::trunc);
+    if (!file) return UsageError(absl::StrCat("--output: cannot write ", s.output));
+  }
+
+  std::vector<std::shared_ptr<grpc::Channel>> channels = lg::MakeChannels(s.target, s.connections);
+  const auto connect_deadline =
+      std::chrono::system_clock::now() + absl::ToChronoNanoseconds(s.load.connect_timeout);
+  for (const auto& channel : channels) {
+    if (!channel->WaitForConnected(connect_deadline)) {
+      return Unreachable(absl::StrCat("cannot connect to ", s.target, " within ",
+                                      absl::FormatDuration(s.load.connect_timeout)));
+    }
+  }
+
+  v1::ModelInfo info;
+  {
+    std::unique_ptr<v1::Policy::Stub> stub = v1::Policy::NewStub(channels[0]);
+    grpc::ClientContext context;
+    context.set_deadline(connect_deadline + std::chrono::seconds(10));
+    v1::GetModelInfoRequest request;
+    request.set_model(s.request.model);
+    const grpc::Status status = stub->GetModelInfo(&context, request, &info);
+    if (status.error_code() == grpc::StatusCode::NOT_FOUND ||
+        status.error_code() == grpc::StatusCode::INVALID_ARGUMENT) {
+      return UsageError(absl::StrCat("--model: ", status.error_message()));
+    }
+    if (!status.ok()) {
+      return Unreachable(absl::StrCat("GetModelInfo on ", s.target, " failed: ",
+                                      lg::ErrorKey(status.error_code(), status.error_message())));
+    }
+  }
+  absl::StatusOr<v1::ActRequest> request = lg::BuildActRequest(s.request, info);
+  if (!request.ok()) return UsageError(request.status().message());
+  s.load.request = *std::move(request);
+
+  InstallSigintHandler();
+  s.load.cancel = &g_cancel;
+  absl::StatusOr<lg::LoadResult> result = lg::RunLoad(s.load, channels);
+  if (!result.ok()) {
+    if (absl::IsInvalidArgument(result.status())) return UsageError(result.status().message());
+    return Unreachable(result.status().message());
+  }
+
+  std::ostream& out = s.output.empty() ? std::cout : file;
+  if (s.format == "text") {
+    out << lg::FormatGhzSummary(result->report);
+  } else {
+    lg::RunInfo run;
+    run.start = result->start;
+    run.date = result->end;
+    run.end_reason = result->end_reason;
+    run.options = OptionsJson(s);
+    lg::WriteGhzJson(result->report, run, s.format == "pretty", out);
+  }
+  out.flush();
+  if (!out) {
+    std::cerr << "diffclone_loadgen: writing the report failed\n";
+    return kExitUnreachable;
+  }
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) { return Run(argc, argv); }

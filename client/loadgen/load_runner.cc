@@ -1,0 +1,436 @@
+#include "client/loadgen/load_runner.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <latch>
+#include <mutex>
+#include <optional>
+#include <thread>
+#include <utility>
+
+#include <grpcpp/client_context.h>
+#include <grpcpp/create_channel.h>
+#include <grpcpp/security/credentials.h>
+#include <grpcpp/support/channel_arguments.h>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/strip.h"
+#include "client/loadgen/pacer.h"
+#include "diffclone/v1/policy.grpc.pb.h"
+
+namespace diffclone::loadgen {
+namespace {
+
+int64_t NanosBetween(Clock::time_point from, Clock::time_point to) {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(to - from).count();
+}
+
+int64_t SteadyNanos(Clock::time_point t) {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(t.time_since_epoch()).count();
+}
+
+ServerSample SampleOf(const v1::ActResponse& r) {
+  ServerSample s;
+  s.batch_size = r.batch_size();
+  s.queue_ms = r.timings().queue_ms();
+  s.decode_ms = r.timings().decode_ms();
+  s.encode_ms = r.timings().encode_ms();
+  s.denoise_ms = r.timings().denoise_ms();
+  s.total_ms = r.timings().total_ms();
+  return s;
+}
+
+// Hands out the run's calls to the workers: how many, and when each may start.
+class Schedule {
+ public:
+  explicit Schedule(const LoadOptions& options) : options_(options) {}
+
+  // Called once, before any worker asks for a call.
+  void Begin(Clock::time_point start) {
+    if (options_.duration > absl::ZeroDuration()) {
+      deadline_ = start + absl::ToChronoNanoseconds(options_.duration);
+    }
+    if (options_.rps > 0) pacer_.emplace(options_.rps, start);
+  }
+
+  // Claims the next call and waits until it may start; false when this worker is done.
+  bool Next() {
+    if (Cancelled()) return false;
+    const uint64_t k = next_.fetch_add(1, std::memory_order_relaxed);
+    if (!deadline_ && k >= options_.total) return false;
+    if (pacer_) {
+      const Clock::time_point release = pacer_->ReleaseTime(k);
+      if (deadline_ && release >= *deadline_) return false;
+      // Slices keep a cancel noticed while waiting for a slot at low rates.
+      for (Clock::time_point now = Clock::now(); now < release; now = Clock::now()) {
+        if (Cancelled()) return false;
+        std::this_thread::sleep_until(std::min(release, now + std::chrono::milliseconds(50)));
+      }
+    }
+    return !deadline_ || Clock::now() < *deadline_;
+  }
+
+  bool saw_cancel() const { return saw_cancel_.load(std::memory_order_relaxed); }
+
+ private:
+  bool Cancelled() {
+    if (options_.cancel == nullptr || !options_.cancel->load(std::memory_order_relaxed)) {
+      return false;
+    }
+    saw_cancel_.store(true, std::memory_order_relaxed);
+    return true;
+  }
+
+  const LoadOptions& options_;
+  std::optional<Clock::time_point> deadline_;
+  std::optional<Pacer> pacer_;
+  std::atomic<uint64_t> next_{0};
+  std::atomic<bool> saw_cancel_{false};
+};
+
+struct Shared {
+  const LoadOptions* options = nullptr;
+  Schedule* schedule = nullptr;
+  Clock::time_point start;  // Written before the workers are released.
+  uint32_t responses_per_call = 1;
+};
+
+void RunActWorker(const Shared& shared, v1::Policy::Stub* stub, CallLog* log) {
+  const LoadOptions& options = *shared.options;
+  const bool has_timeout = options.timeout > absl::ZeroDuration();
+  v1::ActResponse response;
+  while (shared.schedule->Next()) {
+    const Clock::time_point t0 = Clock::now();
+    grpc::ClientContext context;
+    if (has_timeout) {
+      context.set_deadline(std::chrono::system_clock::now() +
+                           absl::ToChronoNanoseconds(options.timeout));
+    }
+    std::unique_ptr<grpc::ClientReader<v1::ActResponse>> reader =
+        stub->Act(&context, options.request);
+    uint32_t received = 0;
+    while (reader->Read(&response)) {
+      log->AddSample(SampleOf(response));
+      ++received;
+    }
+    const grpc::Status status = reader->Finish();
+    const Clock::time_point t1 = Clock::now();
+    if (status.ok() && received != shared.responses_per_call) {
+      // OK with the wrong number of chunks fails the observation for a robot; ghz says OK.
+      log->EndCall(
+          NanosBetween(shared.start, t1), NanosBetween(t0, t1), grpc::StatusCode::UNKNOWN,
+          absl::StrCat("Act returned ", received, " of ", shared.responses_per_call, " responses"));
+      continue;
+    }
+    log->EndCall(NanosBetween(shared.start, t1), NanosBetween(t0, t1), status.error_code(),
+                 status.ok() ? std::string() : status.error_message());
+  }
+}
+
+// A Control worker's stream as the watchdog sees it. gRPC deadlines bound whole RPCs, and a
+// Control stream outlives many calls, so per-call timeouts are enforced by cancelling the
+// stream from a watchdog thread instead.
+struct StreamSlot {
+  static constexpr int64_t kIdle = 0;
+  static constexpr int64_t kExpired = -1;  // The watchdog cancelled the call in flight.
+
+  std::mutex mu;
+  grpc::ClientContext* context = nullptr;  // Guarded by mu.
+  // The call in flight's deadline (steady clock, ns), kIdle, or kExpired. The watchdog moves
+  // it to kExpired and cancels under mu; the worker moves it back to kIdle when the call
+  // ends, and whoever's compare-exchange wins decides whether the call timed out.
+  std::atomic<int64_t> deadline_ns{kIdle};
+};
+
+class Watchdog {
+ public:
+  Watchdog(std::vector<StreamSlot>* slots, absl::Duration timeout)
+      : slots_(slots),
+        tick_(std::clamp(absl::ToChronoMicroseconds(timeout) / 100, std::chrono::microseconds(1000),
+                         std::chrono::microseconds(10000))),
+        thread_([this] { Loop(); }) {}
+  ~Watchdog() {
+    stop_.store(true);
+    thread_.join();
+  }
+
+ private:
+  void Loop() {
+    while (!stop_.load()) {
+      const int64_t now = SteadyNanos(Clock::now());
+      for (StreamSlot& slot : *slots_) {
+        int64_t deadline = slot.deadline_ns.load();
+        if (deadline <= 0 || now < deadline) continue;
+        std::lock_guard<std::mutex> lock(slot.mu);
+        if (slot.deadline_ns.compare_exchange_strong(deadline, StreamSlot::kExpired) &&
+            slot.context != nullptr) {
+          slot.context->TryCancel();
+        }
+      }
+      std::this_thread::sleep_for(tick_);
+    }
+  }
+
+  std::vector<StreamSlot>* slots_;
+  std::chrono::microseconds tick_;
+  std::atomic<bool> stop_{false};
+  std::thread thread_;
+};
+
+class ControlWorker {
+ public:
+  ControlWorker(const Shared& shared, v1::Policy::Stub* stub, StreamSlot* slot, CallLog* log)
+      : shared_(shared), options_(*shared.options), stub_(stub), slot_(slot), log_(log) {}
+
+  void Run() {
+    while (shared_.schedule->Next()) Call();
+    if (stream_) Close();
+  }
+
+ private:
+  void Call() {
+    const Clock::time_point t0 = Clock::now();
+    if (!context_) NewContext();
+    const int64_t armed = Arm(t0);
+    if (!stream_) {
+      stream_ = stub_->Control(context_.get());
+      stream_calls_ = 0;
+    }
+    bool ok = stream_->Write(options_.request);
+    bool in_order = true;
+    uint32_t received = 0;
+    uint64_t got_index = 0;
+    while (ok && received < shared_.responses_per_call) {
+      ok = stream_->Read(&response_);
+      if (!ok) break;
+      // Responses come in request order; another index means the stream is out of step.
+      if (response_.request_index() != stream_calls_) {
+        in_order = false;
+        got_index = response_.request_index();
+        break;
+      }
+      log_->AddSample(SampleOf(response_));
+      ++received;
+    }
+    const bool expired = !Disarm(armed);
+
+    if (ok && in_order && !expired) {
+      const Clock::time_point t1 = Clock::now();
+      log_->EndCall(NanosBetween(shared_.start, t1), NanosBetween(t0, t1), grpc::StatusCode::OK);
+      ++stream_calls_;
+      if (options_.stream_call_count > 0 && stream_calls_ >= options_.stream_call_count) Close();
+      return;
+    }
+
+    // The stream cannot carry further calls: end it and report why this call failed.
+    if (ok) context_->TryCancel();
+    const grpc::Status status = Finish();
+    const Clock::time_point t1 = Clock::now();
+    grpc::StatusCode code = status.error_code();
+    std::string message = status.error_message();
+    if (expired) {
+      code = grpc::StatusCode::DEADLINE_EXCEEDED;
+      message = "Deadline Exceeded";
+    } else if (!in_order) {
+      code = grpc::StatusCode::INTERNAL;
+      message = absl::StrCat("Control response for request ", got_index, " while waiting for ",
+                             stream_calls_);
+    } else if (status.ok()) {
+      code = grpc::StatusCode::UNKNOWN;
+      message = absl::StrCat("Control stream ended after ", received, " of ",
+                             shared_.responses_per_call, " responses");
+    }
+    log_->EndCall(NanosBetween(shared_.start, t1), NanosBetween(t0, t1), code, std::move(message));
+  }
+
+  // Ends the stream between calls; untimed, and its status is not a call's.
+  void Close() {
+    const int64_t armed = Arm(Clock::now());
+    stream_->WritesDone();
+    Finish();
+    Disarm(armed);
+  }
+
+  void NewContext() {
+    auto context = std::make_unique<grpc::ClientContext>();
+    std::lock_guard<std::mutex> lock(slot_->mu);
+    slot_->context = context.get();
+    context_ = std::move(context);
+  }
+
+  grpc::Status Finish() {
+    const grpc::Status status = stream_->Finish();
+    stream_.reset();
+    {
+      std::lock_guard<std::mutex> lock(slot_->mu);
+      slot_->context = nullptr;
+    }
+    context_.reset();
+    return status;
+  }
+
+  // Starts the watchdog's clock for a call that began at t0; returns what Disarm expects.
+  int64_t Arm(Clock::time_point t0) {
+    if (options_.timeout <= absl::ZeroDuration()) return StreamSlot::kIdle;
+    const int64_t deadline = SteadyNanos(t0) + absl::ToInt64Nanoseconds(options_.timeout);
+    slot_->deadline_ns.store(deadline);
+    return deadline;
+  }
+
+  // False when the watchdog got there first: the call timed out and its stream is cancelled.
+  bool Disarm(int64_t armed) {
+    if (armed == StreamSlot::kIdle) return true;
+    return slot_->deadline_ns.compare_exchange_strong(armed, StreamSlot::kIdle);
+  }
+
+  const Shared& shared_;
+  const LoadOptions& options_;
+  v1::Policy::Stub* stub_;
+  StreamSlot* slot_;
+  CallLog* log_;
+  std::unique_ptr<grpc::ClientContext> context_;
+  std::unique_ptr<grpc::ClientReaderWriter<v1::ActRequest, v1::ActResponse>> stream_;
+  uint64_t stream_calls_ = 0;  // Calls completed on stream_: the next request's index.
+  v1::ActResponse response_;
+};
+
+}  // namespace
+
+absl::string_view CallName(CallKind kind) {
+  return kind == CallKind::kControl ? "diffclone.v1.Policy.Control" : "diffclone.v1.Policy.Act";
+}
+
+absl::StatusOr<CallKind> ParseCallKind(absl::string_view text) {
+  absl::string_view method = text;
+  absl::ConsumePrefix(&method, "/");
+  if (absl::ConsumePrefix(&method, "diffclone.v1.Policy")) {
+    if (!absl::ConsumePrefix(&method, ".") && !absl::ConsumePrefix(&method, "/")) method = "";
+  }
+  if (method == "Act") return CallKind::kAct;
+  if (method == "Control") return CallKind::kControl;
+  return absl::InvalidArgumentError(absl::StrCat(
+      "--call: '", text, "' is not Act, Control, diffclone.v1.Policy.Act or ",
+      "diffclone.v1.Policy.Control (GetModelInfo and ListModels are not load-tested)"));
+}
+
+absl::Status ValidateLoadOptions(const LoadOptions& o) {
+  if (o.concurrency < 1) return absl::InvalidArgumentError("concurrency (-c) must be at least 1");
+  if (o.duration < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("duration (-z) must not be negative");
+  }
+  if (o.duration == absl::ZeroDuration() && o.total < 1) {
+    return absl::InvalidArgumentError("total (-n) must be at least 1 when no duration is given");
+  }
+  if (!(o.rps >= 0) || !std::isfinite(o.rps)) {
+    return absl::InvalidArgumentError("rps must be a finite number >= 0");
+  }
+  if (o.timeout < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("timeout (-t) must not be negative");
+  }
+  if (o.connect_timeout <= absl::ZeroDuration()) {
+    return absl::InvalidArgumentError("connect_timeout must be positive");
+  }
+  if (o.call != CallKind::kControl && o.stream_call_count > 0) {
+    return absl::InvalidArgumentError("stream_call_count applies to Control calls only");
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
+                                   std::shared_ptr<grpc::Channel> channel) {
+  return RunLoad(options, absl::MakeConstSpan(&channel, 1));
+}
+
+absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
+                                   absl::Span<const std::shared_ptr<grpc::Channel>> channels) {
+  if (absl::Status s = ValidateLoadOptions(options); !s.ok()) return s;
+  if (channels.empty()) return absl::InvalidArgumentError("RunLoad needs at least one channel");
+  const auto connect_deadline =
+      std::chrono::system_clock::now() + absl::ToChronoNanoseconds(options.connect_timeout);
+  std::vector<std::unique_ptr<v1::Policy::Stub>> stubs;
+  for (const std::shared_ptr<grpc::Channel>& channel : channels) {
+    if (channel == nullptr) return absl::InvalidArgumentError("RunLoad: null channel");
+    if (!channel->WaitForConnected(connect_deadline)) {
+      return absl::UnavailableError(
+          absl::StrCat("could not connect within ", absl::FormatDuration(options.connect_timeout)));
+    }
+    stubs.push_back(v1::Policy::NewStub(channel));
+  }
+
+  const int workers = options.concurrency;
+  Schedule schedule(options);
+  Shared shared;
+  shared.options = &options;
+  shared.schedule = &schedule;
+  shared.responses_per_call = std::max<uint32_t>(1, options.request.num_samples());
+
+  std::vector<CallLog> logs(workers);
+  if (options.duration == absl::ZeroDuration()) {
+    const uint64_t per_worker = options.total / workers + 1;
+    for (CallLog& log : logs) {
+      log.Reserve(std::min<uint64_t>(per_worker, 1 << 20), shared.responses_per_call);
+    }
+  }
+  std::vector<StreamSlot> slots(options.call == CallKind::kControl ? workers : 0);
+  std::optional<Watchdog> watchdog;
+  if (options.call == CallKind::kControl && options.timeout > absl::ZeroDuration()) {
+    watchdog.emplace(&slots, options.timeout);
+  }
+
+  std::latch go(1);
+  std::vector<std::thread> threads;
+  threads.reserve(workers);
+  for (int i = 0; i < workers; ++i) {
+    v1::Policy::Stub* stub = stubs[i % stubs.size()].get();
+    threads.emplace_back([&, i, stub] {
+      go.wait();
+      if (options.call == CallKind::kControl) {
+        ControlWorker(shared, stub, &slots[i], &logs[i]).Run();
+      } else {
+        RunActWorker(shared, stub, &logs[i]);
+      }
+    });
+  }
+  LoadResult result;
+  result.start = absl::Now();
+  shared.start = Clock::now();
+  schedule.Begin(shared.start);
+  go.count_down();
+  for (std::thread& t : threads) t.join();
+  const Clock::time_point joined = Clock::now();
+  watchdog.reset();
+  result.end = absl::Now();
+
+  // The run lasts until its last call completes; closing Control streams afterwards is not
+  // part of it.
+  int64_t total_ns = 0;
+  bool any_call = false;
+  for (const CallLog& log : logs) {
+    for (const CallRecord& call : log.calls()) {
+      total_ns = std::max(total_ns, call.end_ns);
+      any_call = true;
+    }
+  }
+  if (!any_call) total_ns = NanosBetween(shared.start, joined);
+  result.report = Summarize(logs, total_ns, options.skip_first);
+  if (schedule.saw_cancel()) {
+    result.end_reason = EndReason::kCancel;
+  } else if (options.duration > absl::ZeroDuration()) {
+    result.end_reason = EndReason::kTimeout;
+  }
+  return result;
+}
+
+std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count) {
+  std::vector<std::shared_ptr<grpc::Channel>> channels;
+  for (int i = 0; i < count; ++i) {
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    channels.push_back(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
+  }
+  return channels;
+}
+
+}  // namespace diffclone::loadgen

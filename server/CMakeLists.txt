@@ -1,0 +1,21 @@
+# The policy server: gRPC service, dynamic batcher, metrics. Knows the model library and the
+# API, nothing of MuJoCo or of clients.
+add_library(diffclone_metrics STATIC metrics.cc metrics_http.cc)
+target_include_directories(diffclone_metrics PUBLIC ${PROJECT_SOURCE_DIR})
+# httplib is public for its compile definitions (CPPHTTPLIB_OPENSSL_SUPPORT, ...): they change
+# its class layouts, so code that uses httplib next to this library (the tests' client) must
+# see the same ones as libcpp-httplib was built with.
+target_link_libraries(diffclone_metrics PUBLIC absl::status absl::statusor absl::strings
+                      PkgConfig::HTTPLIB PRIVATE Threads::Threads)
+
+add_library(diffclone_server_core STATIC
+  batcher.cc model_registry.cc policy_server.cc policy_service.cc request_parser.cc
+  server_metrics.cc)
+target_include_directories(diffclone_server_core PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(diffclone_server_core
+  PUBLIC diffclone_model diffclone_proto diffclone_metrics gRPC::grpc++ absl::time
+  PRIVATE gRPC::grpc++_reflection)
+
+add_executable(diffclone_server main.cc)
+target_link_libraries(diffclone_server PRIVATE diffclone_server_core absl::flags absl::flags_parse
+                      absl::flags_usage)

@@ -1,0 +1,370 @@
+#include "server/batcher.h"
+
+#include <algorithm>
+#include <bit>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+#include "model/preprocess.h"
+
+namespace diffclone::server {
+namespace {
+
+// Encoder batches are cut into power-of-two pieces up to this size: oneDNN builds (and
+// caches) kernels per batch shape at ~1 s each, so the warm-up can build every shape the
+// batcher will ever use, and the encoder runs no faster per image beyond ~16.
+constexpr int kMaxEncodeBatch = 16;
+
+double MsBetween(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
+bool SameSettings(const DenoiseOptions& a, const DenoiseOptions& b) {
+  return a.kind == b.kind && a.num_inference_steps == b.num_inference_steps &&
+         (a.kind == SchedulerKind::kDdpm || a.eta == b.eta);
+}
+
+}  // namespace
+
+ModelBatcher::ModelBatcher(const Policy* policy, std::string model_name,
+                           const BatcherOptions& options, ServerMetrics* metrics)
+    : policy_(policy),
+      model_name_(std::move(model_name)),
+      options_(options),
+      metrics_(metrics),
+      model_metrics_(metrics->ForModel(model_name_)) {
+  executor_ = std::thread([this] { ExecutorLoop(); });
+}
+
+ModelBatcher::~ModelBatcher() { Stop(); }
+
+absl::Status ModelBatcher::Submit(std::shared_ptr<InferenceRequest> request) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_) {
+      return absl::UnavailableError(
+          absl::StrCat("model '", model_name_, "' is shutting down; retry on another server"));
+    }
+    if (static_cast<int>(queue_.size()) >= options_.max_queue) {
+      return absl::ResourceExhaustedError(
+          absl::StrCat("model '", model_name_, "': the queue is full (", options_.max_queue,
+                       " requests waiting, --max_queue); retry later"));
+    }
+    queue_.push_back(std::move(request));
+    UpdateQueueGauge();
+  }
+  cv_.notify_one();
+  return absl::OkStatus();
+}
+
+void ModelBatcher::Cancel(const InferenceRequest* request) {
+  std::shared_ptr<InferenceRequest> removed;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = std::find_if(queue_.begin(), queue_.end(),
+                           [&](const auto& queued) { return queued.get() == request; });
+    if (it == queue_.end()) return;  // Running, or done: the batch discards it.
+    removed = std::move(*it);
+    queue_.erase(it);
+    UpdateQueueGauge();
+  }
+  cv_.notify_one();  // The head may have changed.
+  removed->NotifyFailure(absl::CancelledError("cancelled by the client"));
+}
+
+void ModelBatcher::Stop() {
+  std::deque<std::shared_ptr<InferenceRequest>> left;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_ && !executor_.joinable()) return;
+    stopping_ = true;
+    left.swap(queue_);
+    UpdateQueueGauge();
+  }
+  cv_.notify_all();
+  for (const auto& request : left) {
+    request->NotifyFailure(absl::UnavailableError(
+        absl::StrCat("model '", model_name_, "' is shutting down; retry on another server")));
+  }
+  if (executor_.joinable()) executor_.join();
+}
+
+int ModelBatcher::queue_depth() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return static_cast<int>(queue_.size());
+}
+
+void ModelBatcher::UpdateQueueGauge() {
+  model_metrics_.queue_depth->Set(static_cast<double>(queue_.size()));
+}
+
+absl::Status ModelBatcher::Warmup() {
+  const LayoutConfig& layout = policy_->config().layout;
+  if (policy_->has_encoder()) {
+    // Any image size is fine: every one is resized and cropped to the same encoder input.
+    RgbImage image{.width = 320, .height = 240, .data = std::vector<uint8_t>(320 * 240 * 3, 128)};
+    const int largest = std::min(options_.max_batch_size, kMaxEncodeBatch);
+    for (int b = 1; b <= largest; b *= 2) {
+      std::vector<RgbImageView> views(b, RgbImageView(image));
+      std::vector<float> embeddings(size_t(b) * layout.embedding_dim);
+      if (absl::Status s = policy_->Encode(views, embeddings.data(), &encoder_workspace_);
+          !s.ok()) {
+        return s;
+      }
+    }
+  }
+  // One whole default loop at batch 1, and one step at the largest batch for its buffers.
+  for (const auto& [batch, steps] : {std::pair{1, policy_->default_options().num_inference_steps},
+                                     std::pair{options_.max_batch_size, 1}}) {
+    DenoiseOptions options = policy_->default_options();
+    options.num_inference_steps = steps;
+    std::vector<float> observations(size_t(batch) * policy_->observation_size(), 0.0f);
+    std::vector<float> actions(size_t(batch) * policy_->chunk_size());
+    std::vector<SampleNoise> noise(batch);
+    if (absl::Status s =
+            policy_->Denoise(observations.data(), batch, options, noise, actions.data());
+        !s.ok()) {
+      return s;
+    }
+  }
+  return absl::OkStatus();
+}
+
+void ModelBatcher::Fail(const std::vector<Failure>& failures) {
+  for (const Failure& f : failures) {
+    f.request->cancelled = true;  // Its samples still queued or batched are dropped.
+    f.request->NotifyFailure(f.status);
+  }
+}
+
+void ModelBatcher::ExecutorLoop() {
+  while (true) {
+    std::vector<Failure> failures;
+    std::vector<Row> rows;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      rows = TakeBatch(lock, &failures);
+      if (rows.empty() && failures.empty() && stopping_) return;
+    }
+    Fail(failures);
+    if (!rows.empty()) RunBatch(std::move(rows));
+  }
+}
+
+std::vector<ModelBatcher::Row> ModelBatcher::TakeBatch(std::unique_lock<std::mutex>& lock,
+                                                       std::vector<Failure>* failures) {
+  while (true) {
+    cv_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
+    if (stopping_) return {};
+    // Expired requests leave before any compute is spent on them.
+    const Clock::time_point now = Clock::now();
+    Clock::time_point earliest_deadline = Clock::time_point::max();
+    for (auto it = queue_.begin(); it != queue_.end();) {
+      earliest_deadline = std::min(earliest_deadline, (*it)->deadline);
+      if ((*it)->cancelled.load()) {  // The rest of a request that failed in a batch.
+        it = queue_.erase(it);
+      } else if ((*it)->deadline <= now) {
+        (*it)->cancelled = true;
+        failures->push_back({std::move(*it), absl::DeadlineExceededError(
+                                                 "the deadline passed while the request was "
+                                                 "queued; no compute was spent on it")});
+        it = queue_.erase(it);
+      } else {
+        ++it;
+      }
+    }
+    UpdateQueueGauge();
+    if (queue_.empty()) {
+      if (!failures->empty()) return {};
+      continue;
+    }
+    // The oldest request sets the settings; it waits at most max_queue_delay for company.
+    const InferenceRequest& head = *queue_.front();
+    int available = 0;
+    for (const auto& r : queue_) {
+      if (SameSettings(r->options, head.options)) available += r->num_samples - r->next_sample;
+    }
+    const Clock::time_point close = head.arrival + options_.max_queue_delay;
+    if (available >= options_.max_batch_size || now >= close) break;
+    // Wake for the batch to close, or for a queued request's deadline (to fail it on time).
+    cv_.wait_until(lock, std::min(close, earliest_deadline));
+  }
+  const DenoiseOptions settings = queue_.front()->options;
+  std::vector<Row> rows;
+  int space = options_.max_batch_size;
+  for (auto it = queue_.begin(); it != queue_.end() && space > 0;) {
+    InferenceRequest& r = **it;
+    if (!SameSettings(r.options, settings)) {
+      ++it;
+      continue;
+    }
+    const int take = std::min(space, r.num_samples - r.next_sample);
+    for (int i = 0; i < take; ++i) rows.push_back({*it, r.next_sample + i});
+    r.next_sample += take;
+    space -= take;
+    it = r.next_sample == r.num_samples ? queue_.erase(it) : std::next(it);
+  }
+  UpdateQueueGauge();
+  return rows;
+}
+
+void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures,
+                           double* encode_ms) {
+  const LayoutConfig& layout = policy_->config().layout;
+  // The batch's requests that still need their observation, each once.
+  std::vector<InferenceRequest*> pending;
+  std::vector<std::shared_ptr<InferenceRequest>> owners;
+  for (const Row& row : rows) {
+    InferenceRequest* r = row.request.get();
+    if (r->prepared || (!pending.empty() && pending.back() == r)) continue;
+    pending.push_back(r);
+    owners.push_back(row.request);
+  }
+  std::vector<InferenceRequest*> to_encode;
+  std::vector<RgbImage> decoded(pending.size());
+  std::vector<absl::Status> errors(pending.size());
+  for (size_t i = 0; i < pending.size(); ++i) {
+    InferenceRequest* r = pending[i];
+    r->observation = r->joints;
+    if (!r->embedding.empty()) {
+      r->observation.insert(r->observation.end(), r->embedding.begin(), r->embedding.end());
+      r->prepared = true;
+    }
+  }
+  // Decoding is per request and independent: spread it over the model's threads.
+  (*policy_->parallel())(static_cast<int>(pending.size()), [&](int i) {
+    InferenceRequest* r = pending[i];
+    if (r->prepared || r->raw_width > 0) return;
+    const Clock::time_point t0 = Clock::now();
+    absl::StatusOr<RgbImage> image = DecodeImage(r->image, options_.max_image_pixels);
+    r->decode_ms = MsBetween(t0, Clock::now());
+    if (!image.ok()) {
+      errors[i] =
+          absl::InvalidArgumentError(absl::StrCat("observation.image: ", image.status().message()));
+    } else {
+      decoded[i] = *std::move(image);
+    }
+  });
+  std::vector<RgbImageView> views;
+  for (size_t i = 0; i < pending.size(); ++i) {
+    InferenceRequest* r = pending[i];
+    if (r->prepared) continue;
+    if (!errors[i].ok()) {
+      failures->push_back({owners[i], errors[i]});
+      continue;
+    }
+    model_metrics_.decode_seconds->Observe(r->decode_ms / 1e3);
+    views.push_back(r->raw_width > 0
+                        ? RgbImageView(reinterpret_cast<const uint8_t*>(r->image.data()),
+                                       r->raw_width, r->raw_height)
+                        : RgbImageView(decoded[i]));
+    to_encode.push_back(r);
+  }
+  if (to_encode.empty()) return;
+  const Clock::time_point t0 = Clock::now();
+  std::vector<float> embeddings(to_encode.size() * size_t(layout.embedding_dim));
+  absl::Status status;
+  // Power-of-two pieces: the shapes the warm-up built.
+  for (size_t first = 0; first < to_encode.size() && status.ok();) {
+    const size_t left = to_encode.size() - first;
+    const size_t piece = std::bit_floor(std::min<size_t>(left, kMaxEncodeBatch));
+    status = policy_->Encode(std::span<const RgbImageView>(views).subspan(first, piece),
+                             embeddings.data() + first * layout.embedding_dim, &encoder_workspace_);
+    first += piece;
+  }
+  *encode_ms = MsBetween(t0, Clock::now());
+  model_metrics_.encode_seconds->Observe(*encode_ms / 1e3);
+  for (size_t i = 0; i < to_encode.size(); ++i) {
+    InferenceRequest* r = to_encode[i];
+    if (!status.ok()) {
+      auto owner =
+          std::find_if(owners.begin(), owners.end(), [&](const auto& o) { return o.get() == r; });
+      failures->push_back({*owner, absl::InvalidArgumentError(
+                                       absl::StrCat("observation.image: ", status.message()))});
+      continue;
+    }
+    const float* e = embeddings.data() + i * layout.embedding_dim;
+    r->observation.insert(r->observation.end(), e, e + layout.embedding_dim);
+    r->encode_ms = *encode_ms;
+    r->prepared = true;
+    r->image.clear();  // Later batches of its samples need only the embedding.
+    r->image.shrink_to_fit();
+  }
+}
+
+void ModelBatcher::RunBatch(std::vector<Row> rows) {
+  const Clock::time_point start = Clock::now();
+  std::vector<Failure> failures;
+  double encode_ms = 0;
+  Prepare(rows, &failures, &encode_ms);
+  Fail(failures);
+  // Requests that failed to prepare, were cancelled or ran out of time leave the batch.
+  const Clock::time_point now = Clock::now();
+  std::erase_if(rows, [&](const Row& row) {
+    InferenceRequest& r = *row.request;
+    if (r.cancelled.load() || !r.prepared) return true;
+    if (r.deadline <= now) {
+      Fail({{row.request,
+             absl::DeadlineExceededError("the deadline passed before denoising started")}});
+      return true;
+    }
+    return false;
+  });
+  if (rows.empty()) return;
+
+  const int batch = static_cast<int>(rows.size());
+  const int obs_size = policy_->observation_size();
+  const int chunk = policy_->chunk_size();
+  std::vector<float> observations(size_t(batch) * obs_size);
+  std::vector<SampleNoise> noise(batch);
+  for (int i = 0; i < batch; ++i) {
+    const InferenceRequest& r = *rows[i].request;
+    std::copy(r.observation.begin(), r.observation.end(), observations.begin() + i * obs_size);
+    noise[i].seed = r.seed + uint64_t(rows[i].sample);
+    if (!r.initial_noise.empty()) {
+      noise[i].initial_noise =
+          std::span<const float>(r.initial_noise).subspan(size_t(rows[i].sample) * chunk, chunk);
+    }
+  }
+  std::vector<float> actions(size_t(batch) * chunk);
+  const Clock::time_point t0 = Clock::now();
+  absl::Status status = policy_->Denoise(observations.data(), batch, rows.front().request->options,
+                                         noise, actions.data());
+  const Clock::time_point done = Clock::now();
+  const double denoise_ms = MsBetween(t0, done);
+  model_metrics_.denoise_seconds->Observe(denoise_ms / 1e3);
+  model_metrics_.batch_size->Observe(batch);
+  if (!status.ok()) {
+    // Requests were validated against the model, so this is the server's fault.
+    const absl::Status internal =
+        absl::InternalError(absl::StrCat("denoising failed: ", status.message()));
+    for (int i = 0; i < batch; ++i) {
+      if (i == 0 || rows[i].request != rows[i - 1].request) {
+        Fail({{rows[i].request, internal}});
+      }
+    }
+    return;
+  }
+  model_metrics_.samples->Increment(batch);
+  for (int i = 0; i < batch; ++i) {
+    InferenceRequest& r = *rows[i].request;
+    if (i == 0 || rows[i].request != rows[i - 1].request) {
+      model_metrics_.queue_seconds->Observe(MsBetween(r.arrival, start) / 1e3);
+    }
+    if (r.cancelled.load()) continue;
+    SampleResult result;
+    result.sample_index = rows[i].sample;
+    result.seed = noise[i].seed;
+    result.actions = std::span<const float>(actions).subspan(size_t(i) * chunk, chunk);
+    result.batch_size = batch;
+    result.queue_ms = MsBetween(r.arrival, start);
+    result.decode_ms = r.decode_ms;
+    result.encode_ms = r.encode_ms;
+    result.denoise_ms = denoise_ms;
+    result.total_ms = MsBetween(r.arrival, Clock::now());
+    model_metrics_.request_seconds->Observe(result.total_ms / 1e3);
+    r.NotifySample(result);
+  }
+}
+
+}  // namespace diffclone::server

@@ -1,0 +1,141 @@
+// diffclone_server: serves DiffClone policies over gRPC (docs/api.md).
+#include <signal.h>
+
+#include <cstdio>
+#include <iostream>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/str_split.h"
+#include "absl/time/time.h"
+#include "server/policy_server.h"
+
+ABSL_FLAG(std::vector<std::string>, weights, {},
+          "Policy weights file(s) (.bin). Repeat the flag or give a comma-separated list to "
+          "serve several models side by side, each named by its file's task; the first is "
+          "the default model.");
+ABSL_FLAG(std::string, host, "0.0.0.0", "Address to listen on (gRPC and metrics).");
+ABSL_FLAG(int, port, 50051, "gRPC port (0: any free port, printed at start).");
+ABSL_FLAG(int, metrics_port, 9090,
+          "Port of the Prometheus endpoint http://HOST:PORT/metrics (0: any free port; -1: off).");
+ABSL_FLAG(int, max_batch_size, 16, "Samples per batch, across requests (>= 1).");
+ABSL_FLAG(int, max_queue_delay_us, 0,
+          "How long the oldest queued request may wait for others to share its batch (us). "
+          "0: a batch starts as soon as the model is free, with whatever queued meanwhile "
+          "(lowest latency; batches still form under load). Raising it trades latency for "
+          "throughput when clients arrive in bursts.");
+ABSL_FLAG(int, max_queue, 256,
+          "Requests waiting per model; beyond this Act answers RESOURCE_EXHAUSTED at once.");
+ABSL_FLAG(int, threads, 0, "Compute threads per model (0: one per CPU).");
+ABSL_FLAG(absl::Duration, grace_period, absl::Seconds(10),
+          "On SIGTERM/SIGINT: how long calls in flight may take to finish before they are "
+          "cancelled.");
+ABSL_FLAG(int, max_message_bytes, 16 << 20,
+          "Largest request or response message (bytes). Raw 1080p RGB8 frames need 6.3 MB.");
+ABSL_FLAG(int, max_samples, 64, "Largest num_samples per request.");
+ABSL_FLAG(int64_t, max_image_pixels, int64_t{4096} * 4096,
+          "Largest image accepted (width * height, raw or encoded).");
+
+namespace {
+
+int Fail(const std::string& message) {
+  std::cerr << "diffclone_server: " << message << "\n";
+  return 1;
+}
+
+// absl keeps only the last value of a repeated flag: collect every --weights occurrence.
+std::vector<std::string> AllWeights(int argc, char** argv) {
+  std::vector<std::string> paths;
+  auto add = [&](const std::string& list) {
+    for (absl::string_view p : absl::StrSplit(list, ',', absl::SkipEmpty())) {
+      paths.emplace_back(p);
+    }
+  };
+  for (int i = 1; i < argc; ++i) {
+    const std::string arg = argv[i];
+    if (arg == "--") break;
+    for (const std::string prefix : {"--weights", "-weights"}) {
+      if (arg == prefix && i + 1 < argc) {
+        add(argv[++i]);
+      } else if (arg.rfind(prefix + "=", 0) == 0) {
+        add(arg.substr(prefix.size() + 1));
+      }
+    }
+  }
+  return paths;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage(
+      "Serves DiffClone policies over gRPC (service diffclone.v1.Policy, health and "
+      "reflection on):\n"
+      "  diffclone_server --weights pour.bin [--weights scoop.bin] [--port 50051]\n"
+      "SIGTERM/SIGINT drain the server: health goes NOT_SERVING, calls in flight get "
+      "--grace_period to finish, then it exits 0.");
+  // Before any thread exists, so every thread inherits the mask and only sigwait below sees
+  // the signals.
+  sigset_t stop_signals;
+  sigemptyset(&stop_signals);
+  sigaddset(&stop_signals, SIGTERM);
+  sigaddset(&stop_signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
+
+  absl::ParseCommandLine(argc, argv);
+  diffclone::server::ServerOptions options;
+  options.weights = AllWeights(argc, argv);
+  if (options.weights.empty()) return Fail("--weights is required");
+  options.host = absl::GetFlag(FLAGS_host);
+  options.port = absl::GetFlag(FLAGS_port);
+  options.metrics_port = absl::GetFlag(FLAGS_metrics_port);
+  options.threads = absl::GetFlag(FLAGS_threads);
+  options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
+  options.batcher.max_batch_size = absl::GetFlag(FLAGS_max_batch_size);
+  options.batcher.max_queue_delay =
+      std::chrono::microseconds(absl::GetFlag(FLAGS_max_queue_delay_us));
+  options.batcher.max_queue = absl::GetFlag(FLAGS_max_queue);
+  options.limits.max_samples = absl::GetFlag(FLAGS_max_samples);
+  options.limits.max_image_pixels = absl::GetFlag(FLAGS_max_image_pixels);
+  const absl::Duration grace = absl::GetFlag(FLAGS_grace_period);
+
+  if (options.port < 0 || options.port > 65535) return Fail("--port must be in [0, 65535]");
+  if (options.metrics_port < -1 || options.metrics_port > 65535) {
+    return Fail("--metrics_port must be -1 (off) or in [0, 65535]");
+  }
+  if (options.batcher.max_batch_size < 1 || options.batcher.max_batch_size > 4096) {
+    return Fail("--max_batch_size must be in [1, 4096]");
+  }
+  if (options.batcher.max_queue_delay.count() < 0) return Fail("--max_queue_delay_us must be >= 0");
+  if (options.batcher.max_queue < 1) return Fail("--max_queue must be >= 1");
+  if (options.threads < 0) return Fail("--threads must be >= 0");
+  if (options.max_message_bytes < 1024) return Fail("--max_message_bytes must be >= 1024");
+  if (options.limits.max_samples < 1) return Fail("--max_samples must be >= 1");
+  if (options.limits.max_image_pixels < 1) return Fail("--max_image_pixels must be >= 1");
+  if (grace < absl::ZeroDuration()) return Fail("--grace_period must be >= 0");
+
+  absl::StatusOr<std::unique_ptr<diffclone::server::PolicyServer>> server =
+      diffclone::server::PolicyServer::Start(options);
+  if (!server.ok()) return Fail(std::string(server.status().message()));
+  std::string models;
+  for (const auto& m : (*server)->registry().models()) {
+    models += (models.empty() ? "" : ", ") + m->name + " (" + m->path + ")";
+  }
+  std::printf("diffclone_server: serving %s on %s:%d", models.c_str(), options.host.c_str(),
+              (*server)->port());
+  if ((*server)->metrics_port() >= 0) std::printf(", metrics on :%d", (*server)->metrics_port());
+  std::printf("\n");
+  std::fflush(stdout);
+
+  int signal = 0;
+  sigwait(&stop_signals, &signal);
+  std::printf("diffclone_server: %s: draining (grace period %s)\n",
+              signal == SIGTERM ? "SIGTERM" : "SIGINT", absl::FormatDuration(grace).c_str());
+  std::fflush(stdout);
+  (*server)->Drain(grace);
+  std::printf("diffclone_server: stopped\n");
+  return 0;
+}

@@ -1,0 +1,101 @@
+#include "server/policy_server.h"
+
+#include <thread>
+
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/health_check_service_interface.h>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone::server {
+namespace {
+
+constexpr char kServiceName[] = "diffclone.v1.Policy";
+
+void SetHealth(grpc::Server* server, bool serving) {
+  grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
+  if (health == nullptr) return;
+  health->SetServingStatus(serving);  // "" and every service.
+  health->SetServingStatus(kServiceName, serving);
+}
+
+}  // namespace
+
+absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOptions& options) {
+  auto server = std::unique_ptr<PolicyServer>(new PolicyServer());
+  server->metrics_registry_ = std::make_unique<ServerMetrics>();
+  const int threads =
+      options.threads > 0 ? options.threads : std::max(1, int(std::thread::hardware_concurrency()));
+  BatcherOptions batcher = options.batcher;
+  batcher.max_image_pixels = options.limits.max_image_pixels;
+  absl::StatusOr<std::unique_ptr<ModelRegistry>> registry =
+      ModelRegistry::Load(options.weights, PolicyOptions{.num_threads = threads}, batcher,
+                          server->metrics_registry_.get());
+  if (!registry.ok()) return registry.status();
+  server->registry_ = *std::move(registry);
+  server->service_ = std::make_unique<PolicyService>(
+      server->registry_.get(), server->metrics_registry_.get(), options.limits);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  const std::string address = absl::StrCat(options.host, ":", options.port);
+  builder.AddListeningPort(address, grpc::InsecureServerCredentials(), &server->port_);
+  builder.RegisterService(server->service_.get());
+  builder.SetMaxReceiveMessageSize(options.max_message_bytes);
+  builder.SetMaxSendMessageSize(options.max_message_bytes);
+  // Robots hold Control streams for hours: notice dead peers within a minute, and let
+  // clients keep idle connections alive with pings every 10 s or more.
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 30000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 20000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
+  server->server_ = builder.BuildAndStart();
+  if (server->server_ == nullptr || server->port_ == 0) {
+    server->registry_->Stop();
+    return absl::UnavailableError(
+        absl::StrCat("cannot listen on ", address, " (in use, or not an address of this host)"));
+  }
+  SetHealth(server->server_.get(), false);
+
+  if (options.metrics_port >= 0) {
+    absl::StatusOr<std::unique_ptr<MetricsHttpServer>> http = MetricsHttpServer::Start(
+        &server->metrics_registry_->registry(), options.host, options.metrics_port);
+    if (!http.ok()) {
+      server->Drain(absl::ZeroDuration());
+      return http.status();
+    }
+    server->metrics_ = *std::move(http);
+  }
+
+  if (absl::Status s = server->registry_->Warmup(); !s.ok()) {
+    server->Drain(absl::ZeroDuration());
+    return s;
+  }
+  server->service_->SetReady();
+  server->metrics_registry_->SetReady(true);
+  SetHealth(server->server_.get(), true);
+  return server;
+}
+
+PolicyServer::~PolicyServer() {
+  if (!drained_) Drain(absl::ZeroDuration());
+}
+
+void PolicyServer::Drain(absl::Duration grace) {
+  if (drained_) return;
+  drained_ = true;
+  metrics_registry_->SetReady(false);
+  if (server_ != nullptr) {
+    SetHealth(server_.get(), false);
+    service_->BeginDrain();
+    // Stops accepting calls at once; waits for those in flight until the deadline, then
+    // cancels them. The batchers keep running meanwhile, so queued work completes.
+    server_->Shutdown(std::chrono::system_clock::now() + absl::ToChronoNanoseconds(grace));
+    server_->Wait();
+  }
+  if (registry_ != nullptr) registry_->Stop();
+  if (metrics_ != nullptr) metrics_->Stop();
+}
+
+}  // namespace diffclone::server

@@ -1,0 +1,65 @@
+// The whole server as one object: models, batchers, the gRPC server with health and
+// reflection, and the metrics endpoint. diffclone_server's main() and the tests both run it.
+#ifndef DIFFCLONE_SERVER_POLICY_SERVER_H_
+#define DIFFCLONE_SERVER_POLICY_SERVER_H_
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <grpcpp/grpcpp.h>
+
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "server/batcher.h"
+#include "server/metrics_http.h"
+#include "server/model_registry.h"
+#include "server/policy_service.h"
+#include "server/request_parser.h"
+#include "server/server_metrics.h"
+
+namespace diffclone::server {
+
+struct ServerOptions {
+  std::vector<std::string> weights;  // The first is the default model.
+  std::string host = "0.0.0.0";
+  int port = 50051;         // 0: any free port (see PolicyServer::port()).
+  int metrics_port = 9090;  // 0: any free port; -1: no metrics endpoint.
+  int threads = 0;          // Compute threads per model; 0: one per CPU.
+  int max_message_bytes = 16 << 20;
+  BatcherOptions batcher;
+  RequestLimits limits;
+};
+
+class PolicyServer {
+ public:
+  // Loads the models, starts gRPC (health NOT_SERVING), warms every model up, then reports
+  // SERVING. Errors name the file or address at fault.
+  static absl::StatusOr<std::unique_ptr<PolicyServer>> Start(const ServerOptions& options);
+  ~PolicyServer();  // Drain(0) if not drained.
+
+  int port() const { return port_; }
+  int metrics_port() const { return metrics_ != nullptr ? metrics_->port() : -1; }
+  const ModelRegistry& registry() const { return *registry_; }
+  ServerMetrics& metrics() { return *metrics_registry_; }
+
+  // Graceful stop: health NOT_SERVING, new calls refused, Control streams asked to end after
+  // their current request; calls in flight get up to `grace` to finish, then are cancelled.
+  // Returns when the server has stopped.
+  void Drain(absl::Duration grace);
+
+ private:
+  PolicyServer() = default;
+
+  std::unique_ptr<ServerMetrics> metrics_registry_;
+  std::unique_ptr<ModelRegistry> registry_;
+  std::unique_ptr<PolicyService> service_;
+  std::unique_ptr<grpc::Server> server_;
+  std::unique_ptr<MetricsHttpServer> metrics_;
+  int port_ = 0;
+  bool drained_ = false;
+};
+
+}  // namespace diffclone::server
+
+#endif  // DIFFCLONE_SERVER_POLICY_SERVER_H_

@@ -1,0 +1,474 @@
+#include "server/policy_service.h"
+
+#include <deque>
+#include <memory>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone::server {
+namespace {
+
+using diffclone::v1::ActRequest;
+using diffclone::v1::ActResponse;
+
+grpc::Status ToGrpc(const absl::Status& s) {
+  return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
+}
+
+std::string CodeName(const grpc::Status& s) {
+  return absl::StatusCodeToString(static_cast<absl::StatusCode>(s.error_code()));
+}
+
+// The client's deadline on the batcher's clock (steady), or none.
+Clock::time_point DeadlineOf(const grpc::CallbackServerContext* context) {
+  const auto deadline = context->deadline();
+  if (deadline == std::chrono::system_clock::time_point::max()) return Clock::time_point::max();
+  return Clock::now() +
+         std::chrono::duration_cast<Clock::duration>(deadline - std::chrono::system_clock::now());
+}
+
+void FillResponse(const ServedModel& model, const InferenceRequest& request,
+                  const SampleResult& result, int64_t timestamp_ns, uint64_t request_index,
+                  ActResponse* out) {
+  const diffclone::v1::ModelInfo& info = model.info;
+  out->mutable_actions()->Assign(result.actions.begin(), result.actions.end());
+  out->set_horizon(info.horizon());
+  out->set_action_dim(info.action_dim());
+  out->set_execute_steps(info.execute_steps());
+  out->set_model(model.name);
+  out->set_model_version(info.version());
+  out->set_sample_index(result.sample_index);
+  out->set_seed(result.seed);
+  out->set_scheduler(SchedulerToProto(request.options.kind));
+  out->set_num_inference_steps(request.options.num_inference_steps);
+  out->set_batch_size(result.batch_size);
+  diffclone::v1::Timings* t = out->mutable_timings();
+  t->set_queue_ms(result.queue_ms);
+  t->set_decode_ms(result.decode_ms);
+  t->set_encode_ms(result.encode_ms);
+  t->set_denoise_ms(result.denoise_ms);
+  t->set_total_ms(result.total_ms);
+  out->set_observation_timestamp_ns(timestamp_ns);
+  out->set_request_index(request_index);
+}
+
+// Responses wait here while one write is in flight (gRPC allows one at a time). Used under
+// the call's mutex; the returned pointers stay valid until the next Pop (std::deque keeps
+// references across push_back and pop_front).
+class WriteQueue {
+ public:
+  // The response to start writing now, or null when a write is already in flight.
+  const ActResponse* Push(ActResponse response) {
+    pending_.push_back(std::move(response));
+    if (writing_) return nullptr;
+    writing_ = true;
+    return &pending_.front();
+  }
+  // A write finished: the next one to start, or null (idle).
+  const ActResponse* Pop() {
+    pending_.pop_front();
+    if (pending_.empty()) {
+      writing_ = false;
+      return nullptr;
+    }
+    return &pending_.front();
+  }
+  bool writing() const { return writing_; }
+  // The call is ending: only the write in flight completes.
+  void DropQueued() {
+    while (pending_.size() > (writing_ ? 1u : 0u)) pending_.pop_back();
+  }
+
+ private:
+  std::deque<ActResponse> pending_;
+  bool writing_ = false;
+};
+
+// Act: one request, num_samples responses, then OK. Owns itself until gRPC's OnDone; the
+// request it queued points back at it weakly, so results for a call that is gone are dropped,
+// and results for one that finished are ignored.
+class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
+                      public ResultSink,
+                      public std::enable_shared_from_this<ActCall> {
+ public:
+  ActCall(PolicyService* service, grpc::CallbackServerContext* context)
+      : service_(service), context_(context) {}
+
+  void Start(std::shared_ptr<ActCall> self, const ActRequest& request) {
+    self_ = std::move(self);
+    absl::Status status = service_->Admission();
+    absl::StatusOr<const ServedModel*> model =
+        status.ok() ? service_->registry().Resolve(request.model()) : status;
+    if (!model.ok()) return EndWith(ToGrpc(model.status()));
+    model_ = *model;
+    absl::StatusOr<std::shared_ptr<InferenceRequest>> parsed =
+        ParseActRequest(request, *model_, service_->limits());
+    if (!parsed.ok()) return EndWith(ToGrpc(parsed.status()));
+    request_ = *std::move(parsed);
+    request_->deadline = DeadlineOf(context_);
+    request_->sink = shared_from_this();
+    timestamp_ns_ = request.observation().timestamp_ns();
+    if (absl::Status s = model_->batcher->Submit(request_); !s.ok()) EndWith(ToGrpc(s));
+  }
+
+  void OnSample(const SampleResult& result) override {
+    ActResponse response;
+    FillResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
+    const ActResponse* next;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_) return;
+      ++delivered_;
+      next = writes_.Push(std::move(response));
+    }
+    if (next != nullptr) StartWrite(next);
+  }
+
+  void OnFailure(const absl::Status& status) override { EndWith(ToGrpc(status)); }
+
+  void OnWriteDone(bool ok) override {
+    const ActResponse* next;
+    std::optional<grpc::Status> finish;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!ok) writes_.DropQueued();
+      next = writes_.Pop();
+      if (next == nullptr) {
+        if (!ok) {
+          finish =
+              ending_.value_or(grpc::Status(grpc::StatusCode::CANCELLED, "the client went away"));
+        } else if (ending_.has_value()) {
+          finish = *ending_;
+        } else if (delivered_ == request_->num_samples) {
+          finish = grpc::Status::OK;
+        }
+      }
+      if (finish.has_value()) {
+        if (finished_) return;
+        finished_ = true;
+      }
+    }
+    if (next != nullptr) StartWrite(next);
+    if (finish.has_value()) Finish(RecordFinish(*finish));
+  }
+
+  void OnCancel() override {
+    if (request_ != nullptr) {
+      request_->cancelled = true;
+      model_->batcher->Cancel(request_.get());  // Frees its queue slot, if still queued.
+    }
+    EndWith(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+  }
+
+  void OnDone() override {
+    service_->metrics().CountRequest("Act", final_code_);
+    self_.reset();  // May delete this: nothing may follow.
+  }
+
+ private:
+  // Ends the call with `status` now, or after the write in flight.
+  void EndWith(const grpc::Status& status) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_ || ending_.has_value()) return;
+      if (writes_.writing()) {
+        writes_.DropQueued();
+        ending_ = status;
+        return;
+      }
+      finished_ = true;
+    }
+    Finish(RecordFinish(status));
+  }
+  const grpc::Status& RecordFinish(const grpc::Status& status) {
+    final_code_ = CodeName(status);
+    return status;
+  }
+
+  PolicyService* service_;
+  grpc::CallbackServerContext* context_;
+  std::shared_ptr<ActCall> self_;
+  const ServedModel* model_ = nullptr;
+  std::shared_ptr<InferenceRequest> request_;
+  int64_t timestamp_ns_ = 0;
+  std::string final_code_ = "UNKNOWN";
+
+  std::mutex mu_;
+  WriteQueue writes_;
+  int delivered_ = 0;
+  bool finished_ = false;
+  std::optional<grpc::Status> ending_;  // Finish with this once the write in flight is done.
+};
+
+}  // namespace
+
+// Control: reads a request, answers it, reads the next. One request is in flight at a time,
+// so responses keep the requests' order and a slow robot link backs up into its own stream.
+class ControlCall final : public grpc::ServerBidiReactor<ActRequest, ActResponse>,
+                          public ResultSink,
+                          public std::enable_shared_from_this<ControlCall> {
+ public:
+  ControlCall(PolicyService* service, grpc::CallbackServerContext* context)
+      : service_(service), context_(context) {}
+
+  void Start(std::shared_ptr<ControlCall> self) {
+    self_ = std::move(self);
+    if (absl::Status s = service_->Admission(); !s.ok()) return EndNow(ToGrpc(s));
+    service_->AddStream(self_);
+    registered_ = true;
+    service_->metrics().active_streams().Add(1);
+    StartRead(&incoming_);
+  }
+
+  // The server is draining: end after the request in flight, or now when idle.
+  void Drain() {
+    EndWhenIdle(grpc::Status(grpc::StatusCode::UNAVAILABLE,
+                             "the server is shutting down; reconnect to continue"));
+  }
+
+  void OnReadDone(bool ok) override {
+    if (!ok) {  // The client closed its side (or the call broke): end once answered.
+      EndWhenIdle(grpc::Status::OK);
+      return;
+    }
+    const uint64_t index = next_index_++;
+    if (incoming_.observe_only()) {
+      StartRead(&incoming_);
+      return;
+    }
+    auto fail = [&](const absl::Status& s) {
+      EndNow(ToGrpc(absl::Status(s.code(), absl::StrCat("request ", index, ": ", s.message()))));
+    };
+    absl::StatusOr<const ServedModel*> model = service_->registry().Resolve(incoming_.model());
+    if (!model.ok()) return fail(model.status());
+    absl::StatusOr<std::shared_ptr<InferenceRequest>> parsed =
+        ParseActRequest(incoming_, **model, service_->limits());
+    if (!parsed.ok()) return fail(parsed.status());
+    std::shared_ptr<InferenceRequest> request = *std::move(parsed);
+    request->deadline = DeadlineOf(context_);
+    request->sink = shared_from_this();
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_ || ending_.has_value()) return;  // Draining or cancelled meanwhile.
+      model_ = *model;
+      request_ = request;
+      request_index_ = index;
+      timestamp_ns_ = incoming_.observation().timestamp_ns();
+      delivered_ = 0;
+    }
+    if (absl::Status s = (*model)->batcher->Submit(request); !s.ok()) fail(s);
+  }
+
+  void OnSample(const SampleResult& result) override {
+    ActResponse response;
+    const ActResponse* next;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_ || request_ == nullptr) return;
+      FillResponse(*model_, *request_, result, timestamp_ns_, request_index_, &response);
+      ++delivered_;
+      next = writes_.Push(std::move(response));
+    }
+    if (next != nullptr) StartWrite(next);
+  }
+
+  void OnFailure(const absl::Status& status) override {
+    uint64_t index;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      index = request_index_;
+    }
+    EndNow(ToGrpc(
+        absl::Status(status.code(), absl::StrCat("request ", index, ": ", status.message()))));
+  }
+
+  void OnWriteDone(bool ok) override {
+    if (!ok) {
+      {
+        std::lock_guard<std::mutex> lock(mu_);
+        writes_.DropQueued();
+        writes_.Pop();
+      }
+      return EndNow(grpc::Status(grpc::StatusCode::CANCELLED, "the client went away"));
+    }
+    const ActResponse* next;
+    std::optional<grpc::Status> finish;
+    bool read = false;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      next = writes_.Pop();
+      if (next == nullptr) {
+        if (request_ != nullptr && delivered_ == request_->num_samples) {
+          request_.reset();  // Answered: on to the next request.
+        }
+        if (request_ == nullptr) {
+          if (ending_.has_value()) {
+            if (finished_) return;
+            finished_ = true;
+            finish = *ending_;
+          } else {
+            read = true;
+          }
+        }
+      }
+    }
+    if (next != nullptr) StartWrite(next);
+    if (read) StartRead(&incoming_);
+    if (finish.has_value()) Finish(RecordFinish(*finish));
+  }
+
+  void OnCancel() override {
+    std::shared_ptr<InferenceRequest> request;
+    const ServedModel* model;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      request = request_;
+      model = model_;
+    }
+    if (request != nullptr) {
+      request->cancelled = true;
+      model->batcher->Cancel(request.get());
+    }
+    EndNow(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+  }
+
+  void OnDone() override {
+    if (registered_) {
+      service_->RemoveStream(this);
+      service_->metrics().active_streams().Add(-1);
+    }
+    service_->metrics().CountRequest("Control", final_code_);
+    self_.reset();  // May delete this: nothing may follow.
+  }
+
+ private:
+  // Ends the stream once the request in flight is answered and written (now when idle).
+  void EndWhenIdle(const grpc::Status& status) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_ || ending_.has_value()) return;
+      if (request_ != nullptr || writes_.writing()) {
+        ending_ = status;
+        return;
+      }
+      finished_ = true;
+    }
+    Finish(RecordFinish(status));
+  }
+  // Abandons the request in flight and ends the stream, after the write in flight if any.
+  void EndNow(const grpc::Status& status) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_) return;
+      request_.reset();
+      writes_.DropQueued();
+      if (writes_.writing()) {
+        ending_ = status;
+        return;
+      }
+      finished_ = true;
+    }
+    Finish(RecordFinish(status));
+  }
+  const grpc::Status& RecordFinish(const grpc::Status& status) {
+    final_code_ = CodeName(status);
+    return status;
+  }
+
+  PolicyService* service_;
+  grpc::CallbackServerContext* context_;
+  std::shared_ptr<ControlCall> self_;
+  bool registered_ = false;
+  ActRequest incoming_;  // The read buffer; parsed before the next read starts.
+  uint64_t next_index_ = 0;
+  std::string final_code_ = "UNKNOWN";
+
+  std::mutex mu_;
+  const ServedModel* model_ = nullptr;
+  std::shared_ptr<InferenceRequest> request_;  // In flight, or null.
+  uint64_t request_index_ = 0;
+  int64_t timestamp_ns_ = 0;
+  int delivered_ = 0;
+  WriteQueue writes_;
+  bool finished_ = false;
+  std::optional<grpc::Status> ending_;  // Finish with this once idle.
+};
+
+PolicyService::PolicyService(const ModelRegistry* registry, ServerMetrics* metrics,
+                             RequestLimits limits)
+    : registry_(registry), metrics_(metrics), limits_(limits) {}
+
+absl::Status PolicyService::Admission() const {
+  if (draining_) {
+    return absl::UnavailableError("the server is shutting down; retry on another replica");
+  }
+  if (!ready_) return absl::UnavailableError("the server is warming up its models; retry shortly");
+  return absl::OkStatus();
+}
+
+void PolicyService::BeginDrain() {
+  draining_ = true;
+  // Strong references taken under the lock and used outside it: Drain may run the call's
+  // OnDone (which takes the lock) before returning.
+  std::vector<std::shared_ptr<ControlCall>> open;
+  {
+    std::lock_guard<std::mutex> lock(streams_mu_);
+    for (const auto& [call, weak] : streams_) {
+      if (std::shared_ptr<ControlCall> strong = weak.lock()) open.push_back(std::move(strong));
+    }
+  }
+  for (const auto& call : open) call->Drain();
+}
+
+void PolicyService::AddStream(const std::shared_ptr<ControlCall>& call) {
+  std::lock_guard<std::mutex> lock(streams_mu_);
+  streams_[call.get()] = call;
+}
+
+void PolicyService::RemoveStream(const ControlCall* call) {
+  std::lock_guard<std::mutex> lock(streams_mu_);
+  streams_.erase(call);
+}
+
+grpc::ServerWriteReactor<ActResponse>* PolicyService::Act(grpc::CallbackServerContext* context,
+                                                          const ActRequest* request) {
+  auto call = std::make_shared<ActCall>(this, context);
+  call->Start(call, *request);
+  return call.get();
+}
+
+grpc::ServerBidiReactor<ActRequest, ActResponse>* PolicyService::Control(
+    grpc::CallbackServerContext* context) {
+  auto call = std::make_shared<ControlCall>(this, context);
+  call->Start(call);
+  return call.get();
+}
+
+grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
+    grpc::CallbackServerContext* context, const diffclone::v1::GetModelInfoRequest* request,
+    diffclone::v1::ModelInfo* response) {
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  absl::StatusOr<const ServedModel*> model = registry_->Resolve(request->model());
+  grpc::Status status = grpc::Status::OK;
+  if (model.ok()) {
+    *response = (*model)->info;
+  } else {
+    status = ToGrpc(model.status());
+  }
+  metrics_->CountRequest("GetModelInfo", CodeName(status));
+  reactor->Finish(status);
+  return reactor;
+}
+
+grpc::ServerUnaryReactor* PolicyService::ListModels(grpc::CallbackServerContext* context,
+                                                    const diffclone::v1::ListModelsRequest*,
+                                                    diffclone::v1::ListModelsResponse* response) {
+  for (const auto& m : registry_->models()) *response->add_models() = m->info;
+  metrics_->CountRequest("ListModels", "OK");
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  reactor->Finish(grpc::Status::OK);
+  return reactor;
+}
+
+}  // namespace diffclone::server

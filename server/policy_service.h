@@ -1,0 +1,65 @@
+// The diffclone.v1.Policy gRPC service on the callback API. Handlers only validate and queue:
+// the batchers' threads compute, and their results are written back from there, so no gRPC
+// thread ever waits on the model.
+#ifndef DIFFCLONE_SERVER_POLICY_SERVICE_H_
+#define DIFFCLONE_SERVER_POLICY_SERVICE_H_
+
+#include <atomic>
+#include <map>
+#include <memory>
+#include <mutex>
+
+#include "diffclone/v1/policy.grpc.pb.h"
+#include "server/model_registry.h"
+#include "server/request_parser.h"
+#include "server/server_metrics.h"
+
+namespace diffclone::server {
+
+class ControlCall;
+
+class PolicyService final : public diffclone::v1::Policy::CallbackService {
+ public:
+  // `registry` and `metrics` must outlive the service.
+  PolicyService(const ModelRegistry* registry, ServerMetrics* metrics, RequestLimits limits);
+
+  // Until then Act and Control answer UNAVAILABLE (the models are warming up).
+  void SetReady() { ready_ = true; }
+  // Draining: new Act and Control calls are refused with UNAVAILABLE, and each open Control
+  // stream ends with UNAVAILABLE once its current request is answered (clients reconnect to
+  // another replica). Calls already queued finish normally.
+  void BeginDrain();
+
+  grpc::ServerWriteReactor<diffclone::v1::ActResponse>* Act(
+      grpc::CallbackServerContext* context, const diffclone::v1::ActRequest* request) override;
+  grpc::ServerBidiReactor<diffclone::v1::ActRequest, diffclone::v1::ActResponse>* Control(
+      grpc::CallbackServerContext* context) override;
+  grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext* context,
+                                         const diffclone::v1::GetModelInfoRequest* request,
+                                         diffclone::v1::ModelInfo* response) override;
+  grpc::ServerUnaryReactor* ListModels(grpc::CallbackServerContext* context,
+                                       const diffclone::v1::ListModelsRequest* request,
+                                       diffclone::v1::ListModelsResponse* response) override;
+
+  // For the calls (policy_service.cc).
+  const ModelRegistry& registry() const { return *registry_; }
+  ServerMetrics& metrics() { return *metrics_; }
+  const RequestLimits& limits() const { return limits_; }
+  // OK, or UNAVAILABLE while warming up or draining.
+  absl::Status Admission() const;
+  void AddStream(const std::shared_ptr<ControlCall>& call);
+  void RemoveStream(const ControlCall* call);
+
+ private:
+  const ModelRegistry* registry_;
+  ServerMetrics* metrics_;
+  const RequestLimits limits_;
+  std::atomic<bool> ready_{false};
+  std::atomic<bool> draining_{false};
+  std::mutex streams_mu_;
+  std::map<const ControlCall*, std::weak_ptr<ControlCall>> streams_;
+};
+
+}  // namespace diffclone::server
+
+#endif  // DIFFCLONE_SERVER_POLICY_SERVICE_H_

@@ -1,0 +1,31 @@
+// ActRequest (the wire) -> InferenceRequest (the batcher's), with every check a request can
+// fail. Errors are INVALID_ARGUMENT (or NOT_FOUND for the model) and name the field, so a
+// robot's developer can fix the client from the message alone.
+#ifndef DIFFCLONE_SERVER_REQUEST_PARSER_H_
+#define DIFFCLONE_SERVER_REQUEST_PARSER_H_
+
+#include <cstdint>
+#include <memory>
+
+#include "absl/status/statusor.h"
+#include "diffclone/v1/policy.pb.h"
+#include "server/inference_request.h"
+#include "server/model_registry.h"
+
+namespace diffclone::server {
+
+struct RequestLimits {
+  int max_samples = 64;                             // num_samples per request.
+  int64_t max_image_pixels = int64_t{4096} * 4096;  // width * height of any image.
+};
+
+// Checks `request` against `model` and `limits` and copies what the batcher needs. Unset
+// seeds are drawn here (reported back in every response). The caller sets arrival, deadline
+// and sink.
+absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(
+    const diffclone::v1::ActRequest& request, const ServedModel& model,
+    const RequestLimits& limits);
+
+}  // namespace diffclone::server
+
+#endif  // DIFFCLONE_SERVER_REQUEST_PARSER_H_

@@ -1,0 +1,723 @@
+// The policy server end to end: a real gRPC server on a loopback port, serving the exported
+// tiny parity model (tests/fixtures.md), called through the generated stubs.
+#include <signal.h>
+#include <spawn.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <thread>
+
+#include <google/protobuf/util/json_util.h>
+#include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "client/loadgen/load_runner.h"
+#include "diffclone/v1/policy.grpc.pb.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "server/policy_server.h"
+#include "tests/test_util.h"
+
+// Last: <resolv.h>, which httplib includes, defines a macro `_res` that breaks Eigen's headers.
+#include <httplib.h>
+
+namespace diffclone::server {
+namespace {
+
+using diffclone::testing::FixtureDir;
+using diffclone::testing::ReadFile;
+using diffclone::v1::ActRequest;
+using diffclone::v1::ActResponse;
+namespace v1 = diffclone::v1;
+
+constexpr int kJoints = 7;
+constexpr int kChunk = 16 * 7;
+
+std::string TinyModel(const std::string& file = "model.bin") {
+  return FixtureDir("tiny") + "/" + file;
+}
+std::string Photo(const std::string& name) {
+  return std::string(DIFFCLONE_SOURCE_DIR) + "/tests/data/photos/" + name;
+}
+
+ActRequest ImageRequest(uint64_t seed) {
+  ActRequest r;
+  for (int j = 0; j < kJoints; ++j) r.mutable_observation()->add_joint_positions(0.1f * j);
+  r.mutable_observation()->set_image(ReadFile(Photo("rocket.jpg")));
+  r.set_scheduler(v1::SCHEDULER_DDIM);
+  r.set_num_inference_steps(10);
+  r.set_seed(seed);
+  return r;
+}
+
+ActRequest EmbeddingRequest(uint64_t seed, int embedding_dim = 512) {
+  ActRequest r;
+  for (int j = 0; j < kJoints; ++j) r.mutable_observation()->add_joint_positions(-0.05f * j);
+  for (int i = 0; i < embedding_dim; ++i) {
+    r.mutable_observation()->add_embedding(std::sin(0.37f * i));
+  }
+  r.set_scheduler(v1::SCHEDULER_DDIM);
+  r.set_num_inference_steps(4);
+  r.set_seed(seed);
+  return r;
+}
+
+struct ActResult {
+  grpc::Status status;
+  std::vector<ActResponse> responses;
+};
+
+ActResult CallAct(v1::Policy::Stub& stub, const ActRequest& request,
+                  std::chrono::milliseconds timeout = std::chrono::seconds(60),
+                  grpc::ClientContext* context = nullptr) {
+  grpc::ClientContext own;
+  if (context == nullptr) context = &own;
+  context->set_deadline(std::chrono::system_clock::now() + timeout);
+  ActResult result;
+  std::unique_ptr<grpc::ClientReader<ActResponse>> reader = stub.Act(context, request);
+  ActResponse response;
+  while (reader->Read(&response)) result.responses.push_back(response);
+  result.status = reader->Finish();
+  return result;
+}
+
+// Polls `condition` for up to 20 s.
+bool WaitFor(const std::function<bool()>& condition) {
+  for (int i = 0; i < 2000; ++i) {
+    if (condition()) return true;
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  return condition();
+}
+
+class ServerTest : public ::testing::Test {
+ protected:
+  void StartServer(ServerOptions options) {
+    options.port = 0;
+    options.host = "127.0.0.1";
+    if (options.metrics_port != -1) options.metrics_port = 0;
+    absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
+    ASSERT_TRUE(server.ok()) << server.status();
+    server_ = *std::move(server);
+    channel_ = grpc::CreateChannel(absl::StrCat("127.0.0.1:", server_->port()),
+                                   grpc::InsecureChannelCredentials());
+    stub_ = v1::Policy::NewStub(channel_);
+  }
+  void StartTiny(int max_batch_size = 8, int delay_us = 2000, int max_queue = 256) {
+    ServerOptions options;
+    options.weights = {TinyModel()};
+    options.batcher.max_batch_size = max_batch_size;
+    options.batcher.max_queue_delay = std::chrono::microseconds(delay_us);
+    options.batcher.max_queue = max_queue;
+    StartServer(options);
+  }
+  ModelBatcher& Batcher() { return *server_->registry().models().front()->batcher; }
+  std::string Metrics() {
+    httplib::Client http("127.0.0.1", server_->metrics_port());
+    httplib::Result res = http.Get("/metrics");
+    if (!res || res->status != 200) return "";
+    return res->body;
+  }
+  // The value of one exposition line `series value`, or NaN when absent.
+  double Metric(const std::string& series) {
+    const std::string text = Metrics();
+    const size_t at = text.find(series + " ");
+    if (at == std::string::npos) return std::nan("");
+    return std::stod(text.substr(at + series.size() + 1));
+  }
+
+  std::unique_ptr<PolicyServer> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::Policy::Stub> stub_;
+};
+
+TEST_F(ServerTest, ModelInfoDescribesTheModel) {
+  StartTiny();
+  grpc::ClientContext context;
+  v1::GetModelInfoRequest request;
+  v1::ModelInfo info;
+  ASSERT_TRUE(stub_->GetModelInfo(&context, request, &info).ok());
+  EXPECT_EQ(info.name(), "pour");
+  EXPECT_TRUE(info.is_default());
+  EXPECT_EQ(info.joint_dim(), 7u);
+  EXPECT_EQ(info.embedding_dim(), 512u);
+  EXPECT_TRUE(info.has_encoder());
+  EXPECT_EQ(info.encoder(), "resnet18");
+  EXPECT_EQ(info.horizon(), 16u);
+  EXPECT_EQ(info.action_dim(), 7u);
+  EXPECT_EQ(info.execute_steps(), 8u);
+  EXPECT_EQ(info.default_scheduler(), v1::SCHEDULER_DDPM);
+  EXPECT_EQ(info.default_num_inference_steps(), 50u);
+  EXPECT_EQ(info.num_train_timesteps(), 100u);
+  EXPECT_EQ(info.weights_dtype(), "f32");
+  EXPECT_GT(info.unet_parameters(), 0u);
+  EXPECT_EQ(info.max_batch_size(), 8u);
+
+  grpc::ClientContext list_context;
+  v1::ListModelsResponse list;
+  ASSERT_TRUE(stub_->ListModels(&list_context, v1::ListModelsRequest(), &list).ok());
+  ASSERT_EQ(list.models_size(), 1);
+  EXPECT_EQ(list.models(0).name(), "pour");
+}
+
+TEST_F(ServerTest, HealthIsServingAfterStart) {
+  StartTiny();
+  auto health = grpc::health::v1::Health::NewStub(channel_);
+  for (const std::string service : {"", "diffclone.v1.Policy"}) {
+    grpc::ClientContext context;
+    grpc::health::v1::HealthCheckRequest request;
+    request.set_service(service);
+    grpc::health::v1::HealthCheckResponse response;
+    ASSERT_TRUE(health->Check(&context, request, &response).ok()) << service;
+    EXPECT_EQ(response.status(), grpc::health::v1::HealthCheckResponse::SERVING) << service;
+  }
+  EXPECT_EQ(Metric("diffclone_ready"), 1);
+}
+
+// The server's chunk for an image and a seed is the CLI's: same decoder, encoder and noise.
+TEST_F(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
+  StartTiny();
+  ActRequest request = ImageRequest(11);
+  request.mutable_observation()->set_timestamp_ns(123456789);
+  ActResult result = CallAct(*stub_, request);
+  ASSERT_TRUE(result.status.ok()) << result.status.error_message();
+  ASSERT_EQ(result.responses.size(), 1u);
+  const ActResponse& r = result.responses[0];
+  EXPECT_EQ(r.horizon(), 16u);
+  EXPECT_EQ(r.action_dim(), 7u);
+  EXPECT_EQ(r.execute_steps(), 8u);
+  ASSERT_EQ(r.actions_size(), kChunk);
+  EXPECT_EQ(r.model(), "pour");
+  EXPECT_EQ(r.model_version(), server_->registry().models()[0]->info.version());
+  EXPECT_EQ(r.seed(), 11u);
+  EXPECT_EQ(r.scheduler(), v1::SCHEDULER_DDIM);
+  EXPECT_EQ(r.num_inference_steps(), 10u);
+  EXPECT_EQ(r.batch_size(), 1u);
+  EXPECT_EQ(r.observation_timestamp_ns(), 123456789);
+  EXPECT_GT(r.timings().encode_ms(), 0);
+  EXPECT_GT(r.timings().denoise_ms(), 0);
+  EXPECT_GE(r.timings().total_ms(), r.timings().denoise_ms());
+
+  const std::string cmd = std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer --weights " +
+                          TinyModel() + " --image " + Photo("rocket.jpg") +
+                          " --joints 0,0.1,0.2,0.3,0.4,0.5,0.6 --scheduler ddim --steps 10 "
+                          "--seed 11";
+  FILE* pipe = ::popen(cmd.c_str(), "r");
+  ASSERT_NE(pipe, nullptr);
+  std::string out;
+  char buf[4096];
+  while (size_t n = fread(buf, 1, sizeof(buf), pipe)) out.append(buf, n);
+  ASSERT_EQ(::pclose(pipe), 0) << out;
+  const nlohmann::json cli = nlohmann::json::parse(out);
+  std::vector<float> expected;
+  for (const auto& row : cli["actions"]) {
+    for (float v : row) expected.push_back(v);
+  }
+  ASSERT_EQ(expected.size(), size_t(kChunk));
+  const std::vector<float> actual(r.actions().begin(), r.actions().end());
+  EXPECT_LE(diffclone::testing::MaxRelativeError(actual, expected), 1e-5);
+}
+
+TEST_F(ServerTest, ActStreamsEverySampleWithItsSeed) {
+  StartTiny();
+  ActRequest request = EmbeddingRequest(100);
+  request.set_num_samples(3);
+  ActResult result = CallAct(*stub_, request);
+  ASSERT_TRUE(result.status.ok()) << result.status.error_message();
+  ASSERT_EQ(result.responses.size(), 3u);
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_EQ(result.responses[i].sample_index(), uint32_t(i));
+    EXPECT_EQ(result.responses[i].seed(), 100u + i);
+  }
+  // Different seeds, different chunks; sample 1 is what seed 101 alone gives.
+  EXPECT_NE(result.responses[0].actions(0), result.responses[1].actions(0));
+  ActResult alone = CallAct(*stub_, EmbeddingRequest(101));
+  ASSERT_TRUE(alone.status.ok());
+  const std::vector<float> a(result.responses[1].actions().begin(),
+                             result.responses[1].actions().end());
+  const std::vector<float> b(alone.responses[0].actions().begin(),
+                             alone.responses[0].actions().end());
+  EXPECT_LE(diffclone::testing::MaxRelativeError(a, b), 1e-5);
+}
+
+TEST_F(ServerTest, UnsetSeedIsDrawnAndReported) {
+  StartTiny();
+  ActRequest request = EmbeddingRequest(0);
+  request.clear_seed();
+  ActResult first = CallAct(*stub_, request);
+  ActResult second = CallAct(*stub_, request);
+  ASSERT_TRUE(first.status.ok() && second.status.ok());
+  EXPECT_NE(first.responses[0].seed(), second.responses[0].seed());
+  // The reported seed reproduces the chunk.
+  ActResult again = CallAct(*stub_, EmbeddingRequest(first.responses[0].seed()));
+  ASSERT_TRUE(again.status.ok());
+  EXPECT_EQ(again.responses[0].actions(5), first.responses[0].actions(5));
+}
+
+TEST_F(ServerTest, InitialNoiseIsUsed) {
+  StartTiny();
+  ActRequest a = EmbeddingRequest(1), b = EmbeddingRequest(2);
+  for (int i = 0; i < kChunk; ++i) {
+    a.add_initial_noise(std::cos(0.1f * i));
+    b.add_initial_noise(std::cos(0.1f * i));
+  }
+  a.set_scheduler(v1::SCHEDULER_DDIM);  // eta 0: only x_T is random.
+  b.set_scheduler(v1::SCHEDULER_DDIM);
+  ActResult ra = CallAct(*stub_, a), rb = CallAct(*stub_, b);
+  ASSERT_TRUE(ra.status.ok() && rb.status.ok());
+  for (int i = 0; i < kChunk; ++i) {
+    ASSERT_EQ(ra.responses[0].actions(i), rb.responses[0].actions(i)) << i;
+  }
+}
+
+TEST_F(ServerTest, ControlAnswersEachAskingRequestInOrder) {
+  StartTiny();
+  grpc::ClientContext context;
+  auto stream = stub_->Control(&context);
+  ActRequest first = EmbeddingRequest(1);
+  first.mutable_observation()->set_timestamp_ns(10);
+  ActRequest observe = EmbeddingRequest(2);
+  observe.set_observe_only(true);
+  ActRequest third = ImageRequest(3);
+  third.set_num_samples(2);
+  third.mutable_observation()->set_timestamp_ns(30);
+  ASSERT_TRUE(stream->Write(first));
+  ASSERT_TRUE(stream->Write(observe));
+  ASSERT_TRUE(stream->Write(third));
+  std::vector<ActResponse> responses;
+  ActResponse response;
+  for (int i = 0; i < 3 && stream->Read(&response); ++i) responses.push_back(response);
+  stream->WritesDone();
+  EXPECT_FALSE(stream->Read(&response));
+  grpc::Status status = stream->Finish();
+  ASSERT_TRUE(status.ok()) << status.error_message();
+  ASSERT_EQ(responses.size(), 3u);
+  EXPECT_EQ(responses[0].request_index(), 0u);
+  EXPECT_EQ(responses[0].observation_timestamp_ns(), 10);
+  EXPECT_EQ(responses[1].request_index(), 2u);
+  EXPECT_EQ(responses[1].sample_index(), 0u);
+  EXPECT_EQ(responses[2].request_index(), 2u);
+  EXPECT_EQ(responses[2].sample_index(), 1u);
+  EXPECT_EQ(responses[2].observation_timestamp_ns(), 30);
+  for (const ActResponse& r : responses) EXPECT_EQ(r.actions_size(), kChunk);
+}
+
+TEST_F(ServerTest, ControlEndsWithTheFieldOfABadRequest) {
+  StartTiny();
+  grpc::ClientContext context;
+  auto stream = stub_->Control(&context);
+  ASSERT_TRUE(stream->Write(EmbeddingRequest(1)));
+  ActResponse response;
+  ASSERT_TRUE(stream->Read(&response));
+  ActRequest bad = EmbeddingRequest(2);
+  bad.mutable_observation()->add_joint_positions(0);
+  stream->Write(bad);
+  EXPECT_FALSE(stream->Read(&response));
+  grpc::Status status = stream->Finish();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+  EXPECT_NE(status.error_message().find("request 1: observation.joint_positions"),
+            std::string::npos)
+      << status.error_message();
+}
+
+// 32 robots at once: every call succeeds and the batcher puts several in one batch.
+TEST_F(ServerTest, ConcurrentClientsAreBatched) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/5000);
+  constexpr int kClients = 32, kCallsEach = 3;
+  std::atomic<int> failures{0}, max_batch{0};
+  std::vector<std::thread> clients;
+  for (int c = 0; c < kClients; ++c) {
+    clients.emplace_back([&, c] {
+      auto stub = v1::Policy::NewStub(channel_);
+      for (int k = 0; k < kCallsEach; ++k) {
+        ActRequest request = c % 4 == 0 ? ImageRequest(c) : EmbeddingRequest(c);
+        request.set_scheduler(v1::SCHEDULER_DDIM);
+        request.set_num_inference_steps(4);
+        ActResult result = CallAct(*stub, request);
+        if (!result.status.ok() || result.responses.size() != 1 ||
+            result.responses[0].actions_size() != kChunk) {
+          ++failures;
+          continue;
+        }
+        int b = int(result.responses[0].batch_size()), seen = max_batch.load();
+        while (b > seen && !max_batch.compare_exchange_weak(seen, b)) {
+        }
+      }
+    });
+  }
+  for (auto& t : clients) t.join();
+  EXPECT_EQ(failures.load(), 0);
+  EXPECT_GT(max_batch.load(), 1);
+  EXPECT_LE(max_batch.load(), 8);
+  const std::string metrics = Metrics();
+  EXPECT_EQ(Metric("diffclone_requests_total{method=\"Act\",code=\"OK\"}"), kClients * kCallsEach)
+      << metrics;
+  EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), kClients * kCallsEach);
+  // Fewer batches than samples: some ran together.
+  EXPECT_LT(Metric("diffclone_batch_size_count{model=\"pour\"}"), kClients * kCallsEach);
+  EXPECT_LT(Metric("diffclone_batch_size_bucket{model=\"pour\",le=\"1\"}"),
+            Metric("diffclone_batch_size_count{model=\"pour\"}"));
+}
+
+struct BadCase {
+  std::string name;
+  std::function<void(ActRequest*)> mutate;
+  grpc::StatusCode code;
+  std::string field;  // The error message must contain this.
+};
+
+TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
+  StartTiny();
+  const std::vector<BadCase> cases = {
+      {"too few joints",
+       [](ActRequest* r) { r->mutable_observation()->mutable_joint_positions()->RemoveLast(); },
+       grpc::INVALID_ARGUMENT, "observation.joint_positions: got 6 values"},
+      {"NaN joint",
+       [](ActRequest* r) {
+         r->mutable_observation()->set_joint_positions(2, std::numeric_limits<float>::quiet_NaN());
+       },
+       grpc::INVALID_ARGUMENT, "observation.joint_positions[2]"},
+      {"Inf embedding",
+       [](ActRequest* r) {
+         r->mutable_observation()->clear_image();
+         for (int i = 0; i < 512; ++i) r->mutable_observation()->add_embedding(0);
+         r->mutable_observation()->set_embedding(7, std::numeric_limits<float>::infinity());
+       },
+       grpc::INVALID_ARGUMENT, "observation.embedding[7]"},
+      {"short embedding",
+       [](ActRequest* r) {
+         r->mutable_observation()->clear_image();
+         r->mutable_observation()->add_embedding(1);
+       },
+       grpc::INVALID_ARGUMENT, "observation.embedding: got 1 values"},
+      {"image and embedding",
+       [](ActRequest* r) {
+         for (int i = 0; i < 512; ++i) r->mutable_observation()->add_embedding(0);
+       },
+       grpc::INVALID_ARGUMENT, "not both"},
+      {"empty image", [](ActRequest* r) { r->mutable_observation()->clear_image(); },
+       grpc::INVALID_ARGUMENT, "observation.image is empty"},
+      {"not an image", [](ActRequest* r) { r->mutable_observation()->set_image("hello robot"); },
+       grpc::INVALID_ARGUMENT, "observation.image"},
+      {"absurd raw size",
+       [](ActRequest* r) {
+         r->mutable_observation()->set_image_width(100000);
+         r->mutable_observation()->set_image_height(100000);
+       },
+       grpc::INVALID_ARGUMENT, "observation.image: 100000 x 100000"},
+      {"raw size mismatch",
+       [](ActRequest* r) {
+         r->mutable_observation()->set_image(std::string(100, '\0'));
+         r->mutable_observation()->set_image_width(10);
+         r->mutable_observation()->set_image_height(10);
+       },
+       grpc::INVALID_ARGUMENT, "needs 300 bytes, got 100"},
+      {"width without height", [](ActRequest* r) { r->mutable_observation()->set_image_width(10); },
+       grpc::INVALID_ARGUMENT, "observation.image_width and observation.image_height"},
+      {"unknown model", [](ActRequest* r) { r->set_model("scoop"); }, grpc::NOT_FOUND,
+       "model: no model named 'scoop' (loaded: pour)"},
+      {"too many samples", [](ActRequest* r) { r->set_num_samples(65); }, grpc::INVALID_ARGUMENT,
+       "num_samples: 65"},
+      {"too many steps", [](ActRequest* r) { r->set_num_inference_steps(101); },
+       grpc::INVALID_ARGUMENT, "num_inference_steps: 101"},
+      {"eta above 1", [](ActRequest* r) { r->set_eta(1.5f); }, grpc::INVALID_ARGUMENT, "eta = 1.5"},
+      {"unknown scheduler", [](ActRequest* r) { r->set_scheduler(static_cast<v1::Scheduler>(7)); },
+       grpc::INVALID_ARGUMENT, "scheduler: unknown value 7"},
+      {"wrong noise size", [](ActRequest* r) { r->add_initial_noise(0.5f); },
+       grpc::INVALID_ARGUMENT, "initial_noise: got 1 values, expected 112"},
+  };
+  for (const BadCase& c : cases) {
+    ActRequest request = ImageRequest(1);
+    c.mutate(&request);
+    ActResult result = CallAct(*stub_, request);
+    EXPECT_EQ(result.status.error_code(), c.code)
+        << c.name << ": " << result.status.error_message();
+    EXPECT_NE(result.status.error_message().find(c.field), std::string::npos)
+        << c.name << ": " << result.status.error_message();
+    EXPECT_TRUE(result.responses.empty()) << c.name;
+  }
+  ActResult good = CallAct(*stub_, ImageRequest(2));
+  EXPECT_TRUE(good.status.ok()) << good.status.error_message();
+  EXPECT_GE(Metric("diffclone_requests_total{method=\"Act\",code=\"INVALID_ARGUMENT\"}"), 14);
+}
+
+// A JPEG whose header is fine but whose data is not fails alone, in the batcher; the request
+// batched with it gets its chunk.
+TEST_F(ServerTest, CorruptImageFailsOnlyItsOwnRequest) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/200000);
+  std::string corrupt = ReadFile(Photo("rocket.jpg"));
+  ASSERT_GT(corrupt.size(), 2000u);
+  corrupt.resize(1000);  // Header kept, scan data cut.
+  ActRequest bad = ImageRequest(1);
+  bad.mutable_observation()->set_image(corrupt);
+  ActResult bad_result, good_result;
+  std::thread t([&] { bad_result = CallAct(*stub_, bad); });
+  std::thread u([&] { good_result = CallAct(*stub_, ImageRequest(2)); });
+  t.join();
+  u.join();
+  EXPECT_TRUE(good_result.status.ok()) << good_result.status.error_message();
+  if (bad_result.status.ok()) {
+    // OpenCV may decode a truncated JPEG as a partly grey image: then it is a valid request.
+    EXPECT_EQ(bad_result.responses.size(), 1u);
+  } else {
+    EXPECT_EQ(bad_result.status.error_code(), grpc::INVALID_ARGUMENT);
+    EXPECT_NE(bad_result.status.error_message().find("observation.image"), std::string::npos)
+        << bad_result.status.error_message();
+  }
+  std::string garbage = ReadFile(Photo("rocket.jpg")).substr(0, 600);
+  garbage += std::string(4000, '\x55');
+  bad.mutable_observation()->set_image(garbage);
+  ActResult second = CallAct(*stub_, bad);
+  EXPECT_EQ(second.status.error_code(), grpc::INVALID_ARGUMENT) << second.status.error_message();
+  EXPECT_TRUE(CallAct(*stub_, ImageRequest(3)).status.ok());
+}
+
+TEST_F(ServerTest, OversizedMessageIsResourceExhausted) {
+  ServerOptions options;
+  options.weights = {TinyModel()};
+  options.max_message_bytes = 1 << 20;
+  StartServer(options);
+  ActRequest request = ImageRequest(1);
+  request.mutable_observation()->set_image(std::string(2 << 20, 'x'));
+  ActResult result = CallAct(*stub_, request);
+  EXPECT_EQ(result.status.error_code(), grpc::RESOURCE_EXHAUSTED) << result.status.error_message();
+  EXPECT_TRUE(CallAct(*stub_, ImageRequest(2)).status.ok());
+}
+
+// A request whose deadline passes while it waits for company leaves before any compute.
+TEST_F(ServerTest, ExpiredRequestIsDroppedBeforeCompute) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/3000000);
+  ActResult result = CallAct(*stub_, EmbeddingRequest(1), std::chrono::milliseconds(300));
+  EXPECT_EQ(result.status.error_code(), grpc::DEADLINE_EXCEEDED);
+  EXPECT_TRUE(WaitFor([&] { return Batcher().queue_depth() == 0; }));
+  // Well before the 3 s batching delay: the deadline, not the batch, removed it.
+  EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), 0);
+  EXPECT_EQ(Metric("diffclone_denoise_seconds_count{model=\"pour\"}"), 0);
+}
+
+TEST_F(ServerTest, FullQueueRefusesAtOnce) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/2000000, /*max_queue=*/2);
+  ActResult a, b;
+  std::thread ta([&] { a = CallAct(*stub_, EmbeddingRequest(1)); });
+  std::thread tb([&] { b = CallAct(*stub_, EmbeddingRequest(2)); });
+  ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == 2; }));
+  const auto t0 = std::chrono::steady_clock::now();
+  ActResult c = CallAct(*stub_, EmbeddingRequest(3));
+  const auto waited = std::chrono::steady_clock::now() - t0;
+  EXPECT_EQ(c.status.error_code(), grpc::RESOURCE_EXHAUSTED);
+  EXPECT_NE(c.status.error_message().find("--max_queue"), std::string::npos);
+  EXPECT_LT(waited, std::chrono::milliseconds(1000));  // Refused, not queued.
+  ta.join();
+  tb.join();
+  EXPECT_TRUE(a.status.ok()) << a.status.error_message();
+  EXPECT_TRUE(b.status.ok()) << b.status.error_message();
+  EXPECT_EQ(a.responses[0].batch_size(), 2u);
+}
+
+TEST_F(ServerTest, CancelledCallFreesItsQueueSlot) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/1000000, /*max_queue=*/1);
+  grpc::ClientContext context;
+  ActResult cancelled;
+  std::thread t([&] {
+    cancelled = CallAct(*stub_, EmbeddingRequest(1), std::chrono::seconds(60), &context);
+  });
+  ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == 1; }));
+  context.TryCancel();
+  t.join();
+  EXPECT_EQ(cancelled.status.error_code(), grpc::CANCELLED);
+  ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == 0; }));
+  ActResult next = CallAct(*stub_, EmbeddingRequest(2));
+  EXPECT_TRUE(next.status.ok()) << next.status.error_message();
+  EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), 1);
+}
+
+TEST_F(ServerTest, DrainFinishesQueuedCallsThenRefuses) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/1000000);
+  ActResult queued;
+  std::thread t([&] { queued = CallAct(*stub_, EmbeddingRequest(1)); });
+  ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == 1; }));
+  server_->Drain(absl::Seconds(10));
+  t.join();
+  EXPECT_TRUE(queued.status.ok()) << queued.status.error_message();
+  ActResult after = CallAct(*stub_, EmbeddingRequest(2), std::chrono::seconds(2));
+  EXPECT_FALSE(after.status.ok());
+}
+
+TEST_F(ServerTest, DrainEndsControlStreamsAfterTheirRequest) {
+  StartTiny();
+  grpc::ClientContext context;
+  auto stream = stub_->Control(&context);
+  ASSERT_TRUE(stream->Write(EmbeddingRequest(1)));
+  ActResponse response;
+  ASSERT_TRUE(stream->Read(&response));
+  std::thread drain([&] { server_->Drain(absl::Seconds(10)); });
+  EXPECT_FALSE(stream->Read(&response));
+  grpc::Status status = stream->Finish();
+  drain.join();
+  EXPECT_EQ(status.error_code(), grpc::UNAVAILABLE) << status.error_message();
+}
+
+// diffclone_loadgen's engine against the real server: Act and Control, every call OK,
+// batching visible in what the server reports.
+TEST_F(ServerTest, LoadGeneratorRunsActAndControl) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/2000);
+  for (loadgen::CallKind kind : {loadgen::CallKind::kAct, loadgen::CallKind::kControl}) {
+    loadgen::LoadOptions options;
+    options.call = kind;
+    options.request = EmbeddingRequest(1);
+    options.concurrency = 8;
+    options.total = 64;
+    absl::StatusOr<loadgen::LoadResult> result = loadgen::RunLoad(options, channel_);
+    ASSERT_TRUE(result.ok()) << result.status();
+    const loadgen::LoadReport& report = result->report;
+    EXPECT_EQ(report.count, 64u);
+    ASSERT_EQ(report.status_code_distribution.size(), 1u);
+    EXPECT_EQ(report.status_code_distribution.begin()->first, "OK");
+    EXPECT_EQ(report.status_code_distribution.begin()->second, 64u);
+    EXPECT_GT(report.rps, 0);
+    EXPECT_LE(report.fastest_ns, report.average_ns);
+    EXPECT_LE(report.average_ns, report.slowest_ns);
+    uint64_t responses = 0, batched = 0;
+    for (const auto& [size, n] : report.batch_size_distribution) {
+      responses += n;
+      if (size > 1) batched += n;
+    }
+    EXPECT_EQ(responses, 64u);
+    EXPECT_GT(batched, 0u);
+  }
+}
+
+// deploy/ghz's request files are requests this server accepts, as ghz would send them.
+TEST_F(ServerTest, GhzRecipeRequestsAreServed) {
+  StartTiny();
+  const std::string ghz_dir = std::string(DIFFCLONE_SOURCE_DIR) + "/deploy/ghz";
+  std::vector<std::pair<std::string, ActRequest>> requests;
+  ActRequest from_json;
+  ASSERT_TRUE(
+      google::protobuf::util::JsonStringToMessage(ReadFile(ghz_dir + "/act.json"), &from_json)
+          .ok());
+  requests.emplace_back("act.json", from_json);
+  const nlohmann::json config = nlohmann::json::parse(ReadFile(ghz_dir + "/ghz.json"));
+  EXPECT_EQ(config["call"], "diffclone.v1.Policy.Act");
+  ActRequest from_config;
+  ASSERT_TRUE(
+      google::protobuf::util::JsonStringToMessage(config["data"].dump(), &from_config).ok());
+  requests.emplace_back("ghz.json", from_config);
+  // The script's --bare output: the binary message ghz's -B sends (after its length prefix).
+  const std::string out = ::testing::TempDir() + "/act_bare.bin";
+  const std::string cmd = ghz_dir + "/make_act_request.sh --image " + Photo("chelsea.jpg") +
+                          " --samples 2 --bare -o " + out;
+  ASSERT_EQ(std::system(cmd.c_str()), 0) << cmd;
+  ActRequest from_script;
+  ASSERT_TRUE(from_script.ParseFromString(ReadFile(out)));
+  EXPECT_EQ(from_script.num_samples(), 2u);
+  requests.emplace_back("make_act_request.sh", from_script);
+  for (const auto& [name, request] : requests) {
+    ActResult result = CallAct(*stub_, request);
+    EXPECT_TRUE(result.status.ok()) << name << ": " << result.status.error_message();
+    EXPECT_EQ(result.responses.size(), std::max(1u, request.num_samples())) << name;
+  }
+}
+
+TEST_F(ServerTest, ServesTwoModelsSideBySide) {
+  ServerOptions options;
+  options.weights = {TinyModel(), TinyModel("model_scoop.bin")};
+  StartServer(options);
+  grpc::ClientContext context;
+  v1::ListModelsResponse list;
+  ASSERT_TRUE(stub_->ListModels(&context, v1::ListModelsRequest(), &list).ok());
+  ASSERT_EQ(list.models_size(), 2);
+  EXPECT_EQ(list.models(1).name(), "scoop");
+  EXPECT_FALSE(list.models(1).is_default());
+  EXPECT_EQ(list.models(1).weights_dtype(), "f16");
+  ActRequest request = EmbeddingRequest(5);
+  request.set_model("scoop");
+  ActResult scoop = CallAct(*stub_, request);
+  ASSERT_TRUE(scoop.status.ok()) << scoop.status.error_message();
+  EXPECT_EQ(scoop.responses[0].model(), "scoop");
+  request.set_model("nope");
+  ActResult missing = CallAct(*stub_, request);
+  EXPECT_EQ(missing.status.error_code(), grpc::NOT_FOUND);
+  EXPECT_NE(missing.status.error_message().find("loaded: pour, scoop"), std::string::npos);
+}
+
+TEST(ServerStartTest, SameTaskTwiceIsAnErrorNamingBothFiles) {
+  ServerOptions options;
+  options.weights = {TinyModel(), TinyModel("model_bf16.bin")};
+  options.port = 0;
+  options.metrics_port = -1;
+  absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
+  ASSERT_FALSE(server.ok());
+  EXPECT_NE(server.status().message().find("model_bf16.bin"), std::string::npos);
+  EXPECT_NE(server.status().message().find("model.bin"), std::string::npos);
+  EXPECT_NE(server.status().message().find("'pour'"), std::string::npos);
+}
+
+TEST(ServerStartTest, MissingWeightsFileIsNamed) {
+  ServerOptions options;
+  options.weights = {"/nonexistent/pour.bin"};
+  options.port = 0;
+  options.metrics_port = -1;
+  absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
+  ASSERT_FALSE(server.ok());
+  EXPECT_NE(server.status().message().find("/nonexistent/pour.bin"), std::string::npos);
+}
+
+// The binary: SIGTERM lets the call in flight finish, then it exits 0.
+TEST(ServerProcessTest, SigtermDrainsAndExitsZero) {
+  int out[2];
+  ASSERT_EQ(pipe(out), 0);
+  posix_spawn_file_actions_t actions;
+  posix_spawn_file_actions_init(&actions);
+  posix_spawn_file_actions_adddup2(&actions, out[1], STDOUT_FILENO);
+  posix_spawn_file_actions_addclose(&actions, out[0]);
+  const std::string binary = std::string(DIFFCLONE_BINARY_DIR) + "/server/diffclone_server";
+  const std::string weights = "--weights=" + TinyModel();
+  std::vector<std::string> args = {binary,
+                                   weights,
+                                   "--host=127.0.0.1",
+                                   "--port=0",
+                                   "--metrics_port=-1",
+                                   "--max_queue_delay_us=1000000",
+                                   "--max_batch_size=64",
+                                   "--grace_period=20s"};
+  std::vector<char*> argv;
+  for (std::string& a : args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  pid_t pid;
+  ASSERT_EQ(posix_spawn(&pid, binary.c_str(), &actions, nullptr, argv.data(), environ), 0);
+  posix_spawn_file_actions_destroy(&actions);
+  close(out[1]);
+  FILE* child_out = fdopen(out[0], "r");
+  char line[1024] = {0};
+  ASSERT_NE(fgets(line, sizeof(line), child_out), nullptr);
+  const std::string serving = line;
+  const size_t colon = serving.rfind("127.0.0.1:");
+  ASSERT_NE(colon, std::string::npos) << serving;
+  const int port = std::stoi(serving.substr(colon + 10));
+  auto channel =
+      grpc::CreateChannel(absl::StrCat("127.0.0.1:", port), grpc::InsecureChannelCredentials());
+  auto stub = v1::Policy::NewStub(channel);
+  ActResult in_flight;
+  std::thread t([&] { in_flight = CallAct(*stub, EmbeddingRequest(1)); });
+  // The call waits ~1 s for company in the queue; SIGTERM arrives meanwhile.
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  ASSERT_EQ(kill(pid, SIGTERM), 0);
+  t.join();
+  EXPECT_TRUE(in_flight.status.ok()) << in_flight.status.error_message();
+  int status = 0;
+  ASSERT_EQ(waitpid(pid, &status, 0), pid);
+  ASSERT_TRUE(WIFEXITED(status));
+  EXPECT_EQ(WEXITSTATUS(status), 0);
+  std::string rest;
+  while (fgets(line, sizeof(line), child_out) != nullptr) rest += line;
+  fclose(child_out);
+  EXPECT_NE(rest.find("draining"), std::string::npos) << rest;
+}
+
+}  // namespace
+}  // namespace diffclone::server
