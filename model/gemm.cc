@@ -203,8 +203,7 @@ void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, floa
   } else {
     const float* b32 = bt.f32();
     SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, b32, bt.stride(), n,
-                           out);
+      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, b32, bt.stride(), n, out);
     });
   }
 }
