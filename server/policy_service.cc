@@ -85,13 +85,54 @@ class WriteQueue {
   bool writing_ = false;
 };
 
+// What Act and Control share: responses written one at a time, and an ending that waits for
+// the write in flight (gRPC allows Finish only once no write is pending).
+template <class Reactor>
+class ChunkCall : public Reactor {
+ protected:
+  // Drops the queued responses and ends the call with `status`: now, or once the write in
+  // flight completes (OnWriteDone then finishes with it). The latest ending wins.
+  void EndAfterWrite(const grpc::Status& status) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (finished_) return;
+      writes_.DropQueued();
+      if (writes_.writing()) {
+        ending_ = status;
+        return;
+      }
+      finished_ = true;
+    }
+    this->Finish(RecordFinish(status));
+  }
+  const grpc::Status& RecordFinish(const grpc::Status& status) {
+    final_code_ = CodeName(status);
+    return status;
+  }
+
+  std::mutex mu_;
+  WriteQueue writes_;
+  bool finished_ = false;
+  std::optional<grpc::Status> ending_;  // Finish with this once the write in flight is done.
+  std::string final_code_ = "UNKNOWN";  // For the requests metric, set at Finish.
+};
+
 // Act: one request, num_samples responses, then OK. Owns itself until gRPC's OnDone; the
 // request it queued points back at it weakly, so results for a call that is gone are dropped,
 // and results for one that finished are ignored.
-class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
+class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
                       public ResultSink,
                       public std::enable_shared_from_this<ActCall> {
  public:
+  using Base = ChunkCall<grpc::ServerWriteReactor<ActResponse>>;
+  using Base::EndAfterWrite;
+  using Base::ending_;
+  using Base::final_code_;
+  using Base::finished_;
+  using Base::mu_;
+  using Base::RecordFinish;
+  using Base::writes_;
+
   ActCall(PolicyService* service, grpc::CallbackServerContext* context)
       : service_(service), context_(context) {}
 
@@ -100,16 +141,16 @@ class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
     absl::Status status = service_->Admission();
     absl::StatusOr<const ServedModel*> model =
         status.ok() ? service_->registry().Resolve(request.model()) : status;
-    if (!model.ok()) return EndWith(ToGrpc(model.status()));
+    if (!model.ok()) return EndAfterWrite(ToGrpc(model.status()));
     model_ = *model;
     absl::StatusOr<std::shared_ptr<InferenceRequest>> parsed =
         ParseActRequest(request, *model_, service_->limits());
-    if (!parsed.ok()) return EndWith(ToGrpc(parsed.status()));
+    if (!parsed.ok()) return EndAfterWrite(ToGrpc(parsed.status()));
     request_ = *std::move(parsed);
     request_->deadline = DeadlineOf(context_);
     request_->sink = shared_from_this();
     timestamp_ns_ = request.observation().timestamp_ns();
-    if (absl::Status s = model_->batcher->Submit(request_); !s.ok()) EndWith(ToGrpc(s));
+    if (absl::Status s = model_->batcher->Submit(request_); !s.ok()) EndAfterWrite(ToGrpc(s));
   }
 
   void OnSample(const SampleResult& result) override {
@@ -125,7 +166,7 @@ class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
     if (next != nullptr) StartWrite(next);
   }
 
-  void OnFailure(const absl::Status& status) override { EndWith(ToGrpc(status)); }
+  void OnFailure(const absl::Status& status) override { EndAfterWrite(ToGrpc(status)); }
 
   void OnWriteDone(bool ok) override {
     const ActResponse* next;
@@ -158,7 +199,7 @@ class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
       request_->cancelled = true;
       model_->batcher->Cancel(request_.get());  // Frees its queue slot, if still queued.
     }
-    EndWith(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+    EndAfterWrite(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
   }
 
   void OnDone() override {
@@ -167,48 +208,32 @@ class ActCall final : public grpc::ServerWriteReactor<ActResponse>,
   }
 
  private:
-  // Ends the call with `status` now, or after the write in flight.
-  void EndWith(const grpc::Status& status) {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (finished_ || ending_.has_value()) return;
-      if (writes_.writing()) {
-        writes_.DropQueued();
-        ending_ = status;
-        return;
-      }
-      finished_ = true;
-    }
-    Finish(RecordFinish(status));
-  }
-  const grpc::Status& RecordFinish(const grpc::Status& status) {
-    final_code_ = CodeName(status);
-    return status;
-  }
-
   PolicyService* service_;
   grpc::CallbackServerContext* context_;
   std::shared_ptr<ActCall> self_;
   const ServedModel* model_ = nullptr;
   std::shared_ptr<InferenceRequest> request_;
   int64_t timestamp_ns_ = 0;
-  std::string final_code_ = "UNKNOWN";
-
-  std::mutex mu_;
-  WriteQueue writes_;
-  int delivered_ = 0;
-  bool finished_ = false;
-  std::optional<grpc::Status> ending_;  // Finish with this once the write in flight is done.
+  int delivered_ = 0;  // Under mu_.
 };
 
 }  // namespace
 
 // Control: reads a request, answers it, reads the next. One request is in flight at a time,
 // so responses keep the requests' order and a slow robot link backs up into its own stream.
-class ControlCall final : public grpc::ServerBidiReactor<ActRequest, ActResponse>,
+class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, ActResponse>>,
                           public ResultSink,
                           public std::enable_shared_from_this<ControlCall> {
  public:
+  using Base = ChunkCall<grpc::ServerBidiReactor<ActRequest, ActResponse>>;
+  using Base::EndAfterWrite;
+  using Base::ending_;
+  using Base::final_code_;
+  using Base::finished_;
+  using Base::mu_;
+  using Base::RecordFinish;
+  using Base::writes_;
+
   ControlCall(PolicyService* service, grpc::CallbackServerContext* context)
       : service_(service), context_(context) {}
 
@@ -360,20 +385,9 @@ class ControlCall final : public grpc::ServerBidiReactor<ActRequest, ActResponse
   void EndNow(const grpc::Status& status) {
     {
       std::lock_guard<std::mutex> lock(mu_);
-      if (finished_) return;
       request_.reset();
-      writes_.DropQueued();
-      if (writes_.writing()) {
-        ending_ = status;
-        return;
-      }
-      finished_ = true;
     }
-    Finish(RecordFinish(status));
-  }
-  const grpc::Status& RecordFinish(const grpc::Status& status) {
-    final_code_ = CodeName(status);
-    return status;
+    EndAfterWrite(status);
   }
 
   PolicyService* service_;
@@ -382,17 +396,13 @@ class ControlCall final : public grpc::ServerBidiReactor<ActRequest, ActResponse
   bool registered_ = false;
   ActRequest incoming_;  // The read buffer; parsed before the next read starts.
   uint64_t next_index_ = 0;
-  std::string final_code_ = "UNKNOWN";
 
-  std::mutex mu_;
+  // Under mu_:
   const ServedModel* model_ = nullptr;
   std::shared_ptr<InferenceRequest> request_;  // In flight, or null.
   uint64_t request_index_ = 0;
   int64_t timestamp_ns_ = 0;
   int delivered_ = 0;
-  WriteQueue writes_;
-  bool finished_ = false;
-  std::optional<grpc::Status> ending_;  // Finish with this once idle.
 };
 
 PolicyService::PolicyService(const ModelRegistry* registry, ServerMetrics* metrics,
