@@ -8,6 +8,35 @@
 
 namespace diffclone {
 
+namespace {
+
+bool CpuHasBf16() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512bf16");
+}
+
+absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision precision) {
+  switch (precision) {
+    case EncoderPrecision::kF32:
+      return false;
+    case EncoderPrecision::kBf16:
+      if (!CpuHasBf16() || !ResNetEncoder::HasBf16Mode()) {
+        return absl::FailedPreconditionError(
+            "the encoder's bf16 mode needs oneDNN and a CPU with avx512_bf16");
+      }
+      return true;
+    case EncoderPrecision::kAuto:
+      break;
+  }
+  if (!CpuHasBf16() || !ResNetEncoder::HasBf16Mode()) return false;
+  for (const TensorInfo& t : weights.tensors()) {
+    if (t.name.rfind("encoder.", 0) == 0 && t.shape.size() == 4) return t.dtype == DType::kBF16;
+  }
+  return false;
+}
+
+}  // namespace
+
 absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
                                                      const PolicyOptions& options) {
   std::unique_ptr<Policy> p(new Policy());
@@ -26,8 +55,11 @@ absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
   p->config_ = *std::move(config);
 
   if (p->config_.encoder.arch != "none") {
-    absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder =
-        ResNetEncoder::Load(*p->weights_, p->config_.encoder);
+    absl::StatusOr<bool> bf16 = EncoderInBf16(*p->weights_, options.encoder_precision);
+    if (!bf16.ok()) return bf16.status();
+    p->encoder_bf16_ = *bf16;
+    absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder = ResNetEncoder::Load(
+        *p->weights_, p->config_.encoder, ResNetEncoder::Options{.bf16 = *bf16});
     if (!encoder.ok()) return encoder.status();
     p->encoder_ = *std::move(encoder);
   }

@@ -38,10 +38,18 @@ struct SampleNoise {
   std::span<const float> step_noise;
 };
 
+enum class EncoderPrecision {
+  kAuto,  // bf16 when the file stores the encoder's weights in bf16 and the CPU has
+          // avx512_bf16 (a bf16 file is the speed mode); fp32 otherwise.
+  kF32,   // The parity mode.
+  kBf16,  // ResNetEncoder::Options::bf16 (oneDNN builds; CPUs with avx512_bf16).
+};
+
 struct PolicyOptions {
   // Threads for one Denoise's U-Net GEMMs (a pool the Policy owns; 1 = the calling thread
   // only). Concurrent Denoise calls share the pool: their parallel sections take turns.
   int num_threads = 1;
+  EncoderPrecision encoder_precision = EncoderPrecision::kAuto;
 };
 
 class Policy {
@@ -54,6 +62,10 @@ class Policy {
   const ModelConfig& config() const { return config_; }
   const WeightsFile& weights() const { return *weights_; }
   bool has_encoder() const { return encoder_ != nullptr; }
+  // What the encoder computes in: "f32" or "bf16" ("none" without an encoder).
+  const char* encoder_precision() const {
+    return encoder_ == nullptr ? "none" : encoder_bf16_ ? "bf16" : "f32";
+  }
   const ResNetEncoder* encoder() const { return encoder_.get(); }
   const ConditionalUnet1D& unet() const { return *unet_; }
   const Scheduler& scheduler() const { return *scheduler_; }
@@ -87,6 +99,7 @@ class Policy {
   std::unique_ptr<WeightsFile> weights_;
   ModelConfig config_;
   std::unique_ptr<ResNetEncoder> encoder_;
+  bool encoder_bf16_ = false;
   std::unique_ptr<ConditionalUnet1D> unet_;
   std::optional<Scheduler> scheduler_;
   std::optional<Normalizer> normalizer_;

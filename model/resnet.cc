@@ -338,6 +338,14 @@ bool ResNetEncoder::ForwardDnnl(const float*, int, int, int, float*, Workspace&,
 
 #endif  // DIFFCLONE_HAVE_DNNL
 
+bool ResNetEncoder::HasBf16Mode() {
+#ifdef DIFFCLONE_HAVE_DNNL
+  return true;
+#else
+  return false;
+#endif
+}
+
 ResNetEncoder::~ResNetEncoder() = default;
 
 size_t ResNetEncoder::Workspace::bytes() const {

@@ -66,6 +66,9 @@ class ResNetEncoder {
     return Load(weights, config, Options());
   }
 
+  // True when this build runs the encoder on oneDNN, so Options::bf16 takes effect.
+  static bool HasBf16Mode();
+
   ~ResNetEncoder();
   ResNetEncoder(const ResNetEncoder&) = delete;
   ResNetEncoder& operator=(const ResNetEncoder&) = delete;

@@ -16,6 +16,6 @@ target_link_libraries(diffclone_server_core
   PUBLIC diffclone_model diffclone_proto diffclone_metrics gRPC::grpc++ absl::time
   PRIVATE gRPC::grpc++_reflection)
 
-add_executable(diffclone_server main.cc)
+add_executable(diffclone_server diffclone_server.cc)
 target_link_libraries(diffclone_server PRIVATE diffclone_server_core absl::flags absl::flags_parse
                       absl::flags_usage)

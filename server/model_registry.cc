@@ -51,6 +51,7 @@ diffclone::v1::ModelInfo MakeInfo(const ServedModel& m, bool is_default, int max
   info.set_weights_dtype(WeightsDtype(m.policy->weights()));
   info.set_unet_parameters(UnetParameters(m.policy->weights()));
   info.set_max_batch_size(max_batch_size);
+  info.set_encoder_precision(m.policy->encoder_precision());
   return info;
 }
 

@@ -28,9 +28,10 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
       options.threads > 0 ? options.threads : std::max(1, int(std::thread::hardware_concurrency()));
   BatcherOptions batcher = options.batcher;
   batcher.max_image_pixels = options.limits.max_image_pixels;
-  absl::StatusOr<std::unique_ptr<ModelRegistry>> registry =
-      ModelRegistry::Load(options.weights, PolicyOptions{.num_threads = threads}, batcher,
-                          server->metrics_registry_.get());
+  absl::StatusOr<std::unique_ptr<ModelRegistry>> registry = ModelRegistry::Load(
+      options.weights,
+      PolicyOptions{.num_threads = threads, .encoder_precision = options.encoder_precision},
+      batcher, server->metrics_registry_.get());
   if (!registry.ok()) return registry.status();
   server->registry_ = *std::move(registry);
   server->service_ = std::make_unique<PolicyService>(

@@ -26,6 +26,7 @@ struct ServerOptions {
   int port = 50051;         // 0: any free port (see PolicyServer::port()).
   int metrics_port = 9090;  // 0: any free port; -1: no metrics endpoint.
   int threads = 0;          // Compute threads per model; 0: one per CPU.
+  EncoderPrecision encoder_precision = EncoderPrecision::kAuto;
   int max_message_bytes = 16 << 20;
   BatcherOptions batcher;
   RequestLimits limits;

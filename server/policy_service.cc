@@ -157,13 +157,22 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
     ActResponse response;
     FillResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
     const ActResponse* next;
+    bool write_and_finish = false;
     {
       std::lock_guard<std::mutex> lock(mu_);
       if (finished_) return;
       ++delivered_;
-      next = writes_.Push(std::move(response));
+      // The last chunk with nothing else in flight goes out with the trailers in one step
+      // (no OnWriteDone round through gRPC's threads): the common single-sample Act.
+      write_and_finish = delivered_ == request_->num_samples && !writes_.writing();
+      if (write_and_finish) finished_ = true;
+      next = writes_.Push(std::move(response));  // Kept until OnDone, as gRPC requires.
     }
-    if (next != nullptr) StartWrite(next);
+    if (write_and_finish) {
+      StartWriteAndFinish(next, grpc::WriteOptions(), RecordFinish(grpc::Status::OK));
+    } else if (next != nullptr) {
+      StartWrite(next);
+    }
   }
 
   void OnFailure(const absl::Status& status) override { EndAfterWrite(ToGrpc(status)); }

@@ -75,6 +75,28 @@ TEST(PolicyParity, FullBf16SamplersStayClose) {
   ExpectSamplerParity("full", "model_bf16.bin", 5e-2);
 }
 
+// bf16 files run the encoder in its bf16 speed mode where the CPU can; f32 files, or an
+// explicit kF32, keep the parity mode.
+TEST(Policy, EncoderPrecisionFollowsTheFile) {
+  __builtin_cpu_init();
+  const bool bf16_cpu = __builtin_cpu_supports("avx512bf16") && ResNetEncoder::HasBf16Mode();
+  const std::string dir = testing::FixtureDir("tiny");
+  absl::StatusOr<std::unique_ptr<Policy>> f32 = Policy::Load(dir + "/model.bin");
+  absl::StatusOr<std::unique_ptr<Policy>> bf16 = Policy::Load(dir + "/model_bf16.bin");
+  absl::StatusOr<std::unique_ptr<Policy>> forced = Policy::Load(
+      dir + "/model_bf16.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kF32});
+  ASSERT_TRUE(f32.ok() && bf16.ok() && forced.ok());
+  EXPECT_STREQ((*f32)->encoder_precision(), "f32");
+  EXPECT_STREQ((*bf16)->encoder_precision(), bf16_cpu ? "bf16" : "f32");
+  EXPECT_STREQ((*forced)->encoder_precision(), "f32");
+  absl::StatusOr<std::unique_ptr<Policy>> asked = Policy::Load(
+      dir + "/model.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kBf16});
+  EXPECT_EQ(asked.ok(), bf16_cpu) << asked.status();
+  if (asked.ok()) {
+    EXPECT_STREQ((*asked)->encoder_precision(), "bf16");
+  }
+}
+
 TEST(Policy, SeedsAreDeterministicAndDistinct) {
   absl::StatusOr<std::unique_ptr<Policy>> policy =
       Policy::Load(testing::FixtureDir("tiny") + "/model.bin");

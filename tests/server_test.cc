@@ -156,6 +156,7 @@ TEST_F(ServerTest, ModelInfoDescribesTheModel) {
   EXPECT_EQ(info.weights_dtype(), "f32");
   EXPECT_GT(info.unet_parameters(), 0u);
   EXPECT_EQ(info.max_batch_size(), 8u);
+  EXPECT_EQ(info.encoder_precision(), "f32");  // An f32 file: the parity mode.
 
   grpc::ClientContext list_context;
   v1::ListModelsResponse list;

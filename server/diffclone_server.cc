@@ -30,6 +30,10 @@ ABSL_FLAG(int, max_queue_delay_us, 0,
 ABSL_FLAG(int, max_queue, 256,
           "Requests waiting per model; beyond this Act answers RESOURCE_EXHAUSTED at once.");
 ABSL_FLAG(int, threads, 0, "Compute threads per model (0: one per CPU).");
+ABSL_FLAG(std::string, encoder_precision, "auto",
+          "The image encoder's arithmetic: f32 (exact parity with PyTorch), bf16 (about twice "
+          "as fast; needs avx512_bf16), or auto: bf16 for files whose encoder weights are "
+          "stored in bf16 (the speed mode), f32 otherwise.");
 ABSL_FLAG(absl::Duration, grace_period, absl::Seconds(10),
           "On SIGTERM/SIGINT: how long calls in flight may take to finish before they are "
           "cancelled.");
@@ -101,6 +105,13 @@ int main(int argc, char** argv) {
   options.limits.max_samples = absl::GetFlag(FLAGS_max_samples);
   options.limits.max_image_pixels = absl::GetFlag(FLAGS_max_image_pixels);
   const absl::Duration grace = absl::GetFlag(FLAGS_grace_period);
+  if (const std::string p = absl::GetFlag(FLAGS_encoder_precision); p == "f32") {
+    options.encoder_precision = diffclone::EncoderPrecision::kF32;
+  } else if (p == "bf16") {
+    options.encoder_precision = diffclone::EncoderPrecision::kBf16;
+  } else if (p != "auto") {
+    return Fail("--encoder_precision must be auto, f32 or bf16");
+  }
 
   if (options.port < 0 || options.port > 65535) return Fail("--port must be in [0, 65535]");
   if (options.metrics_port < -1 || options.metrics_port > 65535) {
