@@ -23,7 +23,7 @@ namespace diffclone::server {
 
 struct BatcherOptions {
   int max_batch_size = 16;  // Samples (rows) per batch.
-  std::chrono::microseconds max_queue_delay{0};
+  std::chrono::microseconds max_queue_delay{2000};
   int max_queue = 256;  // Requests waiting; more are refused at once.
   int64_t max_image_pixels = int64_t{4096} * 4096;
 };

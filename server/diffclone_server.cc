@@ -22,11 +22,11 @@ ABSL_FLAG(int, port, 50051, "gRPC port (0: any free port, printed at start).");
 ABSL_FLAG(int, metrics_port, 9090,
           "Port of the Prometheus endpoint http://HOST:PORT/metrics (0: any free port; -1: off).");
 ABSL_FLAG(int, max_batch_size, 16, "Samples per batch, across requests (>= 1).");
-ABSL_FLAG(int, max_queue_delay_us, 0,
+ABSL_FLAG(int, max_queue_delay_us, 2000,
           "How long the oldest queued request may wait for others to share its batch (us). "
-          "0: a batch starts as soon as the model is free, with whatever queued meanwhile "
-          "(lowest latency; batches still form under load). Raising it trades latency for "
-          "throughput when clients arrive in bursts.");
+          "Long enough for just-answered robots to send their next observation and join, so "
+          "batches do not split into groups out of phase; 0: start as soon as the model is "
+          "free (lowest latency for a lone client).");
 ABSL_FLAG(int, max_queue, 256,
           "Requests waiting per model; beyond this Act answers RESOURCE_EXHAUSTED at once.");
 ABSL_FLAG(int, threads, 0, "Compute threads per model (0: one per CPU).");
