@@ -50,6 +50,9 @@ find_package(gRPC CONFIG REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 
+# The simulation: MuJoCo 2.2 from Debian (its CMake config needs libqhull-dev's headers).
+find_package(mujoco CONFIG REQUIRED)
+
 # The Python used for the export and reference tools: Debian's, which has python3-torch.
 set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvision and PIL")
 
@@ -57,6 +60,7 @@ add_subdirectory(model)
 add_subdirectory(proto)
 add_subdirectory(server)
 add_subdirectory(client)
+add_subdirectory(sim_client)
 if(DIFFCLONE_BUILD_TESTS)
   enable_testing()
   add_subdirectory(tests)

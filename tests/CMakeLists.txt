@@ -18,6 +18,7 @@ endforeach()
 # Libraries beyond the model core, per test (the rest link diffclone_model only).
 set(DIFFCLONE_TEST_LIBS_metrics_test diffclone_metrics)
 set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
+set(DIFFCLONE_TEST_LIBS_pour_env_test diffclone_sim)
 set(DIFFCLONE_TEST_LIBS_server_test diffclone_server_core diffclone_loadgen_core PkgConfig::HTTPLIB)
 
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
