@@ -7,7 +7,8 @@ packages=(
   build-essential cmake ninja-build pkg-config git clang-format
   libeigen3-dev libdnnl-dev libabsl-dev libopencv-dev nlohmann-json3-dev zlib1g-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  libgrpc++-dev libcpp-httplib-dev libmujoco-dev libqhull-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc
+  libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libcpp-httplib-dev
+  libmujoco-dev libqhull-dev libegl-dev libegl-mesa0 libosmesa6-dev libgl1-mesa-dri
   python3-torch python3-torchvision python3-pil python3-numpy python3-yaml
   libopenblas0-pthread
 )

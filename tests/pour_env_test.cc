@@ -1,5 +1,6 @@
 // The pouring environment on real MuJoCo: determinism, physics sanity, the reward.
 #include "sim_client/pour_env.h"
+#include "sim_client/renderer.h"
 
 #include <cmath>
 #include <vector>
@@ -168,6 +169,99 @@ TEST(PourEnv, BadActionsAndScenesAreErrors) {
       PourEnv::Create(PourEnvOptions{.scene = "/nonexistent/pour.xml"});
   ASSERT_FALSE(missing.ok());
   EXPECT_NE(missing.status().message().find("/nonexistent/pour.xml"), std::string::npos);
+}
+
+}  // namespace
+}  // namespace diffclone::sim
+
+namespace diffclone::sim {
+namespace {
+
+// Pixels that look like the tank's green walls, and their mean column.
+struct GreenBlob {
+  int count = 0;
+  double mean_x = 0;
+};
+GreenBlob FindGreen(const Frame& f) {
+  GreenBlob blob;
+  for (int y = 0; y < f.height; ++y) {
+    for (int x = 0; x < f.width; ++x) {
+      const uint8_t* p = f.rgb.data() + (size_t(y) * f.width + x) * 3;
+      if (p[1] > p[0] + 40 && p[1] > p[2] + 40) {
+        ++blob.count;
+        blob.mean_x += x;
+      }
+    }
+  }
+  if (blob.count > 0) blob.mean_x /= blob.count;
+  return blob;
+}
+
+// Renders with `backend` and checks what the camera sees; returns the number of failed checks
+// (printed), so it can run in a child process: MuJoCo's GL loader binds one backend per
+// process.
+int CheckTankIsRendered(RenderBackend backend) {
+  int failures = 0;
+  auto check = [&](bool ok, const std::string& what) {
+    if (!ok) {
+      std::fprintf(stderr, "check failed: %s\n", what.c_str());
+      ++failures;
+    }
+  };
+  auto env = PourEnv::Create();
+  if (!env.ok()) return 100;
+  absl::StatusOr<std::unique_ptr<OffscreenRenderer>> renderer =
+      OffscreenRenderer::Create((*env)->model(), 320, 240, backend);
+  if (!renderer.ok()) {
+    std::fprintf(stderr, "%s\n", std::string(renderer.status().message()).c_str());
+    return 100;
+  }
+  mjModel* m = const_cast<mjModel*>((*env)->model());
+  const int tank = mj_name2id(m, mjOBJ_BODY, "tank");
+  auto render_tank_at = [&](double x, double y) {
+    (*env)->Reset(0);
+    m->body_pos[3 * tank + 0] = x;
+    m->body_pos[3 * tank + 1] = y;
+    mj_forward(m, (*env)->data());
+    absl::StatusOr<Frame> frame = (*renderer)->Render((*env)->data(), "newerview");
+    check(frame.ok() && frame->rgb.size() == 320u * 240 * 3, "a 320x240 frame");
+    return frame.ok() ? FindGreen(*frame) : GreenBlob{};
+  };
+  const GreenBlob near_left = render_tank_at(0.3, -0.2);
+  const GreenBlob far_left = render_tank_at(0.3, 0.2);
+  const GreenBlob near_right = render_tank_at(0.5, -0.2);
+  check(near_left.count > 100 && far_left.count > 100, "the tank is visible");
+  // The camera looks along world y: farther away the tank looks smaller; along world x it
+  // moves right in the image.
+  check(far_left.count < near_left.count, "a farther tank looks smaller");
+  check(near_right.mean_x > near_left.mean_x + 5, "the tank moves right with world x");
+  check(!(*renderer)->Render((*env)->data(), "no_such_camera").ok(), "unknown camera refused");
+  return failures;
+}
+
+TEST(PourRender, EglFrameShowsTheTankWhereItIs) {
+  EXPECT_EXIT(std::exit(CheckTankIsRendered(RenderBackend::kEgl)), ::testing::ExitedWithCode(0),
+              "");
+}
+
+TEST(PourRender, OneBackendPerProcess) {
+  auto other_after_first = [] {
+    auto env = PourEnv::Create();
+    if (!env.ok()) std::exit(2);
+    auto first = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kOsmesa);
+    if (!first.ok()) std::exit(3);
+    auto second = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kEgl);
+    auto same = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kAuto);
+    const bool ok = second.status().code() == absl::StatusCode::kFailedPrecondition && same.ok() &&
+                    std::string((*same)->backend_name()) == "osmesa";
+    std::exit(ok ? 0 : 1);
+  };
+  EXPECT_EXIT(other_after_first(), ::testing::ExitedWithCode(0), "");
+}
+
+TEST(PourRender, OsmesaFrameShowsTheTankWhereItIs) {
+  EXPECT_EXIT(std::exit(CheckTankIsRendered(RenderBackend::kOsmesa)), ::testing::ExitedWithCode(0),
+              "");
 }
 
 }  // namespace
