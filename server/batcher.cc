@@ -83,6 +83,7 @@ void ModelBatcher::Stop() {
   }
   cv_.notify_all();
   for (const auto& request : left) {
+    request->cancelled = true;  // Its samples in a running batch are dropped too.
     request->NotifyFailure(absl::UnavailableError(
         absl::StrCat("model '", model_name_, "' is shutting down; retry on another server")));
   }
@@ -263,24 +264,30 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
   if (to_encode.empty()) return;
   const Clock::time_point t0 = Clock::now();
   std::vector<float> embeddings(to_encode.size() * size_t(layout.embedding_dim));
-  absl::Status status;
-  // Power-of-two pieces: the shapes the warm-up built.
-  for (size_t first = 0; first < to_encode.size() && status.ok();) {
-    const size_t left = to_encode.size() - first;
-    const size_t piece = std::bit_floor(std::min<size_t>(left, kMaxEncodeBatch));
-    status = policy_->Encode(std::span<const RgbImageView>(views).subspan(first, piece),
-                             embeddings.data() + first * layout.embedding_dim, &encoder_workspace_);
+  // Power-of-two pieces: the shapes the warm-up built. A piece that fails is retried one
+  // image at a time, so only the image at fault fails its request.
+  std::vector<absl::Status> encoded(to_encode.size());
+  for (size_t first = 0; first < to_encode.size();) {
+    const size_t piece =
+        std::bit_floor(std::min<size_t>(to_encode.size() - first, kMaxEncodeBatch));
+    auto encode = [&](size_t at, size_t n) {
+      return policy_->Encode(std::span<const RgbImageView>(views).subspan(at, n),
+                             embeddings.data() + at * layout.embedding_dim, &encoder_workspace_);
+    };
+    if (!encode(first, piece).ok()) {
+      for (size_t i = first; i < first + piece; ++i) encoded[i] = encode(i, 1);
+    }
     first += piece;
   }
   *encode_ms = MsBetween(t0, Clock::now());
   model_metrics_.encode_seconds->Observe(*encode_ms / 1e3);
   for (size_t i = 0; i < to_encode.size(); ++i) {
     InferenceRequest* r = to_encode[i];
-    if (!status.ok()) {
+    if (!encoded[i].ok()) {
       auto owner =
           std::find_if(owners.begin(), owners.end(), [&](const auto& o) { return o.get() == r; });
       failures->push_back({*owner, absl::InvalidArgumentError(
-                                       absl::StrCat("observation.image: ", status.message()))});
+                                       absl::StrCat("observation.image: ", encoded[i].message()))});
       continue;
     }
     const float* e = embeddings.data() + i * layout.embedding_dim;

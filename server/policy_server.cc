@@ -92,7 +92,11 @@ void PolicyServer::Drain(absl::Duration grace) {
     service_->BeginDrain();
     // Stops accepting calls at once; waits for those in flight until the deadline, then
     // cancels them. The batchers keep running meanwhile, so queued work completes.
-    server_->Shutdown(std::chrono::system_clock::now() + absl::ToChronoNanoseconds(grace));
+    if (grace == absl::InfiniteDuration()) {
+      server_->Shutdown();  // Waits for every call, however long.
+    } else {
+      server_->Shutdown(absl::ToChronoTime(absl::Now() + grace));
+    }
     server_->Wait();
   }
   if (registry_ != nullptr) registry_->Stop();

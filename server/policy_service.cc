@@ -160,7 +160,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
     bool write_and_finish = false;
     {
       std::lock_guard<std::mutex> lock(mu_);
-      if (finished_) return;
+      if (finished_ || ending_.has_value()) return;  // Failing: the error goes out instead.
       ++delivered_;
       // The last chunk with nothing else in flight goes out with the trailers in one step
       // (no OnWriteDone round through gRPC's threads): the common single-sample Act.
@@ -249,7 +249,9 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
   void Start(std::shared_ptr<ControlCall> self) {
     self_ = std::move(self);
     if (absl::Status s = service_->Admission(); !s.ok()) return EndNow(ToGrpc(s));
-    service_->AddStream(self_);
+    if (!service_->AddStream(self_)) {  // Draining began after the admission check.
+      return EndNow(ToGrpc(service_->Admission()));
+    }
     registered_ = true;
     service_->metrics().active_streams().Add(1);
     StartRead(&incoming_);
@@ -353,17 +355,6 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
   }
 
   void OnCancel() override {
-    std::shared_ptr<InferenceRequest> request;
-    const ServedModel* model;
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      request = request_;
-      model = model_;
-    }
-    if (request != nullptr) {
-      request->cancelled = true;
-      model->batcher->Cancel(request.get());
-    }
     EndNow(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
   }
 
@@ -390,11 +381,22 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     }
     Finish(RecordFinish(status));
   }
-  // Abandons the request in flight and ends the stream, after the write in flight if any.
+  // Abandons the request in flight (its queue slot is freed, its running batch discards it)
+  // and ends the stream, after the write in flight if any. Setting ending_ in the same
+  // critical section keeps a concurrent OnReadDone from starting another request.
   void EndNow(const grpc::Status& status) {
+    std::shared_ptr<InferenceRequest> abandoned;
+    const ServedModel* model;
     {
       std::lock_guard<std::mutex> lock(mu_);
-      request_.reset();
+      if (finished_) return;
+      abandoned = std::move(request_);
+      model = model_;
+      ending_ = status;
+    }
+    if (abandoned != nullptr) {
+      abandoned->cancelled = true;
+      model->batcher->Cancel(abandoned.get());
     }
     EndAfterWrite(status);
   }
@@ -427,7 +429,10 @@ absl::Status PolicyService::Admission() const {
 }
 
 void PolicyService::BeginDrain() {
-  draining_ = true;
+  {
+    std::lock_guard<std::mutex> lock(streams_mu_);  // Ordered with AddStream's check.
+    draining_ = true;
+  }
   // Strong references taken under the lock and used outside it: Drain may run the call's
   // OnDone (which takes the lock) before returning.
   std::vector<std::shared_ptr<ControlCall>> open;
@@ -440,9 +445,11 @@ void PolicyService::BeginDrain() {
   for (const auto& call : open) call->Drain();
 }
 
-void PolicyService::AddStream(const std::shared_ptr<ControlCall>& call) {
+bool PolicyService::AddStream(const std::shared_ptr<ControlCall>& call) {
   std::lock_guard<std::mutex> lock(streams_mu_);
+  if (draining_) return false;
   streams_[call.get()] = call;
+  return true;
 }
 
 void PolicyService::RemoveStream(const ControlCall* call) {

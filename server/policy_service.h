@@ -47,7 +47,8 @@ class PolicyService final : public diffclone::v1::Policy::CallbackService {
   const RequestLimits& limits() const { return limits_; }
   // OK, or UNAVAILABLE while warming up or draining.
   absl::Status Admission() const;
-  void AddStream(const std::shared_ptr<ControlCall>& call);
+  // Registers an open Control stream for BeginDrain; false once draining has begun.
+  bool AddStream(const std::shared_ptr<ControlCall>& call);
   void RemoveStream(const ControlCall* call);
 
  private:

@@ -1,5 +1,6 @@
 #include "server/request_parser.h"
 
+#include <algorithm>
 #include <cmath>
 #include <random>
 
@@ -56,6 +57,17 @@ absl::Status ParseImage(const Observation& obs, const ServedModel& model,
       return Invalid("observation.image: ", width, " x ", height,
                      " pixels is over the server's limit of ", limits.max_image_pixels,
                      " pixels (--max_image_pixels) or ", kMaxImageSide, " per side");
+    }
+    // The encoder resizes the short side to `resize`: a sliver of an image would become too
+    // long a strip to crop. Refused here so it cannot fail a whole batch later.
+    const EncoderConfig& encoder = model.policy->config().encoder;
+    const Size2 resized =
+        TorchvisionResizeSize(static_cast<int>(width), static_cast<int>(height), encoder.resize);
+    if (resized.width > kMaxImageSide || resized.height > kMaxImageSide ||
+        resized.width < encoder.crop || resized.height < encoder.crop) {
+      return Invalid("observation.image: ", width, " x ", height,
+                     " is too elongated for the encoder (its short side becomes ", encoder.resize,
+                     " pixels, the long one ", std::max(resized.width, resized.height), ")");
     }
     return absl::OkStatus();
   };

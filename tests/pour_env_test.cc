@@ -199,7 +199,8 @@ GreenBlob FindGreen(const Frame& f) {
 
 // Renders with `backend` and checks what the camera sees; returns the number of failed checks
 // (printed), so it can run in a child process: MuJoCo's GL loader binds one backend per
-// process.
+// process. The children leave with _Exit: the GL drivers' own allocations are not ours for
+// LeakSanitizer to judge.
 int CheckTankIsRendered(RenderBackend backend) {
   int failures = 0;
   auto check = [&](bool ok, const std::string& what) {
@@ -240,27 +241,27 @@ int CheckTankIsRendered(RenderBackend backend) {
 }
 
 TEST(PourRender, EglFrameShowsTheTankWhereItIs) {
-  EXPECT_EXIT(std::exit(CheckTankIsRendered(RenderBackend::kEgl)), ::testing::ExitedWithCode(0),
+  EXPECT_EXIT(std::_Exit(CheckTankIsRendered(RenderBackend::kEgl)), ::testing::ExitedWithCode(0),
               "");
 }
 
 TEST(PourRender, OneBackendPerProcess) {
   auto other_after_first = [] {
     auto env = PourEnv::Create();
-    if (!env.ok()) std::exit(2);
+    if (!env.ok()) std::_Exit(2);
     auto first = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kOsmesa);
-    if (!first.ok()) std::exit(3);
+    if (!first.ok()) std::_Exit(3);
     auto second = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kEgl);
     auto same = OffscreenRenderer::Create((*env)->model(), 64, 48, RenderBackend::kAuto);
     const bool ok = second.status().code() == absl::StatusCode::kFailedPrecondition && same.ok() &&
                     std::string((*same)->backend_name()) == "osmesa";
-    std::exit(ok ? 0 : 1);
+    std::_Exit(ok ? 0 : 1);
   };
   EXPECT_EXIT(other_after_first(), ::testing::ExitedWithCode(0), "");
 }
 
 TEST(PourRender, OsmesaFrameShowsTheTankWhereItIs) {
-  EXPECT_EXIT(std::exit(CheckTankIsRendered(RenderBackend::kOsmesa)), ::testing::ExitedWithCode(0),
+  EXPECT_EXIT(std::_Exit(CheckTankIsRendered(RenderBackend::kOsmesa)), ::testing::ExitedWithCode(0),
               "");
 }
 

@@ -459,6 +459,13 @@ TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
          r->mutable_observation()->set_image_height(10);
        },
        grpc::INVALID_ARGUMENT, "needs 300 bytes, got 100"},
+      {"sliver of an image",
+       [](ActRequest* r) {
+         r->mutable_observation()->set_image(std::string(129 * 3, '\x40'));
+         r->mutable_observation()->set_image_width(1);
+         r->mutable_observation()->set_image_height(129);
+       },
+       grpc::INVALID_ARGUMENT, "too elongated for the encoder"},
       {"width without height", [](ActRequest* r) { r->mutable_observation()->set_image_width(10); },
        grpc::INVALID_ARGUMENT, "observation.image_width and observation.image_height"},
       {"unknown model", [](ActRequest* r) { r->set_model("scoop"); }, grpc::NOT_FOUND,
