@@ -89,8 +89,8 @@ TEST(Policy, EncoderPrecisionFollowsTheFile) {
   EXPECT_STREQ((*f32)->encoder_precision(), "f32");
   EXPECT_STREQ((*bf16)->encoder_precision(), bf16_cpu ? "bf16" : "f32");
   EXPECT_STREQ((*forced)->encoder_precision(), "f32");
-  absl::StatusOr<std::unique_ptr<Policy>> asked = Policy::Load(
-      dir + "/model.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kBf16});
+  absl::StatusOr<std::unique_ptr<Policy>> asked =
+      Policy::Load(dir + "/model.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kBf16});
   EXPECT_EQ(asked.ok(), bf16_cpu) << asked.status();
   if (asked.ok()) {
     EXPECT_STREQ((*asked)->encoder_precision(), "bf16");
