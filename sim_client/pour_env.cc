@@ -12,10 +12,9 @@
 namespace diffclone::sim {
 namespace {
 
-// The tank's inner half-width (0.075 outer minus the 6 mm wall) and its walls' top.
+// The tank's inner half-width (0.075 outer minus the 6 mm wall) and half-height.
 constexpr double kTankInner = 0.069;
-constexpr double kTableTop = 0.525;
-constexpr double kTankTop = 0.585;
+constexpr double kTankHalfHeight = 0.03;
 // The mug's interior in its own frame: 6 x 6 cm, from the floor's top to the rim.
 constexpr double kMugInner = 0.03;
 constexpr double kMugFloor = -0.03;
@@ -187,13 +186,27 @@ absl::StatusOr<PourStep> PourEnv::Step(std::span<const double> joint_targets) {
   return step;
 }
 
+bool PourEnv::InMug(int i) const {
+  const mjtNum* c = data_->xpos + 3 * mug_body_;
+  const mjtNum* r = data_->xmat + 9 * mug_body_;
+  const mjtNum* p = data_->xpos + 3 * particle_body_[i];
+  const double d[3] = {p[0] - c[0], p[1] - c[1], p[2] - c[2]};
+  // Into the mug's frame: R^T d.
+  const double x = r[0] * d[0] + r[3] * d[1] + r[6] * d[2];
+  const double y = r[1] * d[0] + r[4] * d[1] + r[7] * d[2];
+  const double z = r[2] * d[0] + r[5] * d[1] + r[8] * d[2];
+  return std::abs(x) < kMugInner && std::abs(y) < kMugInner && z > kMugFloor && z < kMugRim;
+}
+
+// A particle counts when it is inside the tank's walls and not in the mug: a mug lowered into
+// the tank has poured nothing.
 int PourEnv::ParticlesInTank() const {
   const std::array<double, 3> tank = tank_position();
   int n = 0;
   for (int i = 0; i < kParticles; ++i) {
     const mjtNum* p = data_->xpos + 3 * particle_body_[i];
     if (std::abs(p[0] - tank[0]) < kTankInner && std::abs(p[1] - tank[1]) < kTankInner &&
-        p[2] > kTableTop && p[2] < kTankTop) {
+        std::abs(p[2] - tank[2]) < kTankHalfHeight && !InMug(i)) {
       ++n;
     }
   }
@@ -201,18 +214,8 @@ int PourEnv::ParticlesInTank() const {
 }
 
 int PourEnv::ParticlesInMug() const {
-  const mjtNum* c = data_->xpos + 3 * mug_body_;
-  const mjtNum* r = data_->xmat + 9 * mug_body_;
   int n = 0;
-  for (int i = 0; i < kParticles; ++i) {
-    const mjtNum* p = data_->xpos + 3 * particle_body_[i];
-    const double d[3] = {p[0] - c[0], p[1] - c[1], p[2] - c[2]};
-    // Into the mug's frame: R^T d.
-    const double x = r[0] * d[0] + r[3] * d[1] + r[6] * d[2];
-    const double y = r[1] * d[0] + r[4] * d[1] + r[7] * d[2];
-    const double z = r[2] * d[0] + r[5] * d[1] + r[8] * d[2];
-    if (std::abs(x) < kMugInner && std::abs(y) < kMugInner && z > kMugFloor && z < kMugRim) ++n;
-  }
+  for (int i = 0; i < kParticles; ++i) n += InMug(i) ? 1 : 0;
   return n;
 }
 

@@ -42,7 +42,7 @@ struct PourObservation {
 
 struct PourStep {
   PourObservation observation;
-  double reward = 0;  // 100 * particles in the tank / 12.
+  double reward = 0;  // 100 * particles in the tank (and not in the mug) / 12.
   bool done = false;  // Reward 100, or the horizon reached.
 };
 
@@ -81,6 +81,7 @@ class PourEnv {
 
  private:
   PourEnv() = default;
+  bool InMug(int particle) const;
 
   PourEnvOptions options_;
   mjModel* model_ = nullptr;

@@ -134,6 +134,24 @@ TEST(PourEnv, RewardCountsParticlesInTheTank) {
             absl::StatusCode::kFailedPrecondition);
 }
 
+// Particles still in the mug never count, even when the mug is inside the tank's walls.
+TEST(PourEnv, ParticlesInTheMugDoNotCountInTheTank) {
+  auto env = MakeEnv();
+  ASSERT_NE(env, nullptr);
+  env->Reset(0);
+  mjModel* m = const_cast<mjModel*>(env->model());
+  const int tank = mj_name2id(m, mjOBJ_BODY, "tank");
+  const auto mug = env->mug_position();
+  for (int k = 0; k < 3; ++k) m->body_pos[3 * tank + k] = mug[k];  // The tank around the mug.
+  mj_forward(m, env->data());
+  EXPECT_EQ(env->ParticlesInMug(), kParticles);
+  EXPECT_EQ(env->ParticlesInTank(), 0);
+  // A particle taken out of the mug but still within the walls counts.
+  env->PlaceParticle(0, {mug[0] + 0.055, mug[1], mug[2]});
+  mj_forward(m, env->data());
+  EXPECT_EQ(env->ParticlesInTank(), 1);
+}
+
 TEST(PourEnv, HorizonEndsTheEpisode) {
   PourEnvOptions options;
   options.horizon = 30;
