@@ -51,7 +51,7 @@ bool DetectBf16Dot() {
   if (!GemmUsesAvx512()) return false;
   const char* env = std::getenv("DIFFCLONE_BF16_DOT");
   if (env != nullptr && std::strcmp(env, "0") == 0) return false;
-  return __builtin_cpu_supports("avx512bf16");
+  return CpuHasAvx512Bf16();
 }
 
 // Round to nearest even, as VDPBF16PS's own conversions do (activations are finite).
@@ -122,6 +122,11 @@ float WeightMatrix::At(int64_t r, int64_t c) const {
 WeightMatrix MakeWeightMatrix(const WeightsFile& weights, const TensorInfo& info, int64_t rows,
                               int64_t cols) {
   return WeightMatrix{weights.RawData(info), info.dtype, rows, cols, cols};
+}
+
+bool CpuHasAvx512Bf16() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512bf16");
 }
 
 bool GemmUsesAvx512() {

@@ -45,6 +45,9 @@ enum class GemmKernel {
 // True when kAuto picks the AVX-512 kernels on this machine.
 bool GemmUsesAvx512();
 
+// True when the CPU has avx512_bf16 (VDPBF16PS), whatever the environment variables say.
+bool CpuHasAvx512Bf16();
+
 // True when kAuto multiplies bf16 weights by b rounded to bf16 (VDPBF16PS) for products of
 // up to kGemmBf16DotMaxColumns columns, as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0;
 // accumulation stays fp32.

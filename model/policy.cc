@@ -4,23 +4,19 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "model/gemm.h"
 #include "model/noise.h"
 
 namespace diffclone {
 
 namespace {
 
-bool CpuHasBf16() {
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512bf16");
-}
-
 absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision precision) {
   switch (precision) {
     case EncoderPrecision::kF32:
       return false;
     case EncoderPrecision::kBf16:
-      if (!CpuHasBf16() || !ResNetEncoder::HasBf16Mode()) {
+      if (!CpuHasAvx512Bf16() || !ResNetEncoder::HasBf16Mode()) {
         return absl::FailedPreconditionError(
             "the encoder's bf16 mode needs oneDNN and a CPU with avx512_bf16");
       }
@@ -28,7 +24,7 @@ absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision 
     case EncoderPrecision::kAuto:
       break;
   }
-  if (!CpuHasBf16() || !ResNetEncoder::HasBf16Mode()) return false;
+  if (!CpuHasAvx512Bf16() || !ResNetEncoder::HasBf16Mode()) return false;
   for (const TensorInfo& t : weights.tensors()) {
     if (t.name.rfind("encoder.", 0) == 0 && t.shape.size() == 4) return t.dtype == DType::kBF16;
   }
