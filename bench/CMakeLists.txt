@@ -3,5 +3,5 @@ target_link_libraries(model_bench PRIVATE diffclone_model absl::flags absl::flag
                       absl::flags_usage)
 
 add_executable(sim_bench sim_bench.cc)
-target_link_libraries(sim_bench PRIVATE diffclone_sim absl::flags absl::flags_parse
+target_link_libraries(sim_bench PRIVATE diffclone_sim_core absl::flags absl::flags_parse
                       absl::flags_usage)

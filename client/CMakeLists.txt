@@ -1,4 +1,12 @@
 # Clients of the policy server: they share only proto/ and this folder.
+
+# PolicyClient: action chunks from the server for robot clients (simulation, hardware).
+add_library(diffclone_client_lib STATIC policy_client.cc)
+target_include_directories(diffclone_client_lib PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(diffclone_client_lib
+  PUBLIC diffclone_proto absl::status absl::statusor absl::strings absl::time
+  PRIVATE Threads::Threads)
+
 add_executable(diffclone_client cli/diffclone_client.cc)
 target_link_libraries(diffclone_client PRIVATE diffclone_proto nlohmann_json::nlohmann_json
                       absl::flags absl::flags_parse absl::flags_usage absl::strings absl::time

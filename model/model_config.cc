@@ -1,5 +1,7 @@
 #include "model/model_config.h"
 
+#include <algorithm>
+
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
 
@@ -11,6 +13,11 @@ using nlohmann::json;
 constexpr size_t kMaxUnetLevels = 16;
 // The U-Net caches the time terms of every training timestep (ConditionalUnet1D).
 constexpr int kMaxTrainTimesteps = 4096;
+// 16x torchvision's: layer4 then has 8192 (BasicBlock) or 32768 (Bottleneck) channels.
+constexpr int kMaxEncoderWidth = 1024;
+// VINN's stored training samples (2^24 x 64 f32 keys are 4 GiB) and neighbours per chunk.
+constexpr int kMaxVinnKeys = 1 << 24;
+constexpr int kMaxVinnK = 4096;
 
 // Reads optional metadata fields with a type check; errors name the dotted path.
 class FieldReader {
@@ -53,15 +60,17 @@ class FieldReader {
     *out = v->get<std::string>();
     return absl::OkStatus();
   }
-  absl::Status IntList(const char* key, std::vector<int>* out) {
+  absl::Status IntList(const char* key, std::vector<int>* out, bool allow_empty = false) {
+    const char* what = allow_empty ? "a list of 0 to 16 integers in [1, 65536]"
+                                   : "a list of 1 to 16 integers in [1, 65536]";
     const json* v = Find(key);
     if (v == nullptr) return absl::OkStatus();
-    if (!v->is_array() || v->empty()) return Bad(key, "a list of 1 to 16 integers in [1, 65536]");
+    if (!v->is_array() || (v->empty() && !allow_empty)) return Bad(key, what);
     out->clear();
     for (const json& e : *v) {
       if (!e.is_number_integer() || e.get<int64_t>() < 1 || e.get<int64_t>() > (1 << 16) ||
           out->size() >= kMaxUnetLevels) {
-        return Bad(key, "a list of 1 to 16 integers in [1, 65536]");
+        return Bad(key, what);
       }
       out->push_back(static_cast<int>(e.get<int64_t>()));
     }
@@ -125,7 +134,127 @@ absl::StatusOr<const json*> Section(const json& metadata, const char* key, bool 
   return &*it;
 }
 
+// The baselines' files have no U-Net or scheduler: a section for them means the file and its
+// policy.kind disagree.
+absl::Status CheckAbsent(const json& metadata, const char* key, const std::string& kind) {
+  if (metadata.contains(key) && !metadata[key].is_null()) {
+    return absl::InvalidArgumentError(absl::StrCat("metadata section '", key,
+                                                   "' belongs to diffusion policies, but "
+                                                   "policy.kind is '",
+                                                   kind, "'"));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ParsePolicy(const json& metadata, PolicyConfig* p) {
+  absl::StatusOr<const json*> section = Section(metadata, "policy", false);
+  if (!section.ok()) return section.status();
+  FieldReader r(**section, "policy.");
+  std::string kind = "diffusion";
+  DC_RETURN_IF_ERROR(r.String("kind", &kind));
+  DC_RETURN_IF_ERROR(r.OneOf("kind", kind, {"diffusion", "bc_mlp", "vinn"}));
+  p->kind = kind == "bc_mlp" ? PolicyKind::kBcMlp
+            : kind == "vinn" ? PolicyKind::kVinn
+                             : PolicyKind::kDiffusion;
+  // Each kind's own fields only: another kind's is a sign of a confused exporter.
+  std::vector<std::string> allowed = {"kind"};
+  if (p->kind == PolicyKind::kBcMlp) allowed.push_back("hidden_dims");
+  if (p->kind == PolicyKind::kVinn) allowed.insert(allowed.end(), {"k", "num_keys"});
+  for (const auto& [key, value] : (*section)->items()) {
+    if (std::find(allowed.begin(), allowed.end(), key) == allowed.end()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "metadata field 'policy.", key, "' is not a field of policy.kind '", kind, "'"));
+    }
+  }
+  if (p->kind == PolicyKind::kBcMlp) {
+    DC_RETURN_IF_ERROR(r.IntList("hidden_dims", &p->hidden_dims, /*allow_empty=*/true));
+  } else if (p->kind == PolicyKind::kVinn) {
+    if (!(*section)->contains("num_keys") || !(*section)->contains("k")) {
+      return absl::InvalidArgumentError(
+          "metadata fields 'policy.k' and 'policy.num_keys' are required for policy.kind 'vinn'");
+    }
+    DC_RETURN_IF_ERROR(r.Int("num_keys", &p->num_keys, 1, kMaxVinnKeys));
+    DC_RETURN_IF_ERROR(r.Int("k", &p->k, 1, kMaxVinnK));
+    if (p->k > p->num_keys) {
+      return absl::InvalidArgumentError(absl::StrCat("metadata field 'policy.k' = ", p->k,
+                                                     " exceeds policy.num_keys = ", p->num_keys));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ParseNormalizer(const json& metadata, NormalizerConfig* out) {
+  absl::StatusOr<const json*> norm = Section(metadata, "normalizer", false);
+  if (!norm.ok()) return norm.status();
+  FieldReader n(**norm, "normalizer.");
+  DC_RETURN_IF_ERROR(n.String("type", &out->type));
+  return n.OneOf("type", out->type, {"mean_std", "min_max"});
+}
+
+// The checks every kind shares: the encoder's output is the layout's embedding.
+absl::Status CheckLayoutAndEncoder(const ModelConfig& c) {
+  if (c.encoder.head == "spatial_softmax" && c.encoder.output_dim % 2 != 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
+                     " must be even for the spatial_softmax head (x and y per keypoint)"));
+  }
+  if (c.encoder.arch != "none" && c.encoder.output_dim != c.layout.embedding_dim) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
+                     " but layout.embedding_dim = ", c.layout.embedding_dim));
+  }
+  if (c.layout.execute_steps > c.layout.horizon) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "layout.execute_steps = ", c.layout.execute_steps, " exceeds horizon ", c.layout.horizon));
+  }
+  if (c.encoder.crop > c.encoder.resize) {
+    return absl::InvalidArgumentError(absl::StrCat("encoder.crop = ", c.encoder.crop,
+                                                   " exceeds encoder.resize = ", c.encoder.resize));
+  }
+  return absl::OkStatus();
+}
+
+// bc_mlp and vinn: no U-Net, no scheduler; one observation step.
+absl::StatusOr<ModelConfig> ParseBaselineTail(const json& metadata, ModelConfig c) {
+  const std::string kind = PolicyKindName(c.policy.kind);
+  DC_RETURN_IF_ERROR(CheckAbsent(metadata, "unet", kind));
+  DC_RETURN_IF_ERROR(CheckAbsent(metadata, "scheduler", kind));
+  if (c.layout.n_obs_steps != 1) {
+    return absl::InvalidArgumentError(absl::StrCat("layout.n_obs_steps = ", c.layout.n_obs_steps,
+                                                   ": policy.kind '", kind,
+                                                   "' conditions on one observation"));
+  }
+  if (c.policy.kind == PolicyKind::kVinn) {
+    // Raw embeddings are compared and raw chunks averaged: there is nothing to normalize.
+    if (metadata.contains("normalizer") && !metadata["normalizer"].is_null()) {
+      return absl::InvalidArgumentError(
+          "metadata section 'normalizer' is not used by policy.kind 'vinn' (it stores raw "
+          "embeddings and raw action chunks)");
+    }
+    if (c.layout.embedding_dim < 1) {
+      return absl::InvalidArgumentError(
+          "layout.embedding_dim = 0: policy.kind 'vinn' searches embeddings");
+    }
+  } else {
+    DC_RETURN_IF_ERROR(ParseNormalizer(metadata, &c.normalizer));
+  }
+  DC_RETURN_IF_ERROR(CheckLayoutAndEncoder(c));
+  return c;
+}
+
 }  // namespace
+
+const char* PolicyKindName(PolicyKind kind) {
+  switch (kind) {
+    case PolicyKind::kBcMlp:
+      return "bc_mlp";
+    case PolicyKind::kVinn:
+      return "vinn";
+    case PolicyKind::kDiffusion:
+      break;
+  }
+  return "diffusion";
+}
 
 absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   ModelConfig c;
@@ -152,12 +281,19 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(e.String("arch", &c.encoder.arch));
   DC_RETURN_IF_ERROR(e.OneOf("arch", c.encoder.arch, {"resnet18", "resnet34", "resnet50", "none"}));
   DC_RETURN_IF_ERROR(e.String("head", &c.encoder.head));
-  DC_RETURN_IF_ERROR(e.OneOf("head", c.encoder.head, {"none", "deltas_mlp"}));
+  DC_RETURN_IF_ERROR(e.OneOf("head", c.encoder.head, {"none", "deltas_mlp", "spatial_softmax"}));
+  // Optional: files written before narrow ResNets have torchvision's 64.
+  DC_RETURN_IF_ERROR(e.Int("width", &c.encoder.width, 1, kMaxEncoderWidth));
   DC_RETURN_IF_ERROR(e.Int("output_dim", &c.encoder.output_dim, 0));
   DC_RETURN_IF_ERROR(e.Int("resize", &c.encoder.resize, 1));
   DC_RETURN_IF_ERROR(e.Int("crop", &c.encoder.crop, 1));
   DC_RETURN_IF_ERROR(e.Floats3("mean", c.encoder.mean));
   DC_RETURN_IF_ERROR(e.Floats3("std", c.encoder.std));
+
+  DC_RETURN_IF_ERROR(ParsePolicy(metadata, &c.policy));
+  if (c.policy.kind != PolicyKind::kDiffusion) {
+    return ParseBaselineTail(metadata, std::move(c));
+  }
 
   absl::StatusOr<const json*> unet = Section(metadata, "unet", true);
   if (!unet.ok()) return unet.status();
@@ -170,11 +306,7 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(u.Int("n_groups", &c.unet.n_groups, 1));
   DC_RETURN_IF_ERROR(u.Bool("cond_predict_scale", &c.unet.cond_predict_scale));
 
-  absl::StatusOr<const json*> norm = Section(metadata, "normalizer", false);
-  if (!norm.ok()) return norm.status();
-  FieldReader n(**norm, "normalizer.");
-  DC_RETURN_IF_ERROR(n.String("type", &c.normalizer.type));
-  DC_RETURN_IF_ERROR(n.OneOf("type", c.normalizer.type, {"mean_std", "min_max"}));
+  DC_RETURN_IF_ERROR(ParseNormalizer(metadata, &c.normalizer));
 
   absl::StatusOr<const json*> sched = Section(metadata, "scheduler", true);
   if (!sched.ok()) return sched.status();
@@ -219,25 +351,13 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
     return absl::InvalidArgumentError(absl::StrCat(
         "unet.input_dim = ", c.unet.input_dim, " but layout.action_dim = ", c.layout.action_dim));
   }
-  if (c.encoder.arch != "none" && c.encoder.output_dim != c.layout.embedding_dim) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("encoder.output_dim = ", c.encoder.output_dim,
-                     " but layout.embedding_dim = ", c.layout.embedding_dim));
-  }
+  DC_RETURN_IF_ERROR(CheckLayoutAndEncoder(c));
   const int levels = static_cast<int>(c.unet.down_dims.size());
   const int divisor = 1 << (levels - 1);
   if (c.layout.horizon % divisor != 0) {
     return absl::InvalidArgumentError(absl::StrCat("layout.horizon = ", c.layout.horizon,
                                                    " must be divisible by ", divisor, " for ",
                                                    levels, " U-Net levels"));
-  }
-  if (c.layout.execute_steps > c.layout.horizon) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "layout.execute_steps = ", c.layout.execute_steps, " exceeds horizon ", c.layout.horizon));
-  }
-  if (c.encoder.crop > c.encoder.resize) {
-    return absl::InvalidArgumentError(absl::StrCat("encoder.crop = ", c.encoder.crop,
-                                                   " exceeds encoder.resize = ", c.encoder.resize));
   }
   for (int g : c.unet.down_dims) {
     if (g % c.unet.n_groups != 0) {

@@ -24,7 +24,11 @@ struct LayoutConfig {
 
 struct EncoderConfig {
   std::string arch = "resnet50";  // resnet18 | resnet34 | resnet50 | none
-  std::string head = "none";      // none | deltas_mlp
+  // Base width w: conv1 has w channels, the stages w, 2w, 4w, 8w planes (torchvision's: 64).
+  int width = 64;
+  // none (average pool) | deltas_mlp (pool, then fc) | spatial_softmax (keypoints of the last
+  // feature map: output_dim = 2 * keypoints, [x_0, y_0, x_1, y_1, ...]).
+  std::string head = "none";
   int output_dim = 2048;
   int resize = 256;  // Short side after Resize.
   int crop = 224;    // CenterCrop size.
@@ -66,14 +70,36 @@ struct NormalizerConfig {
   std::string type = "mean_std";  // mean_std | min_max
 };
 
+// What turns an observation into a chunk (metadata "policy", docs/baselines.md).
+enum class PolicyKind {
+  kDiffusion,  // The ConditionalUnet1D and a scheduler: every file without a "policy" section.
+  kBcMlp,      // TOTO's BC baseline: an MLP on the normalized observation.
+  kVinn,       // VINN: kernel-weighted k nearest neighbours in embedding space.
+};
+
+// "diffusion" | "bc_mlp" | "vinn": the metadata's and ModelInfo's spelling.
+const char* PolicyKindName(PolicyKind kind);
+
+struct PolicyConfig {
+  PolicyKind kind = PolicyKind::kDiffusion;
+  // bc_mlp: the hidden layers' widths, a ReLU after each (empty: one Linear layer).
+  std::vector<int> hidden_dims;
+  // vinn: neighbours averaged, and training samples stored (rows of vinn.keys, vinn.values).
+  int k = 5;
+  int num_keys = 0;
+};
+
 struct ModelConfig {
   std::string task;
   std::string name;
   std::string version;
   LayoutConfig layout;
   EncoderConfig encoder;
+  PolicyConfig policy;
+  // Diffusion only: the other kinds have no "unet" or "scheduler" section (these keep their
+  // defaults and are unused).
   UnetConfig unet;
-  NormalizerConfig normalizer;
+  NormalizerConfig normalizer;  // Not used by vinn, which stores raw keys and chunks.
   SchedulerConfig scheduler;
 };
 

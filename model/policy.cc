@@ -59,36 +59,63 @@ absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
     if (!encoder.ok()) return encoder.status();
     p->encoder_ = *std::move(encoder);
   }
-  absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> unet =
-      ConditionalUnet1D::Load(*p->weights_, p->config_.unet);
-  if (!unet.ok()) return unet.status();
-  p->unet_ = *std::move(unet);
-  if (absl::Status s = p->unet_->CheckShape(1, p->config_.layout.horizon); !s.ok()) {
-    return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
+  if (absl::Status s =
+          p->kind() == PolicyKind::kDiffusion ? p->LoadDiffusion(path) : p->LoadBaseline();
+      !s.ok()) {
+    return s;
   }
-  absl::StatusOr<Scheduler> scheduler = Scheduler::Create(p->config_.scheduler);
-  if (!scheduler.ok()) {
-    return absl::Status(scheduler.status().code(),
-                        absl::StrCat(path, ": ", scheduler.status().message()));
-  }
-  p->scheduler_.emplace(*std::move(scheduler));
-  absl::StatusOr<Normalizer> normalizer = Normalizer::Load(*p->weights_, p->config_);
-  if (!normalizer.ok()) return normalizer.status();
-  p->normalizer_.emplace(*std::move(normalizer));
   // A tensor nobody asked for means the file and its configuration disagree.
   if (absl::Status s = p->weights_->CheckAllUsed(); !s.ok()) return s;
   // The time part of every FiLM term depends only on the timestep: make them all now so no
   // request pays for it.
-  p->unet_->WarmTimestepCache(p->config_.scheduler.num_train_timesteps);
+  if (p->unet_ != nullptr) p->unet_->WarmTimestepCache(p->config_.scheduler.num_train_timesteps);
   return p;
 }
 
+absl::Status Policy::LoadDiffusion(const std::string& path) {
+  absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> unet =
+      ConditionalUnet1D::Load(*weights_, config_.unet);
+  if (!unet.ok()) return unet.status();
+  unet_ = *std::move(unet);
+  if (absl::Status s = unet_->CheckShape(1, config_.layout.horizon); !s.ok()) {
+    return absl::InvalidArgumentError(absl::StrCat(path, ": ", s.message()));
+  }
+  absl::StatusOr<Scheduler> scheduler = Scheduler::Create(config_.scheduler);
+  if (!scheduler.ok()) {
+    return absl::Status(scheduler.status().code(),
+                        absl::StrCat(path, ": ", scheduler.status().message()));
+  }
+  scheduler_.emplace(*std::move(scheduler));
+  absl::StatusOr<Normalizer> normalizer = Normalizer::Load(*weights_, config_);
+  if (!normalizer.ok()) return normalizer.status();
+  normalizer_.emplace(*std::move(normalizer));
+  return absl::OkStatus();
+}
+
+absl::Status Policy::LoadBaseline() {
+  if (kind() == PolicyKind::kBcMlp) {
+    absl::StatusOr<std::unique_ptr<BcMlp>> mlp = BcMlp::Load(*weights_, config_);
+    if (!mlp.ok()) return mlp.status();
+    bc_mlp_ = *std::move(mlp);
+    absl::StatusOr<Normalizer> normalizer = Normalizer::Load(*weights_, config_);
+    if (!normalizer.ok()) return normalizer.status();
+    normalizer_.emplace(*std::move(normalizer));
+  } else {
+    absl::StatusOr<std::unique_ptr<Vinn>> vinn = Vinn::Load(*weights_, config_);
+    if (!vinn.ok()) return vinn.status();
+    vinn_ = *std::move(vinn);
+  }
+  return absl::OkStatus();
+}
+
 DenoiseOptions Policy::default_options() const {
+  if (is_deterministic()) return DenoiseOptions{SchedulerKind::kDdpm, 1, 0.0};
   return DenoiseOptions{config_.scheduler.default_kind, config_.scheduler.num_inference_steps,
                         config_.scheduler.eta};
 }
 
 absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
+  if (is_deterministic()) return absl::OkStatus();
   const int n = config_.scheduler.num_train_timesteps;
   if (options.num_inference_steps < 1 || options.num_inference_steps > n) {
     return absl::InvalidArgumentError(absl::StrCat(
@@ -128,7 +155,9 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
                              const ParallelFor* parallel) const {
   if (parallel == nullptr) parallel = &parallel_;
   if (absl::Status s = ValidateOptions(options); !s.ok()) return s;
-  if (batch < 1 || static_cast<int>(noise.size()) != batch) {
+  const bool noise_ok =
+      static_cast<int>(noise.size()) == batch || (is_deterministic() && noise.empty());
+  if (batch < 1 || !noise_ok) {
     return absl::InvalidArgumentError(
         absl::StrCat("batch ", batch, " with ", noise.size(), " noise entries"));
   }
@@ -139,6 +168,7 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
           absl::StrCat("observation ", i / obs, " value ", i % obs, " is not finite"));
     }
   }
+  if (is_deterministic()) return RunBaseline(observations, batch, actions, parallel);
   const int n = chunk_size();
   const int steps = options.num_inference_steps;
   for (int b = 0; b < batch; ++b) {
@@ -198,6 +228,21 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
     }
   }
   normalizer_->UnnormalizeActions(x.data(), batch, actions);
+  return absl::OkStatus();
+}
+
+absl::Status Policy::RunBaseline(const float* observations, int batch, float* actions,
+                                 const ParallelFor* parallel) const {
+  const int obs = observation_size();
+  if (vinn_ != nullptr) {
+    // The embedding part of each observation only: VINN's distances ignore the joints.
+    vinn_->Predict(observations + config_.layout.joint_dim, obs, batch, actions, parallel);
+    return absl::OkStatus();
+  }
+  std::vector<float> normalized(int64_t{batch} * obs), out(int64_t{batch} * chunk_size());
+  normalizer_->NormalizeObservation(observations, batch, normalized.data());
+  bc_mlp_->Forward(normalized.data(), batch, out.data(), parallel);
+  normalizer_->UnnormalizeActions(out.data(), batch, actions);
   return absl::OkStatus();
 }
 

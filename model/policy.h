@@ -1,6 +1,11 @@
 // A loaded DiffClone policy: observation (image or embedding, plus joints) -> action chunk.
 // Owns the weights file and every network built on it. All methods are const and thread-safe,
 // so one Policy serves many worker threads.
+//
+// The file's policy.kind decides what computes the chunk (docs/baselines.md): the diffusion
+// U-Net and a scheduler (every file without a "policy" section), or one of the paper's
+// deterministic baselines, bc_mlp (an MLP) and vinn (nearest neighbours). All three share the
+// encoder, the observation layout and Denoise(), so the server runs them alike.
 #ifndef DIFFCLONE_MODEL_POLICY_H_
 #define DIFFCLONE_MODEL_POLICY_H_
 
@@ -12,6 +17,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "model/bc_mlp.h"
 #include "model/model_config.h"
 #include "model/normalizer.h"
 #include "model/parallel.h"
@@ -19,6 +25,7 @@
 #include "model/resnet.h"
 #include "model/scheduler.h"
 #include "model/unet.h"
+#include "model/vinn.h"
 #include "model/weights_file.h"
 
 namespace diffclone {
@@ -61,21 +68,31 @@ class Policy {
 
   const ModelConfig& config() const { return config_; }
   const WeightsFile& weights() const { return *weights_; }
+  PolicyKind kind() const { return config_.policy.kind; }
+  // bc_mlp and vinn: the same chunk for the same observation, whatever the options and noise.
+  bool is_deterministic() const { return kind() != PolicyKind::kDiffusion; }
   bool has_encoder() const { return encoder_ != nullptr; }
   // What the encoder computes in: "f32" or "bf16" ("none" without an encoder).
   const char* encoder_precision() const {
     return encoder_ == nullptr ? "none" : encoder_bf16_ ? "bf16" : "f32";
   }
   const ResNetEncoder* encoder() const { return encoder_.get(); }
+  // Diffusion policies only.
   const ConditionalUnet1D& unet() const { return *unet_; }
   const Scheduler& scheduler() const { return *scheduler_; }
+  // The baselines' heads (null for the other kinds).
+  const BcMlp* bc_mlp() const { return bc_mlp_.get(); }
+  const Vinn* vinn() const { return vinn_.get(); }
   // horizon * action_dim: floats per action chunk.
   int chunk_size() const { return config_.layout.horizon * config_.layout.action_dim; }
-  int observation_size() const { return config_.unet.global_cond_dim; }
+  // n_obs_steps * (joint_dim + embedding_dim) floats per observation.
+  int observation_size() const { return config_.layout.n_obs_steps * config_.layout.obs_dim(); }
 
-  // The scheduler settings used when a request does not choose.
+  // The scheduler settings used when a request does not choose. Deterministic kinds have no
+  // scheduler: {kDdpm, 1 step, eta 0}, which they ignore.
   DenoiseOptions default_options() const;
-  // Steps in [1, num_train_timesteps], eta in [0, 1]; errors name the field.
+  // Steps in [1, num_train_timesteps], eta in [0, 1]; errors name the field. Always OK for
+  // the deterministic kinds, which ignore the options.
   absl::Status ValidateOptions(const DenoiseOptions& options) const;
 
   // Preprocess + encoder: embeddings [images.size(), embedding_dim].
@@ -87,6 +104,8 @@ class Policy {
   // [batch, observation_size()] (per observation step: joints, then embedding) ->
   // actions [batch, chunk_size()] in the robot's units. `noise` has one entry per sample.
   // `parallel` splits the maths; null means the Policy's own pool (PolicyOptions).
+  // For bc_mlp and vinn the head runs instead (the "denoise" phase of a baseline): `options`
+  // and `noise` are not used (noise may be empty or have one entry per sample).
   absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
                        std::span<const SampleNoise> noise, float* actions,
                        const ParallelFor* parallel = nullptr) const;
@@ -100,7 +119,14 @@ class Policy {
   ModelConfig config_;
   std::unique_ptr<ResNetEncoder> encoder_;
   bool encoder_bf16_ = false;
+  absl::Status LoadDiffusion(const std::string& path);
+  absl::Status LoadBaseline();
+  absl::Status RunBaseline(const float* observations, int batch, float* actions,
+                           const ParallelFor* parallel) const;
+
   std::unique_ptr<ConditionalUnet1D> unet_;
+  std::unique_ptr<BcMlp> bc_mlp_;
+  std::unique_ptr<Vinn> vinn_;
   std::optional<Scheduler> scheduler_;
   std::optional<Normalizer> normalizer_;
   std::unique_ptr<ThreadPool> pool_;

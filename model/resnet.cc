@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -246,7 +247,7 @@ std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
       }
       if (blk.has_downsample) std::swap(x, d);
     }
-    // The last activation as plain f32 [B][C][H][W] for the average pool.
+    // The last activation as plain f32 [B][C][H][W] for the average pool or spatial softmax.
     const memory::dims out = md.dims();
     int src = x;
     ensure(src, md, memory::desc(out, Dt::f32, Tag::nchw));
@@ -270,7 +271,7 @@ std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
 ResNetEncoder::ResNetEncoder() : dnnl_(std::make_unique<Dnnl>()) {}
 
 bool ResNetEncoder::ForwardDnnl(const float* images, int batch, int height, int width,
-                                float* pooled, Workspace& ws, int threads) const {
+                                Workspace& ws, int threads, FeatureMap* out) const {
   // oneDNN's OpenMP threads for this call. The count is a per-thread setting, so concurrent
   // callers do not disturb each other; each gets its own OpenMP team.
   struct OmpThreads {
@@ -317,14 +318,14 @@ bool ResNetEncoder::ForwardDnnl(const float* images, int batch, int height, int 
   }
   stream.wait();
 
-  // Global average pool: [B][C][H*W] -> [B, C].
-  const float* out = static_cast<const float*>(slot(plan->out_slot));
-  const size_t hw = static_cast<size_t>(plan->out_h) * plan->out_w;
-  for (size_t i = 0; i < static_cast<size_t>(batch) * plan->out_c; ++i) {
-    double sum = 0;
-    for (size_t j = 0; j < hw; ++j) sum += out[i * hw + j];
-    pooled[i] = static_cast<float>(sum / double(hw));
-  }
+  // Plain [B][C][H][W].
+  out->data = static_cast<const float*>(slot(plan->out_slot));
+  out->c = plan->out_c;
+  out->b = batch;
+  out->h = plan->out_h;
+  out->w = plan->out_w;
+  out->cstride = static_cast<size_t>(plan->out_h) * plan->out_w;
+  out->bstride = out->cstride * plan->out_c;
   return true;
 }
 
@@ -332,7 +333,7 @@ bool ResNetEncoder::ForwardDnnl(const float* images, int batch, int height, int 
 
 struct ResNetEncoder::Dnnl {};
 ResNetEncoder::ResNetEncoder() = default;
-bool ResNetEncoder::ForwardDnnl(const float*, int, int, int, float*, Workspace&, int) const {
+bool ResNetEncoder::ForwardDnnl(const float*, int, int, int, Workspace&, int, FeatureMap*) const {
   return false;
 }
 
@@ -350,7 +351,7 @@ ResNetEncoder::~ResNetEncoder() = default;
 
 size_t ResNetEncoder::Workspace::bytes() const {
   size_t n = x.capacity() + t1.capacity() + t2.capacity() + d.capacity() + pooled.capacity() +
-             hidden.capacity() + col.capacity() + dnnl.capacity();
+             hidden.capacity() + logits.capacity() + col.capacity() + dnnl.capacity();
   return n * sizeof(float);
 }
 
@@ -366,16 +367,24 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
                                                    config.arch,
                                                    "\" (expected resnet18, resnet34 or resnet50)"));
   }
-  if (config.head != "none" && config.head != "deltas_mlp") {
-    return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": unknown encoder head \"",
-                                                   config.head,
-                                                   "\" (expected none or deltas_mlp)"));
+  if (config.head != "none" && config.head != "deltas_mlp" && config.head != "spatial_softmax") {
+    return absl::InvalidArgumentError(
+        absl::StrCat(weights.path(), ": unknown encoder head \"", config.head,
+                     "\" (expected none, deltas_mlp or spatial_softmax)"));
+  }
+  // 1024 is ParseModelConfig's bound: the largest layer4 conv then has 8192 * 8192 * 9 weights.
+  const int w = config.width;
+  if (w < 1 || w > 1024) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(weights.path(), ": encoder.width = ", w, " is outside [1, 1024]"));
   }
   std::unique_ptr<ResNetEncoder> enc(new ResNetEncoder());
   enc->arch_ = config.arch;
+  enc->width_ = w;
+  enc->head_ = config.head;
   enc->bottleneck_ = spec->bottleneck;
   const int expansion = spec->bottleneck ? 4 : 1;
-  enc->feature_dim_ = 512 * expansion;
+  enc->feature_dim_ = 8 * w * expansion;
 #ifdef DIFFCLONE_HAVE_DNNL
   enc->dnnl_->dt = options.bf16 ? dnnl::memory::data_type::bf16 : dnnl::memory::data_type::f32;
 #else
@@ -400,13 +409,16 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     return c;
   };
 
-  absl::StatusOr<Conv> stem = load_conv("conv1", 3, 64, 7, 2, 3);
-  if (!stem.ok()) return stem.status();
+  absl::StatusOr<Conv> stem = load_conv("conv1", 3, w, 7, 2, 3);
+  if (!stem.ok()) {
+    return absl::Status(stem.status().code(),
+                        absl::StrCat(stem.status().message(), " (encoder.width = ", w, ")"));
+  }
   enc->stem_ = *stem;
 
-  int inplanes = 64;
+  int inplanes = w;
   for (int layer = 0; layer < 4; ++layer) {
-    const int planes = 64 << layer;
+    const int planes = w << layer;
     for (int i = 0; i < spec->blocks[layer]; ++i) {
       const int stride = (i == 0 && layer > 0) ? 2 : 1;
       const std::string name = absl::StrCat("layer", layer + 1, ".", i, ".");
@@ -466,6 +478,22 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     enc->fc0_ = *fc0;
     enc->fc2_ = *fc2;
     enc->output_dim_ = d;
+  } else if (config.head == "spatial_softmax") {
+    const int d = config.output_dim;
+    if (d < 2 || d % 2 != 0) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          weights.path(), ": encoder.output_dim must be 2 * keypoints (even, >= 2) for the ",
+          "spatial_softmax head, got ", d));
+    }
+    const int k = d / 2;
+    const std::string name = absl::StrCat(kPrefix, "spatial_softmax.keypoints");
+    absl::StatusOr<TensorRef> kw = weights.Get(name + ".weight", {k, enc->feature_dim_, 1, 1});
+    if (!kw.ok()) return kw.status();
+    absl::StatusOr<TensorRef> kb = weights.Get(name + ".bias", {k});
+    if (!kb.ok()) return kb.status();
+    enc->spatial_softmax_ = true;
+    enc->keypoints_ = Linear{enc->feature_dim_, k, kw->data, kb->data};
+    enc->output_dim_ = d;
   } else {
     if (config.output_dim != enc->feature_dim_) {
       return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": encoder.output_dim is ",
@@ -502,6 +530,7 @@ double ResNetEncoder::MacsPerImage(int height, int width) const {
     w = w1;
   }
   if (has_head_) macs += double(fc0_.in) * fc0_.out + double(fc2_.in) * fc2_.out;
+  if (spatial_softmax_) macs += double(keypoints_.in) * keypoints_.out * h * w;
   return macs;
 }
 
@@ -628,16 +657,89 @@ void ResNetEncoder::Forward(const float* images, int batch, int height, int widt
   // allocation and page faults per call.
   static thread_local Workspace local;
   Workspace& ws = workspace != nullptr ? *workspace : local;
+  FeatureMap fmap;
+  if (!ForwardDnnl(images, batch, height, width, ws, NumThreads(parallel), &fmap)) {
+    ForwardEigen(images, batch, height, width, ws, parallel, &fmap);
+  }
+  if (spatial_softmax_) {
+    SpatialSoftmax(fmap, features, ws, parallel);
+    return;
+  }
   float* pooled =
       has_head_ ? Ensure(ws.pooled, static_cast<size_t>(batch) * feature_dim_) : features;
-  if (!ForwardDnnl(images, batch, height, width, pooled, ws, NumThreads(parallel))) {
-    ForwardEigen(images, batch, height, width, pooled, ws, parallel);
-  }
+  AveragePool(fmap, pooled);
   if (has_head_) Head(pooled, batch, features, ws);
 }
 
+void ResNetEncoder::AveragePool(const FeatureMap& f, float* pooled) {
+  const size_t hw = static_cast<size_t>(f.h) * f.w;
+  for (int c = 0; c < f.c; ++c) {
+    for (int b = 0; b < f.b; ++b) {
+      const float* p = f.data + c * f.cstride + b * f.bstride;
+      double sum = 0;
+      for (size_t i = 0; i < hw; ++i) sum += p[i];
+      pooled[static_cast<size_t>(b) * f.c + c] = static_cast<float>(sum / double(hw));
+    }
+  }
+}
+
+namespace {
+// torch.linspace(-1, 1, n) in float32, as PyTorch's CPU kernel computes it: from the start
+// for the first half, from the end for the second; [-1] when n == 1.
+std::vector<float> Linspace(int n) {
+  std::vector<float> v(n, -1.0f);
+  if (n <= 1) return v;
+  const float step = 2.0f / static_cast<float>(n - 1);
+  const int halfway = n / 2;
+  for (int i = 0; i < n; ++i) {
+    v[i] = i < halfway ? -1.0f + step * static_cast<float>(i)
+                       : 1.0f - step * static_cast<float>(n - i - 1);
+  }
+  return v;
+}
+}  // namespace
+
+void ResNetEncoder::SpatialSoftmax(const FeatureMap& f, float* features, Workspace& ws,
+                                   const ParallelFor* parallel) const {
+  const int k = keypoints_.out;
+  const int64_t hw = int64_t{f.h} * f.w;
+  const std::vector<float> pos_x = Linspace(f.w), pos_y = Linspace(f.h);
+  float* logits = Ensure(ws.logits, static_cast<size_t>(f.b) * k * hw);
+  RunTasks(parallel, f.b, [&](int b) {
+    // logits [K, H*W] = W [K, C] * F_b [C, H*W] + bias.
+    MatrixMapRM l(logits + static_cast<size_t>(b) * k * hw, k, hw);
+    using Strided = Eigen::OuterStride<>;
+    l.noalias() =
+        ConstMatrixMapRM(keypoints_.weight, k, keypoints_.in) *
+        Eigen::Map<const MatrixRM, 0, Strided>(f.data + b * f.bstride, f.c, hw, Strided(f.cstride));
+    float* out = features + static_cast<size_t>(b) * 2 * k;
+    for (int j = 0; j < k; ++j) {
+      float* row = l.data() + j * hw;
+      const float bias = keypoints_.bias[j];
+      float m = -std::numeric_limits<float>::infinity();
+      for (int64_t p = 0; p < hw; ++p) {
+        row[p] += bias;
+        m = std::max(m, row[p]);
+      }
+      // Softmax with the maximum subtracted (no overflow), then the expected coordinates.
+      double sum = 0, sx = 0, sy = 0;
+      for (int y = 0; y < f.h; ++y) {
+        for (int x = 0; x < f.w; ++x) {
+          const double e = std::exp(row[int64_t{y} * f.w + x] - m);
+          sum += e;
+          sx += e * pos_x[x];
+          sy += e * pos_y[y];
+        }
+      }
+      out[2 * j] = static_cast<float>(sx / sum);
+      out[2 * j + 1] = static_cast<float>(sy / sum);
+    }
+  });
+}
+
 void ResNetEncoder::ForwardEigen(const float* images, int batch, int height, int width,
-                                 float* pooled, Workspace& ws, const ParallelFor* parallel) const {
+                                 Workspace& ws, const ParallelFor* parallel,
+                                 FeatureMap* out) const {
   // Stem: conv1 7x7/2 + ReLU from the [B, 3, H, W] input.
   const Act in{3, batch, height, width};
   const size_t hw = static_cast<size_t>(height) * width;
@@ -706,16 +808,14 @@ void ResNetEncoder::ForwardEigen(const float* images, int batch, int height, int
     g = rg;
   }
 
-  // Global average pool: [C][B][H*W] -> [B, C].
-  const size_t hw_out = static_cast<size_t>(g.h) * g.w;
-  for (int c = 0; c < g.c; ++c) {
-    for (int b = 0; b < batch; ++b) {
-      const float* p = ws.x.data() + (static_cast<size_t>(c) * batch + b) * hw_out;
-      double sum = 0;
-      for (size_t i = 0; i < hw_out; ++i) sum += p[i];
-      pooled[static_cast<size_t>(b) * g.c + c] = static_cast<float>(sum / double(hw_out));
-    }
-  }
+  // [C][B][H][W] in ws.x.
+  out->data = ws.x.data();
+  out->c = g.c;
+  out->b = g.b;
+  out->h = g.h;
+  out->w = g.w;
+  out->bstride = static_cast<size_t>(g.h) * g.w;
+  out->cstride = out->bstride * g.b;
 }
 
 void ResNetEncoder::Head(const float* pooled, int batch, float* features, Workspace& ws) const {

@@ -1,7 +1,12 @@
 // The visual encoder: torchvision ResNet-18/34 (BasicBlock) and ResNet-50 (Bottleneck v1.5,
-// stride in the 3x3 conv) in eval mode, with every BatchNorm folded into the convolution
-// before it at export (docs/weights-format.md), global average pooling, and optionally the
-// Deltas head (fc.0 Linear, ReLU, fc.2 Linear, ReLU).
+// stride in the 3x3 conv) in eval mode, of any base width w (torchvision's is 64: conv1 has w
+// channels, the stages w, 2w, 4w, 8w planes, Bottlenecks output 4x), with every BatchNorm
+// folded into the convolution before it at export (docs/weights-format.md). Then one of:
+// global average pooling (head "none"); average pooling and the Deltas head (fc.0 Linear,
+// ReLU, fc.2 Linear, ReLU); or the spatial softmax head on the last feature map F [C, H, W]:
+// K keypoint logits (a 1x1 conv, the temperature folded in at export), a softmax over the
+// H*W positions of each, and its expected coordinates x = sum p * linspace(-1, 1, W)[col],
+// y = sum p * linspace(-1, 1, H)[row]: features [x_0, y_0, x_1, y_1, ...] (2K values).
 //
 // Two backends compute the same network. With oneDNN (built when libdnnl is found, the
 // default): one oneDNN convolution primitive per layer, bias + ReLU and the residual sum fused
@@ -49,15 +54,18 @@ class ResNetEncoder {
     std::vector<float> x, t1, t2, d;  // Activations.
     std::vector<float> col;           // im2col matrix.
     std::vector<float> pooled, hidden;
-    std::vector<float> dnnl;  // oneDNN activations and scratchpad, 64-byte aligned inside.
+    std::vector<float> logits;  // Spatial softmax: [batch, keypoints, H*W].
+    std::vector<float> dnnl;    // oneDNN activations and scratchpad, 64-byte aligned inside.
   };
 
-  // Builds the encoder named by config.arch ("resnet18", "resnet34", "resnet50") from the
-  // "encoder." tensors of `weights`, each checked for its exact shape; with
-  // config.head == "deltas_mlp" also the head (fc.0 [output_dim, features],
-  // fc.2 [output_dim, output_dim]). Fails naming the tensor when one is missing or misshapen,
-  // when config.output_dim disagrees with the architecture, or when an "encoder." tensor is
-  // left unused. `weights` must outlive the encoder.
+  // Builds the encoder named by config.arch ("resnet18", "resnet34", "resnet50") and
+  // config.width from the "encoder." tensors of `weights`, each checked for its exact shape;
+  // with config.head == "deltas_mlp" also the head (fc.0 [output_dim, features],
+  // fc.2 [output_dim, output_dim]); with "spatial_softmax" the keypoint conv
+  // (spatial_softmax.keypoints.weight [output_dim / 2, features, 1, 1], .bias). Fails naming
+  // the tensor when one is missing or misshapen, when config.output_dim disagrees with the
+  // architecture, or when an "encoder." tensor is left unused. `weights` must outlive the
+  // encoder.
   static absl::StatusOr<std::unique_ptr<ResNetEncoder>> Load(const WeightsFile& weights,
                                                              const EncoderConfig& config,
                                                              const Options& options);
@@ -74,16 +82,19 @@ class ResNetEncoder {
   ResNetEncoder& operator=(const ResNetEncoder&) = delete;
 
   const std::string& arch() const { return arch_; }
-  // Size of one feature vector: the pooled width (512 or 2048), or the head's output.
+  int width() const { return width_; }
+  const std::string& head() const { return head_; }
+  // Size of one feature vector: the pooled width (8w or 32w: 512 or 2048 for w = 64), or
+  // the head's output.
   int output_dim() const { return output_dim_; }
   // Multiply-adds of one image at the given size (for benchmarks).
   double MacsPerImage(int height, int width) const;
 
   // images: [batch, 3, height, width] normalized (Preprocess), C order. features:
   // [batch, output_dim]. Any height, width >= 1 works (the network is fully convolutional up
-  // to the average pool); batch <= 0 does nothing. Thread-safe: const, all scratch is in
-  // `workspace` (a thread-local one when null). `parallel` (may be null: one thread) gives the
-  // thread count. oneDNN runs on its own OpenMP threads, that many per call (only
+  // to the average pool or the spatial softmax); batch <= 0 does nothing. Thread-safe: const, all
+  // scratch is in `workspace` (a thread-local one when null). `parallel` (may be null: one thread)
+  // gives the thread count. oneDNN runs on its own OpenMP threads, that many per call (only
   // parallel->num_threads is used); the Eigen path splits im2col by rows and each
   // convolution's GEMM by output channels through parallel->run.
   void Forward(const float* images, int batch, int height, int width, float* features,
@@ -111,17 +122,30 @@ class ResNetEncoder {
     size_t size() const { return static_cast<size_t>(c) * b * h * w; }
   };
 
+  // The last stage's output, inside the Workspace: element (channel c, image b, row y,
+  // column x) at data[c * cstride + b * bstride + y * w + x].
+  struct FeatureMap {
+    const float* data = nullptr;
+    int c = 0, b = 0, h = 0, w = 0;
+    size_t cstride = 0, bstride = 0;
+  };
+
   struct Dnnl;  // oneDNN engine, reordered weights and the per-shape primitive cache.
 
   ResNetEncoder();
-  // The oneDNN path; false when oneDNN is not built in or cannot run this shape.
-  // Writes the pooled features [batch, feature_dim].
-  bool ForwardDnnl(const float* images, int batch, int height, int width, float* pooled,
-                   Workspace& ws, int threads) const;
-  void ForwardEigen(const float* images, int batch, int height, int width, float* pooled,
-                    Workspace& ws, const ParallelFor* parallel) const;
+  // The backbone up to layer4's final ReLU. The oneDNN path returns false when oneDNN is not
+  // built in or cannot run this shape.
+  bool ForwardDnnl(const float* images, int batch, int height, int width, Workspace& ws,
+                   int threads, FeatureMap* out) const;
+  void ForwardEigen(const float* images, int batch, int height, int width, Workspace& ws,
+                    const ParallelFor* parallel, FeatureMap* out) const;
+  // Global average pool into pooled [batch, feature_dim].
+  static void AveragePool(const FeatureMap& f, float* pooled);
   // The Deltas head on pooled [batch, feature_dim] into features [batch, output_dim].
   void Head(const float* pooled, int batch, float* features, Workspace& ws) const;
+  // The spatial softmax head into features [batch, 2 * keypoints].
+  void SpatialSoftmax(const FeatureMap& f, float* features, Workspace& ws,
+                      const ParallelFor* parallel) const;
 
   // out = act(conv(in) + bias [+ residual]). `in` has channel stride in_cstride and batch
   // stride in_bstride (the internal layout has in_cstride = B*H*W, in_bstride = H*W). When
@@ -132,12 +156,16 @@ class ResNetEncoder {
               const ParallelFor* parallel) const;
 
   std::string arch_;
+  int width_ = 64;
+  std::string head_;
   bool bottleneck_ = false;
   Conv stem_;
   std::vector<Block> blocks_;
   int feature_dim_ = 0;
-  bool has_head_ = false;
+  bool has_head_ = false;  // Deltas.
   Linear fc0_, fc2_;
+  bool spatial_softmax_ = false;
+  Linear keypoints_;  // [keypoints, feature_dim]: the 1x1 conv over the last feature map.
   int output_dim_ = 0;
   std::unique_ptr<Dnnl> dnnl_;  // Null without oneDNN.
 };

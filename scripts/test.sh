@@ -12,6 +12,7 @@ if [[ ${1:-} == --sanitize ]]; then
   BUILD_DIR=build-asan scripts/build.sh -DCMAKE_BUILD_TYPE=RelWithDebInfo -DDIFFCLONE_SANITIZE=ON \
     -DDIFFCLONE_BUILD_BENCH=OFF -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
   export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
+  export LSAN_OPTIONS=suppressions=$PWD/tests/lsan.supp
   export GTEST_FILTER='-*Full*'
   ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE python
 else

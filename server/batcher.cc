@@ -335,8 +335,31 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
   }
   std::vector<float> actions(size_t(batch) * chunk);
   const Clock::time_point t0 = Clock::now();
-  absl::Status status = policy_->Denoise(observations.data(), batch, rows.front().request->options,
-                                         noise, actions.data());
+  absl::Status status;
+  if (policy_->is_deterministic()) {
+    // bc_mlp, vinn: a request's samples are the same chunk, computed once. Its rows are
+    // consecutive (TakeBatch takes each request's samples together).
+    std::vector<int> first;  // The first row of each request.
+    for (int i = 0; i < batch; ++i) {
+      if (i == 0 || rows[i].request != rows[i - 1].request) first.push_back(i);
+    }
+    const int unique = static_cast<int>(first.size());
+    for (int u = 0; u < unique; ++u) {
+      if (first[u] == u) continue;  // Already in place.
+      std::copy_n(observations.begin() + size_t(first[u]) * obs_size, obs_size,
+                  observations.begin() + size_t(u) * obs_size);
+    }
+    std::vector<float> chunks(size_t(unique) * chunk);
+    status = policy_->Denoise(observations.data(), unique, rows.front().request->options, {},
+                              chunks.data());
+    for (int i = 0, u = -1; i < batch && status.ok(); ++i) {
+      if (u + 1 < unique && first[u + 1] == i) ++u;
+      std::copy_n(chunks.begin() + size_t(u) * chunk, chunk, actions.begin() + size_t(i) * chunk);
+    }
+  } else {
+    status = policy_->Denoise(observations.data(), batch, rows.front().request->options, noise,
+                              actions.data());
+  }
   const Clock::time_point done = Clock::now();
   const double denoise_ms = MsBetween(t0, done);
   model_metrics_.denoise_seconds->Observe(denoise_ms / 1e3);

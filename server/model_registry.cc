@@ -44,10 +44,25 @@ diffclone::v1::ModelInfo MakeInfo(const ServedModel& m, bool is_default, int max
   info.set_horizon(c.layout.horizon);
   info.set_action_dim(c.layout.action_dim);
   info.set_execute_steps(c.layout.execute_steps);
-  info.set_default_scheduler(SchedulerToProto(c.scheduler.default_kind));
-  info.set_default_num_inference_steps(c.scheduler.num_inference_steps);
-  info.set_default_eta(static_cast<float>(c.scheduler.eta));
-  info.set_num_train_timesteps(c.scheduler.num_train_timesteps);
+  if (m.policy->is_deterministic()) {
+    // No sampling: scheduler, steps, eta and seed of a request are ignored.
+    info.set_default_scheduler(diffclone::v1::SCHEDULER_UNSPECIFIED);
+    info.set_default_num_inference_steps(0);
+    info.set_default_eta(0);
+    info.set_num_train_timesteps(0);
+  } else {
+    info.set_default_scheduler(SchedulerToProto(c.scheduler.default_kind));
+    info.set_default_num_inference_steps(c.scheduler.num_inference_steps);
+    info.set_default_eta(static_cast<float>(c.scheduler.eta));
+    info.set_num_train_timesteps(c.scheduler.num_train_timesteps);
+  }
+  info.set_policy_kind(PolicyKindName(c.policy.kind));
+  if (c.policy.kind == PolicyKind::kBcMlp) {
+    for (int d : c.policy.hidden_dims) info.add_bc_hidden_dims(d);
+  } else if (c.policy.kind == PolicyKind::kVinn) {
+    info.set_vinn_k(c.policy.k);
+    info.set_vinn_keys(c.policy.num_keys);
+  }
   info.set_weights_dtype(WeightsDtype(m.policy->weights()));
   info.set_unet_parameters(UnetParameters(m.policy->weights()));
   info.set_max_batch_size(max_batch_size);

@@ -40,8 +40,13 @@ void FillResponse(const ServedModel& model, const InferenceRequest& request,
   out->set_model_version(info.version());
   out->set_sample_index(result.sample_index);
   out->set_seed(result.seed);
-  out->set_scheduler(SchedulerToProto(request.options.kind));
-  out->set_num_inference_steps(request.options.num_inference_steps);
+  if (model.policy->is_deterministic()) {  // bc_mlp, vinn: nothing was sampled.
+    out->set_scheduler(diffclone::v1::SCHEDULER_UNSPECIFIED);
+    out->set_num_inference_steps(0);
+  } else {
+    out->set_scheduler(SchedulerToProto(request.options.kind));
+    out->set_num_inference_steps(request.options.num_inference_steps);
+  }
   out->set_batch_size(result.batch_size);
   diffclone::v1::Timings* t = out->mutable_timings();
   t->set_queue_ms(result.queue_ms);

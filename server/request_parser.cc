@@ -131,6 +131,18 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
   out->num_samples = static_cast<int>(samples);
 
   out->options = policy.default_options();
+  if (policy.is_deterministic()) {
+    // bc_mlp and vinn sample nothing: the sampling settings are ignored (so a client set up
+    // for a diffusion model works unchanged), but injected noise would be silently dropped
+    // data, so it is refused. Samples are identical; the seed is only echoed.
+    if (request.initial_noise_size() > 0) {
+      return Invalid("initial_noise: model '", model.name, "' is a ", PolicyKindName(policy.kind()),
+                     " policy, which is deterministic and draws no noise; leave initial_noise "
+                     "empty");
+    }
+    out->seed = request.has_seed() ? request.seed() : 0;
+    return out;
+  }
   switch (request.scheduler()) {
     case diffclone::v1::SCHEDULER_UNSPECIFIED:
       break;

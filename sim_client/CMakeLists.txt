@@ -1,9 +1,20 @@
-# The MuJoCo Panda pouring simulation: the environment now; the expert, the recorder and the
-# closed-loop client through the server follow (issue 4). Knows nothing of the server but
-# proto/ and client/.
-add_library(diffclone_sim STATIC pour_env.cc renderer.cc)
-target_include_directories(diffclone_sim PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(diffclone_sim PUBLIC mujoco::mujoco absl::status absl::statusor
-                      absl::strings PRIVATE ${CMAKE_DL_LIBS})
-target_compile_definitions(diffclone_sim PRIVATE
+# The MuJoCo Panda pouring simulation: the environment, its renderer, the scripted expert.
+# Knows nothing of the server but proto/ and client/.
+add_library(diffclone_sim_core STATIC pour_env.cc renderer.cc arm_ik.cc pour_expert.cc episode.cc)
+target_include_directories(diffclone_sim_core PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(diffclone_sim_core PUBLIC mujoco::mujoco absl::status absl::statusor
+                      absl::strings Eigen3::Eigen PRIVATE ${CMAKE_DL_LIBS})
+target_compile_definitions(diffclone_sim_core PRIVATE
                            DIFFCLONE_SIM_ASSETS="${CMAKE_CURRENT_SOURCE_DIR}/assets")
+
+# Recording, evaluation and the closed loop through the server (client/'s library).
+add_library(diffclone_sim_tools STATIC server_driver.cc demo_recorder.cc
+            eval_report.cc rollout_video.cc)
+target_link_libraries(diffclone_sim_tools PUBLIC diffclone_sim_core diffclone_client_lib
+                      nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs
+                      opencv_videoio)
+target_include_directories(diffclone_sim_tools SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+
+add_executable(diffclone_sim diffclone_sim.cc)
+target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools absl::flags absl::flags_parse
+                      absl::flags_usage absl::time)

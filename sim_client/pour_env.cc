@@ -12,13 +12,6 @@
 namespace diffclone::sim {
 namespace {
 
-// The tank's inner half-width (0.075 outer minus the 6 mm wall) and half-height.
-constexpr double kTankInner = 0.069;
-constexpr double kTankHalfHeight = 0.03;
-// The mug's interior in its own frame: 6 x 6 cm, from the floor's top to the rim.
-constexpr double kMugInner = 0.03;
-constexpr double kMugFloor = -0.03;
-constexpr double kMugRim = 0.05;
 constexpr double kParticleRadius = 0.01;
 // Reset noise per joint (rad), as the original environment draws it; joint 7 stays.
 constexpr std::array<double, kArmJoints> kResetNoise = {0.18, 0.2, 0.3, 0.15, 0.25, 0.25, 0.0};
@@ -137,6 +130,10 @@ PourObservation PourEnv::Reset(uint64_t seed) {
   mj_forward(model_, data_);
   steps_ = 0;
   done_ = false;
+  return Observe();
+}
+
+PourObservation PourEnv::Observe() const {
   PourObservation obs;
   for (int j = 0; j < kArmJoints; ++j) obs.joint_positions[j] = data_->qpos[arm_qpos_[j]];
   return obs;
@@ -177,9 +174,7 @@ absl::StatusOr<PourStep> PourEnv::Step(std::span<const double> joint_targets) {
   }
   ++steps_;
   PourStep step;
-  for (int j = 0; j < kArmJoints; ++j) {
-    step.observation.joint_positions[j] = data_->qpos[arm_qpos_[j]];
-  }
+  step.observation = Observe();
   step.reward = Reward();
   done_ = ParticlesInTank() == kParticles || steps_ >= options_.horizon;
   step.done = done_;

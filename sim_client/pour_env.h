@@ -20,6 +20,15 @@ namespace diffclone::sim {
 inline constexpr int kArmJoints = 7;
 inline constexpr int kParticles = 12;
 
+// The mug's interior in its own frame (z along the opening): 6 x 6 cm, from the floor's top
+// to the rim. The scene file and the expert's pouring geometry both follow these.
+inline constexpr double kMugInner = 0.03;
+inline constexpr double kMugFloor = -0.03;
+inline constexpr double kMugRim = 0.05;
+// The tank's inner half-width (0.075 outer minus the 6 mm wall) and half-height.
+inline constexpr double kTankInner = 0.069;
+inline constexpr double kTankHalfHeight = 0.03;
+
 // Franka's joint limits (rad), the scene's joint ranges.
 inline constexpr std::array<double, kArmJoints> kJointLower = {-2.8973, -1.7628, -2.8973, -3.0718,
                                                                -2.8973, -0.0175, -2.8973};
@@ -31,8 +40,8 @@ inline constexpr std::array<double, kArmJoints> kPrePourPose = {0.5257,  1.3943,
                                                                 -0.7723, 0.2825, 0.0};
 
 struct PourEnvOptions {
-  std::string scene;   // MJCF path; empty: sim_client/assets/pour.xml of this checkout.
-  int horizon = 2000;  // Control steps per episode (20 s at 100 Hz).
+  std::string scene{};  // MJCF path; empty: sim_client/assets/pour.xml of this checkout.
+  int horizon = 2000;   // Control steps per episode (20 s at 100 Hz).
   double control_hz = 100;
 };
 
@@ -62,7 +71,8 @@ class PourEnv {
   // INVALID_ARGUMENT for a wrong count or a non-finite value; FAILED_PRECONDITION after done.
   absl::StatusOr<PourStep> Step(std::span<const double> joint_targets);
 
-  double Reward() const;  // From the current state.
+  PourObservation Observe() const;  // The current joint positions.
+  double Reward() const;            // From the current state.
   int ParticlesInTank() const;
   int ParticlesInMug() const;
   int steps() const { return steps_; }

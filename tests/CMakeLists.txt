@@ -18,8 +18,11 @@ endforeach()
 # Libraries beyond the model core, per test (the rest link diffclone_model only).
 set(DIFFCLONE_TEST_LIBS_metrics_test diffclone_metrics)
 set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
-set(DIFFCLONE_TEST_LIBS_pour_env_test diffclone_sim)
+set(DIFFCLONE_TEST_LIBS_pour_env_test diffclone_sim_core)
+set(DIFFCLONE_TEST_LIBS_sim_eval_test diffclone_sim_tools diffclone_server_core)
 set(DIFFCLONE_TEST_LIBS_server_test diffclone_server_core diffclone_loadgen_core PkgConfig::HTTPLIB)
+set(DIFFCLONE_TEST_LIBS_baselines_server_test diffclone_server_core)
+set(DIFFCLONE_TEST_LIBS_policy_client_test diffclone_client_lib diffclone_server_core)
 
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
 file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
@@ -36,6 +39,21 @@ foreach(src ${DIFFCLONE_TEST_SOURCES})
   set_tests_properties(${name} PROPERTIES FIXTURES_REQUIRED "fixtures_tiny;fixtures_full"
                        TIMEOUT 1800)
 endforeach()
+
+# Tests that run the programs themselves.
+add_dependencies(server_test diffclone_infer diffclone_server)
+add_dependencies(sim_eval_test diffclone_sim)
+
+# The training pipeline end to end, small: record, train, export, serve, evaluate.
+add_test(NAME training_smoke_test
+         COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/training_smoke_test.sh ${CMAKE_BINARY_DIR}
+                 ${DIFFCLONE_PYTHON})
+set_tests_properties(training_smoke_test PROPERTIES LABELS python TIMEOUT 900)
+# The baselines' pipeline, small: train BC, build VINN, export, serve both, evaluate.
+add_test(NAME baselines_smoke_test
+         COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/baselines_smoke_test.sh ${CMAKE_BINARY_DIR}
+                 ${DIFFCLONE_PYTHON})
+set_tests_properties(baselines_smoke_test PROPERTIES LABELS python TIMEOUT 900)
 
 # The Python side: exporter, reference modules, weights-format writer, safe loading.
 add_test(NAME python_tests

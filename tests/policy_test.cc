@@ -2,8 +2,10 @@
 // diffclone_infer CLI, and the model-level checks on inconsistent weights files.
 #include "model/policy.h"
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
+#include <vector>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
@@ -73,6 +75,73 @@ TEST(PolicyParity, FullSamplersMatchPyTorch) { ExpectSamplerParity("full", "mode
 // Half-precision weights: reported, loosely bounded (fp32 is the exact-parity mode).
 TEST(PolicyParity, FullBf16SamplersStayClose) {
   ExpectSamplerParity("full", "model_bf16.bin", 5e-2);
+}
+
+// The narrow ResNet-18 (width 16) + spatial softmax (16 keypoints) model as a whole Policy,
+// the path diffclone_infer and the server take: images decoded, preprocessed and encoded in
+// C++, joints appended, DDIM-10 with injected x_T, against the PyTorch pipeline run on the
+// reference encoder's keypoints. global_cond_dim = joint_dim + 2K = 7 + 32.
+TEST(PolicyParity, NarrowSpatialSoftmaxModelEndToEnd) {
+  const std::string dir = testing::FixtureDir("tiny");
+  absl::StatusOr<std::unique_ptr<Policy>> loaded =
+      Policy::Load(dir + "/model_spatial.bin", PolicyOptions{.num_threads = 2});
+  ASSERT_TRUE(loaded.ok()) << loaded.status();
+  const Policy& policy = **loaded;
+  const ModelConfig& c = policy.config();
+  EXPECT_EQ(c.encoder.arch, "resnet18");
+  EXPECT_EQ(c.encoder.width, 16);
+  EXPECT_EQ(c.encoder.head, "spatial_softmax");
+  ASSERT_EQ(c.layout.embedding_dim, 32);
+  ASSERT_EQ(policy.observation_size(), c.layout.joint_dim + 32);
+  ASSERT_TRUE(policy.has_encoder());
+
+  const NpyArray obs = testing::LoadNpy(dir + "/ref/spatial_policy_obs.npy");
+  const NpyArray x_t = testing::LoadNpy(dir + "/ref/spatial_ddim_noise.npy");
+  const NpyArray expected = testing::LoadNpy(dir + "/ref/spatial_ddim_actions.npy");
+  ASSERT_EQ(obs.shape, (Shape{2, policy.observation_size()}));
+  const int n = policy.chunk_size();
+  std::vector<SampleNoise> noise(2);
+  for (int b = 0; b < 2; ++b)
+    noise[b].initial_noise = std::span<const float>(x_t.f32).subspan(b * n, n);
+  const DenoiseOptions ddim{SchedulerKind::kDdim, 10, 0.0};
+
+  // (a) The denoising loop on the reference observations.
+  std::vector<float> actions(2 * n);
+  absl::Status s = policy.Denoise(obs.f32.data(), 2, ddim, noise, actions.data());
+  ASSERT_TRUE(s.ok()) << s;
+  const double err_denoise = testing::MaxRelativeError(actions, expected.f32);
+
+  // (b) The whole path from the image files.
+  std::vector<RgbImage> images;
+  for (const char* name : {"rocket_640x480.jpg", "coffee_320x240.png"}) {
+    absl::StatusOr<RgbImage> image = DecodeImage(testing::ReadFile(dir + "/images/" + name));
+    ASSERT_TRUE(image.ok()) << name << ": " << image.status();
+    images.push_back(*std::move(image));
+  }
+  const std::vector<RgbImageView> views(images.begin(), images.end());
+  std::vector<float> embeddings(2 * 32);
+  s = policy.Encode(views, embeddings.data());
+  ASSERT_TRUE(s.ok()) << s;
+  std::vector<float> own_obs = obs.f32, ref_embeddings;
+  const int joints = c.layout.joint_dim;
+  for (int b = 0; b < 2; ++b) {
+    std::copy(embeddings.begin() + b * 32, embeddings.begin() + (b + 1) * 32,
+              own_obs.begin() + b * policy.observation_size() + joints);
+    ref_embeddings.insert(ref_embeddings.end(),
+                          obs.f32.begin() + b * policy.observation_size() + joints,
+                          obs.f32.begin() + (b + 1) * policy.observation_size());
+  }
+  const double err_embedding = testing::MaxRelativeError(embeddings, ref_embeddings);
+  s = policy.Denoise(own_obs.data(), 2, ddim, noise, actions.data());
+  ASSERT_TRUE(s.ok()) << s;
+  const double err_full = testing::MaxRelativeError(actions, expected.f32);
+  std::printf(
+      "[tiny model_spatial.bin ddim-10] max relative error: denoise %.3g; keypoints from "
+      "the images %.3g, chunk from the images %.3g\n",
+      err_denoise, err_embedding, err_full);
+  EXPECT_LE(err_denoise, 1e-4);
+  EXPECT_LE(err_embedding, 1e-3);
+  EXPECT_LE(err_full, 1e-3);
 }
 
 // bf16 files run the encoder in its bf16 speed mode where the CPU can; f32 files, or an

@@ -1,7 +1,8 @@
 // The visual encoder against PyTorch (tests/fixtures.md): ResNet-18 and its Deltas variant
-// (tiny), ResNet-50 (full). Each image is checked twice: C++ decode + preprocess + encoder
-// (the whole path), and the encoder alone on the reference's own [0, 1] input (ref/pre_*.npy),
-// which isolates the encoder's error from any preprocessing difference.
+// (tiny), ResNet-50 (full), and the narrow ResNets with the spatial softmax head (tiny:
+// ResNet-18 width 16, ResNet-50 width 12). Each image is checked twice: C++ decode +
+// preprocess + encoder (the whole path), and the encoder alone on the reference's own [0, 1]
+// input (ref/pre_*.npy), which isolates the encoder's error from any preprocessing difference.
 #include "model/resnet.h"
 
 #include <algorithm>
@@ -149,12 +150,15 @@ class TestPool {
 };
 
 // Runs every fixture image of `size` through `encoder_file`, comparing with
-// ref/<ref_prefix>features_<name>.npy.
+// ref/<ref_prefix>features_<name>.npy: within `bound_full` for the whole C++ path, within
+// `bound_encoder` for the encoder on the reference's preprocessing.
 void CheckParity(const std::string& size, const std::string& encoder_file,
-                 const std::string& ref_prefix) {
+                 const std::string& ref_prefix, double bound_full = kBound,
+                 double bound_encoder = kBound,
+                 const ResNetEncoder::Options& options = ResNetEncoder::Options()) {
   const std::string dir = testing::FixtureDir(size);
   Loaded m;
-  ASSERT_NO_FATAL_FAILURE(LoadEncoder(dir + "/" + encoder_file, &m));
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(dir + "/" + encoder_file, &m, options));
   const int crop = m.config.crop;
   const int dim = m.encoder->output_dim();
   const std::vector<fs::path> images = FixtureImages(dir);
@@ -188,8 +192,8 @@ void CheckParity(const std::string& size, const std::string& encoder_file,
 
     std::printf("  %-8s %-24s rel error: full path %.3g, encoder on ref input %.3g\n",
                 m.encoder->arch().c_str(), path.filename().c_str(), err_full, err_encoder);
-    EXPECT_LE(err_full, kBound) << name;
-    EXPECT_LE(err_encoder, kBound) << name;
+    EXPECT_LE(err_full, bound_full) << name;
+    EXPECT_LE(err_encoder, bound_encoder) << name;
     worst_full = std::max(worst_full, err_full);
     worst_encoder = std::max(worst_encoder, err_encoder);
     batch_input.insert(batch_input.end(), pre.f32.begin(), pre.f32.end());
@@ -208,7 +212,7 @@ void CheckParity(const std::string& size, const std::string& encoder_file,
   const double err_batch = testing::MaxRelativeError(batched, batch_expected);
   std::printf("  batch of %d on 3 threads vs one at a time: rel error %.3g\n", batch, err_batch);
   // Not bitwise: oneDNN picks its kernels (Winograd tile sizes, blockings) per batch size.
-  EXPECT_LE(err_batch, 5e-5);
+  EXPECT_LE(err_batch, options.bf16 ? 1e-2 : 5e-5);
 }
 
 TEST(ResNetTest, ResNet18MatchesPyTorch) { CheckParity("tiny", "model.bin", ""); }
@@ -218,6 +222,123 @@ TEST(ResNetTest, ResNet18DeltasHeadMatchesPyTorch) {
 }
 
 TEST(ResNetTest, FullResNet50MatchesPyTorch) { CheckParity("full", "model.bin", ""); }
+
+// Narrow ResNet-18 (width 16) with the spatial softmax head (16 keypoints, temperature 0.6
+// folded at export): keypoint coordinates [x_0, y_0, ...] in [-1, 1].
+TEST(ResNetTest, NarrowResNet18SpatialSoftmaxMatchesPyTorch) {
+  CheckParity("tiny", "model_spatial.bin", "spatial_", kBound, 1e-4);
+}
+
+// Narrow ResNet-50 (width 12: not a multiple of oneDNN's 16-channel blocks) with the head.
+TEST(ResNetTest, NarrowResNet50SpatialSoftmaxMatchesPyTorch) {
+  CheckParity("tiny", "model_spatial_r50.bin", "spatial_r50_", kBound, 1e-4);
+}
+
+// The bf16 speed mode on the narrow spatial model: reported, bounded loosely (the head runs in
+// f32 on the bf16 network's feature map, but a peaked softmax moves its expected coordinates
+// by up to ~0.13 of the [-1, 1] range; a broken path is off by ~1).
+TEST(ResNetTest, NarrowSpatialSoftmaxBf16SpeedModeIsClose) {
+  CheckParity("tiny", "model_spatial.bin", "spatial_", 0.25, 0.25,
+              ResNetEncoder::Options{.bf16 = true});
+}
+
+TEST(ResNetTest, SpatialSoftmaxOnSmallAndNonSquareInputs) {
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("tiny") + "/model_spatial.bin", &m));
+  EXPECT_EQ(m.encoder->width(), 16);
+  EXPECT_EQ(m.encoder->head(), "spatial_softmax");
+  const int dim = m.encoder->output_dim();
+  ASSERT_EQ(dim, 32);
+  for (auto [h, w] : {std::pair{1, 1}, std::pair{17, 45}, std::pair{64, 31}, std::pair{96, 160}}) {
+    std::vector<float> input(2 * 3 * h * w);
+    for (size_t i = 0; i < input.size(); ++i) input[i] = float((i * 7919) % 101) / 50.0f - 1.0f;
+    std::vector<float> batched(2 * dim);
+    m.encoder->Forward(input.data(), 2, h, w, batched.data());
+    std::vector<float> single(dim);
+    m.encoder->Forward(input.data() + 3 * h * w, 1, h, w, single.data());
+    const std::span<const float> second(batched.data() + dim, dim);
+    EXPECT_LE(testing::MaxRelativeError(second, single), 1e-5) << h << "x" << w;
+    for (float v : batched) ASSERT_TRUE(std::isfinite(v) && v >= -1 && v <= 1) << h << "x" << w;
+    if (h <= 32 && w <= 32) {
+      // A 1x1 final map: every keypoint sits at linspace(-1, 1, 1) = -1 in both coordinates.
+      for (float v : batched) EXPECT_EQ(v, -1.0f) << h << "x" << w;
+    }
+  }
+}
+
+TEST(ResNetTest, SpatialSoftmaxLoadChecksWidthAndHead) {
+  const std::string file = testing::FixtureDir("tiny") + "/model_spatial.bin";
+  auto load = [&](const std::function<void(EncoderConfig&)>& edit) -> absl::Status {
+    absl::StatusOr<std::unique_ptr<WeightsFile>> weights = WeightsFile::Open(file);
+    if (!weights.ok()) return weights.status();
+    absl::StatusOr<ModelConfig> config = ParseModelConfig((*weights)->metadata());
+    if (!config.ok()) return config.status();
+    EncoderConfig enc = config->encoder;
+    edit(enc);
+    return ResNetEncoder::Load(**weights, enc).status();
+  };
+  ASSERT_TRUE(load([](EncoderConfig&) {}).ok());
+  // torchvision's width 64 does not fit a width-16 file: named at conv1, with the width.
+  absl::Status wide = load([](EncoderConfig& c) { c.width = 64; });
+  EXPECT_FALSE(wide.ok());
+  EXPECT_THAT(wide.message(), HasSubstr("encoder.conv1.weight"));
+  EXPECT_THAT(wide.message(), HasSubstr("encoder.width = 64"));
+  EXPECT_FALSE(load([](EncoderConfig& c) { c.width = 0; }).ok());
+  // More keypoints than the file has.
+  absl::Status keypoints = load([](EncoderConfig& c) { c.output_dim = 64; });
+  EXPECT_FALSE(keypoints.ok());
+  EXPECT_THAT(keypoints.message(), HasSubstr("encoder.spatial_softmax.keypoints.weight"));
+  absl::Status odd = load([](EncoderConfig& c) { c.output_dim = 31; });
+  EXPECT_FALSE(odd.ok());
+  EXPECT_THAT(odd.message(), HasSubstr("output_dim"));
+  // Read as pooled features, the keypoint tensors are left unused.
+  absl::Status pooled = load([](EncoderConfig& c) {
+    c.head = "none";
+    c.output_dim = 128;
+  });
+  EXPECT_FALSE(pooled.ok());
+  EXPECT_THAT(pooled.message(), HasSubstr("encoder.spatial_softmax.keypoints"));
+  // A spatial head on a file without one names the missing tensor.
+  absl::StatusOr<std::unique_ptr<WeightsFile>> plain =
+      WeightsFile::Open(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  EncoderConfig spatial;
+  spatial.arch = "resnet18";
+  spatial.head = "spatial_softmax";
+  spatial.output_dim = 32;
+  absl::Status missing = ResNetEncoder::Load(**plain, spatial).status();
+  EXPECT_FALSE(missing.ok());
+  EXPECT_THAT(missing.message(), HasSubstr("encoder.spatial_softmax.keypoints.weight"));
+}
+
+TEST(ResNetTest, WidthMetadataIsOptionalAndChecked) {
+  const std::string bytes = testing::ReadFile(testing::FixtureDir("tiny") + "/model_spatial.bin");
+  nlohmann::json meta = testing::WeightsMetadata(bytes);
+  ASSERT_EQ(meta["encoder"]["width"], 16);
+  absl::StatusOr<ModelConfig> config = ParseModelConfig(meta);
+  ASSERT_TRUE(config.ok()) << config.status();
+  EXPECT_EQ(config->encoder.width, 16);
+  EXPECT_EQ(config->encoder.head, "spatial_softmax");
+  // Files from before the field mean torchvision's 64.
+  meta["encoder"].erase("width");
+  config = ParseModelConfig(meta);
+  ASSERT_TRUE(config.ok()) << config.status();
+  EXPECT_EQ(config->encoder.width, 64);
+  for (const nlohmann::json& bad :
+       {nlohmann::json(0), nlohmann::json(2048), nlohmann::json("16"), nlohmann::json(16.5)}) {
+    meta["encoder"]["width"] = bad;
+    config = ParseModelConfig(meta);
+    EXPECT_FALSE(config.ok()) << bad;
+    EXPECT_THAT(config.status().message(), HasSubstr("encoder.width")) << bad;
+  }
+  meta["encoder"]["width"] = 16;
+  meta["encoder"]["output_dim"] = 31;
+  meta["layout"]["embedding_dim"] = 31;
+  meta["unet"]["global_cond_dim"] = 38;
+  config = ParseModelConfig(meta);
+  EXPECT_FALSE(config.ok());
+  EXPECT_THAT(config.status().message(), HasSubstr("must be even"));
+}
 
 // The bf16 speed mode (oneDNN builds; fp32 otherwise) is not a parity mode: its error against
 // PyTorch's fp32 features is reported and bounded loosely, to catch a broken path.
@@ -325,6 +446,31 @@ TEST(ResNetTest, LoadRejectsConfigsThatDisagreeWithTheWeights) {
   absl::Status unused = ResNetEncoder::Load(**deltas, no_head).status();
   EXPECT_FALSE(unused.ok());
   EXPECT_THAT(unused.message(), HasSubstr("encoder.fc"));
+}
+
+// A quick timing of the narrow spatial model at two input sizes, batch 1, one thread.
+TEST(ResNetTest, NarrowSpatialSoftmaxTiming) {
+  Loaded m;
+  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("tiny") + "/model_spatial.bin", &m));
+  ResNetEncoder::Workspace ws;
+  std::vector<float> features(m.encoder->output_dim());
+  for (int size : {224, 128}) {
+    std::vector<float> input(3 * size * size, 0.1f);
+    m.encoder->Forward(input.data(), 1, size, size, features.data(), &ws);  // Warm-up.
+    double best = 1e30;
+    for (int i = 0; i < 5; ++i) {
+      const auto t0 = std::chrono::steady_clock::now();
+      m.encoder->Forward(input.data(), 1, size, size, features.data(), &ws);
+      best = std::min(
+          best,
+          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
+    }
+    std::printf(
+        "  %s width %d + spatial softmax %d keypoints, %dx%d B=1, 1 thread: best %.2f ms "
+        "(%.3f GFLOP)\n",
+        m.encoder->arch().c_str(), m.encoder->width(), m.encoder->output_dim() / 2, size, size,
+        best, 2 * m.encoder->MacsPerImage(size, size) / 1e9);
+  }
 }
 
 // A quick timing, not a benchmark: ResNet-50 at 224x224, batch 1, one thread and two.

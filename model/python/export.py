@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Converts DiffClone's checkpoint files into one `.bin` weights file (docs/weights-format.md).
+"""Converts DiffClone's checkpoint files into one `.bin` weights file (docs/weights-format.md):
+a diffusion policy (--agent), or one of the paper's baselines (--bc, --vinn; docs/baselines.md).
 
 Nothing from a checkpoint is ever executed: torch files are read with
 torch.load(weights_only=True), the stats pickle through a tensors-only unpickler, the run config
@@ -18,7 +19,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import weights_format  # noqa: E402
-from diffclone_ref import checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
+from diffclone_ref import baselines, checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
 
 NORMALIZER_KEYS = checkpoints.NORMALIZER_KEYS
 EXPORTER = "model/python/export.py"
@@ -26,6 +27,9 @@ UNET_ORDER = ("input_dim", "global_cond_dim", "diffusion_step_embed_dim", "down_
               "kernel_size", "n_groups", "cond_predict_scale")
 
 EPILOG = """\
+policies: one of --agent (DiffClone's diffusion policy), --bc or --vinn (the baselines,
+docs/baselines.md); each goes with --encoder, the visual encoder it was trained on.
+
 inputs:
   --agent     DiffClone's Agent.pth (torch zip): {'epoch', 'optimizer', 'decoder': state_dict};
               the decoder holds inp_mean, inp_std, out_mean, out_std and model.<U-Net keys>.
@@ -35,9 +39,14 @@ inputs:
   --stats     policy_stats.pkl: a plain pickle of torch tensors {inp_mean, inp_std, out_mean,
               out_std}; must agree with the decoder's (it fills in stats the decoder lacks).
   --encoder   MoCo checkpoint {'state_dict': {'module.encoder_q.*'}} (fc head dropped), a plain
-              torchvision ResNet state dict (a 1000-way fc is dropped), or Deltas_Forced_MOCO
-              (torchvision keys plus fc.0.*, fc.2.*: the deltas_mlp head). resnet18/34/50 is
-              inferred from the blocks. BatchNorm is folded into the convolutions (float64).
+              torchvision ResNet state dict (a 1000-way fc is dropped), Deltas_Forced_MOCO
+              (torchvision keys plus fc.0.*, fc.2.*: the deltas_mlp head), or the state dict of
+              diffclone_ref.encoders.ResNetSpatialSoftmax (torchvision keys plus
+              spatial_softmax.keypoints.{weight,bias}, spatial_softmax.temperature: the
+              spatial_softmax head, 2K outputs; the temperature is folded into the keypoint
+              conv). resnet18/34/50 is inferred from the blocks, the base width (64 for
+              torchvision's own) from conv1.weight's output channels. BatchNorm is folded into
+              the convolutions (float64).
               'none': no encoder in the file, the model takes embeddings (see --embedding-dim).
   --config    the run config, YAML (read with yaml.safe_load). Keys may be at the top level or
               under agent: / data:. All optional; each given value is checked:
@@ -57,8 +66,22 @@ inputs:
               Scheduler default (DiffClone's): DDPM, 100 train steps, squaredcos_cap_v2,
               clip_sample true, epsilon, leading spacing, 50 inference steps.
 
+  --bc        train_bc.py's bc.pth (torch zip, read weights-only): {'kind': 'bc_mlp',
+              'hidden_dims', 'joint_dim', 'embedding_dim', 'horizon', 'action_dim',
+              'execute_steps', 'model': {layers.<i>.weight, layers.<i>.bias}, 'stats':
+              {inp_mean, inp_std, out_mean, out_std}}. Every tensor is checked against the MLP
+              those fields describe. Written as policy.kind bc_mlp: bc_mlp.layers.<i>.* and
+              normalizer.*, no U-Net or scheduler.
+  --vinn      build_vinn.py's vinn.pth (torch zip, read weights-only): {'kind': 'vinn', 'k',
+              'joint_dim', 'embedding_dim', 'horizon', 'action_dim', 'execute_steps',
+              'keys': [N, E], 'values': [N, horizon * action_dim]}. Written as policy.kind vinn:
+              vinn.keys, vinn.values (always f32), no normalizer. --k overrides k.
+  With --bc and --vinn the checkpoint's embedding_dim must be the encoder's output size
+  (with --encoder none it is the default --embedding-dim); --stats, --config, --scheduler and
+  --scheduler-steps belong to --agent and are refused.
+
 --dtype f16|bf16 stores weights of rank >= 2 in that type; biases, GroupNorm parameters and the
-normalizer stay f32. Exit status: 0 on success, 1 on any mismatch or invalid input (all
+normalizer stay f32 (and VINN's keys and values). Exit status: 0 on success, 1 on any mismatch or invalid input (all
 problems are listed on stderr), 2 on bad command-line arguments.
 """
 
@@ -71,7 +94,14 @@ def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="export.py", description="Export DiffClone checkpoints to a .bin weights file.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--agent", required=True, metavar="Agent.pth", help="DiffClone agent checkpoint")
+    policy = p.add_mutually_exclusive_group(required=True)
+    policy.add_argument("--agent", metavar="Agent.pth", help="DiffClone agent checkpoint")
+    policy.add_argument("--bc", metavar="bc.pth",
+                        help="BC baseline checkpoint (model/python/train/train_bc.py)")
+    policy.add_argument("--vinn", metavar="vinn.pth",
+                        help="VINN baseline checkpoint (model/python/train/build_vinn.py)")
+    p.add_argument("--k", type=int, metavar="K",
+                   help="with --vinn: neighbours averaged (default: the checkpoint's k)")
     p.add_argument("--stats", metavar="policy_stats.pkl", help="normalizer stats pickle (checked)")
     p.add_argument("--config", metavar="hydra.yaml", help="run config (format below)")
     p.add_argument("--encoder", required=True, metavar="ENC",
@@ -81,6 +111,10 @@ def parse_args(argv):
     p.add_argument("--out", required=True, metavar="OUT.bin", help="weights file to write")
     p.add_argument("--dtype", choices=("f32", "f16", "bf16"), default="f32",
                    help="storage type of weight matrices/kernels (default f32: exact parity)")
+    p.add_argument("--resize", type=int, default=encoders.RESIZE, metavar="N",
+                   help=f"encoder input: Resize(N) of the short side (default {encoders.RESIZE})")
+    p.add_argument("--crop", type=int, default=encoders.CROP, metavar="N",
+                   help=f"encoder input: CenterCrop(N) after the resize (default {encoders.CROP})")
     p.add_argument("--task", default="pour", help="task name in the metadata (default pour)")
     p.add_argument("--name", help="model name in the metadata (default: the task)")
     p.add_argument("--version", default="1", help="model version string (default 1)")
@@ -90,7 +124,17 @@ def parse_args(argv):
                    help="default inference steps (default: config's num_inference_steps, else 50)")
     p.add_argument("--scheduler", choices=("ddpm", "ddim"), dest="scheduler_default",
                    help="default sampler for requests (default: config's, else ddpm)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.agent is None:
+        given = [f for f, v in (("--stats", args.stats), ("--config", args.config),
+                                ("--scheduler", args.scheduler_default),
+                                ("--scheduler-steps", args.scheduler_steps)) if v is not None]
+        if given:
+            p.error(f"{', '.join(given)}: only for --agent (a diffusion policy); "
+                    f"{'--bc' if args.bc else '--vinn'} has no scheduler or separate stats")
+    if args.k is not None and args.vinn is None:
+        p.error("--k: only for --vinn")
+    return args
 
 
 def sha256(path):
@@ -193,9 +237,10 @@ class Agent:
 
 
 class Encoder:
-    """The checked visual encoder: arch, head, embedding size, torchvision state dict."""
+    """The checked visual encoder: arch, width, head, embedding size, torchvision state dict."""
 
     def __init__(self, args, errors, notes):
+        self.width, self.num_keypoints = 64, None
         if args.encoder == "none":
             self.arch, self.head, self.state = "none", "none", {}
             self.dim = args.embedding_dim or 2048
@@ -204,15 +249,32 @@ class Encoder:
         notes += [f"{args.encoder}: {n}" for n in enc_notes]
         errors += non_tensors(sd, args.encoder)
         shapes = infer.shapes_of(sd)
-        self.arch, self.head = infer.infer_encoder_arch(shapes)
-        self.dim = encoders.output_dim(self.arch)
-        expected = infer.encoder_shapes(self.arch, self.head)
+        cfg = infer.infer_encoder(shapes)
+        self.arch, self.head = cfg["arch"], cfg["head"]
+        self.width, self.num_keypoints = cfg["width"], cfg["num_keypoints"]
+        conv1 = shapes.get("conv1.weight")
+        if conv1 is not None and len(conv1) == 4 and not 1 <= conv1[0] <= encoders.MAX_WIDTH:
+            errors.append(f"{args.encoder}: conv1.weight has shape {list(conv1)}: the encoder "
+                          f"width (its output channels) must be in [1, {encoders.MAX_WIDTH}]")
+            self.state, self.dim = {}, 0
+            return
+        self.dim = encoders.output_dim(self.arch, self.width, self.head, self.num_keypoints)
+        expected = infer.encoder_shapes(self.arch, self.head, self.width, self.num_keypoints)
+        what = f"torchvision {self.arch}" + (f" of width {self.width}" if self.width != 64 else "")
+        if self.head == "spatial_softmax":
+            what += f" (head spatial_softmax, {self.num_keypoints} keypoints)"
+        else:
+            what += f" (head {self.head})"
         listing = infer.format_problems(
-            f"{args.encoder}: does not match torchvision {self.arch} (head {self.head})",
+            f"{args.encoder}: does not match {what}",
             *infer.compare(expected, shapes, optional=("num_batches_tracked",)))
         if listing:
             errors.append(listing)
         self.state = {k: sd[k] for k in expected if k in sd}  # reference order
+        t = self.state.get("spatial_softmax.temperature")
+        if t is not None and t.numel() == 1 and not (torch.isfinite(t).all() and t.item() != 0):
+            errors.append(f"{args.encoder}: spatial_softmax.temperature is {t.item()}: it must "
+                          f"be finite and non-zero (the keypoint logits are divided by it)")
 
     def folded(self):
         return encoders.fold_state_dict(self.state)
@@ -232,8 +294,177 @@ def scheduler_config(args, cfg, errors):
     return sched
 
 
+def _int_field(ck, key, path, errors, lo=1, hi=1 << 16, default=None):
+    v = ck.get(key, default)
+    if isinstance(v, torch.Tensor) and v.numel() == 1 and not v.is_floating_point():
+        v = int(v.item())
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        errors.append(f"{path}: '{key}' is {v!r}, expected an integer in [{lo}, {hi}]")
+        return None
+    return v
+
+
+class Baseline:
+    """The checked contents of bc.pth or vinn.pth (diffclone_ref.baselines)."""
+
+    def __init__(self, args, errors, notes):
+        self.path = args.bc or args.vinn
+        self.kind = baselines.BC_KIND if args.bc else baselines.VINN_KIND
+        ck = checkpoints.load_baseline(self.path, self.kind)
+        self.joint_dim = _int_field(ck, "joint_dim", self.path, errors, hi=1024)
+        self.embedding_dim = _int_field(ck, "embedding_dim", self.path, errors, lo=0, hi=1 << 24)
+        self.horizon = _int_field(ck, "horizon", self.path, errors, hi=4096)
+        self.action_dim = _int_field(ck, "action_dim", self.path, errors, hi=1024)
+        self.execute_steps = _int_field(ck, "execute_steps", self.path, errors, hi=4096, default=8)
+        if None in (self.joint_dim, self.embedding_dim, self.horizon, self.action_dim):
+            raise ExportError("\n".join(errors))
+        self.obs_dim = self.joint_dim + self.embedding_dim
+        self.chunk = self.horizon * self.action_dim
+        self.tensors = []  # (name, float32 array, "weight" | "f32")
+        if self.kind == baselines.BC_KIND:
+            self._bc(ck, errors)
+        else:
+            self._vinn(ck, args, errors, notes)
+
+    def _bc(self, ck, errors):
+        hidden = ck.get("hidden_dims")
+        if (not isinstance(hidden, (list, tuple)) or len(hidden) > baselines.MAX_HIDDEN_LAYERS
+                or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 1 << 16
+                           for h in hidden)):
+            raise ExportError(f"{self.path}: 'hidden_dims' is {hidden!r}, expected a list of at "
+                              f"most {baselines.MAX_HIDDEN_LAYERS} integers in [1, 65536]")
+        self.hidden_dims = [int(h) for h in hidden]
+        model, stats = ck.get("model"), ck.get("stats")
+        for key, v in (("model", model), ("stats", stats)):
+            if not isinstance(v, dict):
+                raise ExportError(f"{self.path}: '{key}' is a {type(v).__name__}, not a dict of "
+                                  f"tensors")
+        errors += non_tensors(model, f"{self.path} model")
+        errors += non_tensors(stats, f"{self.path} stats")
+        expected = baselines.bc_shapes(self.obs_dim, self.chunk, self.hidden_dims)
+        listing = infer.format_problems(
+            f"{self.path}: model does not match the MLP {self.obs_dim} -> "
+            f"{' -> '.join(map(str, self.hidden_dims + [self.chunk]))} (joint_dim "
+            f"{self.joint_dim} + embedding_dim {self.embedding_dim} in, horizon {self.horizon} "
+            f"x action_dim {self.action_dim} out)", *infer.compare(expected, infer.shapes_of(model)))
+        stat_shapes = {"inp_mean": (self.obs_dim,), "inp_std": (self.obs_dim,),
+                       "out_mean": (self.chunk,), "out_std": (self.chunk,)}
+        stat_listing = infer.format_problems(
+            f"{self.path}: stats do not match the layout", *infer.compare(
+                stat_shapes, {k: tuple(v.flatten().shape) for k, v in stats.items()
+                              if isinstance(v, torch.Tensor)}))
+        errors += [x for x in (listing, stat_listing) if x]
+        if listing or stat_listing:
+            return
+        for key in ("inp_std", "out_std"):
+            v = stats[key].float()
+            if not torch.all(torch.isfinite(v)) or not torch.all(v > 0):
+                errors.append(f"{self.path}: stats {key}: every std must be finite and > 0 "
+                              f"(min {v.min().item()})")
+        for key in expected:
+            self.tensors.append((f"bc_mlp.{key}", model[key].detach().float().numpy(),
+                                 "weight" if key.endswith(".weight") else "f32"))
+        for key in baselines.STATS_KEYS:
+            self.tensors.append((f"normalizer.{key}", stats[key].detach().float().flatten().numpy(),
+                                 "f32"))
+
+    def _vinn(self, ck, args, errors, notes):
+        keys, values = ck.get("keys"), ck.get("values")
+        for key, v in (("keys", keys), ("values", values)):
+            if not isinstance(v, torch.Tensor):
+                raise ExportError(f"{self.path}: '{key}' is a {type(v).__name__}, not a tensor")
+        n = keys.shape[0] if keys.dim() == 2 else None
+        if keys.dim() != 2 or keys.shape[1] != self.embedding_dim:
+            errors.append(f"{self.path}: keys has shape {list(keys.shape)}, expected "
+                          f"[N, embedding_dim {self.embedding_dim}]")
+        if values.dim() != 2 or values.shape[1] != self.chunk or values.shape[0] != n:
+            errors.append(f"{self.path}: values has shape {list(values.shape)}, expected "
+                          f"[N {n}, horizon {self.horizon} x action_dim {self.action_dim} = "
+                          f"{self.chunk}]")
+        if errors:
+            return
+        if not 1 <= n <= baselines.MAX_VINN_KEYS:
+            errors.append(f"{self.path}: {n} keys, expected 1 to {baselines.MAX_VINN_KEYS}")
+        k = args.k if args.k is not None else ck.get("k", 5)
+        if args.k is not None and args.k != ck.get("k"):
+            notes.append(f"k = {args.k} (--k), the checkpoint has {ck.get('k')}")
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= min(n, baselines.MAX_VINN_K):
+            errors.append(f"k is {k!r}, expected an integer in [1, {min(n, baselines.MAX_VINN_K)}] "
+                          f"(the number of keys, at most {baselines.MAX_VINN_K})")
+        self.k, self.num_keys = k, n
+        for key, v in (("keys", keys), ("values", values)):
+            v = v.detach().float()
+            if not torch.all(torch.isfinite(v)):
+                errors.append(f"{self.path}: {key} has non-finite values")
+            self.tensors.append((f"vinn.{key}", v.numpy(), "f32"))
+        if args.dtype != "f32":
+            notes.append(f"vinn.keys and vinn.values stay f32 (--dtype {args.dtype} applies to "
+                         f"the encoder only)")
+
+    def policy_meta(self):
+        if self.kind == baselines.BC_KIND:
+            return {"kind": self.kind, "hidden_dims": self.hidden_dims}
+        return {"kind": self.kind, "k": self.k, "num_keys": self.num_keys}
+
+
+def common_meta(args, sources, layout, enc, dtype):
+    """The metadata every policy kind has: names, provenance, layout, encoder."""
+    return {
+        "format": "diffclone-weights",
+        "task": args.task,
+        "name": args.name or args.task,
+        "version": args.version,
+        "provenance": {
+            "exporter": EXPORTER, "export_time": export_time(), "dtype": dtype,
+            "sources": [{"role": r, "path": p, "sha256": sha256(p)} for r, p in sources if p],
+        },
+        "layout": layout,
+        "encoder": {"arch": enc.arch, "width": enc.width, "head": enc.head,
+                    "output_dim": enc.dim, "resize": args.resize, "crop": args.crop,
+                    "mean": encoders.IMAGENET_MEAN, "std": encoders.IMAGENET_STD},
+    }
+
+
+def build_baseline(args):
+    """--bc / --vinn -> (metadata, tensors, notes), as build()."""
+    errors, notes = [], []
+    base = Baseline(args, errors, notes)
+    if args.encoder == "none" and args.embedding_dim is None:
+        args.embedding_dim = base.embedding_dim
+    enc = Encoder(args, errors, notes)
+    if errors:
+        raise ExportError("\n".join(errors))
+    if enc.dim != base.embedding_dim:
+        errors.append(f"{base.path}: trained on {base.embedding_dim}-d embeddings, but the "
+                      f"encoder ({enc.arch}, head {enc.head}) gives {enc.dim}")
+    execute = args.execute_steps if args.execute_steps is not None else base.execute_steps
+    if not 1 <= int(execute) <= base.horizon:
+        errors.append(f"execute_steps {execute} must be in [1, horizon {base.horizon}]")
+    if not 1 <= args.crop <= args.resize:
+        errors.append(f"--crop {args.crop} must be in [1, --resize {args.resize}]")
+    if errors:
+        raise ExportError("\n".join(errors))
+
+    def dtype_for(array):
+        return args.dtype if np.ndim(array) >= 2 else "f32"
+
+    tensors = [("encoder." + n, a, dtype_for(a)) for n, a in enc.folded().items()]
+    tensors += [(n, a, dtype_for(a) if d == "weight" else "f32") for n, a, d in base.tensors]
+    layout = {"joint_dim": base.joint_dim, "embedding_dim": enc.dim, "horizon": base.horizon,
+              "action_dim": base.action_dim, "execute_steps": int(execute),
+              "image_size": args.crop, "n_obs_steps": 1}
+    sources = [(base.kind, base.path), ("encoder", None if args.encoder == "none" else args.encoder)]
+    meta = common_meta(args, sources, layout, enc, args.dtype)
+    meta["policy"] = base.policy_meta()
+    if base.kind == baselines.BC_KIND:
+        meta["normalizer"] = {"type": "mean_std"}
+    return meta, tensors, notes
+
+
 def build(args):
     """-> (metadata, [(name, array, dtype)], notes); raises ExportError listing every problem."""
+    if args.agent is None:
+        return build_baseline(args)
     cfg = run_config.load(args.config) if args.config else {}
     run_config.check_agent_type(cfg)
     errors, notes = [], []
@@ -262,6 +493,8 @@ def build(args):
     if not 1 <= int(execute) <= horizon:
         errors.append(f"execute_steps {execute} must be in [1, horizon {horizon}]")
     sched = scheduler_config(args, cfg, errors)
+    if not 1 <= args.crop <= args.resize:
+        errors.append(f"--crop {args.crop} must be in [1, --resize {args.resize}]")
     if errors:
         raise ExportError("\n".join(errors))
 
@@ -277,25 +510,13 @@ def build(args):
 
     sources = [("agent", args.agent), ("stats", args.stats), ("config", args.config),
                ("encoder", None if args.encoder == "none" else args.encoder)]
-    meta = {
-        "format": "diffclone-weights",
-        "task": args.task,
-        "name": args.name or args.task,
-        "version": args.version,
-        "provenance": {
-            "exporter": EXPORTER, "export_time": export_time(), "dtype": args.dtype,
-            "sources": [{"role": r, "path": p, "sha256": sha256(p)} for r, p in sources if p],
-        },
-        "layout": {"joint_dim": joint_dim, "embedding_dim": enc.dim, "horizon": horizon,
-                   "action_dim": action_dim, "execute_steps": int(execute),
-                   "image_size": encoders.CROP, "n_obs_steps": agent.n_obs},
-        "encoder": {"arch": enc.arch, "head": enc.head, "output_dim": enc.dim,
-                    "resize": encoders.RESIZE, "crop": encoders.CROP,
-                    "mean": encoders.IMAGENET_MEAN, "std": encoders.IMAGENET_STD},
-        "unet": {k: (list(ucfg[k]) if k == "down_dims" else ucfg[k]) for k in UNET_ORDER},
-        "normalizer": {"type": "mean_std"},
-        "scheduler": sched,
-    }
+    layout = {"joint_dim": joint_dim, "embedding_dim": enc.dim, "horizon": horizon,
+              "action_dim": action_dim, "execute_steps": int(execute),
+              "image_size": args.crop, "n_obs_steps": agent.n_obs}
+    meta = common_meta(args, sources, layout, enc, args.dtype)
+    meta["unet"] = {k: (list(ucfg[k]) if k == "down_dims" else ucfg[k]) for k in UNET_ORDER}
+    meta["normalizer"] = {"type": "mean_std"}
+    meta["scheduler"] = sched
     return meta, tensors, notes
 
 
@@ -317,9 +538,11 @@ def main(argv=None):
     for n in notes:
         print(f"export.py: note: {n}", file=sys.stderr)
     n_params = sum(int(np.prod(np.shape(a))) for _, a, _ in tensors)
-    print(f"export.py: wrote {args.out}: {len(tensors)} tensors, {n_params} values, "
-          f"{os.path.getsize(args.out)} bytes, encoder {meta['encoder']['arch']} "
-          f"({meta['encoder']['head']}), dtype {args.dtype}")
+    kind = meta.get("policy", {}).get("kind", "diffusion")
+    print(f"export.py: wrote {args.out}: policy {kind}, {len(tensors)} tensors, {n_params} "
+          f"values, {os.path.getsize(args.out)} bytes, encoder {meta['encoder']['arch']} "
+          f"(width {meta['encoder']['width']}, head {meta['encoder']['head']}, "
+          f"{meta['encoder']['output_dim']}-d), dtype {args.dtype}")
     return 0
 
 

@@ -18,15 +18,27 @@ from PIL import Image
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import weights_format  # noqa: E402
-from diffclone_ref import encoders, pipeline, schedulers  # noqa: E402
+from diffclone_ref import baselines, encoders, pipeline, schedulers  # noqa: E402
 from diffclone_ref.unet import ConditionalUnet1D, DiffusionAgentDecoder  # noqa: E402
 
 SIZES = {
     "tiny": {"down_dims": [32, 64, 128], "dsed": 32, "arch": "resnet18", "moco": False,
-             "deltas": True},
+             "deltas": True, "spatial": True},
     "full": {"down_dims": [256, 512, 1024], "dsed": 256, "arch": "resnet50", "moco": True,
-             "deltas": False},
+             "deltas": False, "spatial": False},
 }
+# Narrow ResNets with the spatial softmax head (tiny only), sharing one agent (same K):
+# (file, reference prefix, arch, width, keypoints, temperature, seed).
+SPATIAL = [
+    ("model_spatial.bin", "spatial_", "resnet18", 16, 16, 0.6, 11),
+    ("model_spatial_r50.bin", "spatial_r50_", "resnet50", 12, 16, 1.7, 12),
+]
+SPATIAL_KEYPOINTS = 16
+# The baselines (tiny only), on the spatial softmax encoder of model_spatial.bin:
+# BC's hidden layers; VINN's keys (per image: a cluster around its keypoints, plus uniform
+# ones) and k.
+BC_HIDDEN = [64, 48]
+VINN_PER_IMAGE, VINN_UNIFORM, VINN_K = 12, 500, 5
 JOINT_DIM, HORIZON, ACTION_DIM = 7, 16, 7
 UNET_T = [0, 37, 98]
 # (name, source photo, size, format): the sizes the C++ preprocessing must handle.
@@ -85,16 +97,18 @@ def preprocessed(paths):
 
 # --- random models ----------------------------------------------------------------------------
 
-def random_encoder(arch, head, seed, calib):
+def random_encoder(arch, head, seed, calib, width=64, num_keypoints=None, temperature=None):
     """A ResNet whose BN statistics are realistic (measured on `calib`) and then perturbed.
 
     Purely random running stats would let activations explode or vanish through 16 blocks; a
     train-mode pass with momentum None sets each BN's running stats to the batch's, so the eval
     network sees well-scaled activations. Perturbing them afterwards (and random affine) makes
-    sure that a folding error shows in the features.
+    sure that a folding error shows in the features. A spatial softmax head gets keypoint
+    weights 4x PyTorch's init (peaked attention maps, so positions matter), random biases and
+    `temperature`, which the exporter must fold in.
     """
     torch.manual_seed(seed)
-    model = encoders.build_encoder(arch, head)
+    model = encoders.build_encoder(arch, head, width, num_keypoints)
     bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     with torch.no_grad():
         for bn in bns:
@@ -110,6 +124,11 @@ def random_encoder(arch, head, seed, calib):
             bn.running_mean.add_(torch.randn_like(bn.running_mean) * 0.1 * bn.running_var.sqrt())
             bn.momentum = 0.1
             bn.num_batches_tracked.fill_(1000)
+        if head == "spatial_softmax":
+            ss = model.spatial_softmax
+            ss.keypoints.weight.mul_(4.0)
+            ss.keypoints.bias.normal_(0.0, 0.5)
+            ss.temperature.fill_(temperature)
     return model
 
 
@@ -191,6 +210,73 @@ def scheduler_cases():
 
 # --- main -----------------------------------------------------------------------------------
 
+def save_agent(ck, spec, features, emb_dim, unet_seed, stats_seed):
+    """Agent.pth, policy_stats.pkl and hydra.yaml in `ck` for a random U-Net conditioned on
+    joints + `emb_dim` features; -> (unet, its config, stats)."""
+    gcd = JOINT_DIM + emb_dim
+    ucfg = {"input_dim": ACTION_DIM, "global_cond_dim": gcd,
+            "diffusion_step_embed_dim": spec["dsed"], "down_dims": spec["down_dims"],
+            "kernel_size": 5, "n_groups": 8, "cond_predict_scale": True}
+    unet = random_unet(ucfg, unet_seed)
+    stats = make_stats(features, gcd, stats_seed)
+    decoder = DiffusionAgentDecoder(unet, **stats)
+    torch.save({"epoch": 130, "optimizer": {}, "decoder": decoder.state_dict()},
+               f"{ck}/Agent.pth")
+    with open(f"{ck}/policy_stats.pkl", "wb") as f:
+        pickle.dump({k: v.clone() for k, v in stats.items()}, f)
+    hydra = {"agent": {"type": "diffusion", "in_dim": gcd, "out_dim": HORIZON * ACTION_DIM,
+                       "H": HORIZON, "n_obs_steps": 1, "execute_steps": 8,
+                       "unet": {"down_dims": spec["down_dims"],
+                                "diffusion_step_embed_dim": spec["dsed"], "kernel_size": 5,
+                                "n_groups": 8, "cond_predict_scale": True}},
+             "scheduler": {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
+                           "clip_sample": True, "prediction_type": "epsilon",
+                           "num_inference_steps": 50}}
+    with open(f"{ck}/hydra.yaml", "w") as f:
+        yaml.safe_dump(hydra, f, sort_keys=False)
+    return unet, ucfg, stats
+
+
+def run_baseline_export(flag, ckpt, out, encoder, name, task):
+    cmd = [sys.executable, os.path.join(HERE, "export.py"), flag, ckpt, "--encoder", encoder,
+           "--out", out, "--task", task, "--name", name]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def save_baselines(ck, features, emb_dim, seed):
+    """bc.pth and vinn.pth in `ck` (diffclone_ref.baselines' formats) for joints + `emb_dim`
+    features; -> (BC model, its stats, VINN keys, VINN values).
+
+    BC: a random MLP (biases randomized too) with make_stats' normalizer. VINN: for each image a
+    cluster of keys around its features at expected squared distances spread over [0.1, 4]
+    (so a query's k nearest have clearly different weights), plus uniform keys in [-1, 1] (at
+    squared distances of 10 and more); values are smooth random chunks.
+    """
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    obs_dim, chunk = JOINT_DIM + emb_dim, HORIZON * ACTION_DIM
+    bc = baselines.BCMlp(obs_dim, chunk, BC_HIDDEN).eval()
+    with torch.no_grad():
+        for layer in bc.layers:
+            layer.bias.uniform_(-0.2, 0.2)
+    stats = make_stats(features, obs_dim, seed + 1)
+    common = {"joint_dim": JOINT_DIM, "embedding_dim": emb_dim, "horizon": HORIZON,
+              "action_dim": ACTION_DIM, "execute_steps": 8}
+    torch.save(dict(common, kind="bc_mlp", hidden_dims=BC_HIDDEN, epoch=1,
+                    model=dict(bc.state_dict()), stats={k: v.clone() for k, v in stats.items()}),
+               f"{ck}/bc.pth")
+    centres = torch.stack(list(features.values()))
+    keys = [c + torch.randn(VINN_PER_IMAGE, emb_dim, generator=g)
+            * (torch.empty(VINN_PER_IMAGE, 1).uniform_(0.1, 4.0, generator=g) / emb_dim).sqrt()
+            for c in centres]
+    keys.append(torch.rand(VINN_UNIFORM, emb_dim, generator=g) * 2 - 1)
+    keys = torch.cat(keys)
+    values = 0.3 * torch.randn(len(keys), HORIZON, ACTION_DIM, generator=g).cumsum(1) / 4 + 0.1
+    values = values.reshape(len(keys), chunk)
+    torch.save(dict(common, kind="vinn", k=VINN_K, keys=keys, values=values), f"{ck}/vinn.pth")
+    return bc, stats, keys.numpy(), values.numpy()
+
+
 def run_export(ck, out, encoder, dtype, name, task="pour"):
     cmd = [sys.executable, os.path.join(HERE, "export.py"), "--agent", f"{ck}/Agent.pth",
            "--stats", f"{ck}/policy_stats.pkl", "--config", f"{ck}/hydra.yaml",
@@ -210,9 +296,9 @@ def check_close(what, got, want, tol):
     return err
 
 
-def self_check(out, spec, unet, ucfg, x, cond, enc_refs):
+def self_check(out, unet, ucfg, x, cond, enc_refs):
     """Reads the exported files back and runs them: the exporter and the writer produced what
-    the references used. enc_refs: {file: (head, [(input, features)])}."""
+    the references used. enc_refs: {file: (arch, head, width, [(input, features)])}."""
     names = None
     for fname in ("model.bin", "model_bf16.bin", "model_f16.bin", "model_deltas.bin"):
         if not os.path.exists(os.path.join(out, fname)) and fname == "model_deltas.bin":
@@ -228,12 +314,21 @@ def self_check(out, spec, unet, ucfg, x, cond, enc_refs):
                                if k.startswith("unet.")})
             check_close("unet", u(x, torch.tensor(37), cond).numpy(),
                         unet(x, torch.tensor(37), cond).numpy(), 1e-6)
-        if fname in enc_refs:
-            head, refs = enc_refs[fname]
-            folded = {k[len("encoder."):]: v for k, v in t.items() if k.startswith("encoder.")}
-            enc = encoders.FoldedResNet(spec["arch"], head, folded).eval()
-            for inp, feat in refs:
-                check_close(f"{fname} encoder", enc(inp[None])[0].numpy(), feat, 1e-4)
+    for fname in ("model_bc.bin", "model_vinn.bin"):
+        if not os.path.exists(os.path.join(out, fname)):
+            continue
+        meta, t = weights_format.read(os.path.join(out, fname))
+        if meta["policy"]["kind"] != ("bc_mlp" if "bc" in fname else "vinn"):
+            raise SystemExit(f"self-check failed: {fname} has policy {meta['policy']}")
+    for fname, (arch, head, width, refs) in enc_refs.items():
+        meta, t = weights_format.read(os.path.join(out, fname))
+        got = {k: meta["encoder"][k] for k in ("arch", "head", "width")}
+        if got != {"arch": arch, "head": head, "width": width}:
+            raise SystemExit(f"self-check failed: {fname} has encoder {got}")
+        folded = {k[len("encoder."):]: v for k, v in t.items() if k.startswith("encoder.")}
+        enc = encoders.FoldedResNet(arch, head, folded, width).eval()
+        for inp, feat in refs:
+            check_close(f"{fname} encoder", enc(inp[None])[0].numpy(), feat, 1e-4)
 
 
 def build(size, out, photos):
@@ -286,29 +381,31 @@ def build(size, out, photos):
         log(f"encoder {spec['arch']} (features mean |f| "
             f"{np.mean([f.abs().mean().item() for f in feats.values()]):.3g})")
 
+        # Narrow ResNets with the spatial softmax head, as the training code saves them (a
+        # plain state dict), and their own agent: global_cond_dim = 7 + 2K.
+        spatial = {}
+        if spec["spatial"]:
+            ck_sp = os.path.join(ck, "spatial")
+            os.makedirs(ck_sp)
+            for fname, prefix, arch, width, k, temp, seed in SPATIAL:
+                model = random_encoder(arch, "spatial_softmax", seed, normed, width, k, temp)
+                torch.save(model.state_dict(), f"{ck_sp}/{prefix}encoder.pth")
+                f = model(normed)
+                if not (torch.all(torch.isfinite(f)) and 0.05 < f.abs().max().item() <= 1):
+                    raise SystemExit(f"{fname}: spatial softmax outputs are not sane")
+                for n, v in zip(pre, f):
+                    save_npy(ref, f"{prefix}features_{n}", v)
+                spatial[fname] = (prefix, arch, width, model, dict(zip(pre, f)))
+                log(f"spatial encoder {arch} width {width}, {k} keypoints "
+                    f"(|x|, |y| mean {f.abs().mean().item():.3g}, max {f.abs().max().item():.3g})")
+
         # Agent, stats, run config.
         emb_dim = encoders.output_dim(spec["arch"])
         gcd = JOINT_DIM + emb_dim
-        ucfg = {"input_dim": ACTION_DIM, "global_cond_dim": gcd,
-                "diffusion_step_embed_dim": spec["dsed"], "down_dims": spec["down_dims"],
-                "kernel_size": 5, "n_groups": 8, "cond_predict_scale": True}
-        unet = random_unet(ucfg, 3)
-        stats = make_stats(feats, gcd, 4)
-        decoder = DiffusionAgentDecoder(unet, **stats)
-        torch.save({"epoch": 130, "optimizer": {}, "decoder": decoder.state_dict()},
-                   f"{ck}/Agent.pth")
-        with open(f"{ck}/policy_stats.pkl", "wb") as f:
-            pickle.dump({k: v.clone() for k, v in stats.items()}, f)
-        hydra = {"agent": {"type": "diffusion", "in_dim": gcd, "out_dim": HORIZON * ACTION_DIM,
-                           "H": HORIZON, "n_obs_steps": 1, "execute_steps": 8,
-                           "unet": {"down_dims": spec["down_dims"],
-                                    "diffusion_step_embed_dim": spec["dsed"], "kernel_size": 5,
-                                    "n_groups": 8, "cond_predict_scale": True}},
-                 "scheduler": {"num_train_timesteps": 100, "beta_schedule": "squaredcos_cap_v2",
-                               "clip_sample": True, "prediction_type": "epsilon",
-                               "num_inference_steps": 50}}
-        with open(f"{ck}/hydra.yaml", "w") as f:
-            yaml.safe_dump(hydra, f, sort_keys=False)
+        unet, ucfg, stats = save_agent(ck, spec, feats, emb_dim, 3, 4)
+        if spatial:
+            sp_feats = spatial["model_spatial.bin"][4]
+            sp_unet, _, sp_stats = save_agent(ck_sp, spec, sp_feats, 2 * SPATIAL_KEYPOINTS, 13, 14)
         log("checkpoints saved")
 
         # The exporter runs while the references are computed.
@@ -325,6 +422,17 @@ def build(size, out, photos):
             jobs.append(("model_deltas.bin", run_export(ck, f"{out}/model_deltas.bin",
                                                         f"{ck}/deltas_encoder.pth", "f32",
                                                         f"parity-{size}-deltas")))
+        for fname, (prefix, *_rest) in spatial.items():
+            jobs.append((fname, run_export(ck_sp, f"{out}/{fname}", f"{ck_sp}/{prefix}encoder.pth",
+                                           "f32", f"parity-{size}-{prefix[:-1]}")))
+        if spatial:  # The baselines on the narrow ResNet-18's keypoints, served beside model.bin.
+            bc, bc_stats, vinn_keys, vinn_values = save_baselines(
+                ck_sp, sp_feats, 2 * SPATIAL_KEYPOINTS, 16)
+            for flag, fname, task in (("--bc", "model_bc.bin", "pour_bc"),
+                                      ("--vinn", "model_vinn.bin", "pour_vinn")):
+                jobs.append((fname, run_baseline_export(
+                    flag, f"{ck_sp}/{flag[2:]}.pth", f"{out}/{fname}",
+                    f"{ck_sp}/spatial_encoder.pth", f"parity-{size}-{task}", task)))
 
         # U-Net references.
         g = torch.Generator().manual_seed(5)
@@ -355,6 +463,30 @@ def build(size, out, photos):
         save_npy(ref, "ddpm_actions", pipeline.sample_actions(
             unet, sched, "ddpm", 50, obs, stats, ddpm_noise, step_noise, **kw))
         log("ddpm refs")
+        if spatial:  # The spatial model's policy: joints + keypoints of the same two images.
+            sp_obs = torch.cat([joints, torch.stack([sp_feats[names[0]], sp_feats[names[1]]])],
+                               dim=1)
+            sp_noise = torch.randn(2, HORIZON, ACTION_DIM, generator=g)
+            save_npy(ref, "spatial_policy_obs", sp_obs)
+            save_npy(ref, "spatial_ddim_noise", sp_noise)
+            save_npy(ref, "spatial_ddim_actions", pipeline.sample_actions(
+                sp_unet, sched, "ddim", 10, sp_obs, sp_stats, sp_noise, eta=0.0, **kw))
+            log("spatial refs")
+            # The baselines on joints + the keypoints of three images (float32 BC, float64
+            # VINN), and VINN's neighbours (nearest first) and normalized weights.
+            names3 = names[:3]
+            bl_joints = 0.3 + 0.5 * torch.randn(3, JOINT_DIM, generator=g)
+            bl_emb = torch.stack([sp_feats[n] for n in names3])
+            bl_obs = torch.cat([bl_joints, bl_emb], dim=1)
+            save_npy(ref, "baseline_obs", bl_obs)
+            save_npy(ref, "bc_actions",
+                     baselines.bc_predict(bc, bc_stats, bl_obs).reshape(3, HORIZON, ACTION_DIM))
+            save_npy(ref, "vinn_actions", baselines.vinn_predict(
+                vinn_keys, vinn_values, bl_emb.numpy(), VINN_K).reshape(3, HORIZON, ACTION_DIM))
+            nb = [baselines.vinn_neighbours(vinn_keys, e, VINN_K) for e in bl_emb.numpy()]
+            save_npy(ref, "vinn_neighbours", [i for i, _, _ in nb], np.int64)
+            save_npy(ref, "vinn_weights", [w for _, _, w in nb])
+            log("baseline refs (VINN weights %s)" % np.round(nb[0][2], 3).tolist())
         with open(f"{ref}/scheduler_cases.json", "w") as f:
             json.dump(scheduler_cases(), f)
 
@@ -367,8 +499,14 @@ def build(size, out, photos):
         if failed:
             raise SystemExit(f"export failed: {', '.join(failed)}")
         log("exports done")
-        enc_refs = {"model.bin": ("none", [(normed[i], feats[names[i]].numpy()) for i in (0, 3)])}
+        arch = spec["arch"]
+        enc_refs = {"model.bin": (arch, "none", 64,
+                                  [(normed[i], feats[names[i]].numpy()) for i in (0, 3)])}
         if deltas is not None:
-            enc_refs["model_deltas.bin"] = ("deltas_mlp", [(normed[1], deltas(normed[1:2])[0].numpy())])
-        self_check(out, spec, unet, ucfg, x, cond, enc_refs)
+            enc_refs["model_deltas.bin"] = (arch, "deltas_mlp", 64,
+                                            [(normed[1], deltas(normed[1:2])[0].numpy())])
+        for fname, (_, sp_arch, width, _, sp_f) in spatial.items():
+            enc_refs[fname] = (sp_arch, "spatial_softmax", width,
+                               [(normed[i], sp_f[names[i]].numpy()) for i in (0, 2)])
+        self_check(out, unet, ucfg, x, cond, enc_refs)
         log("self-check of the exported files passed")

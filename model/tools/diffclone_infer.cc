@@ -191,8 +191,14 @@ int main(int argc, char** argv) {
   out["action_dim"] = layout.action_dim;
   out["execute_steps"] = layout.execute_steps;
   out["model"] = config.name;
-  out["scheduler"] = options.kind == diffclone::SchedulerKind::kDdim ? "ddim" : "ddpm";
-  out["steps"] = options.num_inference_steps;
+  out["policy_kind"] = diffclone::PolicyKindName(policy.kind());
+  if (policy.is_deterministic()) {  // bc_mlp, vinn: --scheduler, --steps, --seed do nothing.
+    out["scheduler"] = "none";
+    out["steps"] = 0;
+  } else {
+    out["scheduler"] = options.kind == diffclone::SchedulerKind::kDdim ? "ddim" : "ddpm";
+    out["steps"] = options.num_inference_steps;
+  }
   out["seed"] = absl::GetFlag(FLAGS_seed);
   out["timing_ms"] = {{"load", load_ms},
                       {"decode", decode_ms},

@@ -72,3 +72,16 @@ def load_encoder_state(path):
         obj = {k: v for k, v in obj.items() if k not in ("fc.weight", "fc.bias")}
         notes.append("dropped the classification fc (DiffClone uses fc = Identity)")
     return obj, notes
+
+
+def load_baseline(path, kind):
+    """bc.pth / vinn.pth (diffclone_ref.baselines) -> its dict, whose "kind" must be `kind`."""
+    obj = _load(path)
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: expected a dict with 'kind': '{kind}', got "
+                              f"{type(obj).__name__}")
+    got = obj.get("kind")
+    if got != kind:
+        what = "an Agent.pth (use --agent)" if "decoder" in obj else f"kind {got!r}"
+        raise CheckpointError(f"{path}: expected a checkpoint of kind '{kind}', this is {what}")
+    return obj

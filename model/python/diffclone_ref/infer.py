@@ -86,19 +86,42 @@ def unet_shapes(cfg):
     return {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 
-def infer_encoder_arch(shapes):
-    """(arch, head) of a torchvision-named ResNet state dict (fc already handled by the caller)."""
-    head = "deltas_mlp" if any(k.startswith("fc.0.") or k.startswith("fc.2.") for k in shapes) \
-        else "none"
+def infer_encoder(shapes):
+    """{arch, head, width, num_keypoints} of a torchvision-named ResNet state dict (fc already
+    handled by the caller). width is conv1's output channels (64 when conv1.weight is missing,
+    so the comparison reports it); num_keypoints (spatial_softmax only, else None) is the
+    keypoint conv's output channels."""
+    if any(k.startswith("spatial_softmax.") for k in shapes):
+        head = "spatial_softmax"
+    elif any(k.startswith("fc.0.") or k.startswith("fc.2.") for k in shapes):
+        head = "deltas_mlp"
+    else:
+        head = "none"
     if any(re.fullmatch(r"layer\d\.\d+\.conv3\.weight", k) for k in shapes):
-        return "resnet50", head
-    blocks = [len({m.group(1) for k in shapes for m in [re.match(rf"layer{i}\.(\d+)\.", k)] if m})
-              for i in range(1, 5)]
-    return ("resnet18" if max(blocks, default=0) <= 2 else "resnet34"), head
+        arch = "resnet50"
+    else:
+        blocks = [len({m.group(1) for k in shapes
+                       for m in [re.match(rf"layer{i}\.(\d+)\.", k)] if m})
+                  for i in range(1, 5)]
+        arch = "resnet18" if max(blocks, default=0) <= 2 else "resnet34"
+    width = _first(shapes, [("conv1.weight", 0), ("bn1.weight", 0), ("bn1.running_var", 0)])
+    width = int(width) if width is not None and 1 <= width <= encoders.MAX_WIDTH else 64
+    keypoints = None
+    if head == "spatial_softmax":
+        keypoints = _first(shapes, [("spatial_softmax.keypoints.weight", 0),
+                                    ("spatial_softmax.keypoints.bias", 0)])
+        keypoints = int(keypoints) if keypoints else 32
+    return {"arch": arch, "head": head, "width": width, "num_keypoints": keypoints}
 
 
-def encoder_shapes(arch, head):
-    model = encoders.build_encoder(arch, head)
+def infer_encoder_arch(shapes):
+    """(arch, head) of a torchvision-named ResNet state dict (see infer_encoder)."""
+    cfg = infer_encoder(shapes)
+    return cfg["arch"], cfg["head"]
+
+
+def encoder_shapes(arch, head, width=64, num_keypoints=None):
+    model = encoders.build_encoder(arch, head, width, num_keypoints)
     return {k: tuple(v.shape) for k, v in model.state_dict().items()}
 
 

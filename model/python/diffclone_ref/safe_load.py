@@ -1,6 +1,10 @@
 """Loading user files without ever running code from them.
 
 - torch zip checkpoints (Agent.pth, encoder .pth/.pth.tar): `torch.load(weights_only=True)`.
+  PyTorch 1.13's weights-only unpickler rejects some plain opcodes (BINFLOAT among them), so
+  a checkpoint whose optimizer state holds floats (every real training run: lr, betas, eps)
+  fails there. Such files are read again by torch.load with a restricted unpickler that allows
+  every plain value but only the globals below; storages are resolved by torch itself.
 - `policy_stats.pkl` is a *plain* pickle of torch tensors (`pickle.dump`), which torch's loader
   does not accept. A tensor pickles through `Tensor.__reduce_ex__` as
       torch._utils._rebuild_tensor_v2(storage, offset, size, stride, requires_grad, OrderedDict())
@@ -39,14 +43,18 @@ _ALLOWED = {
 }
 
 
+def _allowed_global(module, name):
+    try:
+        return _ALLOWED[(module, name)]
+    except KeyError:
+        raise UnsafePickleError(
+            f"refusing to load global {module}.{name}: only torch tensors, "
+            f"OrderedDict and plain Python values are allowed") from None
+
+
 class TensorOnlyUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
-        try:
-            return _ALLOWED[(module, name)]
-        except KeyError:
-            raise UnsafePickleError(
-                f"refusing to load global {module}.{name}: only torch tensors, "
-                f"OrderedDict and plain Python values are allowed in a stats pickle") from None
+        return _allowed_global(module, name)
 
     def persistent_load(self, pid):
         raise UnsafePickleError(f"refusing persistent id {pid!r} (not a plain pickle)")
@@ -58,6 +66,32 @@ def load_tensor_pickle(path):
         return TensorOnlyUnpickler(f).load()
 
 
+class _TorchZipUnpickler(pickle.Unpickler):
+    """For torch's zip format: torch resolves storages (persistent ids, storage types) in the
+    wrapper it derives from this class; every other global must be in _ALLOWED."""
+
+    def find_class(self, module, name):
+        return _allowed_global(module, name)
+
+
+class _RestrictedPickleModule:
+    Unpickler = _TorchZipUnpickler
+    UnpicklingError = pickle.UnpicklingError
+
+
+def _load_zip_restricted(path):
+    # torch.load itself cannot be given the unpickler: Debian's 1.13 replaces any
+    # pickle_module with the standard pickle when weights_only is off. Its zip loader can.
+    with open(path, "rb") as f:
+        with torch.serialization._open_zipfile_reader(f) as zf:
+            return torch.serialization._load(zf, "cpu", _RestrictedPickleModule, encoding="utf-8")
+
+
 def load_torch_file(path):
-    """torch.load without code execution (weights only), on the CPU."""
-    return torch.load(path, map_location="cpu", weights_only=True)
+    """torch.load without code execution (weights only, or restricted globals), on the CPU."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        if "Unsupported operand" not in str(e):
+            raise
+    return _load_zip_restricted(path)

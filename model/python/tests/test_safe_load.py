@@ -89,3 +89,41 @@ class SafeLoadTest(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class TorchFileTest(unittest.TestCase):
+    """Agent.pth from a real training run holds Adam's state, with floats that PyTorch 1.13's
+    weights-only unpickler rejects; the restricted fallback reads it and still runs nothing."""
+
+    def setUp(self):
+        self.dir = tempfile.TemporaryDirectory()
+        self.path = os.path.join(self.dir.name, "Agent.pth")
+        self.marker = os.path.join(self.dir.name, "pwned")
+
+    def tearDown(self):
+        self.dir.cleanup()
+
+    def test_a_checkpoint_with_a_real_optimizer_state_loads(self):
+        model = torch.nn.Linear(3, 2)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-4, weight_decay=1e-6)
+        model(torch.randn(4, 3)).sum().backward()
+        opt.step()
+        torch.save({"epoch": 3, "optimizer": opt.state_dict(), "decoder": model.state_dict()},
+                   self.path)
+        loaded = safe_load.load_torch_file(self.path)
+        self.assertEqual(loaded["epoch"], 3)
+        self.assertEqual(loaded["optimizer"]["param_groups"][0]["betas"], (0.9, 0.999))
+        self.assertTrue(torch.equal(loaded["decoder"]["weight"], model.weight.detach()))
+
+    def test_code_behind_a_float_is_still_refused(self):
+        # The float sends the file down the restricted path before the global is reached.
+        torch.save({"lr": 1.5, "x": _Evil(self.marker)}, self.path)
+        with self.assertRaisesRegex(safe_load.UnsafePickleError, "posix.system"):
+            safe_load.load_torch_file(self.path)
+        self.assertFalse(os.path.exists(self.marker))
+
+    def test_code_alone_is_refused_by_the_weights_only_loader(self):
+        torch.save({"x": _Evil(self.marker)}, self.path)
+        with self.assertRaises(pickle.UnpicklingError):
+            safe_load.load_torch_file(self.path)
+        self.assertFalse(os.path.exists(self.marker))

@@ -1,0 +1,1 @@
+"""Training DiffClone and its baselines on demonstrations (docs/training.md)."""

@@ -1,0 +1,247 @@
+// diffclone_sim: the pouring simulation as a program.
+//   diffclone_sim record --episodes N --seed S --out DIR      the expert's demonstrations
+//   diffclone_sim eval --expert --episodes 25 --seed 0         the expert's table, no server
+//   diffclone_sim eval --server HOST:PORT --episodes 25 ...   closed loop through the server
+#include <chrono>
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+#include <memory>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "absl/time/time.h"
+#include "client/policy_client.h"
+#include "sim_client/demo_recorder.h"
+#include "sim_client/eval_report.h"
+#include "sim_client/pour_expert.h"
+#include "sim_client/renderer.h"
+#include "sim_client/rollout_video.h"
+#include "sim_client/server_driver.h"
+
+ABSL_FLAG(int, episodes, 25, "Rollouts to run (record: trajectories to write).");
+ABSL_FLAG(uint64_t, seed, 0, "Seed of the first rollout; rollout i uses seed + i.");
+ABSL_FLAG(std::string, scene, "", "MJCF scene (default: sim_client/assets/pour.xml).");
+ABSL_FLAG(int, horizon, 2000, "Control steps per episode at most (the task's is 2000, 20 s).");
+ABSL_FLAG(int, width, 320, "Camera image width (pixels).");
+ABSL_FLAG(int, height, 240, "Camera image height (pixels).");
+ABSL_FLAG(std::string, backend, "auto",
+          "Offscreen rendering: auto (EGL, else OSMesa), egl, osmesa.");
+// record
+ABSL_FLAG(std::string, out, "", "record: the dataset directory.");
+ABSL_FLAG(int, frame_every, 1, "record: control steps between camera frames.");
+ABSL_FLAG(int, jpeg_quality, 90, "record: JPEG quality of the frames (1-100).");
+// eval
+ABSL_FLAG(bool, expert, false, "eval: drive with the scripted expert instead of a server.");
+ABSL_FLAG(std::string, server, "", "eval: the policy server, HOST:PORT.");
+ABSL_FLAG(std::string, model, "", "eval: the server's model (default: its default model).");
+ABSL_FLAG(std::string, scheduler, "", "eval: ddpm or ddim (default: the model's).");
+ABSL_FLAG(int, steps, 0, "eval: denoising steps (default: the model's).");
+ABSL_FLAG(int, execute_steps, 0,
+          "eval: rows of each chunk executed before asking again (default: the model's).");
+ABSL_FLAG(int, ask_early_steps, 0,
+          "eval: ask for the next chunk this many steps before the current one runs out; the "
+          "arm keeps moving meanwhile (0: ask when it has run out, time stands still).");
+ABSL_FLAG(uint64_t, policy_seed, 0,
+          "eval: seed of the server's sampling noise; call i of the run uses policy_seed + i.");
+ABSL_FLAG(absl::Duration, timeout, absl::Seconds(30), "eval: deadline of each Act call.");
+ABSL_FLAG(absl::Duration, wait_for_server, absl::Seconds(120),
+          "eval: how long to wait for the server to report SERVING.");
+ABSL_FLAG(std::string, json, "", "eval: write the results as JSON to this file.");
+ABSL_FLAG(std::string, video, "", "eval: write rollout 0 as an MP4 video to this file.");
+
+namespace {
+
+namespace sim = diffclone::sim;
+namespace client = diffclone::client;
+using Clock = std::chrono::steady_clock;
+
+int Fail(const std::string& message) {
+  std::cerr << "diffclone_sim: " << message << "\n";
+  return 1;
+}
+
+absl::StatusOr<sim::RenderBackend> ParseBackend(const std::string& name) {
+  if (name == "auto") return sim::RenderBackend::kAuto;
+  if (name == "egl") return sim::RenderBackend::kEgl;
+  if (name == "osmesa") return sim::RenderBackend::kOsmesa;
+  return absl::InvalidArgumentError(
+      absl::StrCat("--backend: '", name, "' is not auto, egl or osmesa"));
+}
+
+absl::StatusOr<std::unique_ptr<sim::OffscreenRenderer>> MakeRenderer(const sim::PourEnv& env) {
+  absl::StatusOr<sim::RenderBackend> backend = ParseBackend(absl::GetFlag(FLAGS_backend));
+  if (!backend.ok()) return backend.status();
+  return sim::OffscreenRenderer::Create(env.model(), absl::GetFlag(FLAGS_width),
+                                        absl::GetFlag(FLAGS_height), *backend);
+}
+
+absl::StatusOr<std::unique_ptr<sim::ExpertDriver>> MakeExpert(const sim::PourEnv& env) {
+  absl::StatusOr<std::unique_ptr<sim::PourExpert>> expert = sim::PourExpert::Create(env);
+  if (!expert.ok()) return expert.status();
+  return std::make_unique<sim::ExpertDriver>(*std::move(expert));
+}
+
+int Record(sim::PourEnv& env) {
+  const std::string out = absl::GetFlag(FLAGS_out);
+  if (out.empty()) return Fail("record: --out DIR is required");
+  auto renderer = MakeRenderer(env);
+  if (!renderer.ok()) return Fail(std::string(renderer.status().message()));
+  auto recorder = sim::DemoRecorder::Create(renderer->get(),
+                                            {.dir = out,
+                                             .frame_every = absl::GetFlag(FLAGS_frame_every),
+                                             .jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality)});
+  if (!recorder.ok()) return Fail(std::string(recorder.status().message()));
+  auto driver = MakeExpert(env);
+  if (!driver.ok()) return Fail(std::string(driver.status().message()));
+  const uint64_t first = absl::GetFlag(FLAGS_seed);
+  const auto t0 = Clock::now();
+  for (int i = 0; i < absl::GetFlag(FLAGS_episodes); ++i) {
+    (*recorder)->BeginTrajectory(i, first + i);
+    absl::StatusOr<sim::EpisodeResult> result =
+        sim::RunEpisode(env, **driver, first + i, recorder->get());
+    if (!result.ok()) return Fail(absl::StrCat("trajectory ", i, ": ", result.status().message()));
+    if (absl::Status s = (*recorder)->EndTrajectory(*result); !s.ok()) {
+      return Fail(std::string(s.message()));
+    }
+    std::printf("trajectory %d seed %llu: reward %.1f, %d steps\n", i,
+                static_cast<unsigned long long>(first + i), result->final_reward, result->length);
+    std::fflush(stdout);
+  }
+  if (absl::Status s = (*recorder)->Finish(first, "expert"); !s.ok()) {
+    return Fail(std::string(s.message()));
+  }
+  std::printf("wrote %d trajectories to %s in %.1f s (%s rendering)\n",
+              absl::GetFlag(FLAGS_episodes), out.c_str(),
+              std::chrono::duration<double>(Clock::now() - t0).count(),
+              (*renderer)->backend_name());
+  return 0;
+}
+
+int Eval(sim::PourEnv& env) {
+  const bool expert = absl::GetFlag(FLAGS_expert);
+  const std::string server = absl::GetFlag(FLAGS_server);
+  if (expert == !server.empty()) return Fail("eval: give exactly one of --expert and --server");
+  const std::string video_path = absl::GetFlag(FLAGS_video);
+
+  // Rendering is needed for the server's images and the video only.
+  std::unique_ptr<sim::OffscreenRenderer> renderer;
+  if (!expert || !video_path.empty()) {
+    auto made = MakeRenderer(env);
+    if (!made.ok()) return Fail(std::string(made.status().message()));
+    renderer = *std::move(made);
+  }
+
+  std::unique_ptr<client::PolicyClient> policy;
+  std::unique_ptr<sim::Driver> driver;
+  std::string label = "expert";
+  nlohmann::json extra = {{"policy", "expert"}};
+  if (expert) {
+    auto made = MakeExpert(env);
+    if (!made.ok()) return Fail(std::string(made.status().message()));
+    driver = *std::move(made);
+  } else {
+    auto made = client::PolicyClient::Create({.target = server,
+                                              .model = absl::GetFlag(FLAGS_model),
+                                              .scheduler = absl::GetFlag(FLAGS_scheduler),
+                                              .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                                              .seed = absl::GetFlag(FLAGS_policy_seed),
+                                              .timeout = absl::GetFlag(FLAGS_timeout)});
+    if (!made.ok()) return Fail(std::string(made.status().message()));
+    policy = *std::move(made);
+    if (absl::Status s = policy->WaitForServing(absl::GetFlag(FLAGS_wait_for_server)); !s.ok()) {
+      return Fail(std::string(s.message()));
+    }
+    auto info = policy->GetModelInfo();
+    if (!info.ok()) return Fail(std::string(info.status().message()));
+    auto server_driver =
+        sim::ServerDriver::Create(policy.get(), renderer.get(),
+                                  {.execute_steps = absl::GetFlag(FLAGS_execute_steps),
+                                   .ask_early_steps = absl::GetFlag(FLAGS_ask_early_steps)});
+    if (!server_driver.ok()) return Fail(std::string(server_driver.status().message()));
+    label = absl::StrCat(info->name(), " via ", server);
+    extra = {{"policy", "server"},
+             {"server", server},
+             {"model", info->name()},
+             {"model_version", info->version()},
+             {"scheduler", absl::GetFlag(FLAGS_scheduler)},
+             {"num_inference_steps", absl::GetFlag(FLAGS_steps)},
+             {"execute_steps", (*server_driver)->execute_steps()},
+             {"ask_early_steps", absl::GetFlag(FLAGS_ask_early_steps)},
+             {"policy_seed", absl::GetFlag(FLAGS_policy_seed)}};
+    driver = *std::move(server_driver);
+  }
+
+  std::unique_ptr<sim::RolloutVideo> video;
+  if (!video_path.empty()) {
+    auto made = sim::RolloutVideo::Create(renderer.get(), video_path, env.options().control_hz);
+    if (!made.ok()) return Fail(std::string(made.status().message()));
+    video = *std::move(made);
+  }
+
+  const uint64_t first = absl::GetFlag(FLAGS_seed);
+  std::vector<sim::EpisodeResult> results;
+  const auto t0 = Clock::now();
+  long long steps = 0;
+  for (int i = 0; i < absl::GetFlag(FLAGS_episodes); ++i) {
+    absl::StatusOr<sim::EpisodeResult> result =
+        sim::RunEpisode(env, *driver, first + i, i == 0 ? video.get() : nullptr);
+    if (!result.ok()) return Fail(absl::StrCat("rollout ", i, ": ", result.status().message()));
+    if (i == 0 && video) video->Close();
+    steps += result->length;
+    std::printf("rollout %d seed %llu: reward %.1f, %d steps", i,
+                static_cast<unsigned long long>(result->seed), result->final_reward,
+                result->length);
+    if (!result->latencies_ms.empty()) {
+      std::printf(", %zu Act calls", result->latencies_ms.size());
+    }
+    std::printf("\n");
+    std::fflush(stdout);
+    results.push_back(*std::move(result));
+  }
+  const double wall = std::chrono::duration<double>(Clock::now() - t0).count();
+  const sim::EvalSummary summary = sim::Summarize(results);
+  std::printf("\n%s\n", sim::FormatTable(label, summary).c_str());
+  std::printf("wall time %.1f s for %lld control steps (%.0f steps/s)\n", wall, steps,
+              steps / wall);
+  if (video)
+    std::printf("video of rollout 0: %s (%d frames)\n", video_path.c_str(), video->frames());
+  if (const std::string path = absl::GetFlag(FLAGS_json); !path.empty()) {
+    extra["episodes"] = absl::GetFlag(FLAGS_episodes);
+    extra["seed"] = first;
+    extra["wall_seconds"] = wall;
+    std::ofstream out(path);
+    out << sim::ToJson(results, summary, extra).dump(2) << "\n";
+    if (!out) return Fail(absl::StrCat(path, ": cannot write the JSON results"));
+  }
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage(
+      "The MuJoCo pouring simulation.\n"
+      "  diffclone_sim record --episodes N --seed S --out DIR\n"
+      "  diffclone_sim eval (--expert | --server HOST:PORT) [--episodes 25] [--seed 0]\n"
+      "      [--execute_steps 8] [--ask_early_steps 0] [--json OUT] [--video OUT.mp4]");
+  std::vector<char*> args = absl::ParseCommandLine(argc, argv);
+  if (args.size() != 2) {
+    return Fail("give one command, record or eval (see --help)");
+  }
+  const std::string command = args[1];
+  if (command != "record" && command != "eval") {
+    return Fail(absl::StrCat("unknown command '", command, "': record or eval"));
+  }
+  if (absl::GetFlag(FLAGS_episodes) < 1) return Fail("--episodes must be >= 1");
+  auto env = sim::PourEnv::Create(
+      {.scene = absl::GetFlag(FLAGS_scene), .horizon = absl::GetFlag(FLAGS_horizon)});
+  if (!env.ok()) return Fail(std::string(env.status().message()));
+  return command == "record" ? Record(**env) : Eval(**env);
+}

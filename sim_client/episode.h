@@ -1,0 +1,51 @@
+// One rollout of the pouring task: a driver chooses the joint targets, the environment steps at
+// 100 Hz of simulated time, and an observer sees every step (the recorder, the video).
+#ifndef DIFFCLONE_SIM_CLIENT_EPISODE_H_
+#define DIFFCLONE_SIM_CLIENT_EPISODE_H_
+
+#include <cstdint>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "sim_client/arm_ik.h"
+#include "sim_client/pour_env.h"
+
+namespace diffclone::sim {
+
+// What moves the arm. Begin is called after each reset; Act once per control step, before the
+// step, with the environment as it is (a driver may render it or read privileged state).
+class Driver {
+ public:
+  virtual ~Driver() = default;
+  virtual absl::Status Begin(PourEnv& env) = 0;
+  virtual absl::StatusOr<ArmPose> Act(PourEnv& env) = 0;
+  // Round-trip times of the policy calls made since Begin (empty for a local driver).
+  virtual std::vector<double> TakeLatenciesMs() { return {}; }
+};
+
+// Watches the episode: BeforeStep sees the environment as the driver saw it and the targets it
+// chose (the recorder renders the frame here), AfterStep the step's result.
+class EpisodeObserver {
+ public:
+  virtual ~EpisodeObserver() = default;
+  virtual absl::Status BeforeStep(PourEnv& env, const ArmPose& targets) = 0;
+  virtual absl::Status AfterStep(const PourStep& step) = 0;
+};
+
+struct EpisodeResult {
+  uint64_t seed = 0;
+  double final_reward = 0;
+  int length = 0;                    // Control steps taken.
+  std::vector<double> latencies_ms;  // The driver's policy calls.
+};
+
+// Resets `env` to `seed` and runs until done, or for `max_steps` steps when that is sooner (0:
+// no limit but the environment's horizon). The first error (the driver's, the observer's or
+// the environment's) ends the episode and is returned.
+absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t seed,
+                                         EpisodeObserver* observer = nullptr, int max_steps = 0);
+
+}  // namespace diffclone::sim
+
+#endif  // DIFFCLONE_SIM_CLIENT_EPISODE_H_

@@ -1,0 +1,86 @@
+#include "sim_client/eval_report.h"
+
+#include <algorithm>
+#include <cmath>
+
+#include "absl/strings/str_format.h"
+
+namespace diffclone::sim {
+namespace {
+
+// The nearest-rank percentile: a value that was measured, not an interpolation.
+double Percentile(std::vector<double> values, double p) {
+  if (values.empty()) return 0;
+  std::sort(values.begin(), values.end());
+  const size_t rank = static_cast<size_t>(std::ceil(p / 100 * values.size()));
+  return values[std::clamp<size_t>(rank, 1, values.size()) - 1];
+}
+
+}  // namespace
+
+EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
+  EvalSummary s;
+  s.rollouts = static_cast<int>(results.size());
+  if (results.empty()) return s;
+  std::vector<double> latencies;
+  s.min_length = results.front().length;
+  for (const EpisodeResult& r : results) {
+    s.mean_reward += r.final_reward;
+    s.success_rate += r.final_reward > 0 ? 1 : 0;
+    s.full_rate += r.final_reward >= 100 ? 1 : 0;
+    s.max_reward = std::max(s.max_reward, r.final_reward);
+    s.mean_length += r.length;
+    s.min_length = std::min(s.min_length, r.length);
+    s.max_length = std::max(s.max_length, r.length);
+    latencies.insert(latencies.end(), r.latencies_ms.begin(), r.latencies_ms.end());
+  }
+  s.mean_reward /= s.rollouts;
+  s.success_rate /= s.rollouts;
+  s.full_rate /= s.rollouts;
+  s.mean_length /= s.rollouts;
+  s.calls = static_cast<int>(latencies.size());
+  s.latency_p50_ms = Percentile(latencies, 50);
+  s.latency_p95_ms = Percentile(latencies, 95);
+  return s;
+}
+
+std::string FormatTable(const std::string& policy, const EvalSummary& s) {
+  std::string table =
+      "| policy | rollouts | mean reward | success rate | all poured | max reward | "
+      "length mean (min-max) | Act calls | Act p50 ms | Act p95 ms |\n"
+      "|---|---|---|---|---|---|---|---|---|---|\n";
+  const std::string latency =
+      s.calls > 0 ? absl::StrFormat("| %.1f | %.1f |", s.latency_p50_ms, s.latency_p95_ms)
+                  : std::string("| - | - |");
+  table +=
+      absl::StrFormat("| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s\n", policy,
+                      s.rollouts, s.mean_reward, 100 * s.success_rate, 100 * s.full_rate,
+                      s.max_reward, s.mean_length, s.min_length, s.max_length, s.calls, latency);
+  return table;
+}
+
+nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSummary& s,
+                      const nlohmann::json& extra) {
+  nlohmann::json rewards = nlohmann::json::array(), lengths = nlohmann::json::array(),
+                 seeds = nlohmann::json::array();
+  for (const EpisodeResult& r : results) {
+    rewards.push_back(r.final_reward);
+    lengths.push_back(r.length);
+    seeds.push_back(r.seed);
+  }
+  nlohmann::json json = extra;
+  json["rollouts"] = s.rollouts;
+  json["mean_reward"] = s.mean_reward;
+  json["success_rate"] = s.success_rate;
+  json["full_rate"] = s.full_rate;
+  json["max_reward"] = s.max_reward;
+  json["rewards"] = rewards;
+  json["lengths"] = lengths;
+  json["seeds"] = seeds;
+  json["mean_length"] = s.mean_length;
+  json["act_calls"] = s.calls;
+  json["act_latency_ms"] = {{"p50", s.latency_p50_ms}, {"p95", s.latency_p95_ms}};
+  return json;
+}
+
+}  // namespace diffclone::sim

@@ -1,0 +1,39 @@
+// The paper's evaluation table from a set of rollouts: final reward per rollout, its mean,
+// the success rate (final reward > 0), the best, trajectory lengths and the policy calls'
+// round-trip latency.
+#ifndef DIFFCLONE_SIM_CLIENT_EVAL_REPORT_H_
+#define DIFFCLONE_SIM_CLIENT_EVAL_REPORT_H_
+
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "sim_client/episode.h"
+
+namespace diffclone::sim {
+
+struct EvalSummary {
+  int rollouts = 0;
+  double mean_reward = 0;
+  double success_rate = 0;  // Fraction with final reward > 0, as the paper counts.
+  double full_rate = 0;     // Fraction that poured every particle.
+  double max_reward = 0;
+  double mean_length = 0;
+  int min_length = 0, max_length = 0;
+  int calls = 0;  // Policy calls over all rollouts (0 for a local driver).
+  double latency_p50_ms = 0, latency_p95_ms = 0;
+};
+
+EvalSummary Summarize(const std::vector<EpisodeResult>& results);
+
+// A Markdown table with one row, labelled `policy`.
+std::string FormatTable(const std::string& policy, const EvalSummary& summary);
+
+// mean_reward, success_rate, rewards, lengths and the rest of the summary, plus `extra`'s keys.
+nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSummary& summary,
+                      const nlohmann::json& extra);
+
+}  // namespace diffclone::sim
+
+#endif  // DIFFCLONE_SIM_CLIENT_EVAL_REPORT_H_

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The baselines' pipeline end to end, small (docs/baselines.md): record demonstrations, train a
+# tiny encoder, train BC and build VINN on its embeddings, export both with the real exporter,
+# serve them side by side with diffclone_server and drive one short closed-loop episode through
+# each, with the sampling flags a diffusion client sends (ignored). Proves the hand-offs, not
+# the policies' quality.
+#   baselines_smoke_test.sh BUILD_DIR PYTHON
+set -euo pipefail
+build=$1
+py=$2
+src=$(cd "$(dirname "$0")/.." && pwd)
+work=$(mktemp -d)
+server_pid=
+cleanup() {
+  [[ -n $server_pid ]] && kill "$server_pid" 2>/dev/null && wait "$server_pid" 2>/dev/null
+  rm -rf "$work"
+}
+trap cleanup EXIT
+
+"$build/sim_client/diffclone_sim" record --episodes 3 --seed 600 --frame_every 10 \
+  --out "$work/demos"
+"$py" "$src/model/python/train/train_encoder.py" --demos "$work/demos" --out "$work/encoder" \
+  --objective tank --width 8 --keypoints 4 --resize 64 --crop 64 --epochs 2 --batch-size 32
+"$py" "$src/model/python/train/train_bc.py" --demos "$work/demos" \
+  --embeddings "$work/encoder/embeddings" --out "$work/bc" --hidden-dims 32,32 \
+  --max-steps 100 --warmup-steps 10 --batch-size 32 --threads 1
+"$py" "$src/model/python/train/build_vinn.py" --demos "$work/demos" \
+  --embeddings "$work/encoder/embeddings" --out "$work/vinn" --k 3 --report-k 1,3 --threads 1
+for f in bc/bc.pth bc/loss.png bc/train_log.json vinn/vinn.pth vinn/vinn_log.json; do
+  test -s "$work/$f" || { echo "no $f written"; exit 1; }
+done
+for kind in bc vinn; do
+  "$py" "$src/model/python/export.py" "--$kind" "$work/$kind/$kind.pth" \
+    --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 --dtype f16 \
+    --task "pour_$kind" --out "$work/$kind.bin"
+done
+
+"$build/server/diffclone_server" --weights "$work/bc.bin" --weights "$work/vinn.bin" \
+  --host 127.0.0.1 --port 0 --metrics_port -1 > "$work/server.log" 2>&1 &
+server_pid=$!
+port=
+for _ in $(seq 1 300); do
+  port=$(sed -n 's/.* on 127\.0\.0\.1:\([0-9]*\).*/\1/p' "$work/server.log")
+  [[ -n $port ]] && break
+  kill -0 "$server_pid" 2>/dev/null || { cat "$work/server.log"; exit 1; }
+  sleep 0.1
+done
+[[ -n $port ]] || { echo "the server never said its port"; cat "$work/server.log"; exit 1; }
+for kind in bc vinn; do
+  "$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --model "pour_$kind" \
+    --episodes 1 --seed 0 --horizon 48 --scheduler ddim --steps 4 --policy_seed 3 \
+    --json "$work/eval_$kind.json"
+  "$py" - "$work/eval_$kind.json" "pour_$kind" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+assert r["policy"] == "server" and r["model"] == sys.argv[2], r
+assert r["lengths"] == [48] and r["act_calls"] == 6, r
+print(f"baselines smoke test: {sys.argv[2]} trained, exported, served, evaluated:",
+      r["rewards"], "reward")
+PY
+done
