@@ -26,7 +26,7 @@ fi
   --epochs "${ENCODER_EPOCHS:-2}" --frame-stride 2 --batch-size 64 --threads 2
 "$py" model/python/train/train_diffclone.py --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/diffclone" --down-dims 64,128,256 \
-  --step-embed-dim 64 --max-steps "${STEPS:-6000}" --threads 2
+  --step-embed-dim 64 --max-steps "${STEPS:-6000}" --threads 1
 "$py" model/python/export.py --agent "$work/diffclone/Agent.pth" \
   --stats "$work/diffclone/policy_stats.pkl" --config "$work/diffclone/hydra.yaml" \
   --encoder "$work/encoder/encoder.pth" --resize 128 --crop 128 --dtype f16 --task pour \

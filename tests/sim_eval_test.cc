@@ -32,11 +32,11 @@ namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 
 // The closed-loop regression of models/pour.bin (PourModel below): the first four evaluation
-// seeds. Measured with DDIM-10 (docs/results.md): rewards 0, 0, 83.3, 75 (25 rollouts: 40%
-// success, mean 16.3); the bounds sit well below.
+// seeds. Measured with DDIM-10 (docs/results.md): rewards 100, 91.7, 100, 75 (25 rollouts:
+// 100% success, mean 89.7); the bounds sit well below.
 constexpr uint64_t kRegressionSeeds[] = {0, 1, 2, 3};
-constexpr int kRegressionMinSuccesses = 1;
-constexpr double kRegressionMinMeanReward = 10;
+constexpr int kRegressionMinSuccesses = 3;
+constexpr double kRegressionMinMeanReward = 50;
 
 std::unique_ptr<PourEnv> MakeEnv(int horizon = 2000) {
   absl::StatusOr<std::unique_ptr<PourEnv>> env = PourEnv::Create({.horizon = horizon});

@@ -88,15 +88,7 @@ def main(argv=None):
         sys.exit(f"build_vinn.py: --report-k {args.report_k!r}: expected integers like 1,5,10")
     t0 = time.time()
     try:
-        if args.demos:
-            trajs, _ = demos_lib.load_sim_demos(args.demos)
-        else:
-            trajs = demos_lib.load_toto_pickle(args.toto)
-        if args.embeddings:
-            samples_lib.attach_embeddings(trajs, args.embeddings)
-        kept = demos_lib.filter_by_reward(trajs, args.min_reward, args.top_k)
-        if not kept:
-            raise demos_lib.DemoError(f"no trajectory has a final reward above {args.min_reward}")
+        kept, trajs, _, _ = common.load_samples(args)
         keys, values = keys_and_values(kept, args.horizon)
     except demos_lib.DemoError as e:
         sys.exit(f"build_vinn.py: {e}")

@@ -75,6 +75,11 @@ def main(argv=None):
         kernel_size=args.kernel_size, n_groups=args.n_groups, cond_predict_scale=True)
     n_params = sum(p.numel() for p in model.parameters())
     sched = dict(schedulers.DIFFCLONE_SCHEDULER)
+    # DiffClone's sampler clamps the predicted x0 to [-1, 1] (diffusers' clip_sample), but its
+    # labels are z-scores: a quarter of the pouring labels lie beyond 1, and the clamp cut off
+    # every reach further than one standard deviation from the mean. Clamp at the training
+    # labels' own range instead; it still stops a diverging sample.
+    sched["clip_sample_range"] = float(np.ceil(np.abs(lab_n.numpy()).max()))
     abar = schedulers.alphas_cumprod_for(sched).float()
     n_train_t = int(sched["num_train_timesteps"])
 
