@@ -9,13 +9,8 @@ set -euo pipefail
 build=$1
 py=$2
 src=$(cd "$(dirname "$0")/.." && pwd)
-work=$(mktemp -d)
-server_pid=
-cleanup() {
-  [[ -n $server_pid ]] && kill "$server_pid" 2>/dev/null && wait "$server_pid" 2>/dev/null
-  rm -rf "$work"
-}
-trap cleanup EXIT
+# shellcheck source=tests/smoke_server.sh
+source "$src/tests/smoke_server.sh"
 
 "$build/sim_client/diffclone_sim" record --episodes 3 --seed 600 --frame_every 10 \
   --out "$work/demos"
@@ -35,17 +30,7 @@ for kind in bc vinn; do
     --task "pour_$kind" --out "$work/$kind.bin"
 done
 
-"$build/server/diffclone_server" --weights "$work/bc.bin" --weights "$work/vinn.bin" \
-  --host 127.0.0.1 --port 0 --metrics_port -1 > "$work/server.log" 2>&1 &
-server_pid=$!
-port=
-for _ in $(seq 1 300); do
-  port=$(sed -n 's/.* on 127\.0\.0\.1:\([0-9]*\).*/\1/p' "$work/server.log")
-  [[ -n $port ]] && break
-  kill -0 "$server_pid" 2>/dev/null || { cat "$work/server.log"; exit 1; }
-  sleep 0.1
-done
-[[ -n $port ]] || { echo "the server never said its port"; cat "$work/server.log"; exit 1; }
+start_server "$build" --weights "$work/bc.bin" --weights "$work/vinn.bin"
 for kind in bc vinn; do
   "$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --model "pour_$kind" \
     --episodes 1 --seed 0 --horizon 48 --scheduler ddim --steps 4 --policy_seed 3 \

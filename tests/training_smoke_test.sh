@@ -8,13 +8,8 @@ set -euo pipefail
 build=$1
 py=$2
 src=$(cd "$(dirname "$0")/.." && pwd)
-work=$(mktemp -d)
-server_pid=
-cleanup() {
-  [[ -n $server_pid ]] && kill "$server_pid" 2>/dev/null && wait "$server_pid" 2>/dev/null
-  rm -rf "$work"
-}
-trap cleanup EXIT
+# shellcheck source=tests/smoke_server.sh
+source "$src/tests/smoke_server.sh"
 
 "$build/sim_client/diffclone_sim" record --episodes 3 --seed 500 --frame_every 10 \
   --out "$work/demos"
@@ -31,17 +26,7 @@ done
   --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 \
   --out "$work/smoke.bin" --dtype f16 --task pour --scheduler ddim --scheduler-steps 4
 
-"$build/server/diffclone_server" --weights "$work/smoke.bin" --host 127.0.0.1 --port 0 \
-  --metrics_port -1 > "$work/server.log" 2>&1 &
-server_pid=$!
-port=
-for _ in $(seq 1 300); do
-  port=$(sed -n 's/.* on 127\.0\.0\.1:\([0-9]*\).*/\1/p' "$work/server.log")
-  [[ -n $port ]] && break
-  kill -0 "$server_pid" 2>/dev/null || { cat "$work/server.log"; exit 1; }
-  sleep 0.1
-done
-[[ -n $port ]] || { echo "the server never said its port"; cat "$work/server.log"; exit 1; }
+start_server "$build" --weights "$work/smoke.bin"
 "$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --episodes 1 --seed 0 \
   --horizon 48 --json "$work/eval.json"
 "$py" - "$work/eval.json" <<'PY'
