@@ -77,3 +77,49 @@ def plot_losses(log, path, title, ylabel):
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def fit(model, opt, lr_sched, loss_on, train_idx, args, total, validate=None):
+    """The epoch loop the trainers share: shuffled batches of args.batch_size from train_idx
+    until `total` steps, the running loss logged every args.log_every steps with the rate and
+    the time left, and `validate()` (the mean validation loss, or None to skip) after each
+    epoch. Returns (log {"train": [(step, loss)], "val": [(step, loss)]}, epochs, seconds)."""
+    import time
+
+    import numpy as np
+    import torch
+
+    log = {"train": [], "val": []}
+    train_t = torch.from_numpy(train_idx)
+    steps_per_epoch = max(1, len(train_idx) // args.batch_size)
+    step, epoch, t0, running = 0, 0, time.time(), []
+    while step < total:
+        perm = train_t[torch.randperm(len(train_t))]
+        model.train()
+        for b in range(steps_per_epoch):
+            if step >= total:
+                break
+            loss = loss_on(perm[b * args.batch_size:(b + 1) * args.batch_size])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            lr_sched.step()
+            step += 1
+            running.append(loss.item())
+            if step % args.log_every == 0 or step == total:
+                mean = float(np.mean(running))
+                running = []
+                log["train"].append((step, mean))
+                rate = step / (time.time() - t0)
+                print(f"epoch {epoch} step {step}/{total} loss {mean:.4f} "
+                      f"lr {lr_sched.get_last_lr()[0]:.2e} {rate:.1f} steps/s "
+                      f"{(total - step) / rate / 60:.1f} min left", flush=True)
+        epoch += 1
+        if validate is not None:
+            model.eval()
+            with torch.no_grad():
+                val = validate()
+            if val is not None:
+                log["val"].append((step, float(val)))
+                print(f"epoch {epoch - 1} validation loss {val:.4f}", flush=True)
+    return log, epoch, time.time() - t0

@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 import numpy as np
 import torch
@@ -89,40 +88,17 @@ def main(argv=None):
     def loss_on(idx):
         return torch.nn.functional.mse_loss(model(obs_n[idx]), lab_n[idx])
 
-    log = {"train": [], "val": [], "args": vars(args), "parameters": n_params}
-    train_t = torch.from_numpy(train_idx)
-    step, epoch, t0, running = 0, 0, time.time(), []
-    while step < total:
-        perm = train_t[torch.randperm(len(train_t))]
-        model.train()
-        for b in range(steps_per_epoch):
-            if step >= total:
-                break
-            loss = loss_on(perm[b * args.batch_size:(b + 1) * args.batch_size])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            lr_sched.step()
-            step += 1
-            running.append(loss.item())
-            if step % args.log_every == 0 or step == total:
-                mean = float(np.mean(running))
-                running = []
-                log["train"].append((step, mean))
-                rate = step / (time.time() - t0)
-                print(f"epoch {epoch} step {step}/{total} loss {mean:.4f} "
-                      f"lr {lr_sched.get_last_lr()[0]:.2e} {rate:.1f} steps/s "
-                      f"{(total - step) / rate / 60:.1f} min left", flush=True)
-        epoch += 1
-        if n_val:
-            model.eval()
-            with torch.no_grad():
-                vl = [loss_on(torch.from_numpy(val_idx[i:i + 4096])).item() * len(val_idx[i:i + 4096])
-                      for i in range(0, n_val, 4096)]
-            log["val"].append((step, float(sum(vl) / n_val)))
-            print(f"epoch {epoch - 1} validation loss {log['val'][-1][1]:.4f}", flush=True)
-    elapsed = time.time() - t0
-    log["seconds"] = elapsed
+    def validate():
+        if not n_val:
+            return None
+        vl = [loss_on(torch.from_numpy(val_idx[i:i + 4096])).item() * len(val_idx[i:i + 4096])
+              for i in range(0, n_val, 4096)]
+        return sum(vl) / n_val
+
+    log, epoch, elapsed = common.fit(model, opt, lr_sched, loss_on, train_idx, args, total,
+                                     validate)
+    log.update({"args": vars(args), "parameters": n_params, "seconds": elapsed})
+    step = total  # fit runs every step of the schedule.
     if n_val:  # In the robot's units: what the exported model will get wrong.
         model.eval()
         pred = baselines.bc_predict(model, stats, obs[val_idx]).numpy()
