@@ -10,8 +10,7 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
-#include "diffclone/v1/policy.grpc.pb.h"
-#include "grpc/health/v1/health.grpc.pb.h"
+#include "client/policy_channel.h"
 
 namespace diffclone::client {
 
@@ -19,58 +18,39 @@ namespace health = grpc::health::v1;
 
 constexpr char kServiceName[] = "diffclone.v1.Policy";
 
-struct PolicyClient::Channel {
-  std::string target;
-  absl::Duration timeout;
-  std::shared_ptr<grpc::Channel> channel;
-  std::unique_ptr<v1::Policy::Stub> policy;
-  std::unique_ptr<health::Health::Stub> health;
-};
+namespace internal {
 
-namespace {
-
-// "Act on localhost:50051: <the server's message>", with gRPC's code (absl's codes are
-// gRPC's).
 absl::Status CallError(absl::string_view call, const std::string& target,
                        const grpc::Status& status) {
   return absl::Status(static_cast<absl::StatusCode>(status.error_code()),
                       absl::StrCat(call, " on ", target, ": ", status.error_message()));
 }
 
-absl::Status Malformed(const std::string& target, absl::string_view what) {
-  return absl::InternalError(absl::StrCat("Act on ", target, ": malformed response: ", what));
+absl::Status Malformed(absl::string_view call, const std::string& target, absl::string_view what) {
+  return absl::InternalError(absl::StrCat(call, " on ", target, ": malformed response: ", what));
 }
 
 void SetDeadline(grpc::ClientContext* context, absl::Duration timeout) {
   context->set_deadline(std::chrono::system_clock::now() + absl::ToChronoNanoseconds(timeout));
 }
 
-absl::StatusOr<v1::Scheduler> ParseScheduler(const std::string& text) {
-  const std::string name = absl::AsciiStrToLower(text);
-  if (name.empty()) return v1::SCHEDULER_UNSPECIFIED;
-  if (name == "ddpm") return v1::SCHEDULER_DDPM;
-  if (name == "ddim") return v1::SCHEDULER_DDIM;
-  return absl::InvalidArgumentError(
-      absl::StrCat("scheduler: '", text, "' is not \"\", \"ddpm\" or \"ddim\""));
-}
-
-// Checks what a robot would act on: a chunk of the size it claims, with finite targets and a
-// sensible execute_steps.
-absl::StatusOr<ActionChunk> ToChunk(const std::string& target, const v1::ActResponse& r) {
-  if (r.horizon() == 0) return Malformed(target, "horizon is 0");
-  if (r.action_dim() == 0) return Malformed(target, "action_dim is 0");
+absl::StatusOr<ActionChunk> ToChunk(absl::string_view call, const std::string& target,
+                                    const v1::ActResponse& r) {
+  auto malformed = [&](absl::string_view what) { return Malformed(call, target, what); };
+  if (r.horizon() == 0) return malformed("horizon is 0");
+  if (r.action_dim() == 0) return malformed("action_dim is 0");
   if (uint64_t{r.horizon()} * r.action_dim() != static_cast<uint64_t>(r.actions_size())) {
-    return Malformed(
-        target, absl::StrCat("actions has ", r.actions_size(), " values, horizon x action_dim is ",
-                             r.horizon(), " x ", r.action_dim()));
+    return malformed(absl::StrCat("actions has ", r.actions_size(),
+                                  " values, horizon x action_dim is ", r.horizon(), " x ",
+                                  r.action_dim()));
   }
   if (r.execute_steps() == 0 || r.execute_steps() > r.horizon()) {
-    return Malformed(target, absl::StrCat("execute_steps is ", r.execute_steps(),
-                                          ", not in [1, horizon ", r.horizon(), "]"));
+    return malformed(absl::StrCat("execute_steps is ", r.execute_steps(), ", not in [1, horizon ",
+                                  r.horizon(), "]"));
   }
   for (int i = 0; i < r.actions_size(); ++i) {
     if (!std::isfinite(r.actions(i))) {
-      return Malformed(target, absl::StrCat("actions[", i, "] is ", r.actions(i)));
+      return malformed(absl::StrCat("actions[", i, "] is ", r.actions(i)));
     }
   }
   ActionChunk chunk;
@@ -83,6 +63,22 @@ absl::StatusOr<ActionChunk> ToChunk(const std::string& target, const v1::ActResp
   chunk.server_total_ms = r.timings().total_ms();
   chunk.model = r.model();
   return chunk;
+}
+
+}  // namespace internal
+
+namespace {
+
+using internal::CallError;
+using internal::SetDeadline;
+
+absl::StatusOr<v1::Scheduler> ParseScheduler(const std::string& text) {
+  const std::string name = absl::AsciiStrToLower(text);
+  if (name.empty()) return v1::SCHEDULER_UNSPECIFIED;
+  if (name == "ddpm") return v1::SCHEDULER_DDPM;
+  if (name == "ddim") return v1::SCHEDULER_DDIM;
+  return absl::InvalidArgumentError(
+      absl::StrCat("scheduler: '", text, "' is not \"\", \"ddpm\" or \"ddim\""));
 }
 
 }  // namespace
@@ -109,9 +105,10 @@ absl::StatusOr<ActionChunk> PolicyClient::RunAct(const Channel& channel,
   }
   if (grpc::Status s = reader->Finish(); !s.ok()) return CallError("Act", channel.target, s);
   if (responses != 1) {
-    return Malformed(channel.target, absl::StrCat(responses, " responses for num_samples 1"));
+    return internal::Malformed("Act", channel.target,
+                               absl::StrCat(responses, " responses for num_samples 1"));
   }
-  absl::StatusOr<ActionChunk> chunk = ToChunk(channel.target, response);
+  absl::StatusOr<ActionChunk> chunk = internal::ToChunk("Act", channel.target, response);
   if (chunk.ok()) chunk->latency_ms = latency_ms;
   return chunk;
 }
@@ -135,11 +132,13 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
   // gRPC backs off up to 120 s between reconnections by default; a robot should find a
   // restarted server within a second, and one channel per robot costs the server nothing.
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
+  absl::StatusOr<std::shared_ptr<grpc::Channel>> grpc_channel =
+      MakeChannel(options.target, options.tls, args);
+  if (!grpc_channel.ok()) return grpc_channel.status();
   auto channel = std::make_shared<Channel>();
   channel->target = options.target;
   channel->timeout = options.timeout;
-  channel->channel =
-      grpc::CreateCustomChannel(options.target, grpc::InsecureChannelCredentials(), args);
+  channel->channel = *std::move(grpc_channel);
   channel->policy = v1::Policy::NewStub(channel->channel);
   channel->health = health::Health::NewStub(channel->channel);
   return std::unique_ptr<PolicyClient>(new PolicyClient(options, *scheduler, std::move(channel)));
@@ -201,10 +200,12 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
   // ones only the client can make: with width or height 0 the server would take the pixels
   // for a JPEG or PNG file.
   const bool has_image = observation.image.has_value();
-  if (has_image == !observation.embedding.empty()) {
-    return absl::InvalidArgumentError(has_image
-                                          ? "observation: set image or embedding, not both"
-                                          : "observation: set image or embedding (neither is set)");
+  const bool has_encoded = !observation.encoded_image.empty();
+  const int inputs = int{has_image} + int{has_encoded} + int{!observation.embedding.empty()};
+  if (inputs != 1) {
+    return absl::InvalidArgumentError(
+        inputs == 0 ? "observation: set image, encoded_image or embedding (neither is set)"
+                    : "observation: set one of image, encoded_image and embedding, not both");
   }
   v1::ActRequest request;
   request.set_model(options_.model);
@@ -227,6 +228,8 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
     obs->set_image(image.rgb.data(), image.rgb.size());
     obs->set_image_width(static_cast<uint32_t>(image.width));
     obs->set_image_height(static_cast<uint32_t>(image.height));
+  } else if (has_encoded) {
+    obs->set_image(observation.encoded_image.data(), observation.encoded_image.size());
   } else {
     obs->mutable_embedding()->Add(observation.embedding.begin(), observation.embedding.end());
   }
@@ -243,6 +246,10 @@ absl::StatusOr<ActionChunk> PolicyClient::Act(const Observation& observation) {
   absl::StatusOr<v1::ActRequest> request = MakeRequest(observation);
   if (!request.ok()) return request.status();
   return RunAct(*channel_, *request);
+}
+
+std::unique_ptr<ControlStream> PolicyClient::OpenControl() {
+  return std::unique_ptr<ControlStream>(new ControlStream(this));
 }
 
 std::future<absl::StatusOr<ActionChunk>> PolicyClient::ActAsync(const Observation& observation) {

@@ -30,9 +30,14 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
+#include "client/tls.h"
 #include "diffclone/v1/policy.pb.h"
 
 namespace diffclone::client {
+
+namespace internal {
+struct PolicyChannel;
+}  // namespace internal
 
 struct PolicyClientOptions {
   std::string target{};  // HOST:PORT, or any gRPC target URI ("dns:///policy:50051").
@@ -47,6 +52,8 @@ struct PolicyClientOptions {
   // The deadline of each call. A chunk that arrives later is useless to a robot, so calls
   // fail with DEADLINE_EXCEEDED instead of waiting.
   absl::Duration timeout = absl::Seconds(10);
+  // TLS or mutual TLS to the server (client/tls.h); all unset: plaintext.
+  ClientTlsOptions tls{};
 };
 
 // An 8-bit RGB image, not owned: rows top to bottom, 3 bytes per pixel, no padding
@@ -58,11 +65,14 @@ struct RgbImageView {
   std::span<const uint8_t> rgb{};  // height * width * 3 bytes.
 };
 
-// One observation, not owned: Act reads it before returning, ActAsync copies it before
-// returning. Set exactly one of `image` and `embedding`.
+// One observation, not owned: Act reads it before returning, ActAsync and ControlStream::Send
+// copy it before returning. Set exactly one of `image`, `encoded_image` and `embedding`.
 struct Observation {
   std::span<const double> joint_positions{};  // Radians: the model's joint_dim values.
   std::optional<RgbImageView> image{};
+  // A JPEG or PNG file's bytes: a tenth of raw RGB's size, for robots on a real network. The
+  // server decodes it (INVALID_ARGUMENT naming observation.image when it cannot).
+  std::span<const uint8_t> encoded_image{};
   // A precomputed image embedding (the model's embedding_dim floats) instead of the image:
   // for models without an encoder (ModelInfo::has_encoder) and clients that run it themselves.
   std::span<const float> embedding{};
@@ -84,6 +94,8 @@ struct ActionChunk {
   // The target of `joint` at `step` (no bounds check beyond the vector's).
   float at(int step, int joint) const { return actions[step * action_dim + joint]; }
 };
+
+class ControlStream;
 
 class PolicyClient {
  public:
@@ -115,10 +127,14 @@ class PolicyClient {
   // rule), which the options' timeout bounds; the call may outlive the client.
   std::future<absl::StatusOr<ActionChunk>> ActAsync(const Observation& observation);
 
+  // A Control stream for a closed-loop session (see ControlStream). It opens on its first Send.
+  std::unique_ptr<ControlStream> OpenControl();
+
   const PolicyClientOptions& options() const { return options_; }
 
  private:
-  struct Channel;  // The gRPC channel and stubs, shared with calls in flight.
+  friend class ControlStream;
+  using Channel = internal::PolicyChannel;  // The channel and stubs, shared with calls in flight.
 
   PolicyClient(const PolicyClientOptions& options, v1::Scheduler scheduler,
                std::shared_ptr<const Channel> channel);
@@ -131,6 +147,37 @@ class PolicyClient {
   v1::Scheduler scheduler_;  // options_.scheduler, parsed.
   std::shared_ptr<const Channel> channel_;
   std::atomic<uint64_t> next_request_{0};  // Counts Act/ActAsync calls, for the seed.
+};
+
+// A closed-loop session on one Control stream: the server answers the stream's requests one at
+// a time, in order, so a robot that asks while the previous answer is still coming never has
+// its chunks overtake each other, and the server keeps one stream per robot instead of a call
+// per chunk. Send returns at once; its future holds the chunk (checked as Act's are) or the
+// error. Every request has the options' timeout: one not answered in time cancels the stream
+// (DEADLINE_EXCEEDED for it and any behind it). A stream that ends or breaks (the server
+// restarting, draining, refusing a request) fails what was in flight, and the next Send opens
+// a new stream, so a robot rides out a server restart by carrying on sending.
+//
+// Send must not be called from two threads at once; the futures may be waited on anywhere.
+// Destroying the stream cancels it: pending futures get CANCELLED.
+class ControlStream {
+ public:
+  ~ControlStream();
+  ControlStream(const ControlStream&) = delete;
+  ControlStream& operator=(const ControlStream&) = delete;
+
+  std::future<absl::StatusOr<ActionChunk>> Send(const Observation& observation);
+
+  // Streams opened so far (1 after the first Send; more after breaks).
+  int streams_opened() const;
+
+ private:
+  friend class PolicyClient;
+  struct State;
+  explicit ControlStream(PolicyClient* client);
+
+  PolicyClient* client_;
+  std::shared_ptr<State> state_;
 };
 
 }  // namespace diffclone::client

@@ -2,7 +2,7 @@
 # that the server and every client link.
 set(_gen ${CMAKE_CURRENT_BINARY_DIR})
 set(_outputs)
-foreach(proto diffclone/v1/policy grpc/health/v1/health)
+foreach(proto diffclone/v1/policy diffclone/v1/robot_bridge grpc/health/v1/health)
   set(_src ${CMAKE_CURRENT_SOURCE_DIR}/${proto}.proto)
   set(_out ${_gen}/${proto}.pb.cc ${_gen}/${proto}.pb.h ${_gen}/${proto}.grpc.pb.cc
            ${_gen}/${proto}.grpc.pb.h)

@@ -42,6 +42,15 @@ ABSL_FLAG(int, max_message_bytes, 16 << 20,
 ABSL_FLAG(int, max_samples, 64, "Largest num_samples per request.");
 ABSL_FLAG(int64_t, max_image_pixels, int64_t{4096} * 4096,
           "Largest image accepted (width * height, raw or encoded).");
+ABSL_FLAG(std::string, tls_cert, "",
+          "TLS: the server's certificate chain, PEM (its certificate first, then any "
+          "intermediates). Give it with --tls_key: gRPC is then served over TLS only and "
+          "plaintext clients are refused. Neither: plaintext. The metrics endpoint stays plain "
+          "HTTP.");
+ABSL_FLAG(std::string, tls_key, "", "TLS: the private key of --tls_cert, PEM, unencrypted.");
+ABSL_FLAG(std::string, tls_client_ca, "",
+          "Mutual TLS: CA certificate(s), PEM. Every client must present a certificate signed "
+          "by one of them, or the handshake fails. Needs --tls_cert and --tls_key.");
 
 namespace {
 
@@ -79,6 +88,7 @@ int main(int argc, char** argv) {
       "Serves DiffClone policies over gRPC (service diffclone.v1.Policy, health and "
       "reflection on):\n"
       "  diffclone_server --weights pour.bin [--weights scoop.bin] [--port 50051]\n"
+      "      [--tls_cert server.pem --tls_key server.key [--tls_client_ca clients-ca.pem]]\n"
       "SIGTERM/SIGINT drain the server: health goes NOT_SERVING, calls in flight get "
       "--grace_period to finish, then it exits 0.");
   // Before any thread exists, so every thread inherits the mask and only sigwait below sees
@@ -104,6 +114,9 @@ int main(int argc, char** argv) {
   options.batcher.max_queue = absl::GetFlag(FLAGS_max_queue);
   options.limits.max_samples = absl::GetFlag(FLAGS_max_samples);
   options.limits.max_image_pixels = absl::GetFlag(FLAGS_max_image_pixels);
+  options.tls.cert_file = absl::GetFlag(FLAGS_tls_cert);
+  options.tls.key_file = absl::GetFlag(FLAGS_tls_key);
+  options.tls.client_ca_file = absl::GetFlag(FLAGS_tls_client_ca);
   const absl::Duration grace = absl::GetFlag(FLAGS_grace_period);
   if (const std::string p = absl::GetFlag(FLAGS_encoder_precision); p == "f32") {
     options.encoder_precision = diffclone::EncoderPrecision::kF32;
@@ -137,6 +150,9 @@ int main(int argc, char** argv) {
   }
   std::printf("diffclone_server: serving %s on %s:%d", models.c_str(), options.host.c_str(),
               (*server)->port());
+  if (options.tls.enabled()) {
+    std::printf(options.tls.client_ca_file.empty() ? " (TLS)" : " (mutual TLS)");
+  }
   if ((*server)->metrics_port() >= 0) std::printf(", metrics on :%d", (*server)->metrics_port());
   std::printf("\n");
   std::fflush(stdout);

@@ -22,6 +22,10 @@ void SetHealth(grpc::Server* server, bool serving) {
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOptions& options) {
+  // Before the models load, so a wrong certificate or key fails at once.
+  absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> credentials =
+      MakeServerCredentials(options.tls);
+  if (!credentials.ok()) return credentials.status();
   auto server = std::unique_ptr<PolicyServer>(new PolicyServer());
   server->metrics_registry_ = std::make_unique<ServerMetrics>();
   const int threads =
@@ -41,7 +45,7 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   const std::string address = absl::StrCat(options.host, ":", options.port);
-  builder.AddListeningPort(address, grpc::InsecureServerCredentials(), &server->port_);
+  builder.AddListeningPort(address, *credentials, &server->port_);
   builder.RegisterService(server->service_.get());
   builder.SetMaxReceiveMessageSize(options.max_message_bytes);
   builder.SetMaxSendMessageSize(options.max_message_bytes);

@@ -17,6 +17,7 @@
 #include "server/policy_service.h"
 #include "server/request_parser.h"
 #include "server/server_metrics.h"
+#include "server/tls_credentials.h"
 
 namespace diffclone::server {
 
@@ -30,6 +31,7 @@ struct ServerOptions {
   int max_message_bytes = 16 << 20;
   BatcherOptions batcher;
   RequestLimits limits;
+  ServerTlsOptions tls;  // Plaintext unless set (docs/api.md, "TLS").
 };
 
 class PolicyServer {

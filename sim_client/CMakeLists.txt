@@ -15,6 +15,11 @@ target_link_libraries(diffclone_sim_tools PUBLIC diffclone_sim_core diffclone_cl
                       opencv_videoio)
 target_include_directories(diffclone_sim_tools SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
+# The simulated Panda as a RobotBridge service, for diffclone_robot.
+add_library(diffclone_sim_bridge STATIC sim_robot_bridge.cc)
+target_link_libraries(diffclone_sim_bridge PUBLIC diffclone_sim_core diffclone_proto
+                      PRIVATE diffclone_camera absl::str_format)
+
 add_executable(diffclone_sim diffclone_sim.cc)
-target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools absl::flags absl::flags_parse
+target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools diffclone_sim_bridge absl::flags absl::flags_parse
                       absl::flags_usage absl::time)

@@ -2,6 +2,10 @@
 //   diffclone_sim record --episodes N --seed S --out DIR      the expert's demonstrations
 //   diffclone_sim eval --expert --episodes 25 --seed 0         the expert's table, no server
 //   diffclone_sim eval --server HOST:PORT --episodes 25 ...   closed loop through the server
+//   diffclone_sim bridge --listen 0.0.0.0:50061 --episodes 3   the Panda as a RobotBridge
+#include <signal.h>
+
+#include <atomic>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
@@ -10,6 +14,8 @@
 #include <optional>
 #include <string>
 #include <vector>
+
+#include <grpcpp/grpcpp.h>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
@@ -24,6 +30,7 @@
 #include "sim_client/renderer.h"
 #include "sim_client/rollout_video.h"
 #include "sim_client/server_driver.h"
+#include "sim_client/sim_robot_bridge.h"
 
 ABSL_FLAG(int, episodes, 25, "Rollouts to run (record: trajectories to write).");
 ABSL_FLAG(uint64_t, seed, 0, "Seed of the first rollout; rollout i uses seed + i.");
@@ -55,6 +62,15 @@ ABSL_FLAG(absl::Duration, wait_for_server, absl::Seconds(120),
           "eval: how long to wait for the server to report SERVING.");
 ABSL_FLAG(std::string, json, "", "eval: write the results as JSON to this file.");
 ABSL_FLAG(std::string, video, "", "eval: write rollout 0 as an MP4 video to this file.");
+ABSL_FLAG(int, blend_steps, 0, "eval: steps over which a new chunk takes over from the old one.");
+// bridge
+ABSL_FLAG(std::string, listen, "0.0.0.0:50061", "bridge: the RobotBridge's address, HOST:PORT.");
+ABSL_FLAG(bool, realtime, false,
+          "bridge: step at 100 Hz on the wall clock with the latest target, as a real "
+          "controller does (default: lockstep, one step per target received).");
+ABSL_FLAG(int, camera_jpeg_quality, 90, "bridge: JPEG quality of the camera frames; 0: raw RGB.");
+ABSL_FLAG(int, corrupt_every_nth_frame, 0,
+          "bridge: fault injection: send every n-th camera frame as bytes that do not decode.");
 
 namespace {
 
@@ -163,7 +179,8 @@ int Eval(sim::PourEnv& env) {
     auto server_driver =
         sim::ServerDriver::Create(policy.get(), renderer.get(),
                                   {.execute_steps = absl::GetFlag(FLAGS_execute_steps),
-                                   .ask_early_steps = absl::GetFlag(FLAGS_ask_early_steps)});
+                                   .ask_early_steps = absl::GetFlag(FLAGS_ask_early_steps),
+                                   .blend_steps = absl::GetFlag(FLAGS_blend_steps)});
     if (!server_driver.ok()) return Fail(std::string(server_driver.status().message()));
     label = absl::StrCat(info->name(), " via ", server);
     extra = {{"policy", "server"},
@@ -174,6 +191,7 @@ int Eval(sim::PourEnv& env) {
              {"num_inference_steps", absl::GetFlag(FLAGS_steps)},
              {"execute_steps", (*server_driver)->execute_steps()},
              {"ask_early_steps", absl::GetFlag(FLAGS_ask_early_steps)},
+             {"blend_steps", absl::GetFlag(FLAGS_blend_steps)},
              {"policy_seed", absl::GetFlag(FLAGS_policy_seed)}};
     driver = *std::move(server_driver);
   }
@@ -223,6 +241,69 @@ int Eval(sim::PourEnv& env) {
   return 0;
 }
 
+std::atomic<bool> g_stop{false};
+void OnSignal(int) { g_stop.store(true); }
+
+int Bridge() {
+  const int episodes = absl::GetFlag(FLAGS_episodes);
+  absl::StatusOr<sim::RenderBackend> backend = ParseBackend(absl::GetFlag(FLAGS_backend));
+  if (!backend.ok()) return Fail(std::string(backend.status().message()));
+  auto bridge = sim::SimRobotBridge::Create(
+      {.env = {.scene = absl::GetFlag(FLAGS_scene), .horizon = absl::GetFlag(FLAGS_horizon)},
+       .first_seed = absl::GetFlag(FLAGS_seed),
+       .episodes = episodes,
+       .realtime = absl::GetFlag(FLAGS_realtime),
+       .width = absl::GetFlag(FLAGS_width),
+       .height = absl::GetFlag(FLAGS_height),
+       .backend = *backend,
+       .jpeg_quality = absl::GetFlag(FLAGS_camera_jpeg_quality),
+       .corrupt_every_nth_frame = absl::GetFlag(FLAGS_corrupt_every_nth_frame)});
+  if (!bridge.ok()) return Fail(std::string(bridge.status().message()));
+  const std::string address = absl::GetFlag(FLAGS_listen);
+  int port = 0;
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort(address, grpc::InsecureServerCredentials(), &port);
+  builder.RegisterService(bridge->get());
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (server == nullptr || port == 0)
+    return Fail(absl::StrCat("--listen ", address, ": cannot listen"));
+  std::printf(
+      "RobotBridge (simulated Panda, %s) listening on port %d; %d episodes from seed %llu\n",
+      absl::GetFlag(FLAGS_realtime) ? "real time" : "lockstep", port, episodes,
+      static_cast<unsigned long long>(absl::GetFlag(FLAGS_seed)));
+  std::fflush(stdout);
+  signal(SIGINT, OnSignal);
+  signal(SIGTERM, OnSignal);
+  size_t reported = 0;
+  while (!g_stop.load()) {
+    (*bridge)->WaitForEpisodes(static_cast<int>(reported) + 1, absl::Milliseconds(200));
+    const std::vector<sim::SimEpisode> done = (*bridge)->finished_episodes();
+    for (; reported < done.size(); ++reported) {
+      const sim::SimEpisode& e = done[reported];
+      std::printf(
+          "episode %zu seed %llu: reward %.1f, %d steps, %llu targets, %d sessions, "
+          "%llu watchdog holds\n",
+          reported, static_cast<unsigned long long>(e.seed), e.reward, e.length,
+          static_cast<unsigned long long>(e.targets), e.sessions,
+          static_cast<unsigned long long>(e.watchdog_holds));
+      std::fflush(stdout);
+    }
+    if (static_cast<int>(reported) >= episodes) break;
+  }
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
+  std::vector<sim::EpisodeResult> results;
+  for (const sim::SimEpisode& e : (*bridge)->finished_episodes()) {
+    results.push_back(
+        {.seed = e.seed, .final_reward = e.reward, .length = e.length, .latencies_ms = {}});
+  }
+  if (!results.empty()) {
+    std::printf(
+        "\n%s\n",
+        sim::FormatTable("diffclone_robot via RobotBridge", sim::Summarize(results)).c_str());
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -230,16 +311,19 @@ int main(int argc, char** argv) {
       "The MuJoCo pouring simulation.\n"
       "  diffclone_sim record --episodes N --seed S --out DIR\n"
       "  diffclone_sim eval (--expert | --server HOST:PORT) [--episodes 25] [--seed 0]\n"
-      "      [--execute_steps 8] [--ask_early_steps 0] [--json OUT] [--video OUT.mp4]");
+      "      [--execute_steps 8] [--ask_early_steps 0] [--json OUT] [--video OUT.mp4]\n"
+      "  diffclone_sim bridge [--listen 0.0.0.0:50061] [--episodes 3] [--seed 0] [--realtime]\n"
+      "      the simulated Panda as a RobotBridge for diffclone_robot; exits after --episodes");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    return Fail("give one command, record or eval (see --help)");
+    return Fail("give one command, record, eval or bridge (see --help)");
   }
   const std::string command = args[1];
-  if (command != "record" && command != "eval") {
-    return Fail(absl::StrCat("unknown command '", command, "': record or eval"));
+  if (command != "record" && command != "eval" && command != "bridge") {
+    return Fail(absl::StrCat("unknown command '", command, "': record, eval or bridge"));
   }
   if (absl::GetFlag(FLAGS_episodes) < 1) return Fail("--episodes must be >= 1");
+  if (command == "bridge") return Bridge();
   auto env = sim::PourEnv::Create(
       {.scene = absl::GetFlag(FLAGS_scene), .horizon = absl::GetFlag(FLAGS_horizon)});
   if (!env.ok()) return Fail(std::string(env.status().message()));

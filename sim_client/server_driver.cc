@@ -18,32 +18,35 @@ absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
     return absl::FailedPreconditionError(
         absl::StrCat("model ", model, " has no image encoder; the simulation sends images"));
   }
-  auto driver = std::unique_ptr<ServerDriver>(new ServerDriver());
+  const int horizon = info->horizon();
+  const int execute_steps =
+      options.execute_steps > 0 ? options.execute_steps : info->execute_steps();
+  if (execute_steps < 1 || execute_steps > horizon) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "execute_steps ", execute_steps, " must be in [1, ", horizon, "], the model's horizon"));
+  }
+  if (options.ask_early_steps < 0 || options.ask_early_steps >= execute_steps ||
+      options.ask_early_steps + execute_steps > horizon) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "ask_early_steps ", options.ask_early_steps, " must be below execute_steps (",
+        execute_steps, ") and leave execute_steps rows of the horizon (", horizon, ") after it"));
+  }
+  absl::StatusOr<client::ChunkExecutor> executor =
+      client::ChunkExecutor::Create({.execute_steps = execute_steps,
+                                     .ask_ahead_steps = options.ask_early_steps,
+                                     .blend_steps = options.blend_steps});
+  if (!executor.ok()) return executor.status();
+  auto driver = std::unique_ptr<ServerDriver>(new ServerDriver(*std::move(executor)));
   driver->client_ = client;
   driver->renderer_ = renderer;
   driver->options_ = options;
-  driver->horizon_ = info->horizon();
-  driver->execute_steps_ =
-      options.execute_steps > 0 ? options.execute_steps : info->execute_steps();
-  if (driver->execute_steps_ < 1 || driver->execute_steps_ > driver->horizon_) {
-    return absl::InvalidArgumentError(absl::StrCat("execute_steps ", driver->execute_steps_,
-                                                   " must be in [1, ", driver->horizon_,
-                                                   "], the model's horizon"));
-  }
-  if (options.ask_early_steps < 0 || options.ask_early_steps >= driver->execute_steps_ ||
-      options.ask_early_steps + driver->execute_steps_ > driver->horizon_) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("ask_early_steps ", options.ask_early_steps, " must be below execute_steps (",
-                     driver->execute_steps_, ") and leave execute_steps rows of the horizon (",
-                     driver->horizon_, ") after it"));
-  }
+  driver->horizon_ = horizon;
+  driver->execute_steps_ = execute_steps;
   return driver;
 }
 
 absl::Status ServerDriver::Begin(PourEnv&) {
-  queue_.clear();
-  if (pending_.valid()) (void)pending_.get();  // A call left over from an aborted episode.
-  steps_since_ask_ = 0;
+  executor_.Reset();  // Waits for a call left over from an aborted episode.
   latencies_ms_.clear();
   return absl::OkStatus();
 }
@@ -55,39 +58,27 @@ absl::Status ServerDriver::Ask(PourEnv& env) {
   client::Observation request;
   request.joint_positions = observation.joint_positions;
   request.image = client::RgbImageView{frame->width, frame->height, frame->rgb};
-  pending_ = client_->ActAsync(request);  // Copies the image before it returns.
-  steps_since_ask_ = 0;
+  executor_.Submit(env.steps(), client_->ActAsync(request));  // Copies the image.
   return absl::OkStatus();
 }
 
 absl::StatusOr<ArmPose> ServerDriver::Act(PourEnv& env) {
-  if (queue_.empty()) {
-    if (!pending_.valid()) {
-      if (absl::Status s = Ask(env); !s.ok()) return s;
-    }
-    absl::StatusOr<client::ActionChunk> chunk = pending_.get();
-    if (!chunk.ok()) return chunk.status();
-    latencies_ms_.push_back(chunk->latency_ms);
-    if (chunk->horizon < steps_since_ask_ + execute_steps_ || chunk->action_dim != kArmJoints) {
-      return absl::InternalError(absl::StrCat("the server sent a ", chunk->horizon, " x ",
-                                              chunk->action_dim, " chunk; expected ", horizon_,
-                                              " x ", kArmJoints));
-    }
-    // Rows before steps_since_ask_ were meant for steps the arm has already taken.
-    for (int row = steps_since_ask_; row < steps_since_ask_ + execute_steps_; ++row) {
-      ArmPose q;
-      for (int j = 0; j < kArmJoints; ++j) q[j] = chunk->at(row, j);
-      queue_.push_back(q);
-    }
-  }
-  if (options_.ask_early_steps > 0 && !pending_.valid() &&
-      static_cast<int>(queue_.size()) == options_.ask_early_steps) {
+  const int64_t tick = env.steps();
+  if (executor_.WantsObservation(tick)) {
     if (absl::Status s = Ask(env); !s.ok()) return s;
   }
-  const ArmPose targets = queue_.front();
-  queue_.pop_front();
-  ++steps_since_ask_;
-  return targets;
+  // Simulated time waits for the chunk: the evaluation measures the policy, not this CPU.
+  absl::StatusOr<client::TickTarget> next = executor_.Tick(tick, absl::InfiniteDuration());
+  if (!next.ok()) return next.status();
+  if (next->call_latency_ms.has_value()) latencies_ms_.push_back(*next->call_latency_ms);
+  if (!next->target.has_value() || next->target->size() != kArmJoints) {
+    return absl::InternalError(absl::StrCat(
+        "the server's chunk has no ", kArmJoints, "-joint row for step ", tick,
+        next->target.has_value() ? absl::StrCat(" (rows of ", next->target->size(), ")") : ""));
+  }
+  ArmPose q;
+  for (int j = 0; j < kArmJoints; ++j) q[j] = (*next->target)[j];
+  return q;
 }
 
 std::vector<double> ServerDriver::TakeLatenciesMs() { return std::move(latencies_ms_); }

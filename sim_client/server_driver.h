@@ -1,17 +1,17 @@
 // The robot's loop through the policy server: render the camera, send the image and the joint
 // positions, execute the first execute_steps targets of the chunk, ask again (receding
-// horizon). Simulated time stands still while a call is in flight, unless the driver asks
-// early: then the next call goes out `ask_early_steps` before the current chunk runs out, the
-// arm keeps moving meanwhile, and the new chunk is entered at the row that matches the steps
-// gone by since its observation, as a real robot must.
+// horizon), with client::ChunkExecutor as diffclone_robot does. Simulated time stands still
+// while a call is in flight, unless the driver asks early: then the next call goes out
+// `ask_early_steps` before the current chunk runs out, the arm keeps moving meanwhile, and the
+// new chunk is entered at the row that matches the steps gone by since its observation, as a
+// real robot must.
 #ifndef DIFFCLONE_SIM_CLIENT_SERVER_DRIVER_H_
 #define DIFFCLONE_SIM_CLIENT_SERVER_DRIVER_H_
 
-#include <deque>
-#include <future>
 #include <string>
 #include <vector>
 
+#include "client/chunk_executor.h"
 #include "client/policy_client.h"
 #include "sim_client/episode.h"
 #include "sim_client/renderer.h"
@@ -21,6 +21,7 @@ namespace diffclone::sim {
 struct ServerDriverOptions {
   int execute_steps = 0;    // Rows executed per chunk; 0: the model's own (ModelInfo).
   int ask_early_steps = 0;  // 0: ask when the chunk is used up.
+  int blend_steps = 0;      // Ticks over which a new chunk takes over (ChunkExecutor).
   std::string camera = "newerview";
 };
 
@@ -40,16 +41,14 @@ class ServerDriver : public Driver {
   int horizon() const { return horizon_; }
 
  private:
-  ServerDriver() = default;
-  absl::Status Ask(PourEnv& env);  // Sends the current observation; the reply is pending_.
+  explicit ServerDriver(client::ChunkExecutor executor) : executor_(std::move(executor)) {}
+  absl::Status Ask(PourEnv& env);  // Sends the current observation to the executor.
 
   client::PolicyClient* client_ = nullptr;
   OffscreenRenderer* renderer_ = nullptr;
   ServerDriverOptions options_;
   int execute_steps_ = 0, horizon_ = 0;
-  std::deque<ArmPose> queue_;  // Targets left of the current chunk.
-  std::future<absl::StatusOr<client::ActionChunk>> pending_;
-  int steps_since_ask_ = 0;  // Control steps taken since pending_'s observation.
+  client::ChunkExecutor executor_;
   std::vector<double> latencies_ms_;
 };
 

@@ -23,6 +23,11 @@ set(DIFFCLONE_TEST_LIBS_sim_eval_test diffclone_sim_tools diffclone_server_core)
 set(DIFFCLONE_TEST_LIBS_server_test diffclone_server_core diffclone_loadgen_core PkgConfig::HTTPLIB)
 set(DIFFCLONE_TEST_LIBS_baselines_server_test diffclone_server_core)
 set(DIFFCLONE_TEST_LIBS_policy_client_test diffclone_client_lib diffclone_server_core)
+set(DIFFCLONE_TEST_LIBS_dataset_test diffclone_dataset)
+set(DIFFCLONE_TEST_LIBS_chunk_executor_test diffclone_client_lib)
+set(DIFFCLONE_TEST_LIBS_camera_test diffclone_camera)
+set(DIFFCLONE_TEST_LIBS_tls_test diffclone_client_lib diffclone_server_core)
+set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge diffclone_server_core)
 
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
 file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
@@ -43,6 +48,7 @@ endforeach()
 # Tests that run the programs themselves.
 add_dependencies(server_test diffclone_infer diffclone_server)
 add_dependencies(sim_eval_test diffclone_sim)
+add_dependencies(robot_test diffclone_robot diffclone_sim)
 
 # The training pipeline end to end, small: record, train, export, serve, evaluate.
 add_test(NAME training_smoke_test

@@ -297,6 +297,141 @@ TEST_F(PolicyClientTest, ActAsyncMayOutliveTheClient) {
   EXPECT_EQ(chunk->actions.size(), 16u * 7u);
 }
 
+TEST_F(PolicyClientTest, EncodedImagesAreSentForTheServerToDecode) {
+  std::unique_ptr<PolicyClient> client = NewClient(Options());
+  ASSERT_NE(client, nullptr);
+  const std::string jpeg = diffclone::testing::ReadFile(std::string(DIFFCLONE_SOURCE_DIR) +
+                                                        "/tests/data/sim/pour_frame.jpg");
+  ASSERT_FALSE(jpeg.empty());
+  auto bytes = [](const std::string& s) {
+    return std::span<const uint8_t>(reinterpret_cast<const uint8_t*>(s.data()), s.size());
+  };
+  absl::StatusOr<ActionChunk> chunk =
+      client->Act({.joint_positions = joints_, .encoded_image = bytes(jpeg)});
+  ASSERT_TRUE(chunk.ok()) << chunk.status();
+  EXPECT_EQ(chunk->actions.size(), 16u * 7u);
+  const std::string garbage = "\xff\xd8 not really a JPEG";
+  chunk = client->Act({.joint_positions = joints_, .encoded_image = bytes(garbage)});
+  EXPECT_EQ(chunk.status().code(), absl::StatusCode::kInvalidArgument) << chunk.status();
+  EXPECT_THAT(chunk.status().message(), HasSubstr("observation.image"));
+}
+
+// A Control stream answers in order what Act answers, with seeds in call order.
+TEST_F(PolicyClientTest, ControlStreamGivesWhatActGivesInOrder) {
+  std::unique_ptr<PolicyClient> act_client = NewClient(Options(42));
+  std::unique_ptr<PolicyClient> stream_client = NewClient(Options(42));
+  ASSERT_NE(act_client, nullptr);
+  ASSERT_NE(stream_client, nullptr);
+  std::vector<absl::StatusOr<ActionChunk>> expected;
+  for (int i = 0; i < 3; ++i) expected.push_back(act_client->Act(Obs()));
+  std::unique_ptr<ControlStream> stream = stream_client->OpenControl();
+  std::vector<std::future<absl::StatusOr<ActionChunk>>> futures;
+  for (int i = 0; i < 3; ++i) futures.push_back(stream->Send(Obs()));  // All in flight at once.
+  std::fill(pixels_.begin(), pixels_.end(), 0);                        // Send copied them.
+  for (int i = 0; i < 3; ++i) {
+    absl::StatusOr<ActionChunk> got = futures[i].get();
+    ASSERT_TRUE(got.ok()) << got.status();
+    ASSERT_TRUE(expected[i].ok());
+    EXPECT_EQ(got->seed, 42u + i);
+    EXPECT_GT(got->latency_ms, 0);
+    EXPECT_LE(diffclone::testing::MaxRelativeError(got->actions, expected[i]->actions), 1e-5);
+  }
+  EXPECT_EQ(stream->streams_opened(), 1);
+}
+
+// The server refuses a request by ending the stream; the next Send opens a new one.
+TEST_F(PolicyClientTest, ControlStreamCarriesOnAfterARefusedRequest) {
+  std::unique_ptr<PolicyClient> client = NewClient(Options());
+  ASSERT_NE(client, nullptr);
+  std::unique_ptr<ControlStream> stream = client->OpenControl();
+  std::vector<double> short_joints = {0.1, 0.2};
+  absl::StatusOr<ActionChunk> refused =
+      stream->Send({.joint_positions = short_joints, .image = RgbImageView{64, 48, pixels_}}).get();
+  EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument) << refused.status();
+  EXPECT_THAT(refused.status().message(), HasSubstr("observation.joint_positions"));
+  absl::StatusOr<ActionChunk> next = stream->Send(Obs()).get();
+  ASSERT_TRUE(next.ok()) << next.status();
+  EXPECT_EQ(stream->streams_opened(), 2);
+}
+
+// A robot's stream survives the server being restarted under it.
+TEST(ControlStreamTest, ReopensWhenTheServerComesBack) {
+  DeadPort reserved;
+  const int port = reserved.port();
+  reserved.Release();
+  auto start = [&] {
+    server::ServerOptions options;
+    options.weights = {TinyModel()};
+    options.host = "127.0.0.1";
+    options.port = port;
+    options.metrics_port = -1;
+    absl::StatusOr<std::unique_ptr<server::PolicyServer>> s = server::PolicyServer::Start(options);
+    EXPECT_TRUE(s.ok()) << s.status();
+    return s.ok() ? *std::move(s) : nullptr;
+  };
+  std::unique_ptr<server::PolicyServer> server = start();
+  ASSERT_NE(server, nullptr);
+  auto client = PolicyClient::Create({.target = absl::StrCat("127.0.0.1:", port),
+                                      .scheduler = "ddim",
+                                      .num_inference_steps = 2,
+                                      .timeout = absl::Seconds(30)});
+  ASSERT_TRUE(client.ok());
+  std::unique_ptr<ControlStream> stream = (*client)->OpenControl();
+  std::vector<double> joints = TestJoints();
+  std::vector<uint8_t> pixels = TestPixels();
+  const Observation obs{.joint_positions = joints, .image = RgbImageView{64, 48, pixels}};
+  ASSERT_TRUE(stream->Send(obs).get().ok());
+  server->Drain(absl::Milliseconds(100));
+  server.reset();
+  absl::StatusOr<ActionChunk> lost = stream->Send(obs).get();
+  EXPECT_EQ(lost.status().code(), absl::StatusCode::kUnavailable) << lost.status();
+  server = start();
+  ASSERT_NE(server, nullptr);
+  absl::StatusOr<ActionChunk> back = absl::UnavailableError("not tried");
+  for (int i = 0; i < 100 && !back.ok(); ++i) {
+    back = stream->Send(obs).get();
+    if (!back.ok()) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_GE(stream->streams_opened(), 3);
+}
+
+// A Control service that reads requests and never answers.
+class SilentControl final : public v1::Policy::Service {
+ public:
+  grpc::Status Control(grpc::ServerContext* context,
+                       grpc::ServerReaderWriter<v1::ActResponse, v1::ActRequest>* stream) override {
+    for (v1::ActRequest request; stream->Read(&request);) {
+    }
+    return context->IsCancelled() ? grpc::Status::CANCELLED : grpc::Status::OK;
+  }
+};
+
+TEST(ControlStreamTest, ARequestNotAnsweredInTimeIsDeadlineExceeded) {
+  SilentControl service;
+  int port = 0;
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  builder.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  auto client = PolicyClient::Create(
+      {.target = absl::StrCat("127.0.0.1:", port), .timeout = absl::Milliseconds(300)});
+  ASSERT_TRUE(client.ok());
+  std::unique_ptr<ControlStream> stream = (*client)->OpenControl();
+  std::vector<double> joints = TestJoints();
+  std::vector<uint8_t> pixels = TestPixels();
+  const auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<ActionChunk> chunk =
+      stream->Send({.joint_positions = joints, .image = RgbImageView{64, 48, pixels}}).get();
+  const double waited =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  EXPECT_EQ(chunk.status().code(), absl::StatusCode::kDeadlineExceeded) << chunk.status();
+  EXPECT_GE(waited, 0.25);
+  EXPECT_LT(waited, 10.0);
+  stream.reset();
+  server->Shutdown(std::chrono::system_clock::now());
+}
+
 TEST_F(PolicyClientTest, WrongJointCountIsInvalidArgumentNamingTheField) {
   std::unique_ptr<PolicyClient> client = NewClient(Options());
   ASSERT_NE(client, nullptr);

@@ -22,6 +22,8 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
+#include "client/tls.h"
+#include "client/tls_flags.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 
@@ -38,7 +40,6 @@ ABSL_FLAG(int, steps, 0, "act: denoising steps (default: the model's).");
 ABSL_FLAG(int, samples, 1, "act: action chunks to sample.");
 ABSL_FLAG(std::optional<uint64_t>, seed, std::nullopt,
           "act: seed of the sampling noise (default: the server draws one and reports it).");
-
 namespace {
 
 namespace v1 = diffclone::v1;
@@ -174,13 +175,17 @@ int main(int argc, char** argv) {
       "  diffclone_client info   [--target HOST:PORT]                    loaded models (JSON)\n"
       "  diffclone_client act    [--target HOST:PORT] [--image F] [--joints j1,...]\n"
       "      [--scheduler ddpm|ddim] [--steps N] [--samples N] [--seed S]\n"
+      "TLS: --tls_ca CA.pem [--tls_server_name NAME]; mutual TLS adds --tls_cert and --tls_key.\n"
       "act prints {\"actions\": [[action_dim floats] x horizon], ...}; without --image it sends\n"
       "a zero embedding. Exit codes: 0 ok, 1 the call failed (or NOT_SERVING), 2 bad usage.");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) return Fail("give one command: health, info or act (see --help)", 2);
   const std::string command = args[1];
-  auto channel =
-      grpc::CreateChannel(absl::GetFlag(FLAGS_target), grpc::InsecureChannelCredentials());
+  const diffclone::client::ClientTlsOptions tls = diffclone::client::TlsOptionsFromFlags();
+  absl::StatusOr<std::shared_ptr<grpc::Channel>> made =
+      diffclone::client::MakeChannel(absl::GetFlag(FLAGS_target), tls);
+  if (!made.ok()) return Fail(std::string(made.status().message()), 2);
+  const std::shared_ptr<grpc::Channel>& channel = *made;
   if (command == "health") return Health(channel);
   auto stub = v1::Policy::NewStub(channel);
   if (command == "info") return Info(*stub);

@@ -98,6 +98,19 @@ class TotoPickleTest(unittest.TestCase):
             with self.assertRaisesRegex(demos.DemoError, "refusing to unpickle"):
                 demos.load_toto_pickle(path)
 
+    def test_every_pickle_protocol_numpy_writes_reads_the_same(self):
+        # The C++ reader's fixtures (tests/data/toto, model/python/tools/make_toto_fixtures.py):
+        # the same dataset under protocols 2, 4 and 5.
+        root = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "toto")
+        loaded = {p: demos.load_toto_pickle(os.path.join(root, f"toto_p{p}.pkl")) for p in (2, 4, 5)}
+        for p in (2, 5):
+            self.assertEqual(len(loaded[p]), len(loaded[4]))
+            for a, b in zip(loaded[p], loaded[4]):
+                np.testing.assert_array_equal(a.joints, b.joints)
+                np.testing.assert_array_equal(a.actions, b.actions)
+                np.testing.assert_array_equal(a.rewards, b.rewards)
+                self.assertEqual(a.frame_paths, b.frame_paths)
+
     def test_missing_keys_are_named(self):
         with tempfile.TemporaryDirectory() as root:
             path = os.path.join(root, "bad.pkl")

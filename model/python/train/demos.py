@@ -93,6 +93,10 @@ class _ArraysOnlyUnpickler(pickle.Unpickler):
         ("numpy.core.multiarray", "_reconstruct"), ("numpy", "ndarray"), ("numpy", "dtype"),
         ("numpy.core.multiarray", "scalar"), ("builtins", "list"), ("builtins", "dict"),
         ("collections", "OrderedDict"),
+        # What numpy's pickles use under protocols 2 and 5: bytes rebuilt from latin-1 text,
+        # and arrays rebuilt from an in-band buffer. Both build data; neither runs anything.
+        ("_codecs", "encode"), ("builtins", "bytes"), ("__builtin__", "bytes"),
+        ("numpy.core.numeric", "_frombuffer"),
     }
 
     def find_class(self, module, name):

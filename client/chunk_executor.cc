@@ -1,0 +1,184 @@
+#include "client/chunk_executor.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+
+#include "absl/strings/str_cat.h"
+
+namespace diffclone::client {
+
+namespace {
+
+constexpr int kLatencyWindow = 8;    // Calls the adaptive ask-ahead looks back over.
+constexpr int kInitialAskAhead = 2;  // Before any latency is known.
+
+bool Ready(const std::future<absl::StatusOr<ActionChunk>>& call, absl::Duration wait) {
+  if (wait == absl::InfiniteDuration()) {
+    call.wait();
+    return true;
+  }
+  return call.wait_for(absl::ToChronoNanoseconds(std::max(wait, absl::ZeroDuration()))) ==
+         std::future_status::ready;
+}
+
+}  // namespace
+
+const char* TargetSourceName(TargetSource source) {
+  switch (source) {
+    case TargetSource::kChunk:
+      return "chunk";
+    case TargetSource::kBlend:
+      return "blend";
+    case TargetSource::kOverrun:
+      return "overrun";
+    case TargetSource::kNone:
+      return "hold";
+  }
+  return "?";
+}
+
+absl::StatusOr<ChunkExecutor> ChunkExecutor::Create(const ChunkExecutorOptions& options) {
+  if (options.execute_steps < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("execute_steps: ", options.execute_steps, " is negative"));
+  }
+  if (options.ask_ahead_steps < -1) {
+    return absl::InvalidArgumentError(absl::StrCat("ask_ahead_steps: ", options.ask_ahead_steps,
+                                                   " is neither -1 (adaptive) nor >= 0"));
+  }
+  if (options.ask_ahead_steps == -1 && options.tick_period <= absl::ZeroDuration()) {
+    return absl::InvalidArgumentError(
+        "tick_period: the adaptive ask-ahead (ask_ahead_steps -1) needs the control period");
+  }
+  if (options.blend_steps < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("blend_steps: ", options.blend_steps, " is negative"));
+  }
+  return ChunkExecutor(options);
+}
+
+std::vector<double> ChunkExecutor::Chunk::Row(int64_t tick) const {
+  const int64_t row = std::clamp<int64_t>(tick - tick0, 0, horizon - 1);
+  std::vector<double> q(action_dim);
+  for (int j = 0; j < action_dim; ++j) q[j] = actions[row * action_dim + j];
+  return q;
+}
+
+void ChunkExecutor::Reset() {
+  if (pending_.valid()) (void)pending_.get();
+  current_.reset();
+  next_.reset();
+  previous_.reset();
+  next_chunk_id_ = 0;
+  latencies_ms_.clear();
+}
+
+int ChunkExecutor::ask_ahead_steps() const {
+  int ahead = options_.ask_ahead_steps;
+  if (ahead == -1) {
+    ahead = kInitialAskAhead;
+    if (!latencies_ms_.empty()) {
+      // The slowest recent call, plus the tick in which the answer is picked up.
+      const double worst = *std::max_element(latencies_ms_.begin(), latencies_ms_.end());
+      ahead = static_cast<int>(std::ceil(worst / absl::ToDoubleMilliseconds(options_.tick_period)));
+      ahead += 1;
+    }
+  }
+  if (current_.has_value()) {
+    // The next chunk enters at about row `ahead` and needs its execute_steps after it, and
+    // asking before the current chunk has started is pointless.
+    ahead = std::min({ahead, current_->horizon - current_->execute, current_->execute - 1});
+  }
+  return std::max(ahead, 0);
+}
+
+bool ChunkExecutor::PlannedRowsLeft(int64_t tick) const {
+  return current_.has_value() && tick - current_->tick0 < current_->execute_end;
+}
+
+bool ChunkExecutor::WantsObservation(int64_t tick) const {
+  if (pending_.valid() || next_.has_value()) return false;
+  if (!current_.has_value()) return true;
+  return current_->execute_end - (tick - current_->tick0) <= ask_ahead_steps();
+}
+
+void ChunkExecutor::Submit(int64_t tick, std::future<absl::StatusOr<ActionChunk>> call) {
+  pending_ = std::move(call);
+  pending_tick_ = tick;
+  pending_since_ = absl::Now();
+}
+
+bool ChunkExecutor::Receive(absl::StatusOr<ActionChunk> result, absl::Status* status) {
+  if (!result.ok()) {
+    *status = result.status();
+    return false;
+  }
+  latencies_ms_.push_back(result->latency_ms);
+  if (latencies_ms_.size() > kLatencyWindow) latencies_ms_.pop_front();
+  Chunk chunk;
+  chunk.id = next_chunk_id_++;
+  chunk.tick0 = pending_tick_;
+  chunk.horizon = result->horizon;
+  chunk.action_dim = result->action_dim;
+  chunk.execute = options_.execute_steps > 0 ? options_.execute_steps : result->execute_steps;
+  chunk.actions = std::move(result->actions);
+  next_ = std::move(chunk);
+  *status = absl::OkStatus();
+  return true;
+}
+
+void ChunkExecutor::SwitchToNext(int64_t tick) {
+  Chunk chunk = *std::move(next_);
+  next_.reset();
+  if (!chunk.has_row(tick)) return;  // So late that its whole horizon is in the past.
+  // Its planned rows start at the row for this tick (the ones before were for ticks gone by).
+  const int entry = static_cast<int>(tick - chunk.tick0);
+  chunk.execute_end = std::min(chunk.horizon, entry + chunk.execute);
+  if (options_.blend_steps > 0 && current_.has_value()) {
+    previous_ = std::move(current_);
+    blend_start_ = tick;
+  }
+  current_ = std::move(chunk);
+}
+
+absl::StatusOr<TickTarget> ChunkExecutor::Tick(int64_t tick, absl::Duration wait) {
+  TickTarget out;
+  auto collect = [&](absl::Duration how_long) {
+    if (!pending_.valid() || !Ready(pending_, how_long)) return;
+    const double waited_ms = absl::ToDoubleMilliseconds(absl::Now() - pending_since_);
+    absl::StatusOr<ActionChunk> result = pending_.get();
+    out.call_latency_ms = result.ok() ? result->latency_ms : waited_ms;
+    Receive(std::move(result), &out.call_status);
+  };
+  collect(absl::ZeroDuration());
+  if (!PlannedRowsLeft(tick)) {
+    if (!next_.has_value() && wait > absl::ZeroDuration()) {
+      collect(wait);
+      if (!out.call_status.ok()) return out.call_status;
+    }
+    if (next_.has_value()) SwitchToNext(tick);
+  }
+  if (!current_.has_value() || !current_->has_row(tick)) return out;  // Hold.
+
+  out.chunk = current_->id;
+  out.row = static_cast<int>(tick - current_->tick0);
+  out.source = out.row < current_->execute_end ? TargetSource::kChunk : TargetSource::kOverrun;
+  std::vector<double> q = current_->Row(tick);
+  if (previous_.has_value()) {
+    const int64_t into = tick - blend_start_;
+    if (into >= 0 && into < options_.blend_steps) {
+      // The old chunk's row for this tick (its last one if its horizon has run out).
+      const std::vector<double> old = previous_->Row(tick);
+      const double w = static_cast<double>(into + 1) / (options_.blend_steps + 1);
+      for (size_t j = 0; j < q.size() && j < old.size(); ++j) q[j] = (1 - w) * old[j] + w * q[j];
+      out.source = TargetSource::kBlend;
+    } else {
+      previous_.reset();
+    }
+  }
+  out.target = std::move(q);
+  return out;
+}
+
+}  // namespace diffclone::client

@@ -1,0 +1,120 @@
+// ChunkExecutor: turns a stream of action chunks into one joint target per control tick, the
+// receding-horizon way (docs/api.md "Executing chunks"). The simulation's closed loop and
+// diffclone_robot share it.
+//
+// A chunk answers an observation taken at some tick t0; its row r is the target for tick
+// t0 + r. The executor runs execute_steps rows of each chunk and then switches to the next
+// one, entering it at the row for the current tick (rows for ticks already gone are skipped).
+// To hide the server's latency it asks for the next chunk ask-ahead ticks before the current
+// one's rows run out, so on time it arrives before it is needed. When it is late anyway:
+//   - with a wait (the simulation, whose time stands still during the call) Tick blocks;
+//   - without (a real robot) the executor keeps following the current chunk past
+//     execute_steps, its own prediction for those ticks, and when the chunk's horizon is used
+//     up it has no target: the caller holds the last one.
+// With blend_steps > 0 the first ticks of a new chunk are a linear blend from the old chunk's
+// rows to the new one's, which takes the step out of a switch between two samples.
+//
+// Not thread-safe: one control loop drives it.
+#ifndef DIFFCLONE_CLIENT_CHUNK_EXECUTOR_H_
+#define DIFFCLONE_CLIENT_CHUNK_EXECUTOR_H_
+
+#include <cstdint>
+#include <deque>
+#include <future>
+#include <optional>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "client/policy_client.h"
+
+namespace diffclone::client {
+
+struct ChunkExecutorOptions {
+  int execute_steps = 0;  // Rows run per chunk; 0: each chunk's own execute_steps.
+  // Ticks before the current chunk's execute_steps run out at which the next call goes out.
+  // -1: adapt to the measured latency (needs tick_period); 0: ask when they have run out.
+  int ask_ahead_steps = 0;
+  int blend_steps = 0;  // Ticks over which a new chunk takes over from the old one.
+  // The control period, for ask_ahead_steps = -1.
+  absl::Duration tick_period = absl::ZeroDuration();
+};
+
+// Where a tick's target came from.
+enum class TargetSource {
+  kChunk,    // A row of the current chunk within its execute_steps.
+  kBlend,    // A blend of the old and the new chunk.
+  kOverrun,  // A row past execute_steps: the next chunk was late.
+  kNone,     // No row for this tick: hold.
+};
+const char* TargetSourceName(TargetSource source);
+
+struct TickTarget {
+  std::optional<std::vector<double>> target;  // Empty with kNone.
+  TargetSource source = TargetSource::kNone;
+  int64_t chunk = -1;  // Which chunk (counting from 0 since Reset), -1 with kNone.
+  int row = -1;        // Its row for this tick.
+  // A call that finished in this tick: its error (the executor drops the call and asks again
+  // when next it wants a chunk), or OK.
+  absl::Status call_status;
+  std::optional<double> call_latency_ms;  // Set when a call finished in this tick.
+};
+
+class ChunkExecutor {
+ public:
+  // INVALID_ARGUMENT names the option that does not make sense.
+  static absl::StatusOr<ChunkExecutor> Create(const ChunkExecutorOptions& options);
+
+  // Forgets chunks and calls (a new episode). A call in flight is waited for and dropped.
+  void Reset();
+
+  // Whether the caller should send an observation taken at this tick: no call is in flight
+  // and the current chunk has no more than ask-ahead rows of its execute_steps left (or there
+  // is no chunk).
+  bool WantsObservation(int64_t tick) const;
+  // The call for the observation taken at `tick`.
+  void Submit(int64_t tick, std::future<absl::StatusOr<ActionChunk>> call);
+
+  // The target for `tick` (ticks increase; ticks may be skipped when the caller overran).
+  // `wait` bounds how long to block for a call in flight when a chunk is due and none has
+  // arrived; a call that fails is reported in call_status. With a wait, a failed call is an
+  // error of Tick itself (there is nothing to wait for any more).
+  absl::StatusOr<TickTarget> Tick(int64_t tick, absl::Duration wait = absl::ZeroDuration());
+
+  bool call_in_flight() const { return pending_.valid(); }
+  int ask_ahead_steps() const;  // The one in use now.
+  int64_t chunks_received() const { return next_chunk_id_; }
+  const ChunkExecutorOptions& options() const { return options_; }
+
+ private:
+  struct Chunk {
+    int64_t id = -1;
+    int64_t tick0 = 0;  // The tick of its observation: row r is for tick0 + r.
+    int horizon = 0, action_dim = 0;
+    int execute = 0;      // Rows it runs for (the option, or its own execute_steps).
+    int execute_end = 0;  // Rows below this are its planned ones: entry + execute, capped.
+    std::vector<float> actions;
+    bool has_row(int64_t tick) const { return tick >= tick0 && tick - tick0 < horizon; }
+    std::vector<double> Row(int64_t tick) const;
+  };
+
+  explicit ChunkExecutor(const ChunkExecutorOptions& options) : options_(options) {}
+  // Takes a finished call's chunk as the next one; false (with `status`) when it failed.
+  bool Receive(absl::StatusOr<ActionChunk> result, absl::Status* status);
+  bool PlannedRowsLeft(int64_t tick) const;  // The current chunk's execute_steps not used up.
+  void SwitchToNext(int64_t tick);
+
+  ChunkExecutorOptions options_;
+  std::optional<Chunk> current_, next_, previous_;  // previous_: blending away from it.
+  int64_t blend_start_ = 0;
+  std::future<absl::StatusOr<ActionChunk>> pending_;
+  int64_t pending_tick_ = 0;
+  absl::Time pending_since_;
+  int64_t next_chunk_id_ = 0;
+  std::deque<double> latencies_ms_;  // The last calls', for the adaptive ask-ahead.
+};
+
+}  // namespace diffclone::client
+
+#endif  // DIFFCLONE_CLIENT_CHUNK_EXECUTOR_H_

@@ -1,0 +1,158 @@
+// The simulation's recordings (sim_client/demo_recorder.cc writes them), read as demos.py's
+// load_sim_demos does.
+#include <climits>
+#include <cmath>
+#include <filesystem>
+
+#include <nlohmann/json.hpp>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "client/dataset/dataset.h"
+#include "client/dataset/npy_reader.h"
+#include "client/dataset/read_file.h"
+
+namespace diffclone::dataset {
+namespace {
+
+using json = nlohmann::json;
+namespace fs = std::filesystem;
+
+constexpr char kIndexFormat[] = "diffclone-sim-demonstrations";
+
+absl::Status Bad(const std::string& where, absl::string_view what) {
+  return absl::InvalidArgumentError(absl::StrCat(where, ": ", what));
+}
+
+// int(object[key]) as Python computes it: an integer, or a float truncated toward zero.
+absl::StatusOr<int64_t> IntField(const json& object, const char* key, const std::string& where,
+                                 int64_t min = INT64_MIN, int64_t max = INT64_MAX) {
+  auto it = object.find(key);
+  if (it == object.end()) return Bad(where, absl::StrCat("no '", key, "'"));
+  int64_t value;
+  if (it->is_number_unsigned()) {
+    if (it->get<uint64_t>() > static_cast<uint64_t>(INT64_MAX)) {
+      return Bad(where, absl::StrCat("'", key, "' is out of range"));
+    }
+    value = static_cast<int64_t>(it->get<uint64_t>());
+  } else if (it->is_number_integer()) {
+    value = it->get<int64_t>();
+  } else if (it->is_number_float() && std::isfinite(it->get<double>()) &&
+             std::abs(it->get<double>()) < 9e18) {
+    value = static_cast<int64_t>(std::trunc(it->get<double>()));
+  } else {
+    return Bad(where, absl::StrCat("'", key, "' is not a number"));
+  }
+  if (value < min || value > max) {
+    return Bad(where, absl::StrCat("'", key, "' is ", value, ", outside [", min, ", ", max, "]"));
+  }
+  return value;
+}
+
+// A float32 array of shape [H] (columns < 0) or [H, columns], as demos.py's _npy checks it.
+absl::StatusOr<std::vector<float>> ReadFloat32(const std::string& path, int64_t columns,
+                                               int64_t* rows) {
+  absl::StatusOr<NpyArray> npy = ReadNpyFile(path);
+  if (!npy.ok()) return npy.status();
+  const DType float32{'<', 'f', 4};
+  const bool shape_ok =
+      columns < 0 ? npy->shape.size() == 1 : npy->shape.size() == 2 && npy->shape[1] == columns;
+  if (!(npy->dtype == float32) || !shape_ok) {
+    return Bad(path,
+               absl::StrCat("expected float32 [H", columns < 0 ? "" : absl::StrCat(", ", columns),
+                            "], got ", npy->dtype.Name(), " ", ShapeString(npy->shape)));
+  }
+  absl::StatusOr<std::vector<float>> values = ToFloats(npy->bytes());
+  if (!values.ok()) return Bad(path, values.status().message());
+  *rows = npy->shape[0];
+  return values;
+}
+
+absl::StatusOr<Trajectory> ReadTrajectory(const std::string& root, const json& entry,
+                                          const std::string& index, int joint_dim, int action_dim,
+                                          int frame_every) {
+  if (!entry.is_object() || !entry.contains("dir") || !entry["dir"].is_string()) {
+    return Bad(index, "a trajectory entry without a 'dir' string");
+  }
+  Trajectory t;
+  t.name = entry["dir"].get<std::string>();
+  t.joint_dim = joint_dim;
+  t.action_dim = action_dim;
+  const fs::path dir = fs::path(root) / t.name;  // Like os.path.join: an absolute dir wins.
+  int64_t joint_rows, action_rows, reward_rows;
+  absl::StatusOr<std::vector<float>> joints =
+      ReadFloat32((dir / "joint_positions.npy").string(), joint_dim, &joint_rows);
+  if (!joints.ok()) return joints.status();
+  absl::StatusOr<std::vector<float>> actions =
+      ReadFloat32((dir / "joint_targets.npy").string(), action_dim, &action_rows);
+  if (!actions.ok()) return actions.status();
+  absl::StatusOr<std::vector<float>> rewards =
+      ReadFloat32((dir / "rewards.npy").string(), -1, &reward_rows);
+  if (!rewards.ok()) return rewards.status();
+  absl::StatusOr<int64_t> length = IntField(entry, "length", absl::StrCat(index, ": ", t.name));
+  if (!length.ok()) return length.status();
+  if (joint_rows != *length || action_rows != *length || reward_rows != *length) {
+    return Bad(dir.string(), absl::StrCat("arrays disagree with dataset.json's length ", *length,
+                                          " (joint_positions ", joint_rows, ", joint_targets ",
+                                          action_rows, ", rewards ", reward_rows, ")"));
+  }
+  if (*length > INT_MAX) return Bad(dir.string(), "too many steps");
+  t.joints = *std::move(joints);
+  t.actions = *std::move(actions);
+  t.rewards = *std::move(rewards);
+  for (int64_t step = 0; step < *length; step += frame_every) {
+    t.frame_steps.push_back(static_cast<int>(step));
+    t.frame_paths.push_back((dir / "frames" / absl::StrFormat("%06d.jpg", step)).string());
+  }
+
+  const std::string where = absl::StrCat(index, ": ", t.name);
+  auto tank = entry.find("tank_position");
+  if (tank == entry.end() || !tank->is_array()) return Bad(where, "no 'tank_position' list");
+  for (const json& x : *tank) {
+    if (!x.is_number()) return Bad(where, "'tank_position' holds a non-number");
+    t.tank_position.push_back(x.get<float>());
+  }
+  absl::StatusOr<int64_t> seed = IntField(entry, "seed", where);
+  if (!seed.ok()) return seed.status();
+  t.seed = *seed;
+  return t;
+}
+
+}  // namespace
+
+absl::StatusOr<Dataset> LoadSimDataset(const std::string& root) {
+  const std::string index = (fs::path(root) / "dataset.json").string();
+  absl::StatusOr<std::string> text = ReadWholeFile(index);
+  if (!text.ok()) return text.status();
+  json meta;
+  try {
+    meta = json::parse(*text);
+  } catch (const json::exception& e) {
+    return Bad(index, absl::StrCat("cannot read: ", e.what()));
+  }
+  const auto version = meta.is_object() ? meta.find("version") : meta.end();
+  if (!meta.is_object() || meta.value("format", json()) != kIndexFormat || version == meta.end() ||
+      !version->is_number() || version->get<double>() != 1.0) {
+    return Bad(index, absl::StrCat("not a ", kIndexFormat, " version 1 index"));
+  }
+  absl::StatusOr<int64_t> joint_dim = IntField(meta, "joint_dim", index, 0, INT_MAX);
+  if (!joint_dim.ok()) return joint_dim.status();
+  absl::StatusOr<int64_t> action_dim = IntField(meta, "action_dim", index, 0, INT_MAX);
+  if (!action_dim.ok()) return action_dim.status();
+  absl::StatusOr<int64_t> frame_every = IntField(meta, "frame_every", index, 1, INT_MAX);
+  if (!frame_every.ok()) return frame_every.status();
+  auto entries = meta.find("trajectories");
+  if (entries == meta.end() || !entries->is_array()) return Bad(index, "no 'trajectories' list");
+
+  Dataset dataset{root, kSimFormat, {}};
+  for (const json& entry : *entries) {
+    absl::StatusOr<Trajectory> t =
+        ReadTrajectory(root, entry, index, *joint_dim, *action_dim, *frame_every);
+    if (!t.ok()) return t.status();
+    dataset.trajectories.push_back(*std::move(t));
+  }
+  return dataset;
+}
+
+}  // namespace diffclone::dataset

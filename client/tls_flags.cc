@@ -1,0 +1,31 @@
+#include "client/tls_flags.h"
+
+#include <string>
+
+#include "absl/flags/flag.h"
+
+ABSL_FLAG(bool, tls, false,
+          "TLS to the server, verified with the system's roots (any --tls_* flag also turns "
+          "TLS on).");
+ABSL_FLAG(std::string, tls_ca, "",
+          "TLS: CA certificate(s), PEM, to verify the server with. Any --tls_* flag turns TLS "
+          "on; without --tls_ca the system's roots verify the server.");
+ABSL_FLAG(std::string, tls_cert, "",
+          "Mutual TLS: this client's certificate chain, PEM, for a server run with "
+          "--tls_client_ca. Needs --tls_key.");
+ABSL_FLAG(std::string, tls_key, "", "Mutual TLS: the private key of --tls_cert, PEM, unencrypted.");
+ABSL_FLAG(std::string, tls_server_name, "",
+          "TLS: the name the server's certificate must hold, when it is not the target's host "
+          "(default: that host).");
+
+namespace diffclone::client {
+
+ClientTlsOptions TlsOptionsFromFlags() {
+  return {.use_tls = absl::GetFlag(FLAGS_tls),
+          .ca_file = absl::GetFlag(FLAGS_tls_ca),
+          .cert_file = absl::GetFlag(FLAGS_tls_cert),
+          .key_file = absl::GetFlag(FLAGS_tls_key),
+          .server_name = absl::GetFlag(FLAGS_tls_server_name)};
+}
+
+}  // namespace diffclone::client

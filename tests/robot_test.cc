@@ -1,0 +1,680 @@
+// diffclone_robot end to end on loopback: a real policy server, the simulated Panda behind its
+// real RobotBridge service, and RobotLoop (or the diffclone_robot program) between them. The
+// faults are real too: the server drained and restarted mid-run, a proxy in front of the real
+// server that answers late or with targets beyond the limits, a bridge whose frames do not
+// decode, a camera that hangs.
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+#include <gmock/gmock.h>
+#include <grpcpp/grpcpp.h>
+#include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "client/policy_client.h"
+#include "client/robot/robot_loop.h"
+#include "client/robot/safety_filter.h"
+#include "diffclone/v1/policy.grpc.pb.h"
+#include "server/policy_server.h"
+#include "sim_client/sim_robot_bridge.h"
+#include "tests/test_util.h"
+
+namespace diffclone::robot {
+namespace {
+
+namespace fs = std::filesystem;
+using sim::kArmJoints;
+using sim::kJointLower;
+using sim::kJointUpper;
+constexpr std::array<double, kArmJoints> kPrePose = sim::kPrePourPose;
+using ::testing::HasSubstr;
+
+std::string TinyModel() { return diffclone::testing::FixtureDir("tiny") + "/model.bin"; }
+std::string PourModel() { return std::string(DIFFCLONE_SOURCE_DIR) + "/models/pour.bin"; }
+
+std::string TempDir(const std::string& name) {
+  const std::string dir =
+      (fs::temp_directory_path() / absl::StrCat("diffclone_robot_test_", name, "_", ::getpid()))
+          .string();
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  return dir;
+}
+
+std::unique_ptr<server::PolicyServer> StartPolicy(const std::string& weights, int port = 0) {
+  server::ServerOptions options;
+  options.weights = {weights};
+  options.host = "127.0.0.1";
+  options.port = port;
+  options.metrics_port = -1;
+  absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
+      server::PolicyServer::Start(options);
+  EXPECT_TRUE(server.ok()) << server.status();
+  return server.ok() ? *std::move(server) : nullptr;
+}
+
+// A gRPC server on a free loopback port for `service`.
+std::unique_ptr<grpc::Server> Serve(grpc::Service* service, int* port) {
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), port);
+  builder.RegisterService(service);
+  return builder.BuildAndStart();
+}
+
+// The simulated Panda on loopback. OSMesa: EGL's device probing leaks where LeakSanitizer
+// cannot name it (tests/lsan.supp).
+struct Bridge {
+  explicit Bridge(sim::SimBridgeOptions options = {}) {
+    options.backend = sim::RenderBackend::kOsmesa;
+    absl::StatusOr<std::unique_ptr<sim::SimRobotBridge>> made =
+        sim::SimRobotBridge::Create(options);
+    EXPECT_TRUE(made.ok()) << made.status();
+    if (!made.ok()) return;
+    sim = *std::move(made);
+    server = Serve(sim.get(), &port);
+    auto c = BridgeClient::Create(absl::StrCat("127.0.0.1:", port));
+    client = *std::move(c);
+    auto i = client->GetRobotInfo(absl::Seconds(10));
+    EXPECT_TRUE(i.ok()) << i.status();
+    info = *i;
+  }
+  ~Bridge() {
+    if (server != nullptr) server->Shutdown(std::chrono::system_clock::now());
+  }
+  // Every target that reached the arm, episode after episode.
+  std::vector<std::array<double, kArmJoints>> Applied() {
+    std::vector<std::array<double, kArmJoints>> out;
+    std::vector<sim::SimEpisode> episodes = sim->finished_episodes();
+    episodes.push_back(sim->current_episode());
+    for (const sim::SimEpisode& e : episodes) {
+      out.insert(out.end(), e.applied.begin(), e.applied.end());
+    }
+    return out;
+  }
+
+  std::unique_ptr<sim::SimRobotBridge> sim;
+  std::unique_ptr<grpc::Server> server;
+  int port = 0;
+  std::unique_ptr<BridgeClient> client;
+  v1::RobotInfo info;
+};
+
+// A Policy service in front of the real server that answers Act late, or with every target
+// moved by an offset: the faults a robot must survive.
+class FaultyPolicy final : public v1::Policy::Service {
+ public:
+  FaultyPolicy(int upstream_port, absl::Duration delay, float offset)
+      : stub_(v1::Policy::NewStub(grpc::CreateChannel(absl::StrCat("127.0.0.1:", upstream_port),
+                                                      grpc::InsecureChannelCredentials()))),
+        delay_ms_(absl::ToInt64Milliseconds(delay)),
+        offset_(offset) {}
+
+  grpc::Status Act(grpc::ServerContext*, const v1::ActRequest* request,
+                   grpc::ServerWriter<v1::ActResponse>* writer) override {
+    grpc::ClientContext context;
+    auto reader = stub_->Act(&context, *request);
+    std::vector<v1::ActResponse> responses;
+    for (v1::ActResponse r; reader->Read(&r);) responses.push_back(r);
+    grpc::Status status = reader->Finish();
+    std::this_thread::sleep_for(std::chrono::milliseconds(delay_ms_.load()));
+    for (v1::ActResponse& r : responses) {
+      for (float& a : *r.mutable_actions()) a += offset_;
+      writer->Write(r);
+    }
+    return status;
+  }
+  void set_delay(absl::Duration delay) { delay_ms_ = absl::ToInt64Milliseconds(delay); }
+
+  grpc::Status GetModelInfo(grpc::ServerContext*, const v1::GetModelInfoRequest* request,
+                            v1::ModelInfo* info) override {
+    grpc::ClientContext context;
+    return stub_->GetModelInfo(&context, *request, info);
+  }
+
+ private:
+  std::unique_ptr<v1::Policy::Stub> stub_;
+  std::atomic<int64_t> delay_ms_;
+  float offset_;
+};
+
+std::unique_ptr<client::PolicyClient> Policy(int port, absl::Duration timeout = absl::Seconds(2));
+
+// A FaultyPolicy on loopback and a client of it.
+struct FaultyProxy {
+  FaultyProxy(int upstream_port, absl::Duration delay, float offset)
+      : service(upstream_port, delay, offset),
+        server(Serve(&service, &port)),
+        policy(Policy(port)) {}
+  ~FaultyProxy() { server->Shutdown(std::chrono::system_clock::now()); }
+  FaultyPolicy service;
+  int port = 0;
+  std::unique_ptr<grpc::Server> server;
+  std::unique_ptr<client::PolicyClient> policy;
+};
+
+std::unique_ptr<client::PolicyClient> Policy(int port, absl::Duration timeout) {
+  // DDIM with few steps: the tiny model answers in milliseconds, so the faults' timing is
+  // what the tests set, not the sampler's.
+  auto made = client::PolicyClient::Create({.target = absl::StrCat("127.0.0.1:", port),
+                                            .scheduler = "ddim",
+                                            .num_inference_steps = 4,
+                                            .seed = 3,
+                                            .timeout = timeout});
+  EXPECT_TRUE(made.ok()) << made.status();
+  return made.ok() ? *std::move(made) : nullptr;
+}
+
+ChunkRequester ViaAct(client::PolicyClient* policy) {
+  return [policy](const client::Observation& o) { return policy->ActAsync(o); };
+}
+
+RobotLoopOptions Options(absl::Duration duration) {
+  RobotLoopOptions options;
+  options.duration = duration;
+  return options;
+}
+
+absl::StatusOr<RobotSessionSummary> RunLoop(Bridge& bridge, ChunkRequester request,
+                                            const RobotLoopOptions& options,
+                                            SessionLog* log = nullptr,
+                                            FrameGrabber grabber = nullptr,
+                                            const std::atomic<bool>* stop = nullptr) {
+  absl::StatusOr<std::unique_ptr<RobotLoop>> loop = RobotLoop::Create(
+      bridge.client.get(), bridge.info, std::move(request), std::move(grabber), log, options);
+  if (!loop.ok()) return loop.status();
+  std::atomic<bool> never{false};
+  return (*loop)->RunSession(stop != nullptr ? *stop : never);
+}
+
+// What the safety filter promises for every target that reached the arm.
+void ExpectWithinLimitsAndSpeed(const std::vector<std::array<double, kArmJoints>>& applied,
+                                const RobotLoopOptions& options) {
+  const double step = options.safety.max_joint_speed / options.rate_hz + 1e-9;
+  for (size_t t = 0; t < applied.size(); ++t) {
+    for (int j = 0; j < kArmJoints; ++j) {
+      ASSERT_GE(applied[t][j], kJointLower[j] + options.safety.position_margin - 1e-9) << t;
+      ASSERT_LE(applied[t][j], kJointUpper[j] - options.safety.position_margin + 1e-9) << t;
+      if (t > 0) {
+        ASSERT_LE(std::abs(applied[t][j] - applied[t - 1][j]), step) << t << " " << j;
+      }
+    }
+  }
+}
+
+std::vector<nlohmann::json> ReadLines(const std::string& path) {
+  std::vector<nlohmann::json> lines;
+  std::ifstream in(path);
+  for (std::string line; std::getline(in, line);) lines.push_back(nlohmann::json::parse(line));
+  return lines;
+}
+
+TEST(SafetyFilter, ClampsRateLimitsAndRefusesNonFiniteTargets) {
+  absl::StatusOr<SafetyFilter> f =
+      SafetyFilter::Create({.lower = {-1, -2}, .upper = {1, 2}, .max_velocity = {10, 0.5}},
+                           {.position_margin = 0.1, .max_joint_speed = 1.0, .rate_hz = 10});
+  ASSERT_TRUE(f.ok()) << f.status();
+  EXPECT_THAT(f->max_step(), ::testing::ElementsAre(0.1, 0.05));  // Speed capped by the joint.
+  const std::vector<double> prev = {0.85, 0};
+  FilteredTarget out = f->Apply(std::vector<double>{5, 0.01}, prev);
+  EXPECT_TRUE(out.clamped);
+  EXPECT_FALSE(out.rate_limited);
+  EXPECT_DOUBLE_EQ(out.target[0], 0.9);  // The limit less the margin.
+  EXPECT_DOUBLE_EQ(out.target[1], 0.01);
+  out = f->Apply(std::vector<double>{0.5, -1}, prev);
+  EXPECT_TRUE(out.rate_limited);
+  EXPECT_DOUBLE_EQ(out.target[0], 0.75);
+  EXPECT_DOUBLE_EQ(out.target[1], -0.05);
+  out = f->Apply(std::vector<double>{NAN, 0}, prev);
+  EXPECT_TRUE(out.rejected);
+  EXPECT_EQ(out.target, prev);
+  out = f->Apply(std::vector<double>{0}, prev);
+  EXPECT_TRUE(out.rejected);
+
+  EXPECT_THAT(SafetyFilter::Create({.lower = {0}, .upper = {0.01}, .max_velocity = {}}, {})
+                  .status()
+                  .message(),
+              HasSubstr("joint 0"));
+  EXPECT_THAT(SafetyFilter::Create({.lower = {0, 0}, .upper = {1}, .max_velocity = {}}, {})
+                  .status()
+                  .message(),
+              HasSubstr("joint_upper"));
+  EXPECT_THAT(
+      SafetyFilter::Create({.lower = {0}, .upper = {1}, .max_velocity = {}}, {.max_joint_speed = 0})
+          .status()
+          .message(),
+      HasSubstr("max_joint_speed"));
+}
+
+TEST(SimRobotBridge, ReportsThePandaAndStepsOncePerTargetInLockstep) {
+  Bridge bridge({.first_seed = 4});
+  EXPECT_EQ(bridge.info.joint_names_size(), kArmJoints);
+  EXPECT_TRUE(bridge.info.lockstep());
+  EXPECT_TRUE(bridge.info.has_camera());
+  absl::StatusOr<v1::RobotState> state = bridge.client->GetState(true, absl::Seconds(5));
+  ASSERT_TRUE(state.ok()) << state.status();
+  EXPECT_EQ(state->step(), 0u);
+  EXPECT_FALSE(state->image().empty());
+  EXPECT_EQ(state->image_width(), 0u);  // JPEG, not raw.
+
+  std::vector<double> q(state->joint_positions().begin(), state->joint_positions().end());
+  std::unique_ptr<TargetSession> session = bridge.client->OpenSession(absl::Milliseconds(200));
+  for (int i = 0; i < 5; ++i) ASSERT_TRUE(session->Write(q, i, false));
+  // A stream's messages are taken in order; the state answers after what was sent before it
+  // has been applied, so poll until the fifth step shows.
+  for (int i = 0; i < 100 && bridge.client->GetState(false, absl::Seconds(1))->step() < 5; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  }
+  EXPECT_EQ(bridge.client->GetState(false, absl::Seconds(1))->step(), 5u);
+  // A second arm controller at the same time is refused.
+  std::unique_ptr<TargetSession> second = bridge.client->OpenSession(absl::Milliseconds(200));
+  second->Write(q, 0, false);
+  EXPECT_THAT(second->Finish().status().message(), HasSubstr("already open"));
+  // A target of the wrong size ends the session with the field named.
+  session->Write(std::vector<double>{1, 2}, 5, false);
+  absl::StatusOr<v1::StreamTargetsSummary> ended = session->Finish();
+  EXPECT_EQ(ended.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(ended.status().message(), HasSubstr("positions"));
+}
+
+TEST(SimRobotBridge, TheWatchdogHoldsTheArmWhenTargetsStopInRealTime) {
+  Bridge bridge({.realtime = true});
+  absl::StatusOr<v1::RobotState> state = bridge.client->GetState(false, absl::Seconds(5));
+  ASSERT_TRUE(state.ok());
+  std::vector<double> q(state->joint_positions().begin(), state->joint_positions().end());
+  q[0] += 0.3;  // Somewhere the arm is not: without the watchdog it would go on tracking it.
+  std::unique_ptr<TargetSession> session = bridge.client->OpenSession(absl::Milliseconds(50));
+  ASSERT_TRUE(session->Write(q, 0, false));
+  std::this_thread::sleep_for(std::chrono::milliseconds(400));
+  absl::StatusOr<v1::StreamTargetsSummary> summary = session->Finish();
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_EQ(summary->targets_received(), 1u);
+  EXPECT_GE(summary->watchdog_holds(), 1u);
+  // It held where the arm was when the watchdog fired, short of the target.
+  const double reached = bridge.client->GetState(false, absl::Seconds(1))->joint_positions(0);
+  EXPECT_LT(reached, q[0] - 0.05);
+}
+
+class RobotLoopTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    server_ = StartPolicy(TinyModel());
+    ASSERT_NE(server_, nullptr);
+    policy_ = Policy(server_->port());
+  }
+  std::unique_ptr<server::PolicyServer> server_;
+  std::unique_ptr<client::PolicyClient> policy_;
+};
+
+TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
+  Bridge bridge;
+  const std::string dir = TempDir("session");
+  auto log = SessionLog::Create(dir, /*frames=*/true);
+  ASSERT_TRUE(log.ok());
+  std::unique_ptr<client::ControlStream> stream = policy_->OpenControl();
+  RobotLoopOptions options = Options(absl::Seconds(2));
+  absl::StatusOr<RobotSessionSummary> summary = RunLoop(
+      bridge, [&](const client::Observation& o) { return stream->Send(o); }, options, log->get());
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_THAT(summary->end_reason, HasSubstr("ran for"));
+  EXPECT_GT(summary->ticks, 100);
+  EXPECT_GT(summary->chunks, 10);
+  EXPECT_EQ(summary->call_failures, 0);
+  EXPECT_EQ(stream->streams_opened(), 1);
+  // Lockstep: every tick's target reached the arm, in order, within the limits.
+  const int64_t steps = bridge.client->GetState(false, absl::Seconds(1))->step();
+  EXPECT_EQ(steps, summary->ticks);
+  ExpectWithinLimitsAndSpeed(bridge.Applied(), options);
+
+  const std::vector<nlohmann::json> lines = ReadLines((*log)->path());
+  ASSERT_FALSE(lines.empty());
+  int ticks = 0, chunks = 0;
+  for (const nlohmann::json& line : lines) {
+    ticks += line["type"] == "tick";
+    chunks += line["type"] == "chunk";
+    if (line["type"] == "tick") {
+      ASSERT_EQ(line["target"].size(), size_t{kArmJoints});
+      ASSERT_EQ(line["q"].size(), size_t{kArmJoints});
+    }
+  }
+  EXPECT_EQ(ticks, summary->ticks);
+  EXPECT_EQ(chunks, summary->chunks);
+  EXPECT_GT(std::distance(fs::directory_iterator(dir + "/frames"), fs::directory_iterator{}), 10);
+  fs::remove_all(dir);
+}
+
+TEST_F(RobotLoopTest, ADryRunSendsNoTargets) {
+  Bridge bridge;
+  const std::string dir = TempDir("dry");
+  auto log = SessionLog::Create(dir, false);
+  ASSERT_TRUE(log.ok());
+  RobotLoopOptions options = Options(absl::Milliseconds(800));
+  options.dry_run = true;
+  absl::StatusOr<RobotSessionSummary> summary =
+      RunLoop(bridge, ViaAct(policy_.get()), options, log->get());
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GT(summary->chunks, 0);
+  EXPECT_EQ(bridge.client->GetState(false, absl::Seconds(1))->step(), 0u);  // Never moved.
+  int targets = 0;
+  for (const nlohmann::json& line : ReadLines((*log)->path())) targets += line.contains("target");
+  EXPECT_EQ(targets, summary->ticks);
+  fs::remove_all(dir);
+}
+
+TEST_F(RobotLoopTest, HoldsWhileTheServerIsDownAndResumesWhenItReturns) {
+  Bridge bridge;
+  const int port = server_->port();
+  std::unique_ptr<client::ControlStream> stream = policy_->OpenControl();
+  RobotLoopOptions options = Options(absl::Seconds(60));
+  absl::StatusOr<RobotSessionSummary> summary;
+  std::atomic<bool> stop{false};
+  std::thread robot([&] {
+    summary = RunLoop(
+        bridge, [&](const client::Observation& o) { return stream->Send(o); }, options, nullptr,
+        nullptr, &stop);
+  });
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  server_->Drain(absl::Milliseconds(100));  // Killed mid-run...
+  server_.reset();
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  server_ = StartPolicy(TinyModel(), port);  // ...and back on the same port (once warmed up).
+  std::this_thread::sleep_for(std::chrono::milliseconds(2500));
+  stop = true;
+  robot.join();
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GE(summary->server_lost, 1);
+  EXPECT_GT(summary->call_failures, 0);
+  EXPECT_GT(summary->hold_ticks, 50);
+  EXPECT_GT(stream->streams_opened(), 1);
+
+  // The arm held one target through the outage (1.5 s is 150 ticks at 100 Hz, less the
+  // chunk's overrun rows), and moved again after it.
+  const std::vector<std::array<double, kArmJoints>> applied = bridge.Applied();
+  size_t longest = 0, longest_end = 0;
+  for (size_t t = 1, run = 0; t < applied.size(); ++t) {
+    run = applied[t] == applied[t - 1] ? run + 1 : 0;
+    if (run > longest) std::tie(longest, longest_end) = std::pair{run, t};
+  }
+  EXPECT_GT(longest, 100u);
+  bool moved_after = false;
+  for (size_t t = longest_end + 1; t < applied.size(); ++t) {
+    moved_after |= applied[t] != applied[longest_end];
+  }
+  EXPECT_TRUE(moved_after) << "longest hold " << longest << " ending at " << longest_end << " of "
+                           << applied.size() << "; chunks " << summary->chunks << ", holds "
+                           << summary->hold_ticks << ", failures " << summary->call_failures;
+  ExpectWithinLimitsAndSpeed(applied, options);
+}
+
+TEST_F(RobotLoopTest, LateChunksRunOnTheOldChunkThenHold) {
+  Bridge bridge;
+  // Chunks 6 ticks late at 50 Hz (the delay tops up this build's own latency, which a
+  // sanitizer build multiplies). Asking only when a chunk's 8 rows have run out, the next
+  // arrives 6 ticks later: the loop follows the old chunk's rows past execute_steps to its
+  // horizon (16), then holds, every chunk.
+  FaultyProxy slow(server_->port(), absl::ZeroDuration(), 0);
+  std::vector<double> own;
+  std::vector<double> q(kPrePose.begin(), kPrePose.end());
+  std::vector<uint8_t> rgb(64 * 48 * 3, 128);
+  for (int i = 0; i < 5; ++i) {
+    auto chunk =
+        slow.policy->Act({.joint_positions = q, .image = client::RgbImageView{64, 48, rgb}});
+    ASSERT_TRUE(chunk.ok()) << chunk.status();
+    own.push_back(chunk->latency_ms);
+  }
+  std::sort(own.begin(), own.end());
+  slow.service.set_delay(std::max(absl::ZeroDuration(), absl::Milliseconds(6 * 20 - own[2])));
+  RobotLoopOptions options = Options(absl::Seconds(3));
+  options.rate_hz = 50;
+  options.executor.ask_ahead_steps = 0;
+  absl::StatusOr<RobotSessionSummary> summary = RunLoop(bridge, ViaAct(slow.policy.get()), options);
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GT(summary->chunks, 5);
+  EXPECT_GT(summary->overrun_ticks, 5);
+  EXPECT_GT(summary->hold_ticks, 5);
+  EXPECT_EQ(summary->call_failures, 0);
+  ExpectWithinLimitsAndSpeed(bridge.Applied(), options);
+}
+
+TEST_F(RobotLoopTest, AChunkOlderThanItsHorizonIsNeverExecuted) {
+  Bridge bridge;
+  // 250 ms is 25 ticks, past the 16-tick horizon: every row is for a tick gone by.
+  FaultyProxy stale(server_->port(), absl::Milliseconds(250), 0);
+  absl::StatusOr<RobotSessionSummary> summary =
+      RunLoop(bridge, ViaAct(stale.policy.get()), Options(absl::Milliseconds(1500)));
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GT(summary->chunks, 2);
+  EXPECT_EQ(summary->hold_ticks, summary->ticks);
+  const std::vector<std::array<double, kArmJoints>> applied = bridge.Applied();
+  ASSERT_FALSE(applied.empty());
+  for (const auto& q : applied) ASSERT_EQ(q, applied.front());  // It never moved.
+}
+
+TEST_F(RobotLoopTest, TargetsBeyondTheLimitsAreClampedAndRateLimited) {
+  Bridge bridge;
+  FaultyProxy wild(server_->port(), absl::ZeroDuration(), 5.0f);  // 5 rad off: every joint.
+  RobotLoopOptions options = Options(absl::Milliseconds(1500));
+  absl::StatusOr<RobotSessionSummary> summary = RunLoop(bridge, ViaAct(wild.policy.get()), options);
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GT(summary->chunks, 0);
+  EXPECT_GT(summary->clamped_ticks, 0);
+  EXPECT_GT(summary->rate_limited_ticks, 0);
+  // What the arm was given, read from the simulation itself.
+  ExpectWithinLimitsAndSpeed(bridge.Applied(), options);
+}
+
+TEST_F(RobotLoopTest, FramesThatDoNotDecodeAreSkipped) {
+  Bridge bridge({.corrupt_every_nth_frame = 2});
+  RobotLoopOptions options = Options(absl::Milliseconds(1500));
+  absl::StatusOr<RobotSessionSummary> summary = RunLoop(bridge, ViaAct(policy_.get()), options);
+  ASSERT_TRUE(summary.ok()) << summary.status();
+  EXPECT_GT(summary->bad_frames, 3);
+  EXPECT_GT(summary->chunks, 3);
+  EXPECT_EQ(summary->call_failures, 0);  // Bad frames never reach the server.
+}
+
+TEST_F(RobotLoopTest, AStalledLoopIsStoppedByTheWatchdog) {
+  Bridge bridge;
+  std::atomic<int> frames{0};
+  // A camera whose read hangs on its tenth frame.
+  FrameGrabber hanging = [&]() -> absl::StatusOr<camera::RgbFrame> {
+    if (++frames == 10) std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+    camera::RgbFrame f{.width = 32, .height = 24, .rgb = std::vector<uint8_t>(32 * 24 * 3, 90)};
+    return f;
+  };
+  RobotLoopOptions options = Options(absl::Seconds(10));
+  options.watchdog = absl::Milliseconds(300);
+  absl::StatusOr<RobotSessionSummary> summary =
+      RunLoop(bridge, ViaAct(policy_.get()), options, nullptr, hanging);
+  EXPECT_EQ(summary.status().code(), absl::StatusCode::kAborted);
+  EXPECT_THAT(summary.status().message(), HasSubstr("watchdog"));
+}
+
+TEST_F(RobotLoopTest, OptionsAndRobotsThatDoNotFitAreRefused) {
+  Bridge bridge;
+  RobotLoopOptions options;
+  options.rate_hz = 0;
+  EXPECT_THAT(RunLoop(bridge, ViaAct(policy_.get()), options).status().message(),
+              HasSubstr("rate_hz"));
+  options = RobotLoopOptions{};
+  options.watchdog = absl::Milliseconds(5);
+  EXPECT_THAT(RunLoop(bridge, ViaAct(policy_.get()), options).status().message(),
+              HasSubstr("watchdog"));
+  v1::RobotInfo no_camera = bridge.info;
+  no_camera.set_has_camera(false);
+  EXPECT_THAT(
+      RobotLoop::Create(bridge.client.get(), no_camera, ViaAct(policy_.get()), nullptr, nullptr, {})
+          .status()
+          .message(),
+      HasSubstr("camera"));
+}
+
+// The program, as docs/hardware.md runs it.
+std::string RobotBinary() {
+  return std::string(DIFFCLONE_BINARY_DIR) + "/client/robot/diffclone_robot";
+}
+std::string SimBinary() { return std::string(DIFFCLONE_BINARY_DIR) + "/sim_client/diffclone_sim"; }
+
+std::pair<int, std::string> RunCommand(const std::string& args, const std::string& dir) {
+  const std::string command = absl::StrCat(args, " > ", dir, "/out.txt 2>&1");
+  const int rc = std::system(command.c_str());
+  return {rc, diffclone::testing::ReadFile(dir + "/out.txt")};
+}
+
+// The "done when": diffclone_robot pours with the simulated Panda through the server,
+// in real time at 100 Hz, with the shipped model. Two episodes; the model pours every one of
+// 25 in the evaluation (docs/results.md), so the bound only catches a real regression.
+TEST(RobotPourFull, DiffcloneRobotPoursTheSimulatedPandaWithTheShippedModel) {
+  ASSERT_TRUE(fs::exists(PourModel())) << PourModel();
+  std::unique_ptr<server::PolicyServer> server = StartPolicy(PourModel());
+  ASSERT_NE(server, nullptr);
+  Bridge bridge({.first_seed = 0, .episodes = 2});
+  const std::string dir = TempDir("pour");
+  auto [rc, out] =
+      RunCommand(absl::StrCat(RobotBinary(), " run --server 127.0.0.1:", server->port(),
+                              " --bridge 127.0.0.1:", bridge.port, " --sessions 2 --policy_seed 0",
+                              " --record_dir ", dir, "/sessions"),
+                 dir);
+  ASSERT_EQ(rc, 0) << out;
+  std::printf("%s", out.c_str());
+  EXPECT_THAT(out, HasSubstr("session 0: bridge: simulated episode 0 (seed 0) over"));
+  EXPECT_THAT(out, HasSubstr("session 1: bridge: simulated episode 1 (seed 1) over"));
+  const std::vector<sim::SimEpisode> episodes = bridge.sim->finished_episodes();
+  ASSERT_EQ(episodes.size(), 2u);
+  double total = 0;
+  int poured = 0;
+  for (const sim::SimEpisode& e : episodes) {
+    total += e.reward;
+    poured += e.reward > 0;
+  }
+  EXPECT_EQ(poured, 2);
+  EXPECT_GE(total / 2, 50);
+  // Both sessions were recorded.
+  int sessions = 0;
+  for (const auto& entry : fs::directory_iterator(dir + "/sessions")) {
+    sessions += fs::exists(entry.path() / "session.jsonl");
+  }
+  EXPECT_EQ(sessions, 2);
+  fs::remove_all(dir);
+}
+
+// Replayed on held-out expert demonstrations, the shipped model's chunks follow the recorded
+// actions: measured MAE 0.033 rad over the executed rows with its default DDIM-10 (0.014 with
+// DDPM-50), against 0.1 here.
+TEST(RobotPourFull, ReplayOfExpertDemonstrationsMatchesTheRecordedActions) {
+  std::unique_ptr<server::PolicyServer> server = StartPolicy(PourModel());
+  ASSERT_NE(server, nullptr);
+  const std::string dir = TempDir("replay_pour");
+  auto [rc, out] =
+      RunCommand(absl::StrCat(SimBinary(), " record --episodes 1 --seed 5000",
+                              " --frame_every 20 --backend osmesa --out ", dir, "/demos"),
+                 dir);
+  ASSERT_EQ(rc, 0) << out;
+  std::tie(rc, out) = RunCommand(
+      absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server->port(), " --dataset ", dir,
+                   "/demos --every 1 --policy_seed 0 --json ", dir, "/replay.json"),
+      dir);
+  ASSERT_EQ(rc, 0) << out;
+  std::printf("%s", out.c_str());
+  const nlohmann::json report =
+      nlohmann::json::parse(diffclone::testing::ReadFile(dir + "/replay.json"));
+  EXPECT_GT(report["frames"].get<int>(), 25);
+  EXPECT_LT(report["mae_executed"].get<double>(), 0.1);
+  fs::remove_all(dir);
+}
+
+TEST_F(RobotLoopTest, ReplayReportsTheActionErrorOfARecordedDataset) {
+  const std::string dir = TempDir("replay");
+  auto [rc, out] = RunCommand(
+      absl::StrCat(SimBinary(), " record --episodes 1 --seed 7",
+                   " --horizon 120 --frame_every 10 --backend osmesa", " --out ", dir, "/demos"),
+      dir);
+  ASSERT_EQ(rc, 0) << out;
+  std::tie(rc, out) =
+      RunCommand(absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(),
+                              " --dataset ", dir, "/demos --every 2 --json ", dir, "/replay.json"),
+                 dir);
+  ASSERT_EQ(rc, 0) << out;
+  EXPECT_THAT(out, HasSubstr("replayed 6 frames of 1 trajectories"));
+  const nlohmann::json report =
+      nlohmann::json::parse(diffclone::testing::ReadFile(dir + "/replay.json"));
+  EXPECT_EQ(report["frames"], 6);
+  EXPECT_EQ(report["mae_per_joint"].size(), size_t{kArmJoints});
+  EXPECT_EQ(report["mae_per_row"].size(), 16u);
+  EXPECT_GT(report["mae"].get<double>(), 0);  // A random model is far from the expert.
+  fs::remove_all(dir);
+}
+
+// TOTO's format: the pickle (read without running code) names its frames relative to itself.
+TEST_F(RobotLoopTest, ReplayReadsTotoPickles) {
+  const std::string dir = TempDir("replay_toto");
+  auto [rc, out] = RunCommand(
+      absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(), " --dataset ",
+                   DIFFCLONE_SOURCE_DIR, "/tests/data/toto/toto_replay.pkl --every 3"),
+      dir);
+  ASSERT_EQ(rc, 0) << out;
+  EXPECT_THAT(out, HasSubstr("replayed 4 frames of 1 trajectories"));
+  EXPECT_THAT(out, HasSubstr("toto-pickle"));
+  std::tie(rc, out) = RunCommand(
+      absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(), " --dataset ",
+                   DIFFCLONE_SOURCE_DIR, "/tests/data/toto/evil_os_system.pkl"),
+      dir);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, HasSubstr("refusing to unpickle os.system"));
+  fs::remove_all(dir);
+}
+
+// The camera as its own source (here a folder of photos, played at 20 fps), not the bridge's,
+// resized on the client before it is sent.
+TEST_F(RobotLoopTest, TheProgramRunsWithACameraOfItsOwn) {
+  Bridge bridge;
+  const std::string dir = TempDir("camera");
+  auto [rc, out] = RunCommand(
+      absl::StrCat(RobotBinary(), " run --server 127.0.0.1:", server_->port(),
+                   " --bridge 127.0.0.1:", bridge.port, " --camera ", DIFFCLONE_SOURCE_DIR,
+                   "/tests/data/photos --camera_fps 20 --image_short_side 96 --duration 1500ms",
+                   " --scheduler ddim --steps 4 --record_dir ", dir, "/sessions"),
+      dir);
+  ASSERT_EQ(rc, 0) << out;
+  EXPECT_THAT(out, HasSubstr("session 0: ran for 1.5s"));
+  EXPECT_GT(bridge.client->GetState(false, absl::Seconds(1))->step(), 100u);
+  int summaries = 0;
+  for (const auto& entry : fs::directory_iterator(dir + "/sessions")) {
+    for (const nlohmann::json& line : ReadLines((entry.path() / "session.jsonl").string())) {
+      if (line["type"] != "summary") continue;
+      ++summaries;
+      EXPECT_GT(line["chunks"].get<int>(), 5) << line;
+      EXPECT_LE(line["bad_frames"].get<int>(), line["chunks"].get<int>() / 4) << line;
+    }
+  }
+  EXPECT_EQ(summaries, 1);
+  fs::remove_all(dir);
+}
+
+TEST(DiffcloneRobot, BadCommandLinesSayWhatIsWrong) {
+  const std::string dir = TempDir("cli");
+  auto [rc, out] = RunCommand(RobotBinary(), dir);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, HasSubstr("run or replay"));
+  std::tie(rc, out) = RunCommand(absl::StrCat(RobotBinary(), " fly"), dir);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, HasSubstr("unknown command 'fly'"));
+  std::tie(rc, out) = RunCommand(absl::StrCat(RobotBinary(), " replay"), dir);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, HasSubstr("--dataset"));
+  std::tie(rc, out) = RunCommand(
+      absl::StrCat(RobotBinary(), " run --server 127.0.0.1:1 --wait_for_server 200ms"), dir);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, HasSubstr("127.0.0.1:1"));
+  std::tie(rc, out) = RunCommand(absl::StrCat(RobotBinary(), " --help"), dir);
+  EXPECT_THAT(out, HasSubstr("--rate_hz"));
+  EXPECT_THAT(out, HasSubstr("--dry_run"));
+  fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace diffclone::robot
