@@ -156,7 +156,8 @@ int main(int argc, char** argv) {
   }
   const int obs_size = policy.observation_size();
   const int n = policy.chunk_size();
-  if (wanted("unet")) {
+  // BC and VINN files have no U-Net: their head is the whole "chunk" (docs/baselines.md).
+  if (wanted("unet") && !policy.is_deterministic()) {
     const double macs = UnetMacsPerSample(policy.weights(), config);
     std::vector<int> batches;
     for (absl::string_view part :
@@ -183,9 +184,14 @@ int main(int argc, char** argv) {
     }
   }
   if (wanted("chunk")) {
-    for (const auto& [kind, steps, name] :
-         {std::tuple{diffclone::SchedulerKind::kDdpm, 50, "chunk ddpm-50"},
-          std::tuple{diffclone::SchedulerKind::kDdim, 10, "chunk ddim-10"}}) {
+    std::vector<std::tuple<diffclone::SchedulerKind, int, std::string>> samplers = {
+        {diffclone::SchedulerKind::kDdpm, 50, "chunk ddpm-50"},
+        {diffclone::SchedulerKind::kDdim, 10, "chunk ddim-10"}};
+    if (policy.is_deterministic()) {
+      samplers = {{diffclone::SchedulerKind::kDdpm, 1,
+                   policy.kind() == diffclone::PolicyKind::kBcMlp ? "chunk bc_mlp" : "chunk vinn"}};
+    }
+    for (const auto& [kind, steps, name] : samplers) {
       for (int batch : {1, 16}) {
         std::vector<float> obs(int64_t{batch} * obs_size), actions(int64_t{batch} * n);
         rng.Fill(obs.data(), obs.size());

@@ -152,6 +152,9 @@ std::future<absl::StatusOr<ActionChunk>> ControlStream::Send(const Observation& 
     if (state_->stream != nullptr && state_->stream->ended) ended = std::move(state_->stream);
     if (state_->stream == nullptr) {
       s = std::make_shared<OpenStream>();
+      if (!state_->channel->authorization.empty()) {
+        s->context.AddMetadata(kAuthorizationMetadata, state_->channel->authorization);
+      }
       s->call = state_->channel->policy->Control(&s->context);
       s->reader = std::thread([state = state_.get(), s] { state->Read(s); });
       state_->stream = s;

@@ -21,6 +21,7 @@ namespace diffclone::client::internal {
 struct PolicyChannel {
   std::string target;
   absl::Duration timeout;
+  std::string authorization;  // "Bearer TOKEN", or empty: no authorization metadata.
   std::shared_ptr<grpc::Channel> channel;
   std::unique_ptr<v1::Policy::Stub> policy;
   std::unique_ptr<grpc::health::v1::Health::Stub> health;
@@ -32,6 +33,10 @@ absl::Status CallError(absl::string_view call, const std::string& target,
 // INTERNAL: "CALL on TARGET: malformed response: WHAT".
 absl::Status Malformed(absl::string_view call, const std::string& target, absl::string_view what);
 void SetDeadline(grpc::ClientContext* context, absl::Duration timeout);
+// What every call's context gets: the deadline `timeout` from now, and the authorization
+// metadata when there is a token.
+void PrepareContext(grpc::ClientContext* context, const PolicyChannel& channel,
+                    absl::Duration timeout);
 // Checks what a robot would act on: a chunk of the size it claims, with finite targets and a
 // sensible execute_steps. latency_ms is left 0.
 absl::StatusOr<ActionChunk> ToChunk(absl::string_view call, const std::string& target,

@@ -34,6 +34,14 @@ void SetDeadline(grpc::ClientContext* context, absl::Duration timeout) {
   context->set_deadline(std::chrono::system_clock::now() + absl::ToChronoNanoseconds(timeout));
 }
 
+void PrepareContext(grpc::ClientContext* context, const PolicyChannel& channel,
+                    absl::Duration timeout) {
+  SetDeadline(context, timeout);
+  if (!channel.authorization.empty()) {
+    context->AddMetadata(kAuthorizationMetadata, channel.authorization);
+  }
+}
+
 absl::StatusOr<ActionChunk> ToChunk(absl::string_view call, const std::string& target,
                                     const v1::ActResponse& r) {
   auto malformed = [&](absl::string_view what) { return Malformed(call, target, what); };
@@ -70,7 +78,7 @@ absl::StatusOr<ActionChunk> ToChunk(absl::string_view call, const std::string& t
 namespace {
 
 using internal::CallError;
-using internal::SetDeadline;
+using internal::PrepareContext;
 
 absl::StatusOr<v1::Scheduler> ParseScheduler(const std::string& text) {
   const std::string name = absl::AsciiStrToLower(text);
@@ -86,7 +94,7 @@ absl::StatusOr<v1::Scheduler> ParseScheduler(const std::string& text) {
 absl::StatusOr<ActionChunk> PolicyClient::RunAct(const Channel& channel,
                                                  const v1::ActRequest& request) {
   grpc::ClientContext context;
-  SetDeadline(&context, channel.timeout);
+  PrepareContext(&context, channel, channel.timeout);
   const auto start = std::chrono::steady_clock::now();
   std::unique_ptr<grpc::ClientReader<v1::ActResponse>> reader =
       channel.policy->Act(&context, request);
@@ -128,16 +136,30 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
     return absl::InvalidArgumentError(absl::StrCat(
         "timeout: ", absl::FormatDuration(options.timeout), " is not positive and finite"));
   }
+  if (!options.bearer_token.empty() && !options.token_file.empty()) {
+    return absl::InvalidArgumentError(
+        "bearer_token and token_file (--token_file) are both set; give one");
+  }
+  std::string token = options.bearer_token;
+  if (!token.empty()) {
+    if (absl::Status s = CheckBearerToken(token, "bearer_token"); !s.ok()) return s;
+  } else if (!options.token_file.empty()) {
+    absl::StatusOr<std::string> read = ReadBearerTokenFile(options.token_file);
+    if (!read.ok()) return read.status();
+    token = *std::move(read);
+  }
   grpc::ChannelArguments args;
   // gRPC backs off up to 120 s between reconnections by default; a robot should find a
   // restarted server within a second, and one channel per robot costs the server nothing.
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
+  if (absl::Status s = ApplyLoadBalancing(options.load_balancing, &args); !s.ok()) return s;
   absl::StatusOr<std::shared_ptr<grpc::Channel>> grpc_channel =
       MakeChannel(options.target, options.tls, args);
   if (!grpc_channel.ok()) return grpc_channel.status();
   auto channel = std::make_shared<Channel>();
   channel->target = options.target;
   channel->timeout = options.timeout;
+  if (!token.empty()) channel->authorization = BearerAuthorization(token);
   channel->channel = *std::move(grpc_channel);
   channel->policy = v1::Policy::NewStub(channel->channel);
   channel->health = health::Health::NewStub(channel->channel);
@@ -160,7 +182,7 @@ absl::Status PolicyClient::WaitForServing(absl::Duration timeout) {
     // Wait for the connection instead of failing fast, so a server that is still starting
     // is found as soon as it listens.
     context.set_wait_for_ready(true);
-    SetDeadline(&context, left);
+    PrepareContext(&context, *channel_, left);
     health::HealthCheckRequest request;
     request.set_service(kServiceName);
     health::HealthCheckResponse response;
@@ -185,7 +207,7 @@ absl::Status PolicyClient::WaitForServing(absl::Duration timeout) {
 
 absl::StatusOr<v1::ModelInfo> PolicyClient::GetModelInfo() {
   grpc::ClientContext context;
-  SetDeadline(&context, channel_->timeout);
+  PrepareContext(&context, *channel_, channel_->timeout);
   v1::GetModelInfoRequest request;
   request.set_model(options_.model);
   v1::ModelInfo info;

@@ -30,6 +30,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
+#include "client/connection.h"
 #include "client/tls.h"
 #include "diffclone/v1/policy.pb.h"
 
@@ -54,6 +55,18 @@ struct PolicyClientOptions {
   absl::Duration timeout = absl::Seconds(10);
   // TLS or mutual TLS to the server (client/tls.h); all unset: plaintext.
   ClientTlsOptions tls{};
+  // For a server run with --auth_tokens (docs/api.md, "Authentication"): every call, health
+  // checks included, carries "authorization: Bearer TOKEN". Give the token, or a file that
+  // holds it (token_file, --token_file: read by Create, see client/connection.h), not both.
+  // Use TLS with it: over plaintext anyone on the path can read the token.
+  std::string bearer_token{};
+  std::string token_file{};
+  // The channel's load balancing: "" (gRPC's default, pick_first: one connection, to the
+  // first address that answers), "pick_first", or "round_robin": a connection to every
+  // address the target resolves to, each call (each Control stream) on the next. With
+  // "dns:///policy-headless:50051" a client then uses every pod of a Kubernetes headless
+  // Service.
+  std::string load_balancing{};
 };
 
 // An 8-bit RGB image, not owned: rows top to bottom, 3 bytes per pixel, no padding

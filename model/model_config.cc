@@ -1,6 +1,7 @@
 #include "model/model_config.h"
 
 #include <algorithm>
+#include <cmath>
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
@@ -76,13 +77,19 @@ class FieldReader {
     }
     return absl::OkStatus();
   }
-  absl::Status Floats3(const char* key, float out[3]) {
+  // Three numbers that a float holds (|x| <= 1e6, so the conversion is defined and the image
+  // normalization stays finite), each above 0 when `positive`.
+  absl::Status Floats3(const char* key, float out[3], bool positive = false) {
+    const char* what =
+        positive ? "a list of 3 numbers in (0, 1e6]" : "a list of 3 numbers in [-1e6, 1e6]";
     const json* v = Find(key);
     if (v == nullptr) return absl::OkStatus();
-    if (!v->is_array() || v->size() != 3) return Bad(key, "a list of 3 numbers");
+    if (!v->is_array() || v->size() != 3) return Bad(key, what);
     for (int i = 0; i < 3; ++i) {
-      if (!(*v)[i].is_number()) return Bad(key, "a list of 3 numbers");
-      out[i] = (*v)[i].get<float>();
+      if (!(*v)[i].is_number()) return Bad(key, what);
+      const double x = (*v)[i].get<double>();
+      if (!(std::abs(x) <= 1e6) || (positive && !(x > 0))) return Bad(key, what);
+      out[i] = static_cast<float>(x);
     }
     return absl::OkStatus();
   }
@@ -288,7 +295,7 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(e.Int("resize", &c.encoder.resize, 1));
   DC_RETURN_IF_ERROR(e.Int("crop", &c.encoder.crop, 1));
   DC_RETURN_IF_ERROR(e.Floats3("mean", c.encoder.mean));
-  DC_RETURN_IF_ERROR(e.Floats3("std", c.encoder.std));
+  DC_RETURN_IF_ERROR(e.Floats3("std", c.encoder.std, /*positive=*/true));
 
   DC_RETURN_IF_ERROR(ParsePolicy(metadata, &c.policy));
   if (c.policy.kind != PolicyKind::kDiffusion) {

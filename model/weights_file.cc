@@ -190,7 +190,11 @@ absl::Status WeightsFile::Parse() {
   if (metadata_.is_discarded() || !metadata_.is_object()) {
     return absl::InvalidArgumentError("metadata is not a JSON object");
   }
-  if (metadata_.value("format", "") != "diffclone-weights") {
+  // Every field is type-checked before it is read: nlohmann's value() and get() throw on a
+  // wrong type, and the file is untrusted input.
+  const auto format = metadata_.find("format");
+  if (format == metadata_.end() || !format->is_string() ||
+      format->get<std::string>() != "diffclone-weights") {
     return absl::InvalidArgumentError("metadata field 'format' is not \"diffclone-weights\"");
   }
   auto it = metadata_.find("tensors");

@@ -8,10 +8,11 @@ target_include_directories(diffclone_metrics PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_metrics PUBLIC absl::status absl::statusor absl::strings
                       PkgConfig::HTTPLIB PRIVATE Threads::Threads)
 
-# OpenSSL (gRPC's own TLS library) checks the server's certificate and key at startup.
+# OpenSSL (gRPC's own TLS library) checks the server's certificate and key at startup, and
+# hashes the bearer tokens (auth.cc).
 find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 add_library(diffclone_server_core STATIC
-  batcher.cc model_registry.cc policy_server.cc policy_service.cc request_parser.cc
+  auth.cc batcher.cc model_registry.cc policy_server.cc policy_service.cc request_parser.cc
   server_metrics.cc tls_credentials.cc)
 target_include_directories(diffclone_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_server_core

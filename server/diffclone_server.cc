@@ -1,16 +1,20 @@
 // diffclone_server: serves DiffClone policies over gRPC (docs/api.md).
+#include <pthread.h>
 #include <signal.h>
 
 #include <cstdio>
 #include <iostream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
+#include "model/preprocess.h"
 #include "server/policy_server.h"
 
 ABSL_FLAG(std::vector<std::string>, weights, {},
@@ -42,6 +46,22 @@ ABSL_FLAG(int, max_message_bytes, 16 << 20,
 ABSL_FLAG(int, max_samples, 64, "Largest num_samples per request.");
 ABSL_FLAG(int64_t, max_image_pixels, int64_t{4096} * 4096,
           "Largest image accepted (width * height, raw or encoded).");
+ABSL_FLAG(int, max_image_width, 4096,
+          "Widest image accepted, in pixels (raw, or a JPEG/PNG's header, read before decoding).");
+ABSL_FLAG(int, max_image_height, 4096, "Tallest image accepted, in pixels (as --max_image_width).");
+ABSL_FLAG(int, max_steps, 0,
+          "Most denoising steps (num_inference_steps) per request, a model's default included "
+          "when a request sets none; 0: each model's num_train_timesteps.");
+ABSL_FLAG(int, max_streams_per_client, 64,
+          "Most open Control streams per client: per token name with --auth_tokens, else per "
+          "client IP address (clients behind one proxy or NAT share it). Beyond it Control "
+          "answers RESOURCE_EXHAUSTED. 0: no limit.");
+ABSL_FLAG(std::string, auth_tokens, "",
+          "Bearer tokens: a file with one token per line, as TOKEN or NAME TOKEN ('#' starts a "
+          "comment line). Every diffclone.v1.Policy call and server reflection then need "
+          "\"authorization: Bearer TOKEN\" metadata with one of them (UNAUTHENTICATED "
+          "otherwise); health checks stay open. SIGHUP reads the file again. Use it with TLS: "
+          "over plaintext the tokens can be read off the network.");
 ABSL_FLAG(std::string, tls_cert, "",
           "TLS: the server's certificate chain, PEM (its certificate first, then any "
           "intermediates). Give it with --tls_key: gRPC is then served over TLS only and "
@@ -58,6 +78,12 @@ int Fail(const std::string& message) {
   std::cerr << "diffclone_server: " << message << "\n";
   return 1;
 }
+
+pthread_t g_main_thread;
+
+// Runs only on a thread that does not block the signal (main blocks it): pending on main, it
+// reaches main's sigwait. pthread_kill is async-signal-safe.
+void ForwardToMain(int signal) { pthread_kill(g_main_thread, signal); }
 
 // absl keeps only the last value of a repeated flag: collect every --weights occurrence.
 std::vector<std::string> AllWeights(int argc, char** argv) {
@@ -89,15 +115,27 @@ int main(int argc, char** argv) {
       "reflection on):\n"
       "  diffclone_server --weights pour.bin [--weights scoop.bin] [--port 50051]\n"
       "      [--tls_cert server.pem --tls_key server.key [--tls_client_ca clients-ca.pem]]\n"
+      "      [--auth_tokens tokens.txt]\n"
       "SIGTERM/SIGINT drain the server: health goes NOT_SERVING, calls in flight get "
-      "--grace_period to finish, then it exits 0.");
-  // Before any thread exists, so every thread inherits the mask and only sigwait below sees
-  // the signals.
+      "--grace_period to finish, then it exits 0. SIGHUP reads --auth_tokens again.");
+  // Before main starts any thread, so every thread it starts inherits the mask and only
+  // sigwait below takes the signals.
   sigset_t stop_signals;
   sigemptyset(&stop_signals);
   sigaddset(&stop_signals, SIGTERM);
   sigaddset(&stop_signals, SIGINT);
+  sigaddset(&stop_signals, SIGHUP);
   pthread_sigmask(SIG_BLOCK, &stop_signals, nullptr);
+  // Threads that libraries start before main (OpenBLAS starts its workers as it is loaded)
+  // block none of them, and the kernel may deliver a signal to any thread that does not
+  // block it: with the default action, a SIGHUP or SIGTERM arriving while main is not in
+  // sigwait would end the process at once. Such a thread hands it to main instead.
+  g_main_thread = pthread_self();
+  struct sigaction forward = {};
+  forward.sa_handler = ForwardToMain;
+  forward.sa_flags = SA_RESTART;
+  sigemptyset(&forward.sa_mask);
+  for (int s : {SIGTERM, SIGINT, SIGHUP}) sigaction(s, &forward, nullptr);
 
   absl::ParseCommandLine(argc, argv);
   diffclone::server::ServerOptions options;
@@ -114,6 +152,11 @@ int main(int argc, char** argv) {
   options.batcher.max_queue = absl::GetFlag(FLAGS_max_queue);
   options.limits.max_samples = absl::GetFlag(FLAGS_max_samples);
   options.limits.max_image_pixels = absl::GetFlag(FLAGS_max_image_pixels);
+  options.limits.max_image_width = absl::GetFlag(FLAGS_max_image_width);
+  options.limits.max_image_height = absl::GetFlag(FLAGS_max_image_height);
+  options.limits.max_steps = absl::GetFlag(FLAGS_max_steps);
+  options.limits.max_streams_per_client = absl::GetFlag(FLAGS_max_streams_per_client);
+  options.auth_tokens_file = absl::GetFlag(FLAGS_auth_tokens);
   options.tls.cert_file = absl::GetFlag(FLAGS_tls_cert);
   options.tls.key_file = absl::GetFlag(FLAGS_tls_key);
   options.tls.client_ca_file = absl::GetFlag(FLAGS_tls_client_ca);
@@ -139,11 +182,27 @@ int main(int argc, char** argv) {
   if (options.max_message_bytes < 1024) return Fail("--max_message_bytes must be >= 1024");
   if (options.limits.max_samples < 1) return Fail("--max_samples must be >= 1");
   if (options.limits.max_image_pixels < 1) return Fail("--max_image_pixels must be >= 1");
+  for (const auto& [flag, value] :
+       {std::pair{"--max_image_width", options.limits.max_image_width},
+        std::pair{"--max_image_height", options.limits.max_image_height}}) {
+    if (value < 1 || value > diffclone::kMaxImageSide) {
+      return Fail(absl::StrCat(flag, " must be in [1, ", diffclone::kMaxImageSide, "]"));
+    }
+  }
+  if (options.limits.max_steps < 0) return Fail("--max_steps must be >= 0");
+  if (options.limits.max_streams_per_client < 0) {
+    return Fail("--max_streams_per_client must be >= 0 (0: no limit)");
+  }
   if (grace < absl::ZeroDuration()) return Fail("--grace_period must be >= 0");
 
   absl::StatusOr<std::unique_ptr<diffclone::server::PolicyServer>> server =
       diffclone::server::PolicyServer::Start(options);
   if (!server.ok()) return Fail(std::string(server.status().message()));
+  if (!options.auth_tokens_file.empty() && !options.tls.enabled()) {
+    std::cerr << "diffclone_server: warning: --auth_tokens without --tls_cert/--tls_key: the "
+                 "bearer tokens cross the network in plaintext, and anyone who can see the "
+                 "traffic can reuse them. Serve TLS, or keep the port on a trusted network.\n";
+  }
   std::string models;
   for (const auto& m : (*server)->registry().models()) {
     models += (models.empty() ? "" : ", ") + m->name + " (" + m->path + ")";
@@ -153,12 +212,24 @@ int main(int argc, char** argv) {
   if (options.tls.enabled()) {
     std::printf(options.tls.client_ca_file.empty() ? " (TLS)" : " (mutual TLS)");
   }
+  if (const auto* auth = (*server)->authenticator(); auth != nullptr) {
+    std::printf(", %zu bearer token%s", auth->size(), auth->size() == 1 ? "" : "s");
+  }
   if ((*server)->metrics_port() >= 0) std::printf(", metrics on :%d", (*server)->metrics_port());
   std::printf("\n");
   std::fflush(stdout);
 
   int signal = 0;
-  sigwait(&stop_signals, &signal);
+  while (sigwait(&stop_signals, &signal) == 0 && signal == SIGHUP) {
+    if (absl::Status s = (*server)->ReloadAuthTokens(); s.ok()) {
+      std::printf("diffclone_server: SIGHUP: %zu bearer tokens from %s\n",
+                  (*server)->authenticator()->size(), options.auth_tokens_file.c_str());
+      std::fflush(stdout);
+    } else {
+      std::cerr << "diffclone_server: SIGHUP: " << s.message()
+                << (absl::IsFailedPrecondition(s) ? "" : "; the tokens in use stay") << "\n";
+    }
+  }
   std::printf("diffclone_server: %s: draining (grace period %s)\n",
               signal == SIGTERM ? "SIGTERM" : "SIGINT", absl::FormatDuration(grace).c_str());
   std::fflush(stdout);

@@ -26,7 +26,15 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
   absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> credentials =
       MakeServerCredentials(options.tls);
   if (!credentials.ok()) return credentials.status();
+  std::unique_ptr<Authenticator> auth;
+  if (!options.auth_tokens_file.empty()) {  // Also before the models: a bad file fails at once.
+    absl::StatusOr<std::unique_ptr<Authenticator>> created =
+        Authenticator::Create(options.auth_tokens_file);
+    if (!created.ok()) return created.status();
+    auth = *std::move(created);
+  }
   auto server = std::unique_ptr<PolicyServer>(new PolicyServer());
+  server->auth_ = std::move(auth);
   server->metrics_registry_ = std::make_unique<ServerMetrics>();
   const int threads =
       options.threads > 0 ? options.threads : std::max(1, int(std::thread::hardware_concurrency()));
@@ -38,8 +46,9 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
       batcher, server->metrics_registry_.get());
   if (!registry.ok()) return registry.status();
   server->registry_ = *std::move(registry);
-  server->service_ = std::make_unique<PolicyService>(
-      server->registry_.get(), server->metrics_registry_.get(), options.limits);
+  server->service_ =
+      std::make_unique<PolicyService>(server->registry_.get(), server->metrics_registry_.get(),
+                                      options.limits, server->auth_.get());
 
   grpc::EnableDefaultHealthCheckService(true);
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
@@ -49,6 +58,13 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
   builder.RegisterService(server->service_.get());
   builder.SetMaxReceiveMessageSize(options.max_message_bytes);
   builder.SetMaxSendMessageSize(options.max_message_bytes);
+  if (server->auth_ != nullptr) {
+    // Reflection is gRPC's handler: only an interceptor can guard it (server/auth.h).
+    std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> creators;
+    creators.push_back(
+        MakeReflectionAuthInterceptor(server->auth_.get(), server->metrics_registry_.get()));
+    builder.experimental().SetInterceptorCreators(std::move(creators));
+  }
   // Robots hold Control streams for hours: notice dead peers within a minute, and let
   // clients keep idle connections alive with pings every 10 s or more.
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 30000);
@@ -81,6 +97,13 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
   server->metrics_registry_->SetReady(true);
   SetHealth(server->server_.get(), true);
   return server;
+}
+
+absl::Status PolicyServer::ReloadAuthTokens() {
+  if (auth_ == nullptr) {
+    return absl::FailedPreconditionError("the server was started without --auth_tokens");
+  }
+  return auth_->Reload();
 }
 
 PolicyServer::~PolicyServer() {

@@ -11,6 +11,7 @@
 
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
+#include "server/auth.h"
 #include "server/batcher.h"
 #include "server/metrics_http.h"
 #include "server/model_registry.h"
@@ -32,6 +33,9 @@ struct ServerOptions {
   BatcherOptions batcher;
   RequestLimits limits;
   ServerTlsOptions tls;  // Plaintext unless set (docs/api.md, "TLS").
+  // Bearer tokens (--auth_tokens; server/auth.h has the file's format): when set, every
+  // diffclone.v1.Policy call and server reflection need one of its tokens; health stays open.
+  std::string auth_tokens_file;
 };
 
 class PolicyServer {
@@ -45,6 +49,13 @@ class PolicyServer {
   int metrics_port() const { return metrics_ != nullptr ? metrics_->port() : -1; }
   const ModelRegistry& registry() const { return *registry_; }
   ServerMetrics& metrics() { return *metrics_registry_; }
+  const PolicyService& service() const { return *service_; }
+  // Null when calls are not authenticated.
+  const Authenticator* authenticator() const { return auth_.get(); }
+
+  // Reads the tokens file again (SIGHUP): later calls are checked against its tokens. On an
+  // error the tokens in use stay. FAILED_PRECONDITION when the server has no tokens file.
+  absl::Status ReloadAuthTokens();
 
   // Graceful stop: health NOT_SERVING, new calls refused, Control streams asked to end after
   // their current request; calls in flight get up to `grace` to finish, then are cancelled.
@@ -55,6 +66,7 @@ class PolicyServer {
   PolicyServer() = default;
 
   std::unique_ptr<ServerMetrics> metrics_registry_;
+  std::unique_ptr<Authenticator> auth_;
   std::unique_ptr<ModelRegistry> registry_;
   std::unique_ptr<PolicyService> service_;
   std::unique_ptr<grpc::Server> server_;

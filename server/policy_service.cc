@@ -110,16 +110,30 @@ class ChunkCall : public Reactor {
     }
     this->Finish(RecordFinish(status));
   }
+  ChunkCall(ServerMetrics* metrics, const char* method) : metrics_(metrics), method_(method) {}
+
+  // Called once, just before the call's Finish. The call is counted here, so the requests
+  // metric has it before the client has its status.
   const grpc::Status& RecordFinish(const grpc::Status& status) {
-    final_code_ = CodeName(status);
+    Count(CodeName(status));
+    BeforeFinish();
     return status;
+  }
+  virtual void BeforeFinish() {}
+  // Counts the call once: at Finish, or at OnDone (as UNKNOWN) if it never finished.
+  void Count(const std::string& code) {
+    if (!counted_.exchange(true)) metrics_->CountRequest(method_, code);
   }
 
   std::mutex mu_;
   WriteQueue writes_;
   bool finished_ = false;
   std::optional<grpc::Status> ending_;  // Finish with this once the write in flight is done.
-  std::string final_code_ = "UNKNOWN";  // For the requests metric, set at Finish.
+
+ private:
+  ServerMetrics* const metrics_;
+  const char* const method_;  // For the requests metric: "Act", "Control".
+  std::atomic<bool> counted_{false};
 };
 
 // Act: one request, num_samples responses, then OK. Owns itself until gRPC's OnDone; the
@@ -130,20 +144,21 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
                       public std::enable_shared_from_this<ActCall> {
  public:
   using Base = ChunkCall<grpc::ServerWriteReactor<ActResponse>>;
+  using Base::Count;
   using Base::EndAfterWrite;
   using Base::ending_;
-  using Base::final_code_;
   using Base::finished_;
   using Base::mu_;
   using Base::RecordFinish;
   using Base::writes_;
 
   ActCall(PolicyService* service, grpc::CallbackServerContext* context)
-      : service_(service), context_(context) {}
+      : Base(&service->metrics(), "Act"), service_(service), context_(context) {}
 
   void Start(std::shared_ptr<ActCall> self, const ActRequest& request) {
     self_ = std::move(self);
-    absl::Status status = service_->Admission();
+    absl::Status status = service_->Identify(context_).status();
+    if (status.ok()) status = service_->Admission();
     absl::StatusOr<const ServedModel*> model =
         status.ok() ? service_->registry().Resolve(request.model()) : status;
     if (!model.ok()) return EndAfterWrite(ToGrpc(model.status()));
@@ -217,7 +232,8 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
   }
 
   void OnDone() override {
-    service_->metrics().CountRequest("Act", final_code_);
+    // Counted at Finish already, unless it never ran.
+    Count("UNKNOWN");
     self_.reset();  // May delete this: nothing may follow.
   }
 
@@ -240,23 +256,26 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
                           public std::enable_shared_from_this<ControlCall> {
  public:
   using Base = ChunkCall<grpc::ServerBidiReactor<ActRequest, ActResponse>>;
+  using Base::Count;
   using Base::EndAfterWrite;
   using Base::ending_;
-  using Base::final_code_;
   using Base::finished_;
   using Base::mu_;
   using Base::RecordFinish;
   using Base::writes_;
 
   ControlCall(PolicyService* service, grpc::CallbackServerContext* context)
-      : service_(service), context_(context) {}
+      : Base(&service->metrics(), "Control"), service_(service), context_(context) {}
 
   void Start(std::shared_ptr<ControlCall> self) {
     self_ = std::move(self);
+    absl::StatusOr<std::string> client = service_->Identify(context_);
+    if (!client.ok()) return EndNow(ToGrpc(client.status()));
     if (absl::Status s = service_->Admission(); !s.ok()) return EndNow(ToGrpc(s));
-    if (!service_->AddStream(self_)) {  // Draining began after the admission check.
-      return EndNow(ToGrpc(service_->Admission()));
-    }
+    client_ = *std::move(client);
+    // Refused when draining began after the admission check, or over the per-client limit.
+    if (absl::Status s = service_->AddStream(self_, client_); !s.ok()) return EndNow(ToGrpc(s));
+    holds_slot_ = true;
     registered_ = true;
     service_->metrics().active_streams().Add(1);
     StartRead(&incoming_);
@@ -364,11 +383,13 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
   }
 
   void OnDone() override {
+    BeforeFinish();  // Normally done already; this is in case Finish never ran.
     if (registered_) {
       service_->RemoveStream(this);
       service_->metrics().active_streams().Add(-1);
     }
-    service_->metrics().CountRequest("Control", final_code_);
+    // Counted at Finish already, unless it never ran.
+    Count("UNKNOWN");
     self_.reset();  // May delete this: nothing may follow.
   }
 
@@ -406,10 +427,18 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     EndAfterWrite(status);
   }
 
+  // The client's stream slot is given back as the stream finishes, before its status leaves,
+  // so a client that has seen one stream end can open another at once.
+  void BeforeFinish() override {
+    if (holds_slot_.exchange(false)) service_->ReleaseStreamSlot(client_);
+  }
+
   PolicyService* service_;
   grpc::CallbackServerContext* context_;
   std::shared_ptr<ControlCall> self_;
   bool registered_ = false;
+  std::string client_;  // Identify's name; set before holds_slot_.
+  std::atomic<bool> holds_slot_{false};
   ActRequest incoming_;  // The read buffer; parsed before the next read starts.
   uint64_t next_index_ = 0;
 
@@ -422,8 +451,16 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
 };
 
 PolicyService::PolicyService(const ModelRegistry* registry, ServerMetrics* metrics,
-                             RequestLimits limits)
-    : registry_(registry), metrics_(metrics), limits_(limits) {}
+                             RequestLimits limits, const Authenticator* auth)
+    : registry_(registry), metrics_(metrics), limits_(limits), auth_(auth) {}
+
+absl::StatusOr<std::string> PolicyService::Identify(
+    const grpc::CallbackServerContext* context) const {
+  if (auth_ == nullptr) return absl::StrCat("client address ", PeerHost(context->peer()));
+  absl::StatusOr<std::string> name = auth_->Authenticate(context->client_metadata());
+  if (!name.ok()) return name.status();
+  return absl::StrCat("client '", *name, "'");
+}
 
 absl::Status PolicyService::Admission() const {
   if (draining_) {
@@ -450,11 +487,34 @@ void PolicyService::BeginDrain() {
   for (const auto& call : open) call->Drain();
 }
 
-bool PolicyService::AddStream(const std::shared_ptr<ControlCall>& call) {
+absl::Status PolicyService::AddStream(const std::shared_ptr<ControlCall>& call,
+                                      const std::string& client) {
   std::lock_guard<std::mutex> lock(streams_mu_);
-  if (draining_) return false;
+  if (draining_) return Admission();
+  int& open = streams_per_client_[client];
+  if (limits_.max_streams_per_client > 0 && open >= limits_.max_streams_per_client) {
+    const int held = open;
+    if (held == 0) streams_per_client_.erase(client);
+    return absl::ResourceExhaustedError(
+        absl::StrCat(client, " already has ", held,
+                     " open Control streams, the server's limit per client "
+                     "(--max_streams_per_client); end one before opening another"));
+  }
+  ++open;
   streams_[call.get()] = call;
-  return true;
+  return absl::OkStatus();
+}
+
+void PolicyService::ReleaseStreamSlot(const std::string& client) {
+  std::lock_guard<std::mutex> lock(streams_mu_);
+  auto it = streams_per_client_.find(client);
+  if (it != streams_per_client_.end() && --it->second <= 0) streams_per_client_.erase(it);
+}
+
+int PolicyService::StreamsOf(const std::string& client) const {
+  std::lock_guard<std::mutex> lock(streams_mu_);
+  auto it = streams_per_client_.find(client);
+  return it == streams_per_client_.end() ? 0 : it->second;
 }
 
 void PolicyService::RemoveStream(const ControlCall* call) {
@@ -480,9 +540,11 @@ grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
     grpc::CallbackServerContext* context, const diffclone::v1::GetModelInfoRequest* request,
     diffclone::v1::ModelInfo* response) {
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  absl::StatusOr<const ServedModel*> model = registry_->Resolve(request->model());
   grpc::Status status = grpc::Status::OK;
-  if (model.ok()) {
+  if (absl::StatusOr<std::string> client = Identify(context); !client.ok()) {
+    status = ToGrpc(client.status());
+  } else if (absl::StatusOr<const ServedModel*> model = registry_->Resolve(request->model());
+             model.ok()) {
     *response = (*model)->info;
   } else {
     status = ToGrpc(model.status());
@@ -495,10 +557,15 @@ grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
 grpc::ServerUnaryReactor* PolicyService::ListModels(grpc::CallbackServerContext* context,
                                                     const diffclone::v1::ListModelsRequest*,
                                                     diffclone::v1::ListModelsResponse* response) {
-  for (const auto& m : registry_->models()) *response->add_models() = m->info;
-  metrics_->CountRequest("ListModels", "OK");
+  grpc::Status status = grpc::Status::OK;
+  if (absl::StatusOr<std::string> client = Identify(context); !client.ok()) {
+    status = ToGrpc(client.status());
+  } else {
+    for (const auto& m : registry_->models()) *response->add_models() = m->info;
+  }
+  metrics_->CountRequest("ListModels", CodeName(status));
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  reactor->Finish(grpc::Status::OK);
+  reactor->Finish(status);
   return reactor;
 }
 

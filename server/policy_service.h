@@ -8,8 +8,10 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <string>
 
 #include "diffclone/v1/policy.grpc.pb.h"
+#include "server/auth.h"
 #include "server/model_registry.h"
 #include "server/request_parser.h"
 #include "server/server_metrics.h"
@@ -20,8 +22,10 @@ class ControlCall;
 
 class PolicyService final : public diffclone::v1::Policy::CallbackService {
  public:
-  // `registry` and `metrics` must outlive the service.
-  PolicyService(const ModelRegistry* registry, ServerMetrics* metrics, RequestLimits limits);
+  // `registry`, `metrics` and `auth` must outlive the service. `auth` null: no
+  // authentication (and clients are told apart by their address).
+  PolicyService(const ModelRegistry* registry, ServerMetrics* metrics, RequestLimits limits,
+                const Authenticator* auth = nullptr);
 
   // Until then Act and Control answer UNAVAILABLE (the models are warming up).
   void SetReady() { ready_ = true; }
@@ -47,18 +51,31 @@ class PolicyService final : public diffclone::v1::Policy::CallbackService {
   const RequestLimits& limits() const { return limits_; }
   // OK, or UNAVAILABLE while warming up or draining.
   absl::Status Admission() const;
-  // Registers an open Control stream for BeginDrain; false once draining has begun.
-  bool AddStream(const std::shared_ptr<ControlCall>& call);
+  // Who is calling, for the per-client limits and their messages: "client 'NAME'" (the
+  // token's name) with authentication, else "client address HOST" (the peer without its
+  // port). UNAUTHENTICATED, saying what is wrong, when authentication is on and the call's
+  // bearer token is missing or wrong. Every call starts with it.
+  absl::StatusOr<std::string> Identify(const grpc::CallbackServerContext* context) const;
+  // Registers an open Control stream of `client` (Identify's) for BeginDrain and the
+  // per-client limit: UNAVAILABLE once draining has begun, RESOURCE_EXHAUSTED when `client`
+  // already has limits().max_streams_per_client streams. On OK the caller holds a slot of
+  // `client`'s, which ReleaseStreamSlot gives back.
+  absl::Status AddStream(const std::shared_ptr<ControlCall>& call, const std::string& client);
+  void ReleaseStreamSlot(const std::string& client);
   void RemoveStream(const ControlCall* call);
+  // Open Control streams of `client` (as Identify names it).
+  int StreamsOf(const std::string& client) const;
 
  private:
   const ModelRegistry* registry_;
   ServerMetrics* metrics_;
   const RequestLimits limits_;
+  const Authenticator* auth_;
   std::atomic<bool> ready_{false};
   std::atomic<bool> draining_{false};
-  std::mutex streams_mu_;
+  mutable std::mutex streams_mu_;
   std::map<const ControlCall*, std::weak_ptr<ControlCall>> streams_;
+  std::map<std::string, int> streams_per_client_;  // Slots held, by Identify's name.
 };
 
 }  // namespace diffclone::server

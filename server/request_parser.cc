@@ -52,11 +52,21 @@ absl::Status ParseImage(const Observation& obs, const ServedModel& model,
         w, " x ", h);
   }
   auto check_size = [&](int64_t width, int64_t height) -> absl::Status {
-    if (width > kMaxImageSide || height > kMaxImageSide ||
-        width * height > limits.max_image_pixels) {
+    if (width > limits.max_image_width || width > kMaxImageSide) {
+      return Invalid(
+          "observation.image: ", width, " x ", height, " is wider than the server's limit of ",
+          std::min<int64_t>(limits.max_image_width, kMaxImageSide), " pixels (--max_image_width)");
+    }
+    if (height > limits.max_image_height || height > kMaxImageSide) {
       return Invalid("observation.image: ", width, " x ", height,
-                     " pixels is over the server's limit of ", limits.max_image_pixels,
-                     " pixels (--max_image_pixels) or ", kMaxImageSide, " per side");
+                     " is taller than the server's limit of ",
+                     std::min<int64_t>(limits.max_image_height, kMaxImageSide),
+                     " pixels (--max_image_height)");
+    }
+    if (width * height > limits.max_image_pixels) {
+      return Invalid("observation.image: ", width, " x ", height, " is ", width * height,
+                     " pixels, over the server's limit of ", limits.max_image_pixels,
+                     " (--max_image_pixels)");
     }
     // The encoder resizes the short side to `resize`: a sliver of an image would become too
     // long a strip to crop. Refused here so it cannot fail a whole batch later.
@@ -163,6 +173,16 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
                      model.name, "''s ", max_steps, " training timesteps");
     }
     out->options.num_inference_steps = static_cast<int>(request.num_inference_steps());
+  }
+  if (limits.max_steps > 0 && out->options.num_inference_steps > limits.max_steps) {
+    if (request.num_inference_steps() != 0) {
+      return Invalid("num_inference_steps: ", request.num_inference_steps(),
+                     " is over the server's limit of ", limits.max_steps, " (--max_steps)");
+    }
+    return Invalid("num_inference_steps: unset, so model '", model.name, "''s default of ",
+                   out->options.num_inference_steps,
+                   " applies, which is over the server's limit of ", limits.max_steps,
+                   " (--max_steps); set num_inference_steps to at most ", limits.max_steps);
   }
   if (request.has_eta()) out->options.eta = request.eta();
   if (absl::Status s = policy.ValidateOptions(out->options); !s.ok()) {

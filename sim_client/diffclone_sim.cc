@@ -47,6 +47,9 @@ ABSL_FLAG(int, jpeg_quality, 90, "record: JPEG quality of the frames (1-100).");
 // eval
 ABSL_FLAG(bool, expert, false, "eval: drive with the scripted expert instead of a server.");
 ABSL_FLAG(std::string, server, "", "eval: the policy server, HOST:PORT.");
+ABSL_FLAG(std::string, token_file, "",
+          "eval: a file holding the bearer token for a server run with --auth_tokens (the "
+          "token alone, or a NAME TOKEN line of the server's file).");
 ABSL_FLAG(std::string, model, "", "eval: the server's model (default: its default model).");
 ABSL_FLAG(std::string, scheduler, "", "eval: ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "eval: denoising steps (default: the model's).");
@@ -163,12 +166,14 @@ int Eval(sim::PourEnv& env) {
     if (!made.ok()) return Fail(std::string(made.status().message()));
     driver = *std::move(made);
   } else {
-    auto made = client::PolicyClient::Create({.target = server,
-                                              .model = absl::GetFlag(FLAGS_model),
-                                              .scheduler = absl::GetFlag(FLAGS_scheduler),
-                                              .num_inference_steps = absl::GetFlag(FLAGS_steps),
-                                              .seed = absl::GetFlag(FLAGS_policy_seed),
-                                              .timeout = absl::GetFlag(FLAGS_timeout)});
+    client::PolicyClientOptions options{.target = server,
+                                        .model = absl::GetFlag(FLAGS_model),
+                                        .scheduler = absl::GetFlag(FLAGS_scheduler),
+                                        .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                                        .seed = absl::GetFlag(FLAGS_policy_seed),
+                                        .timeout = absl::GetFlag(FLAGS_timeout)};
+    options.token_file = absl::GetFlag(FLAGS_token_file);
+    auto made = client::PolicyClient::Create(options);
     if (!made.ok()) return Fail(std::string(made.status().message()));
     policy = *std::move(made);
     if (absl::Status s = policy->WaitForServing(absl::GetFlag(FLAGS_wait_for_server)); !s.ok()) {

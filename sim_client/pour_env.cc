@@ -4,8 +4,10 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <filesystem>
 #include <mutex>
 #include <random>
+#include <system_error>
 
 #include "absl/strings/str_cat.h"
 
@@ -36,7 +38,20 @@ double Uniform(std::mt19937_64& rng) { return double(rng() >> 11) * 0x1.0p-53; }
 
 }  // namespace
 
-std::string DefaultScenePath() { return std::string(DIFFCLONE_SIM_ASSETS) + "/pour.xml"; }
+std::string DefaultScenePath() {
+  const std::string built = std::string(DIFFCLONE_SIM_ASSETS) + "/pour.xml";
+  std::error_code error;
+  if (std::filesystem::exists(built, error)) return built;
+  // An installed program (cmake/install.cmake, the container image) has no source tree: its
+  // scene sits in PREFIX/share/diffclone/sim next to PREFIX/bin.
+  const std::filesystem::path exe = std::filesystem::read_symlink("/proc/self/exe", error);
+  if (!error) {
+    const std::filesystem::path installed =
+        exe.parent_path().parent_path() / "share" / "diffclone" / "sim" / "pour.xml";
+    if (std::filesystem::exists(installed, error)) return installed.string();
+  }
+  return built;  // Missing: the load names it.
+}
 
 absl::StatusOr<std::unique_ptr<PourEnv>> PourEnv::Create(const PourEnvOptions& options) {
   InstallHandlers();

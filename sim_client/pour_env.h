@@ -104,7 +104,8 @@ class PourEnv {
   bool done_ = false;
 };
 
-// Where the scene of this checkout is (DIFFCLONE_SIM_ASSETS at build time).
+// Where the scene is: this checkout's (DIFFCLONE_SIM_ASSETS at build time), else an installed
+// program's PREFIX/share/diffclone/sim/pour.xml.
 std::string DefaultScenePath();
 
 }  // namespace diffclone::sim

@@ -27,6 +27,7 @@ set(DIFFCLONE_TEST_LIBS_dataset_test diffclone_dataset)
 set(DIFFCLONE_TEST_LIBS_chunk_executor_test diffclone_client_lib)
 set(DIFFCLONE_TEST_LIBS_camera_test diffclone_camera)
 set(DIFFCLONE_TEST_LIBS_tls_test diffclone_client_lib diffclone_server_core)
+set(DIFFCLONE_TEST_LIBS_auth_test diffclone_client_lib diffclone_server_core)
 set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge diffclone_server_core)
 
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
@@ -47,6 +48,7 @@ endforeach()
 
 # Tests that run the programs themselves.
 add_dependencies(server_test diffclone_infer diffclone_server)
+add_dependencies(auth_test diffclone_server)
 add_dependencies(sim_eval_test diffclone_sim)
 add_dependencies(robot_test diffclone_robot diffclone_sim)
 
@@ -66,3 +68,20 @@ add_test(NAME python_tests
          COMMAND ${DIFFCLONE_PYTHON} -m unittest discover -s ${PROJECT_SOURCE_DIR}/model/python/tests
                  -t ${PROJECT_SOURCE_DIR}/model/python)
 set_tests_properties(python_tests PROPERTIES LABELS python TIMEOUT 1200)
+
+# The deployment files (docs/deploy.md). The Kubernetes manifests, deploy/compose.yaml and the
+# Dockerfile against the programs' real flags (ports, probes, grace period, selectors):
+add_test(NAME deploy_manifests_test
+         COMMAND ${DIFFCLONE_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/deploy/manifests_test.py
+                 ${PROJECT_SOURCE_DIR} ${CMAKE_BINARY_DIR})
+set_tests_properties(deploy_manifests_test PROPERTIES LABELS "python;deploy" TIMEOUT 120)
+# The image's build steps without a Docker engine: deploy/docker/stage.sh into a scratch prefix
+# (a no-op build of this folder when it is up to date), the staged server run as the image's
+# ENTRYPOINT/CMD and probed with its HEALTHCHECK, the compose eval job, and every library from
+# deploy/docker/runtime-packages.txt. The image is a plain Release build, so only here.
+if(CMAKE_BUILD_TYPE STREQUAL "Release" AND NOT DIFFCLONE_SANITIZE)
+  add_test(NAME image_test
+           COMMAND ${DIFFCLONE_PYTHON} ${CMAKE_CURRENT_SOURCE_DIR}/deploy/image_test.py
+                   ${PROJECT_SOURCE_DIR} ${CMAKE_BINARY_DIR})
+  set_tests_properties(image_test PROPERTIES LABELS "deploy" TIMEOUT 600)
+endif()

@@ -315,6 +315,51 @@ TEST_F(TlsServerTest, PolicyClientActsOverMutualTls) {
   EXPECT_THAT(bad.status().message(), ::testing::HasSubstr("--tls_key"));
 }
 
+// Bearer tokens on a TLS port: checked as over plaintext (auth_test.cc), through the client
+// library; health checks need none.
+TEST_F(TlsServerTest, BearerTokensOverTls) {
+  const std::string token = "0123456789abcdef0123456789abcdef";
+  testing::WriteFile(P("tokens.txt"), "# robots\nrobot-1 " + token + "\n");
+  server::ServerOptions options =
+      TinyServer({.cert_file = P("server.pem"), .key_file = P("server.key")});
+  options.auth_tokens_file = P("tokens.txt");
+  absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
+      server::PolicyServer::Start(options);
+  ASSERT_TRUE(server.ok()) << server.status();
+  std::shared_ptr<grpc::Channel> channel = Channel(Target(server->get()), {.ca_file = P("ca.pem")});
+  ASSERT_NE(channel, nullptr);
+  std::string security;
+  EXPECT_TRUE(Check(channel, &security).ok());
+  EXPECT_EQ(security, "ssl");
+
+  std::vector<double> joints(7, 0.1);
+  std::vector<float> embedding(512, 0.5f);
+  const client::Observation obs{.joint_positions = joints, .embedding = embedding};
+  for (const std::string& sent :
+       {std::string(), std::string("0123456789abcdef0123456789abcdee"), token}) {
+    auto client = client::PolicyClient::Create({.target = Target(server->get()),
+                                                .scheduler = "ddim",
+                                                .num_inference_steps = 2,
+                                                .tls = {.ca_file = P("ca.pem")},
+                                                .bearer_token = sent});
+    ASSERT_TRUE(client.ok()) << client.status();
+    EXPECT_TRUE((*client)->WaitForServing(absl::Seconds(20)).ok());
+    absl::StatusOr<v1::ModelInfo> info = (*client)->GetModelInfo();
+    absl::StatusOr<client::ActionChunk> act = (*client)->Act(obs);
+    std::unique_ptr<client::ControlStream> stream = (*client)->OpenControl();
+    absl::StatusOr<client::ActionChunk> control = stream->Send(obs).get();
+    for (const absl::Status& s : {info.status(), act.status(), control.status()}) {
+      if (sent == token) {
+        EXPECT_TRUE(s.ok()) << s;
+      } else {
+        EXPECT_EQ(s.code(), absl::StatusCode::kUnauthenticated) << "'" << sent << "': " << s;
+        EXPECT_THAT(std::string(s.message()),
+                    HasSubstr(sent.empty() ? "authorization metadata: missing" : "not valid"));
+      }
+    }
+  }
+}
+
 class TlsFilesTest : public ::testing::Test {
  protected:
   void SetUp() override { ASSERT_TRUE(Pki::Get().ready()); }

@@ -5,13 +5,16 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <iterator>
+#include <limits>
 #include <random>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
 #include "model/model_config.h"
+#include "model/policy.h"
 #include "tests/test_util.h"
 
 namespace diffclone {
@@ -199,6 +202,109 @@ TEST_F(WeightsFileTest, HalfPrecisionFilesWidenToTheSameValues) {
     }
   }
   EXPECT_GT(checked, 10);
+}
+
+// The image statistics divide and scale every pixel: a float must hold them, and std > 0.
+TEST_F(WeightsFileTest, EncoderStatisticsAreBounded) {
+  for (const auto& [key, values] : {std::pair{"std", std::vector<double>{0.2, 0.0, 0.2}},
+                                    std::pair{"std", std::vector<double>{0.2, -0.1, 0.2}},
+                                    std::pair{"mean", std::vector<double>{0.5, 1e308, 0.5}},
+                                    std::pair{"std", std::vector<double>{0.2, 0.2}}}) {
+    nlohmann::json meta = Metadata();
+    meta["encoder"][key] = values;
+    absl::StatusOr<ModelConfig> config = ParseModelConfig(meta);
+    ASSERT_FALSE(config.ok()) << key;
+    EXPECT_THAT(std::string(config.status().message()),
+                HasSubstr(std::string("metadata field 'encoder.") + key +
+                          "' must be a list of 3 numbers in " +
+                          (std::string(key) == "std" ? "(0, 1e6]" : "[-1e6, 1e6]")));
+  }
+  EXPECT_TRUE(ParseModelConfig(Metadata()).ok());
+}
+
+// A weights file is data: whatever its metadata says, loading it ends in a model or an error
+// status, never an exception, a crash or a sanitizer report. Every metadata field (a few
+// elements of each list, and the first tensor entry's fields) is replaced in turn by a value
+// of each JSON type and by extremes, or removed, behind valid checksums: what a hostile
+// exporter could write. The configuration parser sees every case; the full loader (the
+// tensor table, the networks built from the configuration) every case the parser accepts and
+// every change to the reader's own fields.
+TEST(HostileWeightsFile, EveryMetadataFieldFailsCleanly) {
+  using nlohmann::json;
+  const std::vector<json> hostile = {json("x"),
+                                     json(-1),
+                                     json(0),
+                                     json(int64_t{1} << 62),
+                                     json(std::numeric_limits<uint64_t>::max()),
+                                     json(1e308),
+                                     json(0.5),
+                                     json(true),
+                                     json(nullptr),
+                                     json::array(),
+                                     json::object({{"a", 1}})};
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() / ("weights_hostile_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  const std::string path = (dir / "hostile.bin").string();
+  int loads = 0, parsed = 0;
+  for (const char* file : {"model_spatial.bin", "model_bc.bin", "model_vinn.bin"}) {
+    const std::string bytes = testing::ReadFile(testing::FixtureDir("tiny") + "/" + file);
+    ASSERT_GT(bytes.size(), 64u) << file;
+    const json meta = testing::WeightsMetadata(bytes);
+    // Every field's JSON pointer: objects' keys, the first two and the last element of lists.
+    // Inside provenance, which nothing reads, only the section itself.
+    std::vector<json::json_pointer> fields;
+    std::function<void(const json&, const json::json_pointer&)> collect =
+        [&](const json& v, const json::json_pointer& at) {
+          if (at == json::json_pointer("/provenance")) return;
+          if (v.is_object()) {
+            for (const auto& [key, child] : v.items()) {
+              fields.push_back(at / key);
+              collect(child, at / key);
+            }
+          } else if (v.is_array()) {
+            const bool tensors = at == json::json_pointer("/tensors");
+            for (size_t i = 0; i < v.size(); ++i) {
+              if (tensors ? i != 0 : (i >= 2 && i + 1 != v.size())) continue;
+              fields.push_back(at / i);
+              collect(v[i], at / i);
+            }
+          }
+        };
+    collect(meta, json::json_pointer());
+    auto load = [&](const json& m, const std::string& what) {
+      try {
+        absl::StatusOr<ModelConfig> config = ParseModelConfig(m);
+        const std::string top = what.substr(0, what.find('/', 1));
+        if (!config.ok() && top != "/tensors" && top != "/format") return;
+        parsed += config.ok();
+        testing::WriteFile(path, testing::WithWeightsMetadata(bytes, m));
+        ++loads;
+        (void)Policy::Load(path, PolicyOptions{.num_threads = 1}).status();
+      } catch (const std::exception& e) {
+        ADD_FAILURE() << file << " " << what << ": " << e.what();
+      }
+    };
+    for (const json::json_pointer& field : fields) {
+      for (const json& value : hostile) {
+        json m = meta;
+        m[field] = value;
+        load(m, field.to_string() + " = " + value.dump());
+      }
+      json m = meta;
+      json& parent = m[field.parent_pointer()];
+      if (parent.is_object()) {
+        parent.erase(field.back());
+      } else {
+        parent.erase(std::stoul(field.back()));
+      }
+      load(m, field.to_string() + " removed");
+    }
+  }
+  std::filesystem::remove_all(dir);
+  // Enough of the cases reach the loader for this to test it, not just the parser.
+  EXPECT_GT(loads, 300) << loads;
+  EXPECT_GT(parsed, 300) << parsed;
 }
 
 TEST(HalfConversion, KnownValues) {

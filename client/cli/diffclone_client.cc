@@ -22,12 +22,14 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
+#include "client/connection.h"
+#include "client/connection_flags.h"
 #include "client/tls.h"
-#include "client/tls_flags.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 
-ABSL_FLAG(std::string, target, "localhost:50051", "The server, HOST:PORT.");
+ABSL_FLAG(std::string, target, "localhost:50051",
+          "The server, HOST:PORT, or any gRPC target (dns:///policy:50051).");
 ABSL_FLAG(absl::Duration, timeout, absl::Seconds(30), "Deadline of each call.");
 ABSL_FLAG(std::string, service, "diffclone.v1.Policy",
           "health: the service to check (\"\" for the whole server).");
@@ -44,6 +46,9 @@ namespace {
 
 namespace v1 = diffclone::v1;
 
+// "Bearer TOKEN" from --token_file, or empty.
+std::string g_authorization;
+
 int Fail(const std::string& message, int code = 1) {
   std::cerr << "diffclone_client: " << message << "\n";
   return code;
@@ -55,9 +60,13 @@ int FailCall(const char* call, const grpc::Status& status) {
                            status.error_message()));
 }
 
+// Every call's deadline, and its token when there is one (health checks too: harmless).
 void SetDeadline(grpc::ClientContext* context) {
   context->set_deadline(std::chrono::system_clock::now() +
                         absl::ToChronoNanoseconds(absl::GetFlag(FLAGS_timeout)));
+  if (!g_authorization.empty()) {
+    context->AddMetadata(diffclone::client::kAuthorizationMetadata, g_authorization);
+  }
 }
 
 std::string ToJson(const google::protobuf::Message& message) {
@@ -176,14 +185,27 @@ int main(int argc, char** argv) {
       "  diffclone_client act    [--target HOST:PORT] [--image F] [--joints j1,...]\n"
       "      [--scheduler ddpm|ddim] [--steps N] [--samples N] [--seed S]\n"
       "TLS: --tls_ca CA.pem [--tls_server_name NAME]; mutual TLS adds --tls_cert and --tls_key.\n"
+      "A server with --auth_tokens needs --token_file FILE. --load_balancing round_robin\n"
+      "spreads calls over every address the target resolves to.\n"
       "act prints {\"actions\": [[action_dim floats] x horizon], ...}; without --image it sends\n"
       "a zero embedding. Exit codes: 0 ok, 1 the call failed (or NOT_SERVING), 2 bad usage.");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) return Fail("give one command: health, info or act (see --help)", 2);
   const std::string command = args[1];
   const diffclone::client::ClientTlsOptions tls = diffclone::client::TlsOptionsFromFlags();
+  if (const std::string path = diffclone::client::TokenFileFromFlags(); !path.empty()) {
+    absl::StatusOr<std::string> token = diffclone::client::ReadBearerTokenFile(path);
+    if (!token.ok()) return Fail(std::string(token.status().message()), 2);
+    g_authorization = diffclone::client::BearerAuthorization(*token);
+  }
+  grpc::ChannelArguments channel_args;
+  if (absl::Status s = diffclone::client::ApplyLoadBalancing(
+          diffclone::client::LoadBalancingFromFlags(), &channel_args);
+      !s.ok()) {
+    return Fail(std::string(s.message()), 2);
+  }
   absl::StatusOr<std::shared_ptr<grpc::Channel>> made =
-      diffclone::client::MakeChannel(absl::GetFlag(FLAGS_target), tls);
+      diffclone::client::MakeChannel(absl::GetFlag(FLAGS_target), tls, channel_args);
   if (!made.ok()) return Fail(std::string(made.status().message()), 2);
   const std::shared_ptr<grpc::Channel>& channel = *made;
   if (command == "health") return Health(channel);

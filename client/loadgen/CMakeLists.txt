@@ -14,5 +14,6 @@ target_link_libraries(diffclone_loadgen_core
   PRIVATE absl::flags absl::flags_reflection absl::flat_hash_set)
 
 add_executable(diffclone_loadgen diffclone_loadgen.cc)
-target_link_libraries(diffclone_loadgen PRIVATE diffclone_loadgen_core absl::flags
+# diffclone_client_lib for the token file and load-balancing checks (client/connection.h).
+target_link_libraries(diffclone_loadgen PRIVATE diffclone_loadgen_core diffclone_client_lib absl::flags
                       absl::flags_parse absl::flags_usage)

@@ -24,6 +24,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "absl/time/time.h"
+#include "client/connection.h"
 #include "client/loadgen/flag_check.h"
 #include "client/loadgen/ghz_report.h"
 #include "client/loadgen/load_runner.h"
@@ -57,6 +58,14 @@ ABSL_FLAG(int, connections, 1,
 ABSL_FLAG(int64_t, stream_call_count, 0,
           "Control only: calls made on one stream before the worker closes it and opens a new "
           "one (0: one stream per worker for the whole run).");
+ABSL_FLAG(std::string, token_file, "",
+          "A file holding the bearer token for a server run with --auth_tokens (the token "
+          "alone, or a NAME TOKEN line of the server's file): every call then carries "
+          "\"authorization: Bearer TOKEN\" (ghz: -m '{\"authorization\": \"Bearer TOKEN\"}').");
+ABSL_FLAG(std::string, load_balancing, "",
+          "The channels' load balancing: empty (gRPC's default, pick_first) or round_robin, "
+          "which spreads each connection's calls over every address the target resolves to "
+          "(dns:///policy-headless:50051: every pod).");
 ABSL_FLAG(std::string, model, "", "Model name (default: the server's default model).");
 ABSL_FLAG(std::string, image, "",
           "JPEG or PNG file sent as the observation's image bytes on every call (decoded by "
@@ -150,6 +159,8 @@ struct Settings {
   std::string target;
   lg::LoadOptions load;
   int connections = 1;
+  std::string load_balancing;
+  std::string token_file;
   lg::RequestSpec request;
   std::string image_path;
   std::string format;
@@ -223,6 +234,18 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   }
   o.stream_call_count = static_cast<uint64_t>(per_stream);
 
+  s.load_balancing = absl::GetFlag(FLAGS_load_balancing);
+  grpc::ChannelArguments check;  // Only to check the name here; MakeChannels applies it.
+  if (absl::Status st = diffclone::client::ApplyLoadBalancing(s.load_balancing, &check); !st.ok()) {
+    return st;
+  }
+  s.token_file = absl::GetFlag(FLAGS_token_file);
+  if (!s.token_file.empty()) {
+    absl::StatusOr<std::string> token = diffclone::client::ReadBearerTokenFile(s.token_file);
+    if (!token.ok()) return token.status();
+    o.bearer_token = *std::move(token);
+  }
+
   lg::RequestSpec& r = s.request;
   r.model = absl::GetFlag(FLAGS_model);
   s.image_path = absl::GetFlag(FLAGS_image);
@@ -275,6 +298,8 @@ nlohmann::ordered_json OptionsJson(const Settings& s) {
   j["concurrency"] = o.concurrency;
   if (o.duration == absl::ZeroDuration()) j["total"] = o.total;
   j["connections"] = s.connections;
+  if (!s.load_balancing.empty()) j["load-balancing"] = s.load_balancing;
+  if (!s.token_file.empty()) j["token-file"] = s.token_file;  // The path, never the token.
   if (o.duration > absl::ZeroDuration()) j["duration"] = absl::ToInt64Nanoseconds(o.duration);
   j["timeout"] = absl::ToInt64Nanoseconds(o.timeout);
   j["dial-timeout"] = absl::ToInt64Nanoseconds(o.connect_timeout);
@@ -319,7 +344,8 @@ int Run(int argc, char** argv) {
     if (!file) return UsageError(absl::StrCat("--output: cannot write ", s.output));
   }
 
-  std::vector<std::shared_ptr<grpc::Channel>> channels = lg::MakeChannels(s.target, s.connections);
+  std::vector<std::shared_ptr<grpc::Channel>> channels =
+      lg::MakeChannels(s.target, s.connections, s.load_balancing);
   const auto connect_deadline =
       std::chrono::system_clock::now() + absl::ToChronoNanoseconds(s.load.connect_timeout);
   for (const auto& channel : channels) {
@@ -334,6 +360,10 @@ int Run(int argc, char** argv) {
     std::unique_ptr<v1::Policy::Stub> stub = v1::Policy::NewStub(channels[0]);
     grpc::ClientContext context;
     context.set_deadline(connect_deadline + std::chrono::seconds(10));
+    if (!s.load.bearer_token.empty()) {
+      context.AddMetadata(diffclone::client::kAuthorizationMetadata,
+                          diffclone::client::BearerAuthorization(s.load.bearer_token));
+    }
     v1::GetModelInfoRequest request;
     request.set_model(s.request.model);
     const grpc::Status status = stub->GetModelInfo(&context, request, &info);

@@ -100,6 +100,8 @@ struct Shared {
 void RunActWorker(const Shared& shared, v1::Policy::Stub* stub, CallLog* log) {
   const LoadOptions& options = *shared.options;
   const bool has_timeout = options.timeout > absl::ZeroDuration();
+  const std::string authorization =
+      options.bearer_token.empty() ? "" : absl::StrCat("Bearer ", options.bearer_token);
   v1::ActResponse response;
   while (shared.schedule->Next()) {
     const Clock::time_point t0 = Clock::now();
@@ -108,6 +110,7 @@ void RunActWorker(const Shared& shared, v1::Policy::Stub* stub, CallLog* log) {
       context.set_deadline(std::chrono::system_clock::now() +
                            absl::ToChronoNanoseconds(options.timeout));
     }
+    if (!authorization.empty()) context.AddMetadata("authorization", authorization);
     std::unique_ptr<grpc::ClientReader<v1::ActResponse>> reader =
         stub->Act(&context, options.request);
     uint32_t received = 0;
@@ -255,6 +258,9 @@ class ControlWorker {
 
   void NewContext() {
     auto context = std::make_unique<grpc::ClientContext>();
+    if (!options_.bearer_token.empty()) {
+      context->AddMetadata("authorization", absl::StrCat("Bearer ", options_.bearer_token));
+    }
     std::lock_guard<std::mutex> lock(slot_->mu);
     slot_->context = context.get();
     context_ = std::move(context);
@@ -423,11 +429,13 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
   return result;
 }
 
-std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count) {
+std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count,
+                                                         const std::string& load_balancing) {
   std::vector<std::shared_ptr<grpc::Channel>> channels;
   for (int i = 0; i < count; ++i) {
     grpc::ChannelArguments args;
     args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    if (!load_balancing.empty()) args.SetLoadBalancingPolicyName(load_balancing);
     channels.push_back(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
   }
   return channels;

@@ -63,6 +63,9 @@ struct LoadOptions {
   uint64_t stream_call_count = 0;  // Control: calls per stream before it is reopened; 0: never.
   // How long to wait for every channel to connect before the run (and fail if one does not).
   absl::Duration connect_timeout = absl::Seconds(10);
+  // Sent as "authorization: Bearer TOKEN" with every call when set (a server with
+  // --auth_tokens).
+  std::string bearer_token;
   // When set to true (e.g. from a SIGINT handler), no further call starts; the run ends once
   // the calls in flight finish, with EndReason::kCancel. Must outlive RunLoad.
   const std::atomic<bool>* cancel = nullptr;
@@ -89,7 +92,10 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
 
 // `count` insecure channels to `target`, each with its own connection (gRPC would otherwise
 // share one subchannel, hence one TCP connection, between channels with equal arguments).
-std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count);
+// `load_balancing` is the channels' policy name: "" (gRPC's default, pick_first) or one of
+// gRPC's, e.g. "round_robin" (checked by the caller).
+std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count,
+                                                         const std::string& load_balancing = "");
 
 }  // namespace diffclone::loadgen
 

@@ -8,6 +8,6 @@ target_link_libraries(diffclone_robot_core PUBLIC diffclone_client_lib diffclone
                       absl::strings absl::str_format absl::time PRIVATE Threads::Threads)
 
 add_executable(diffclone_robot diffclone_robot.cc)
-target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_client_tls_flags
+target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_client_connection_flags
                       absl::flags absl::flags_parse
                       absl::flags_usage)

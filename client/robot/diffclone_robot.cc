@@ -20,15 +20,17 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/time.h"
 #include "client/camera/camera_source.h"
+#include "client/connection_flags.h"
 #include "client/policy_client.h"
 #include "client/robot/bridge_client.h"
 #include "client/robot/replay.h"
 #include "client/robot/robot_loop.h"
 #include "client/robot/session_log.h"
-#include "client/tls_flags.h"
 
 // The policy server.
-ABSL_FLAG(std::string, server, "localhost:50051", "The policy server, HOST:PORT.");
+ABSL_FLAG(std::string, server, "localhost:50051",
+          "The policy server, HOST:PORT, or any gRPC target (dns:///policy-headless:50051 with "
+          "--load_balancing round_robin).");
 ABSL_FLAG(std::string, model, "", "The server's model (default: its default model).");
 ABSL_FLAG(std::string, scheduler, "", "ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "Denoising steps (default: the model's).");
@@ -102,13 +104,14 @@ int Fail(const std::string& message) {
 }
 
 absl::StatusOr<std::unique_ptr<client::PolicyClient>> ConnectPolicy() {
-  auto policy = client::PolicyClient::Create({.target = absl::GetFlag(FLAGS_server),
-                                              .model = absl::GetFlag(FLAGS_model),
-                                              .scheduler = absl::GetFlag(FLAGS_scheduler),
-                                              .num_inference_steps = absl::GetFlag(FLAGS_steps),
-                                              .seed = absl::GetFlag(FLAGS_policy_seed),
-                                              .timeout = absl::GetFlag(FLAGS_timeout),
-                                              .tls = client::TlsOptionsFromFlags()});
+  client::PolicyClientOptions options{.target = absl::GetFlag(FLAGS_server),
+                                      .model = absl::GetFlag(FLAGS_model),
+                                      .scheduler = absl::GetFlag(FLAGS_scheduler),
+                                      .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                                      .seed = absl::GetFlag(FLAGS_policy_seed),
+                                      .timeout = absl::GetFlag(FLAGS_timeout)};
+  client::ApplyConnectionFlags(&options);  // TLS, --token_file, --load_balancing.
+  auto policy = client::PolicyClient::Create(options);
   if (!policy.ok()) return policy.status();
   if (absl::Status s = (*policy)->WaitForServing(absl::GetFlag(FLAGS_wait_for_server)); !s.ok()) {
     return s;
@@ -175,10 +178,10 @@ int Run() {
       if (!frame.ok()) return frame.status();
       const auto age = std::chrono::steady_clock::now() - frame->capture_time;
       if (age > max_age) {
-        return absl::UnavailableError(absl::StrCat(
-            cam->description(), ": the newest frame is ",
-            std::chrono::duration_cast<std::chrono::milliseconds>(age).count(),
-            " ms old; the camera has stalled"));
+        return absl::UnavailableError(
+            absl::StrCat(cam->description(), ": the newest frame is ",
+                         std::chrono::duration_cast<std::chrono::milliseconds>(age).count(),
+                         " ms old; the camera has stalled"));
       }
       return std::move(frame->image);
     };
@@ -289,7 +292,9 @@ int main(int argc, char** argv) {
       "bridge|0|URL|FILE|DIR]\n"
       "      [--rate_hz 100] [--dry_run] [--sessions 1] [--record_dir diffclone_sessions]\n"
       "  diffclone_robot replay --server HOST:PORT --dataset DIR|FILE.pkl [--every 4] [--json "
-      "OUT]");
+      "OUT]\n"
+      "The server connection takes --tls_ca (and --tls_cert, --tls_key for mutual TLS), "
+      "--token_file for a server with --auth_tokens, and --load_balancing round_robin.");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) return Fail("give one command, run or replay (see --help)");
   const std::string command = args[1];

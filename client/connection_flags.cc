@@ -1,4 +1,4 @@
-#include "client/tls_flags.h"
+#include "client/connection_flags.h"
 
 #include <string>
 
@@ -17,6 +17,14 @@ ABSL_FLAG(std::string, tls_key, "", "Mutual TLS: the private key of --tls_cert, 
 ABSL_FLAG(std::string, tls_server_name, "",
           "TLS: the name the server's certificate must hold, when it is not the target's host "
           "(default: that host).");
+ABSL_FLAG(std::string, token_file, "",
+          "A file holding the bearer token for a server run with --auth_tokens: the token "
+          "alone, or a NAME TOKEN line of the server's file. Every call then carries "
+          "\"authorization: Bearer TOKEN\". Use TLS with it.");
+ABSL_FLAG(std::string, load_balancing, "",
+          "How calls spread over the addresses the target resolves to: empty (gRPC's default, "
+          "pick_first: all on the first that answers), pick_first, or round_robin (each call "
+          "or stream on the next; e.g. dns:///policy-headless:50051 to use every pod).");
 
 namespace diffclone::client {
 
@@ -26,6 +34,16 @@ ClientTlsOptions TlsOptionsFromFlags() {
           .cert_file = absl::GetFlag(FLAGS_tls_cert),
           .key_file = absl::GetFlag(FLAGS_tls_key),
           .server_name = absl::GetFlag(FLAGS_tls_server_name)};
+}
+
+std::string TokenFileFromFlags() { return absl::GetFlag(FLAGS_token_file); }
+
+std::string LoadBalancingFromFlags() { return absl::GetFlag(FLAGS_load_balancing); }
+
+void ApplyConnectionFlags(PolicyClientOptions* options) {
+  options->tls = TlsOptionsFromFlags();
+  options->token_file = TokenFileFromFlags();
+  options->load_balancing = LoadBalancingFromFlags();
 }
 
 }  // namespace diffclone::client

@@ -1,0 +1,438 @@
+#!/usr/bin/python3
+"""The container image's steps, without a Docker engine (the Dockerfile's build stage runs
+deploy/docker/stage.sh, its runtime stage apt-installs deploy/docker/runtime-packages.txt and
+copies what stage.sh staged):
+
+1. The Dockerfile, minimally linted: two Debian 12 stages, the build stage runs stage.sh, the
+   runtime stage installs the package list, a numeric non-root USER, EXPOSE of the server's
+   gRPC and metrics ports, a HEALTHCHECK with diffclone_client health on the port the server
+   serves, diffclone_server as the ENTRYPOINT, nothing the build needs left out by
+   .dockerignore; that build context (the tree less .dockerignore) configures with CMake.
+2. stage.sh into a scratch prefix, with the build folder given (a no-op build when it is up to
+   date): the programs, the default model (the same bytes as models/pour.bin) and the scene;
+   no RPATH into the build or source tree; every program starts (--help).
+3. The server started as the image starts it (ENTRYPOINT + CMD, with the image's paths mapped
+   into the prefix and a free port), the HEALTHCHECK command run as the image runs it
+   (SERVING for diffclone.v1.Policy, and for "" as the liveness probe asks), /metrics, the
+   compose file's evaluation job (diffclone_sim eval through the server, one short episode,
+   rendered and written to video), then SIGTERM: a drain and exit 0.
+4. Every shared library the programs link (ldd) or load at run time (LD_DEBUG=libs during
+   step 3: the renderer's EGL and Mesa's driver, FFmpeg, ...) belongs to a package in
+   runtime-packages.txt or in their dependencies (dpkg -S, and the Depends/Pre-Depends closure
+   from dpkg's database of this machine; any installed alternative of an OR dependency counts).
+
+    image_test.py SOURCE_DIR BUILD_DIR
+"""
+
+import collections
+import glob
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+
+import yaml
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import deploy_common as dc  # noqa: E402
+
+PROGRAMS = ["diffclone_server", "diffclone_client", "diffclone_sim", "diffclone_robot",
+            "diffclone_loadgen"]
+errors = []
+
+
+def check(ok, message):
+    if not ok:
+        errors.append(message)
+        print(f"FAIL: {message}", flush=True)
+    return ok
+
+
+def log(message):
+    print(f"image_test: {message}", flush=True)
+
+
+def runtime_packages(path):
+    pkgs = []
+    for line in open(path):
+        pkgs += line.split("#", 1)[0].split()
+    return pkgs
+
+
+def lint_dockerfile(src, df, server_defaults):
+    check(len(df.stages) == 2, f"Dockerfile: expected 2 stages (build, runtime), got {df.stages}")
+    if len(df.stages) < 2:
+        return None
+    build_image, build_name = df.stages[0]
+    check(build_image == "debian:12" and build_name, f"Dockerfile: the build stage should be "
+          f"'FROM debian:12 AS build', got {df.stages[0]}")
+    check(df.stages[-1][0] == "debian:12-slim",
+          f"Dockerfile: the runtime stage should be FROM debian:12-slim, got {df.stages[-1]}")
+    runs = " ".join(df.all("RUN", 0))
+    check("scripts/install_deps.sh" in runs,
+          "Dockerfile: the build stage should install with scripts/install_deps.sh, as CI does")
+    prefix = df.image_prefix()
+    check(prefix is not None and prefix.startswith("/"),
+          "Dockerfile: the build stage should run deploy/docker/stage.sh /ABSOLUTE/PREFIX")
+    final = df.final_stage
+    final_copies = " ".join(df.all("COPY", final))
+    final_runs = " ".join(df.all("RUN", final))
+    check("deploy/docker/runtime-packages.txt" in final_copies
+          and "runtime-packages.txt" in final_runs and "--no-install-recommends" in final_runs,
+          "Dockerfile: the runtime stage should apt-get install --no-install-recommends the "
+          "packages of deploy/docker/runtime-packages.txt")
+    check(any(s == prefix for s, _ in df.copies_from(build_name)),
+          f"Dockerfile: the runtime stage should COPY --from={build_name} {prefix}")
+    user = df.last("USER", final)
+    uid = (user or "").split(":")[0]
+    check(uid.isdigit() and int(uid) != 0,
+          f"Dockerfile: USER should be a numeric non-root id (Kubernetes' runAsNonRoot), got {user}")
+
+    entrypoint = df.exec_form(df.last("ENTRYPOINT", final) or "")
+    check(entrypoint == [f"{prefix}/bin/diffclone_server"],
+          f"Dockerfile: ENTRYPOINT should be [\"{prefix}/bin/diffclone_server\"], got {entrypoint}")
+    cmd = df.exec_form(df.last("CMD", final) or "[]") or []
+    flags = dc.flags_of(cmd, server_defaults)
+    for name, _ in flags:
+        check(name in server_defaults, f"Dockerfile: CMD flag --{name} is not diffclone_server's")
+    port, metrics_port = dc.ports_of_service_args(flags, server_defaults)
+    expected = {port} | ({metrics_port} if metrics_port > 0 else set())
+    check(df.exposed_ports() == expected,
+          f"Dockerfile: EXPOSE {sorted(df.exposed_ports())} should be the server's ports "
+          f"{sorted(expected)} (--port, --metrics_port)")
+    hc = df.healthcheck()
+    check(hc is not None, "Dockerfile: no HEALTHCHECK")
+    if hc:
+        options, command = hc
+        check(command[:2] == [f"{prefix}/bin/diffclone_client", "health"],
+              f"Dockerfile: HEALTHCHECK should run {prefix}/bin/diffclone_client health, "
+              f"got {command}")
+        target = dc.last_flag(dc.flags_of(command, {}), "target", "")
+        check(target.endswith(f":{port}"),
+              f"Dockerfile: HEALTHCHECK --target {target} is not the served port {port}")
+        check("start-period" in options, "Dockerfile: HEALTHCHECK needs a --start-period "
+              "(warm-up takes seconds)")
+        timeout = dc.parse_duration(options.get("timeout", "30s"))
+        client_timeout = dc.parse_duration(dc.last_flag(dc.flags_of(command, {}), "timeout",
+                                                        "30s"))
+        check(client_timeout < timeout, f"Dockerfile: the health command's --timeout "
+              f"({client_timeout}s) should be below HEALTHCHECK's --timeout ({timeout}s)")
+    volumes = " ".join(df.all("VOLUME", final))
+    check("/models" in volumes, "Dockerfile: no VOLUME /models")
+    check(any(dst.startswith("/models/") for _, dst in df.copies_from(build_name)),
+          "Dockerfile: the default model should be copied into /models")
+    for needed in ["CMakeLists.txt", "cmake/install.cmake", "models/pour.bin",
+                   "sim_client/assets/pour.xml", "scripts/install_deps.sh",
+                   "deploy/docker/stage.sh", "deploy/docker/runtime-packages.txt",
+                   "server/diffclone_server.cc", "tests/CMakeLists.txt"]:
+        check(not dc.dockerignore_excludes(src, needed),
+              f".dockerignore leaves {needed} out of the build context")
+    return prefix
+
+
+class PathMap:
+    """The image's paths -> the scratch prefix's."""
+
+    def __init__(self, pairs):
+        self.pairs = sorted(pairs, key=lambda p: -len(p[0]))
+
+    def __call__(self, text):
+        text = str(text)
+        if "=" in text and text.startswith("-"):
+            key, _, value = text.partition("=")
+            return f"{key}={self(value)}"
+        for image_path, local in self.pairs:
+            if text == image_path or text.startswith(image_path.rstrip("/") + "/"):
+                return local + text[len(image_path):]
+        return text
+
+
+def package_closure(roots):
+    """The packages `apt-get install roots` brings in, from dpkg's database of this machine:
+    Pre-Depends and Depends, recursively; any installed alternative or provider counts."""
+    fmt = "${Package}\t${db:Status-Abbrev}\t${Provides}\t${Pre-Depends}\t${Depends}\n"
+    out = subprocess.run(["dpkg-query", "-W", "-f=" + fmt], capture_output=True, text=True,
+                         check=True).stdout
+    deps, provides = {}, collections.defaultdict(set)
+
+    def name(item):
+        return item.strip().split(" ")[0].split(":")[0]
+
+    for line in out.splitlines():
+        pkg, status, prov, pre, dep = (line.split("\t") + [""] * 5)[:5]
+        if not status.startswith("ii"):
+            continue
+        deps[pkg] = [g for g in (pre + "," + dep).split(",") if g.strip()]
+        for p in prov.split(","):
+            if p.strip():
+                provides[name(p)].add(pkg)
+    missing = [p for p in roots if p not in deps]
+    closure, todo = set(), [p for p in roots if p in deps]
+    while todo:
+        pkg = todo.pop()
+        if pkg in closure:
+            continue
+        closure.add(pkg)
+        for group in deps[pkg]:
+            for alt in group.split("|"):
+                for cand in ({name(alt)} & deps.keys()) | provides.get(name(alt), set()):
+                    if cand not in closure:
+                        todo.append(cand)
+    return closure, missing
+
+
+def owners(paths):
+    """{path: package} by dpkg -S, trying each path as given, resolved, and with /usr added or
+    dropped (Debian 12 merges /lib into /usr/lib, dpkg knows one of the two)."""
+    candidates = {}
+    for p in paths:
+        forms = []
+        for q in (p, os.path.realpath(p)):
+            forms += [q, q[4:] if q.startswith("/usr/") else "/usr" + q]
+        candidates[p] = forms
+    every = sorted({f for fs in candidates.values() for f in fs})
+    out = subprocess.run(["dpkg", "-S"] + every, capture_output=True, text=True).stdout
+    by_path = {}
+    for line in out.splitlines():
+        if line.startswith("diversion "):
+            continue
+        pkgs, sep, path = line.rpartition(": ")
+        if sep:
+            by_path[path.strip()] = [x.strip().split(":")[0] for x in pkgs.split(",")]
+    found = {}
+    for p, forms in candidates.items():
+        for f in forms:
+            if f in by_path:
+                found[p] = by_path[f]
+                break
+    return found
+
+
+def ldd_paths(binary):
+    out = subprocess.run(["ldd", binary], capture_output=True, text=True)
+    paths, missing = set(), []
+    for line in out.stdout.splitlines():
+        if "not found" in line:
+            missing.append(line.strip())
+        m = re.search(r"(?:=>\s*)?(/\S+)\s+\(0x", line)
+        if m:
+            paths.add(m.group(1))
+    return paths, missing
+
+
+def loaded_by_ld_debug(directory):
+    paths = set()
+    for f in glob.glob(os.path.join(directory, "*")):
+        for line in open(f, errors="replace"):
+            m = re.search(r"calling init: (/\S+)", line)
+            if m:
+                paths.add(m.group(1))
+    return paths
+
+
+def copy_context(src, dest):
+    for root, dirs, files in os.walk(src):
+        rel = os.path.relpath(root, src)
+        dirs[:] = [d for d in dirs
+                   if not dc.dockerignore_excludes(src, os.path.normpath(os.path.join(rel, d)))]
+        for f in files:
+            r = os.path.normpath(os.path.join(rel, f))
+            if not dc.dockerignore_excludes(src, r):
+                os.makedirs(os.path.join(dest, os.path.dirname(r)), exist_ok=True)
+                shutil.copy2(os.path.join(src, r), os.path.join(dest, r))
+
+
+def wait_for_line(path, pattern, proc, seconds):
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        text = open(path, errors="replace").read() if os.path.exists(path) else ""
+        m = re.search(pattern, text)
+        if m:
+            return m
+        if proc.poll() is not None:
+            return None
+        time.sleep(0.1)
+    return None
+
+
+def main():
+    src, build = (os.path.abspath(a) for a in sys.argv[1:3])
+    started = time.time()
+    work = tempfile.mkdtemp(prefix="diffclone_image_test.")
+    server = None
+    try:
+        df = dc.Dockerfile(os.path.join(src, "Dockerfile"))
+        server_defaults = dc.helpfull(os.path.join(build, "server", "diffclone_server"))
+        prefix = lint_dockerfile(src, df, server_defaults)
+        if errors or prefix is None:
+            return 1
+
+        # The build context Docker sends (the tree less .dockerignore) configures on its own.
+        context = os.path.join(work, "context")
+        copy_context(src, context)
+        c = subprocess.run(["cmake", "-S", context, "-B", os.path.join(work, "context-build"),
+                            "-G", "Ninja", "-DCMAKE_BUILD_TYPE=Release"], capture_output=True,
+                           text=True, timeout=300)
+        if not check(c.returncode == 0, "the Docker build context (less .dockerignore) does not "
+                     "configure:\n" + c.stdout[-2000:] + c.stderr[-2000:]):
+            return 1
+        shutil.rmtree(context)
+
+        # 2. stage.sh, as the Dockerfile's build stage runs it (BUILD_DIR aside).
+        stage = os.path.join(work, "prefix")
+        t = time.time()
+        proc = subprocess.run([os.path.join(src, "deploy", "docker", "stage.sh"), stage],
+                              env=dict(os.environ, BUILD_DIR=build), capture_output=True,
+                              text=True, timeout=1500)
+        log(f"stage.sh: exit {proc.returncode} in {time.time() - t:.1f} s")
+        if not check(proc.returncode == 0, "stage.sh failed:\n" + proc.stdout[-3000:]
+                     + proc.stderr[-3000:]):
+            return 1
+        bins = {p: os.path.join(stage, "bin", p) for p in PROGRAMS}
+        for p, path in bins.items():
+            check(os.access(path, os.X_OK), f"stage.sh staged no bin/{p}")
+        model = os.path.join(stage, "share", "diffclone", "models", "pour.bin")
+        scene = os.path.join(stage, "share", "diffclone", "sim", "pour.xml")
+        check(os.path.exists(model) and open(model, "rb").read()
+              == open(os.path.join(src, "models", "pour.bin"), "rb").read(),
+              "stage.sh: share/diffclone/models/pour.bin is not models/pour.bin")
+        check(os.path.exists(scene), "stage.sh staged no share/diffclone/sim/pour.xml")
+        if errors:
+            return 1
+        for p, path in bins.items():
+            dyn = subprocess.run(["readelf", "-d", path], capture_output=True, text=True).stdout
+            for line in dyn.splitlines():
+                if "RPATH" in line or "RUNPATH" in line:
+                    check(src not in line and build not in line,
+                          f"bin/{p} keeps a build-tree RPATH: {line.strip()}")
+            h = subprocess.run([path, "--help"], capture_output=True, text=True, timeout=60)
+            out = h.stdout + h.stderr
+            # absl's --help exits 1; diffclone_loadgen has ghz's own help and exits 0.
+            check(h.returncode in (0, 1) and p in out and "--" in out
+                  and "error while loading shared libraries" not in out,
+                  f"bin/{p} --help: exit {h.returncode}: {out[-500:]}")
+
+        # 3. The server as the image runs it.
+        image_paths = [(prefix, stage)]
+        for source, dest in df.copies_from(df.stages[0][1]):
+            if source.startswith(prefix + "/"):
+                image_paths.append((dest, stage + source[len(prefix):]))
+        workdir = df.last("WORKDIR", df.final_stage) or "/"
+        home = os.path.join(work, "workdir")
+        os.makedirs(home)
+        image_paths.append((workdir, home))
+        to_local = PathMap(image_paths)
+        env = dict(os.environ)
+        for key, value in df.env().items():
+            if key == "PATH":
+                value = value.replace("$PATH", os.environ.get("PATH", ""))
+                value = ":".join(to_local(p) for p in value.split(":"))
+            env[key] = value
+        ld_debug = os.path.join(work, "ld_debug")
+        os.makedirs(ld_debug)
+        traced = dict(env, LD_DEBUG="libs", LD_DEBUG_OUTPUT=os.path.join(ld_debug, "trace"))
+        entrypoint = df.exec_form(df.last("ENTRYPOINT", df.final_stage))
+        cmd = df.exec_form(df.last("CMD", df.final_stage)) or []
+        image_port, _ = dc.ports_of_service_args(dc.flags_of(cmd, server_defaults),
+                                                 server_defaults)
+        argv = [to_local(a) for a in entrypoint + cmd] + ["--host=127.0.0.1", "--port=0",
+                                                          "--metrics_port=0"]
+        log("server: " + " ".join(argv))
+        server_log = os.path.join(work, "server.log")
+        server = subprocess.Popen(argv, cwd=home, env=traced, stdout=open(server_log, "w"),
+                                  stderr=subprocess.STDOUT)
+        m = wait_for_line(server_log, r"on 127\.0\.0\.1:(\d+), metrics on :(\d+)", server, 120)
+        if not check(m is not None, "the staged server did not start:\n"
+                     + open(server_log).read()[-3000:]):
+            return 1
+        port, metrics_port = int(m.group(1)), int(m.group(2))
+        check(port != image_port, "the server ignored the test's --port=0 after CMD's --port")
+        log(f"server: serving on {port}, metrics on {metrics_port}")
+
+        _, health = df.healthcheck()
+        health = [to_local(a).replace(f"localhost:{image_port}", f"localhost:{port}")
+                  for a in health]
+        for extra in ([], ["--service="]):
+            h = subprocess.run(health + extra, cwd=home, env=traced, capture_output=True,
+                               text=True, timeout=30)
+            check(h.returncode == 0 and h.stdout.strip() == "SERVING",
+                  f"HEALTHCHECK {' '.join(health + extra)}: exit {h.returncode}, "
+                  f"{h.stdout.strip()} {h.stderr.strip()}")
+        metrics = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics",
+                                         timeout=10).read().decode()
+        check(re.search(r"^diffclone_ready(\{[^}]*\})? 1(\.0)?\s*$", metrics, re.M),
+              "/metrics has no diffclone_ready 1")
+
+        # The compose file's evaluation job against it, one short episode.
+        compose = yaml.safe_load(open(os.path.join(src, "deploy", "compose.yaml")))
+        job = compose["services"]["eval"]
+        compose_port = None
+        for n, v in dc.flags_of(job["command"], {}):
+            if n == "server":
+                compose_port = v
+        eval_argv = [to_local(a) for a in job["entrypoint"] + job["command"]]
+        eval_argv = [a.replace(compose_port, f"127.0.0.1:{port}") if a == compose_port else a
+                     for a in eval_argv] + ["--episodes=1", "--horizon=40"]
+        log("eval: " + " ".join(eval_argv))
+        t = time.time()
+        e = subprocess.run(eval_argv, cwd=home, env=traced, capture_output=True, text=True,
+                           timeout=300)
+        log(f"eval: exit {e.returncode} in {time.time() - t:.1f} s")
+        check(e.returncode == 0, f"compose's eval job failed: {e.stdout[-2000:]}"
+              f"{e.stderr[-2000:]}")
+        for flag in ("json", "video"):
+            out = to_local(dc.last_flag(dc.flags_of(job["command"], {}), flag, ""))
+            check(out and os.path.getsize(out) > 0, f"the eval job wrote no --{flag} ({out})")
+
+        server.send_signal(signal.SIGTERM)
+        try:
+            rc = server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            rc = None
+        check(rc == 0 and "stopped" in open(server_log).read(),
+              f"the server did not drain and exit 0 on SIGTERM (exit {rc}):\n"
+              + open(server_log).read()[-2000:])
+        server = None
+
+        # 4. Every library, linked or loaded, from the runtime packages.
+        roots = runtime_packages(os.path.join(src, "deploy", "docker", "runtime-packages.txt"))
+        closure, not_installed = package_closure(roots)
+        check(not not_installed, f"runtime-packages.txt names packages not installed here "
+              f"(scripts/install_deps.sh, or a wrong name): {not_installed}")
+        libs = set()
+        for p, path in bins.items():
+            found, missing = ldd_paths(path)
+            check(not missing, f"bin/{p}: {missing}")
+            libs |= found
+        loaded = loaded_by_ld_debug(ld_debug)
+        check(any("libEGL" in x or "libOSMesa" in x for x in loaded),
+              "LD_DEBUG saw no renderer library load: did the evaluation render?")
+        libs |= loaded
+        libs = {x for x in libs if not x.startswith(stage)}
+        owned = owners(sorted(libs))
+        for lib in sorted(libs):
+            pkgs = owned.get(lib)
+            if not check(pkgs is not None, f"{lib}: no Debian package owns it"):
+                continue
+            check(any(p in closure for p in pkgs),
+                  f"{lib} is from {', '.join(pkgs)}, which runtime-packages.txt does not bring in")
+        log(f"{len(libs)} libraries ({len(loaded)} loaded at run time) from "
+            f"{len({p for v in owned.values() for p in v})} packages, all in the closure of "
+            f"runtime-packages.txt ({len(closure)} packages)" if not errors else
+            f"{len(libs)} libraries checked")
+    finally:
+        if server is not None:
+            server.kill()
+            server.wait()
+        shutil.rmtree(work, ignore_errors=True)
+        log(f"{'FAILED' if errors else 'passed'} in {time.time() - started:.1f} s")
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,451 @@
+#!/usr/bin/python3
+"""The deployment files agree with each other and with the programs they run:
+deploy/k8s/*.yaml, deploy/compose.yaml, deploy/prometheus/prometheus.yml and the Dockerfile,
+against the flags of the built diffclone_server, diffclone_client and diffclone_sim
+(their --helpfull). What is checked is listed in check_all's comments. Then the same checks
+run on broken copies (a wrong port, a missing probe, ...), each of which must fail: the test
+can fail.
+
+    manifests_test.py SOURCE_DIR BUILD_DIR
+"""
+
+import copy
+import glob
+import os
+import re
+import shutil
+import subprocess
+import sys
+
+import yaml
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import deploy_common as dc  # noqa: E402
+
+POLICY_SERVICE = "diffclone.v1.Policy"
+MARGIN_S = 5  # terminationGracePeriodSeconds must exceed preStop + --grace_period by this
+
+
+def load(src):
+    k8s = {}
+    for path in sorted(glob.glob(os.path.join(src, "deploy", "k8s", "*.y*ml"))):
+        k8s[os.path.basename(path)] = [d for d in yaml.safe_load_all(open(path)) if d]
+    return {
+        "k8s": k8s,
+        "compose": yaml.safe_load(open(os.path.join(src, "deploy", "compose.yaml"))),
+        "prometheus": yaml.safe_load(open(os.path.join(src, "deploy", "prometheus",
+                                                       "prometheus.yml"))),
+        "dockerfile": dc.Dockerfile(os.path.join(src, "Dockerfile")),
+        "deploy_md": open(os.path.join(src, "docs", "deploy.md")).read(),
+        "install_cmake": open(os.path.join(src, "cmake", "install.cmake")).read(),
+        "src": src,
+    }
+
+
+def proto_policy_service(src):
+    text = open(os.path.join(src, "proto", "diffclone", "v1", "policy.proto")).read()
+    package = re.search(r"^package\s+([\w.]+);", text, re.M).group(1)
+    service = re.search(r"^service\s+(Policy)\b", text, re.M).group(1)
+    return f"{package}.{service}"
+
+
+def subset(small, big):
+    return bool(small) and all(big.get(k) == v for k, v in small.items())
+
+
+def sleep_seconds(container):
+    pre = (container.get("lifecycle") or {}).get("preStop") or {}
+    if "sleep" in pre:
+        return float(pre["sleep"]["seconds"])
+    command = (pre.get("exec") or {}).get("command") or []
+    if command and os.path.basename(command[0]) == "sleep":
+        return dc.parse_duration(command[1])
+    return 0.0
+
+
+def check_all(m, programs):
+    errors = []
+
+    def check(ok, message):
+        if not ok:
+            errors.append(message)
+        return ok
+
+    server_flags, client_flags, sim_flags = programs
+    docs = [(f, d) for f, ds in m["k8s"].items() for d in ds]
+    by_kind = {}
+    for f, d in docs:
+        by_kind.setdefault(d.get("kind"), []).append((f, d))
+    for kind in ("Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget",
+                 "Kustomization"):
+        check(kind in by_kind, f"deploy/k8s has no {kind}")
+    if errors:
+        return errors
+
+    # Namespace-agnostic, and kustomization.yaml lists every manifest.
+    for f, d in docs:
+        check("namespace" not in (d.get("metadata") or {}) and "namespace" not in d,
+              f"{f}: {d.get('kind')} names a namespace; the manifests are namespace-agnostic")
+    kust_file, kust = by_kind["Kustomization"][0]
+    listed = set(kust.get("resources", []))
+    manifests = {f for f, d in docs if d.get("kind") != "Kustomization"}
+    check(listed == manifests, f"{kust_file}: resources {sorted(listed)} should be every "
+          f"manifest {sorted(manifests)}")
+
+    dep_file, dep = by_kind["Deployment"][0]
+    name = dep["metadata"]["name"]
+    spec = dep["spec"]
+    pod = spec["template"]
+    pod_labels = pod["metadata"].get("labels", {})
+    check(subset(spec["selector"].get("matchLabels", {}), pod_labels),
+          f"{dep_file}: the selector does not match the pod template's labels")
+    pod_spec = pod["spec"]
+    containers = pod_spec["containers"]
+    server = next((c for c in containers if c.get("name") == "server"
+                   or "--weights" in " ".join(map(str, c.get("args", [])))), None)
+    if not check(server is not None, f"{dep_file}: no server container (with --weights args)"):
+        return errors
+    args = [str(a) for a in server.get("args", [])]
+    check(not server.get("command"), f"{dep_file}: the server container should keep the "
+          "image's ENTRYPOINT (diffclone_server) and pass args only")
+
+    # Every flag exists; the ports and the grace period come from them (or the defaults).
+    flags = dc.flags_of(args, server_flags)
+    for flag, _ in flags:
+        check(flag in server_flags, f"{dep_file}: --{flag} is not a flag of diffclone_server "
+              "(diffclone_server --helpfull)")
+    for flag in ("port", "metrics_port", "grace_period", "weights"):
+        check(dc.last_flag(flags, flag) is not None,
+              f"{dep_file}: the args should set --{flag} explicitly")
+    port, metrics_port = dc.ports_of_service_args(flags, server_flags)
+    grace = dc.parse_duration(dc.last_flag(flags, "grace_period",
+                                           dc.unquote_default(server_flags["grace_period"])))
+
+    # Container ports are the server's.
+    cports = {p.get("name"): p["containerPort"] for p in server.get("ports", [])}
+    check(cports.get("grpc") == port, f"{dep_file}: containerPort 'grpc' {cports.get('grpc')} "
+          f"is not the server's --port {port}")
+    if metrics_port > 0:
+        check(cports.get("metrics") == metrics_port, f"{dep_file}: containerPort 'metrics' "
+              f"{cports.get('metrics')} is not the server's --metrics_port {metrics_port}")
+    check(set(cports.values()) <= {port, metrics_port},
+          f"{dep_file}: container ports {sorted(cports.values())} the server does not serve")
+
+    # Probes: native gRPC on the server's port; readiness and startup on the policy service,
+    # liveness on the empty service (the server as a whole).
+    for probe, service in (("readinessProbe", POLICY_SERVICE), ("livenessProbe", ""),
+                           ("startupProbe", POLICY_SERVICE)):
+        p = server.get(probe)
+        if not check(p is not None and "grpc" in p, f"{dep_file}: no gRPC {probe}"):
+            continue
+        check(p["grpc"].get("port") == port, f"{dep_file}: {probe} port "
+              f"{p['grpc'].get('port')} is not the server's --port {port}")
+        check(p["grpc"].get("service", "") == service,
+              f"{dep_file}: {probe} should check service '{service}', got "
+              f"'{p['grpc'].get('service', '')}'")
+    check(dc.unquote_default(client_flags.get("service", "")) == POLICY_SERVICE,
+          f"diffclone_client health's default --service is not {POLICY_SERVICE}")
+    check(proto_policy_service(m["src"]) == POLICY_SERVICE,
+          f"proto/diffclone/v1/policy.proto's service is not {POLICY_SERVICE}")
+
+    # Shutdown: preStop, then the drain's grace period, inside terminationGracePeriodSeconds;
+    # liveness does not kill a draining pod first.
+    pre_stop = sleep_seconds(server)
+    tgps = pod_spec.get("terminationGracePeriodSeconds", 30)
+    check(tgps >= pre_stop + grace + MARGIN_S, f"{dep_file}: terminationGracePeriodSeconds "
+          f"{tgps} should be at least preStop {pre_stop:g} s + --grace_period {grace:g} s + "
+          f"{MARGIN_S} s")
+    live = server.get("livenessProbe") or {}
+    check(live.get("periodSeconds", 10) * live.get("failureThreshold", 3) >= pre_stop + grace,
+          f"{dep_file}: the liveness probe could kill a draining pod before --grace_period ends")
+
+    # Resources: CPU requests (the HPA's basis) and limits; --threads = the CPU limit.
+    res = server.get("resources", {})
+    for kind in ("requests", "limits"):
+        for r in ("cpu", "memory"):
+            check(r in res.get(kind, {}), f"{dep_file}: no {kind}.{r} for the server")
+    cpu_limit = str(res.get("limits", {}).get("cpu", ""))
+    threads = dc.last_flag(flags, "threads")
+    if cpu_limit.isdigit():
+        check(threads is not None and int(threads) == int(cpu_limit),
+              f"{dep_file}: --threads {threads} should equal the CPU limit {cpu_limit} (the "
+              "default is one thread per CPU of the node)")
+
+    # The model from a volume: every --weights file lies on a mounted volume.
+    volumes = {v["name"]: v for v in pod_spec.get("volumes", [])}
+    mounts = {vm["mountPath"].rstrip("/"): vm["name"] for vm in server.get("volumeMounts", [])}
+    for c in containers + pod_spec.get("initContainers", []):
+        for vm in c.get("volumeMounts", []):
+            check(vm["name"] in volumes, f"{dep_file}: {c['name']} mounts an undefined volume "
+                  f"{vm['name']}")
+    weights = [w for n, v in flags if n == "weights" for w in (v or "").split(",") if w]
+    for w in weights:
+        mount = next((mp for mp in mounts if w.startswith(mp + "/")), None)
+        check(mount is not None, f"{dep_file}: --weights {w} is on no volume of the server")
+        if mount is None:
+            continue
+        # What fills that volume by default: an init container copying the image's model.
+        seeded = False
+        for init in pod_spec.get("initContainers", []):
+            cmd = [str(x) for x in init.get("command", []) + init.get("args", [])]
+            init_mounts = {vm["mountPath"].rstrip("/"): vm["name"]
+                           for vm in init.get("volumeMounts", [])}
+            if mounts[mount] in init_mounts.values() and os.path.basename(w) in " ".join(cmd):
+                seeded = True
+                prefix = m["dockerfile"].image_prefix() or ""
+                for word in cmd:
+                    if word.startswith(prefix + "/share/"):
+                        dest = os.path.dirname(word[len(prefix) + 1:])
+                        check(f"DESTINATION {dest}" in m["install_cmake"],
+                              f"{dep_file}: {init['name']} copies {word}, which "
+                              "cmake/install.cmake does not install")
+        check(seeded, f"{dep_file}: nothing puts {os.path.basename(w)} into the "
+              f"'{mounts[mount]}' volume (an init container copying the image's model)")
+    for v in volumes.values():
+        if "secret" in v:
+            check(v["secret"].get("optional") is True, f"{dep_file}: Secret volume {v['name']} "
+                  "should be optional (TLS and tokens are opt-in)")
+
+    # The pods run as the image's user; the images are the kustomization's.
+    uid = (m["dockerfile"].last("USER", m["dockerfile"].final_stage) or "").split(":")[0]
+    check(str(pod_spec.get("securityContext", {}).get("runAsUser")) == uid,
+          f"{dep_file}: runAsUser should be the image's USER {uid}")
+    image_names = {i["name"] for i in kust.get("images", [])}
+    for c in containers + pod_spec.get("initContainers", []):
+        check(c["image"].split(":")[0] in image_names, f"{dep_file}: {c['name']}'s image "
+              f"{c['image']} is not in {kust_file}'s images")
+
+    # Prometheus' annotations name the metrics port.
+    annotations = pod["metadata"].get("annotations", {})
+    if metrics_port > 0 and "prometheus.io/port" in annotations:
+        check(str(annotations["prometheus.io/port"]) == str(metrics_port),
+              f"{dep_file}: prometheus.io/port is not --metrics_port {metrics_port}")
+
+    # Services select the pods; one is headless, with the gRPC port as the pods serve it (its
+    # clients dial the pods' addresses directly), and the docs name it.
+    headless = []
+    for f, svc in by_kind["Service"]:
+        s = svc["spec"]
+        check(subset(s.get("selector", {}), pod_labels),
+              f"{f}: Service {svc['metadata']['name']} does not select the pods")
+        for p in s.get("ports", []):
+            target = p.get("targetPort", p["port"])
+            number = cports.get(target) if isinstance(target, str) else target
+            check(number in cports.values(), f"{f}: port {p.get('name')} targets {target}, "
+                  "which is no container port")
+        if s.get("clusterIP") == "None":
+            headless.append((f, svc))
+    if check(headless, "deploy/k8s: no headless Service (clusterIP: None) for client-side "
+             "round robin"):
+        f, svc = headless[0]
+        grpc_ports = [p for p in svc["spec"]["ports"] if p.get("name") == "grpc"]
+        check(grpc_ports and grpc_ports[0]["port"] == port, f"{f}: the headless Service's grpc "
+              f"port should be the server's --port {port}")
+        check(f"dns:///{svc['metadata']['name']}." in m["deploy_md"],
+              f"docs/deploy.md does not give the dns:///{svc['metadata']['name']}.NAMESPACE... "
+              "target")
+
+    # The HPA scales this Deployment on CPU and owns its replica count; the PDB selects its
+    # pods and lets a drain proceed.
+    hpa_file, hpa = by_kind["HorizontalPodAutoscaler"][0]
+    check(hpa.get("apiVersion") == "autoscaling/v2", f"{hpa_file}: use autoscaling/v2")
+    ref = hpa["spec"]["scaleTargetRef"]
+    check(ref.get("kind") == "Deployment" and ref.get("name") == name
+          and ref.get("apiVersion") == "apps/v1",
+          f"{hpa_file}: scaleTargetRef {ref} is not Deployment {name}")
+    lo, hi = hpa["spec"].get("minReplicas", 1), hpa["spec"]["maxReplicas"]
+    check(2 <= lo <= hi, f"{hpa_file}: replicas {lo}..{hi}: at least 2, for a drain or a "
+          "failure to leave one serving")
+    check(any(x.get("type") == "Resource" and x["resource"]["name"] == "cpu"
+              for x in hpa["spec"].get("metrics", [])), f"{hpa_file}: no CPU metric")
+    check("replicas" not in spec or spec["replicas"] == lo, f"{dep_file}: replicas "
+          f"{spec.get('replicas')} fights the HPA (leave it out: every apply would reset it)")
+    pdb_file, pdb = by_kind["PodDisruptionBudget"][0]
+    check(pdb.get("apiVersion") == "policy/v1", f"{pdb_file}: use policy/v1")
+    check(subset(pdb["spec"]["selector"].get("matchLabels", {}), pod_labels),
+          f"{pdb_file}: the selector does not match the Deployment's pods")
+    if "minAvailable" in pdb["spec"]:
+        check(int(pdb["spec"]["minAvailable"]) < lo, f"{pdb_file}: minAvailable must be below "
+              f"minReplicas {lo}, or no node could ever be drained")
+    else:
+        check(int(pdb["spec"].get("maxUnavailable", 0)) >= 1, f"{pdb_file}: maxUnavailable "
+              "must be at least 1")
+
+    # The Dockerfile: EXPOSE and HEALTHCHECK on the ports the image's CMD serves.
+    df = m["dockerfile"]
+    cmd = df.exec_form(df.last("CMD", df.final_stage) or "[]") or []
+    img_port, img_metrics = dc.ports_of_service_args(dc.flags_of(cmd, server_flags),
+                                                     server_flags)
+    check(df.exposed_ports() == {img_port, img_metrics}, f"Dockerfile: EXPOSE "
+          f"{sorted(df.exposed_ports())} is not --port {img_port} and --metrics_port "
+          f"{img_metrics}")
+    hc = df.healthcheck()
+    if check(hc is not None, "Dockerfile: no HEALTHCHECK"):
+        hc_flags = dc.flags_of(hc[1], client_flags)
+        for flag, _ in hc_flags:
+            check(flag in client_flags, f"Dockerfile: HEALTHCHECK flag --{flag} is not "
+                  "diffclone_client's")
+        target = dc.last_flag(hc_flags, "target", "")
+        check(target.endswith(f":{img_port}"), f"Dockerfile: HEALTHCHECK --target {target} "
+              f"is not the image's --port {img_port}")
+        check(dc.unquote_default(dc.last_flag(hc_flags, "service",
+                                              client_flags.get("service", ""))) == POLICY_SERVICE,
+              f"Dockerfile: HEALTHCHECK should check {POLICY_SERVICE}")
+    check(port == img_port and metrics_port == img_metrics, f"{dep_file}: ports {port}, "
+          f"{metrics_port} differ from the image's {img_port}, {img_metrics}")
+
+    # Compose: the server's flags and ports, a stop grace period above its drain, the eval job
+    # on the server's service name and port with diffclone_sim's flags, Prometheus on the
+    # metrics port.
+    services = m["compose"].get("services", {})
+    if not check({"server", "eval", "prometheus"} <= services.keys(),
+                 "deploy/compose.yaml: needs services server, eval and prometheus"):
+        return errors
+    srv = services["server"]
+    srv_cmd = srv.get("command", cmd)
+    srv_flags = dc.flags_of(srv_cmd, server_flags)
+    for flag, _ in srv_flags:
+        check(flag in server_flags, f"compose.yaml: server flag --{flag} is not diffclone_server's")
+    c_port, c_metrics = dc.ports_of_service_args(srv_flags, server_flags)
+    container_ports = {int(str(p).split(":")[-1].split("/")[0]) for p in srv.get("ports", [])}
+    check(container_ports == {c_port, c_metrics}, f"compose.yaml: server ports "
+          f"{sorted(container_ports)} are not --port {c_port} and --metrics_port {c_metrics}")
+    check((c_port, c_metrics) == (img_port, img_metrics),
+          "compose.yaml: the server's ports differ from the image's EXPOSE")
+    c_grace = dc.parse_duration(dc.last_flag(srv_flags, "grace_period",
+                                             dc.unquote_default(server_flags["grace_period"])))
+    check(dc.parse_duration(srv.get("stop_grace_period", "10s")) > c_grace,
+          f"compose.yaml: stop_grace_period should exceed the server's --grace_period {c_grace:g} s")
+    check("healthcheck" not in srv or not srv["healthcheck"].get("disable"),
+          "compose.yaml: the server should keep the image's HEALTHCHECK")
+    job = services["eval"]
+    prefix = df.image_prefix() or ""
+    check(job.get("entrypoint") == [f"{prefix}/bin/diffclone_sim"],
+          f"compose.yaml: eval's entrypoint should be {prefix}/bin/diffclone_sim")
+    job_cmd = [str(x) for x in job.get("command", [])]
+    check(job_cmd[:1] == ["eval"], "compose.yaml: eval should run diffclone_sim eval")
+    job_flags = dc.flags_of(job_cmd, sim_flags)
+    for flag, _ in job_flags:
+        check(flag in sim_flags, f"compose.yaml: eval flag --{flag} is not diffclone_sim's")
+    check(dc.last_flag(job_flags, "server") == f"server:{c_port}",
+          f"compose.yaml: eval's --server should be server:{c_port}")
+    scene = dc.last_flag(job_flags, "scene") or ""
+    check(scene.startswith(prefix + "/share/")
+          and f"DESTINATION {os.path.dirname(scene[len(prefix) + 1:])}" in m["install_cmake"],
+          f"compose.yaml: eval's --scene {scene} should be the installed scene (the compiled-in "
+          "default points into the source tree)")
+    depends = job.get("depends_on", {})
+    check(isinstance(depends, dict) and depends.get("server", {}).get("condition")
+          == "service_healthy", "compose.yaml: eval should wait for the server's health")
+    targets = [t for sc in m["prometheus"].get("scrape_configs", [])
+               for s in sc.get("static_configs", []) for t in s.get("targets", [])]
+    check(f"server:{c_metrics}" in targets, f"prometheus.yml: no scrape target server:{c_metrics}")
+    prom_mounts = [str(v) for v in services["prometheus"].get("volumes", [])]
+    check(any(v.startswith("./prometheus/prometheus.yml:") for v in prom_mounts),
+          "compose.yaml: Prometheus should mount ./prometheus/prometheus.yml")
+    return errors
+
+
+def mutations():
+    """(what, change) pairs; each change breaks one agreement that check_all must catch."""
+    def server(m):
+        dep = next(d for ds in m["k8s"].values() for d in ds if d.get("kind") == "Deployment")
+        return dep, dep["spec"]["template"]["spec"]["containers"][0]
+
+    def set_arg(m, flag, value):
+        c = server(m)[1]
+        c["args"] = [a for a in c["args"] if not str(a).startswith(f"--{flag}=")] + \
+            [f"--{flag}={value}"]
+
+    def svc(m):
+        return next(d for ds in m["k8s"].values() for d in ds
+                    if d.get("kind") == "Service" and d["spec"].get("clusterIP") == "None")
+
+    def hpa(m):
+        return next(d for ds in m["k8s"].values() for d in ds
+                    if d.get("kind") == "HorizontalPodAutoscaler")
+
+    def pdb(m):
+        return next(d for ds in m["k8s"].values() for d in ds
+                    if d.get("kind") == "PodDisruptionBudget")
+
+    return [
+        ("containerPort", lambda m: server(m)[1]["ports"][0].update(containerPort=50052)),
+        ("--port in args", lambda m: set_arg(m, "port", 50052)),
+        ("--metrics_port in args", lambda m: set_arg(m, "metrics_port", 9100)),
+        ("readiness port", lambda m: server(m)[1]["readinessProbe"]["grpc"].update(port=50052)),
+        ("readiness service", lambda m: server(m)[1]["readinessProbe"]["grpc"].update(
+            service="diffclone.v1.Polcy")),
+        ("no liveness", lambda m: server(m)[1].pop("livenessProbe")),
+        ("unknown flag", lambda m: set_arg(m, "no_such_flag", 1)),
+        ("long grace", lambda m: set_arg(m, "grace_period", "60s")),
+        ("short termination", lambda m: server(m)[0]["spec"]["template"]["spec"].update(
+            terminationGracePeriodSeconds=10)),
+        ("not headless", lambda m: svc(m)["spec"].pop("clusterIP")),
+        ("service selector", lambda m: svc(m)["spec"]["selector"].update(
+            {"app.kubernetes.io/name": "other"})),
+        ("headless port", lambda m: svc(m)["spec"]["ports"][0].update(port=80)),
+        ("hpa target", lambda m: hpa(m)["spec"]["scaleTargetRef"].update(name="other")),
+        ("pdb selector", lambda m: pdb(m)["spec"]["selector"]["matchLabels"].update(
+            {"app.kubernetes.io/component": "other"})),
+        ("replicas", lambda m: server(m)[0]["spec"].update(replicas=5)),
+        ("threads", lambda m: set_arg(m, "threads", 16)),
+        ("namespace", lambda m: server(m)[0]["metadata"].update(namespace="default")),
+        ("compose port", lambda m: m["compose"]["services"]["server"].update(
+            ports=["50051:50052", "9090:9090"])),
+        ("compose eval server", lambda m: m["compose"]["services"]["eval"].update(
+            command=[str(x).replace("server:50051", "server:50052")
+                     for x in m["compose"]["services"]["eval"]["command"]])),
+        ("prometheus target", lambda m: m["prometheus"]["scrape_configs"][0]["static_configs"][0]
+         .update(targets=["server:9100"])),
+        ("EXPOSE", lambda m: m["dockerfile"].instructions.append(
+            (m["dockerfile"].final_stage, "EXPOSE", "8080"))),
+        ("HEALTHCHECK port", lambda m: m["dockerfile"].instructions.append(
+            (m["dockerfile"].final_stage, "HEALTHCHECK",
+             'CMD ["/opt/diffclone/bin/diffclone_client", "health", "--target", '
+             '"localhost:50052"]'))),
+    ]
+
+
+def main():
+    src, build = (os.path.abspath(a) for a in sys.argv[1:3])
+    programs = (dc.helpfull(os.path.join(build, "server", "diffclone_server")),
+                dc.helpfull(os.path.join(build, "client", "diffclone_client")),
+                dc.helpfull(os.path.join(build, "sim_client", "diffclone_sim")))
+    for name, flags in zip(("diffclone_server", "diffclone_client", "diffclone_sim"), programs):
+        if not flags:
+            print(f"FAIL: no flags parsed from {name} --helpfull")
+            return 1
+    manifests = load(src)
+    errors = check_all(manifests, programs)
+    for e in errors:
+        print(f"FAIL: {e}")
+    if errors:
+        return 1
+    print(f"manifests_test: {sum(len(d) for d in manifests['k8s'].values())} Kubernetes "
+          "documents, compose.yaml, prometheus.yml and the Dockerfile agree with the programs")
+    uncaught = []
+    for what, change in mutations():
+        broken = copy.deepcopy(manifests)
+        change(broken)
+        found = check_all(broken, programs)
+        print(f"  broken '{what}': {found[0] if found else 'NOT CAUGHT'}")
+        if not found:
+            uncaught.append(what)
+    if uncaught:
+        print(f"FAIL: the checks missed these breakages: {uncaught}")
+        return 1
+    print(f"manifests_test: all {len(mutations())} breakages caught")
+    # Where kubectl is installed (CI has none), the kustomization must also build.
+    if shutil.which("kubectl"):
+        k = subprocess.run(["kubectl", "kustomize", os.path.join(src, "deploy", "k8s")],
+                           capture_output=True, text=True, timeout=60)
+        if k.returncode != 0:
+            print(f"FAIL: kubectl kustomize deploy/k8s: {k.stderr.strip()}")
+            return 1
+        print("manifests_test: kubectl kustomize deploy/k8s builds")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
