@@ -58,6 +58,7 @@ set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvi
 
 add_subdirectory(model)
 add_subdirectory(proto)
+add_subdirectory(common)
 add_subdirectory(server)
 add_subdirectory(client)
 add_subdirectory(sim_client)

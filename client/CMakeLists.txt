@@ -6,7 +6,7 @@ add_library(diffclone_client_lib STATIC policy_client.cc control_stream.cc chunk
 target_include_directories(diffclone_client_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_client_lib
   PUBLIC diffclone_proto absl::status absl::statusor absl::strings absl::time
-  PRIVATE Threads::Threads)
+  PRIVATE diffclone_common Threads::Threads)
 
 # The connection flags (TLS, --token_file, --load_balancing) the command-line clients share.
 add_library(diffclone_client_connection_flags STATIC connection_flags.cc)

@@ -1,14 +1,11 @@
 #include "client/connection.h"
 
-#include <filesystem>
-#include <fstream>
-#include <iterator>
-#include <system_error>
 #include <vector>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "common/small_file.h"
 
 namespace diffclone::client {
 namespace {
@@ -47,15 +44,10 @@ absl::StatusOr<std::string> ReadBearerTokenFile(const std::string& path) {
   auto fail = [&](absl::string_view why) {
     return absl::InvalidArgumentError(absl::StrCat(kTokenFile, " '", path, "': ", why));
   };
-  std::error_code error;
-  if (std::filesystem::is_directory(path, error)) return fail("is a directory, not a token file");
-  if (!std::filesystem::exists(path, error)) return fail("no such file");
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return fail("permission denied (cannot read it)");
-  std::string text;
   constexpr size_t kMaxBytes = 64 << 10;  // A token is at most a few hundred bytes.
-  text.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-  if (text.size() > kMaxBytes) return fail(absl::StrCat("is ", text.size(), " bytes: not a token"));
+  absl::StatusOr<std::string> read = ReadSmallFile(kTokenFile, path, "token file", kMaxBytes);
+  if (!read.ok()) return read.status();
+  const std::string& text = *read;
   std::string token;
   int token_line = 0, line_number = 0;
   for (absl::string_view line : absl::StrSplit(text, '\n')) {
@@ -93,6 +85,22 @@ absl::Status ApplyLoadBalancing(const std::string& policy, grpc::ChannelArgument
   }
   args->SetLoadBalancingPolicyName(policy);
   return absl::OkStatus();
+}
+
+void ApplyRetryPolicy(grpc::ChannelArguments* args) {
+  // gRPC's service-config JSON (doc/service_config.md, gRFC A6 for retryPolicy).
+  args->SetServiceConfigJSON(R"({
+    "methodConfig": [{
+      "name": [{"service": "diffclone.v1.Policy"}],
+      "retryPolicy": {
+        "maxAttempts": 3,
+        "initialBackoff": "0.01s",
+        "maxBackoff": "0.1s",
+        "backoffMultiplier": 2,
+        "retryableStatusCodes": ["UNAVAILABLE"]
+      }
+    }]
+  })");
 }
 
 }  // namespace diffclone::client

@@ -43,6 +43,20 @@ absl::StatusOr<std::string> ReadBearerTokenFile(const std::string& path);
 // Service). Anything else is INVALID_ARGUMENT naming the option (and --load_balancing).
 absl::Status ApplyLoadBalancing(const std::string& policy, grpc::ChannelArguments* args);
 
+// Sets the channel's default service config to retry diffclone.v1.Policy calls that fail with
+// UNAVAILABLE before any answer arrived: at most 3 attempts, about 10 then 20 ms apart (gRPC
+// adds jitter), all within the call's own deadline. gRPC retries only calls it has not yet had
+// an answer for (response headers), so nothing is ever answered twice. This covers the
+// server's own UNAVAILABLE too (warming up, draining): with round_robin a retry goes to the
+// next address, with pick_first to the same server. A service config the name resolver
+// supplies (a DNS TXT record) would replace this default one.
+// Why: a server that ages its connections out (--max_connection_age) or drains can fail a call
+// that was just starting on the connection it closes. gRPC 1.51 retries most such calls by
+// itself but not all (about one in a few thousand, measured at one GOAWAY per 0.1 s). A retry
+// with round_robin goes to another address. Every Policy call may be repeated: an answer
+// depends only on its request. Health checks are not retried: a probe wants the plain answer.
+void ApplyRetryPolicy(grpc::ChannelArguments* args);
+
 }  // namespace diffclone::client
 
 #endif  // DIFFCLONE_CLIENT_CONNECTION_H_

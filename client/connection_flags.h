@@ -1,6 +1,6 @@
-// The command-line clients' connection flags, defined once for diffclone_client and
-// diffclone_robot: TLS (--tls, --tls_ca, --tls_cert, --tls_key, --tls_server_name), the bearer
-// token (--token_file) and load balancing (--load_balancing).
+// The command-line clients' connection flags, defined once for diffclone_client,
+// diffclone_robot and diffclone_loadgen: TLS (--tls, --tls_ca, --tls_cert, --tls_key,
+// --tls_server_name), the bearer token (--token_file) and load balancing (--load_balancing).
 #ifndef DIFFCLONE_CLIENT_CONNECTION_FLAGS_H_
 #define DIFFCLONE_CLIENT_CONNECTION_FLAGS_H_
 

@@ -153,6 +153,7 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
   // restarted server within a second, and one channel per robot costs the server nothing.
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
   if (absl::Status s = ApplyLoadBalancing(options.load_balancing, &args); !s.ok()) return s;
+  ApplyRetryPolicy(&args);
   absl::StatusOr<std::shared_ptr<grpc::Channel>> grpc_channel =
       MakeChannel(options.target, options.tls, args);
   if (!grpc_channel.ok()) return grpc_channel.status();

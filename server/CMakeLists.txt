@@ -17,7 +17,7 @@ add_library(diffclone_server_core STATIC
 target_include_directories(diffclone_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_server_core
   PUBLIC diffclone_model diffclone_proto diffclone_metrics gRPC::grpc++ absl::time
-  PRIVATE gRPC::grpc++_reflection OpenSSL::Crypto)
+  PRIVATE diffclone_common gRPC::grpc++_reflection OpenSSL::Crypto)
 
 add_executable(diffclone_server diffclone_server.cc)
 target_link_libraries(diffclone_server PRIVATE diffclone_server_core absl::flags absl::flags_parse

@@ -1,13 +1,7 @@
 #include "server/auth.h"
 
-#include <fcntl.h>
-#include <sys/stat.h>
-#include <unistd.h>
-
-#include <cerrno>
 #include <map>
 #include <optional>
-#include <system_error>
 #include <utility>
 
 #include <grpcpp/support/byte_buffer.h>
@@ -21,13 +15,14 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/strings/strip.h"
+#include "common/small_file.h"
 #include "server/server_metrics.h"
 
 namespace diffclone::server {
 namespace {
 
 // A tokens file is a few lines per client; anything this big is the wrong file.
-constexpr off_t kMaxTokensFileBytes = 4 << 20;
+constexpr size_t kMaxTokensFileBytes = 4 << 20;
 
 constexpr char kFlag[] = "auth tokens file (--auth_tokens)";
 constexpr char kHowTo[] =
@@ -65,45 +60,7 @@ absl::Status Unauthenticated(absl::string_view what) {
 }
 
 absl::StatusOr<std::string> ReadWholeFile(const std::string& path) {
-  auto error = [&](absl::string_view why) {
-    return absl::InvalidArgumentError(absl::StrCat(kFlag, " '", path, "': ", why));
-  };
-  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0) {
-    const int e = errno;
-    if (e == ENOENT) return error("no such file");
-    if (e == EACCES) return error("permission denied (cannot read it)");
-    return error(absl::StrCat("cannot open: ", std::generic_category().message(e)));
-  }
-  std::string text;
-  absl::Status status;
-  struct stat info;
-  if (::fstat(fd, &info) != 0) {
-    status = error(std::generic_category().message(errno));
-  } else if (S_ISDIR(info.st_mode)) {
-    status = error("is a directory, not a tokens file");
-  } else if (info.st_size > kMaxTokensFileBytes) {
-    status = error(absl::StrCat("is ", info.st_size, " bytes: not a tokens file"));
-  } else {
-    char buffer[1 << 14];
-    while (true) {
-      const ssize_t n = ::read(fd, buffer, sizeof(buffer));
-      if (n < 0 && errno == EINTR) continue;
-      if (n < 0) {
-        status = error(absl::StrCat("cannot read: ", std::generic_category().message(errno)));
-        break;
-      }
-      if (n == 0) break;
-      text.append(buffer, size_t(n));
-      if (text.size() > size_t{kMaxTokensFileBytes}) {
-        status = error("too large for a tokens file");
-        break;
-      }
-    }
-  }
-  ::close(fd);
-  if (!status.ok()) return status;
-  return text;
+  return ReadSmallFile(kFlag, path, "tokens file", kMaxTokensFileBytes);
 }
 
 }  // namespace

@@ -41,6 +41,15 @@ ABSL_FLAG(std::string, encoder_precision, "auto",
 ABSL_FLAG(absl::Duration, grace_period, absl::Seconds(10),
           "On SIGTERM/SIGINT: how long calls in flight may take to finish before they are "
           "cancelled.");
+ABSL_FLAG(absl::Duration, max_connection_age, absl::InfiniteDuration(),
+          "Send clients a GOAWAY on connections older than this (+-10% jitter), e.g. 2m: they "
+          "reconnect and resolve the target again, which is how round-robin clients of a "
+          "headless Service find new replicas. Calls in flight are not cut (see "
+          "--max_connection_age_grace). inf: never.");
+ABSL_FLAG(absl::Duration, max_connection_age_grace, absl::InfiniteDuration(),
+          "With --max_connection_age: after its GOAWAY, how long the connection's calls and "
+          "Control streams may go on before it is closed under them. inf: until they end (a "
+          "robot's session is never cut).");
 ABSL_FLAG(int, max_message_bytes, 16 << 20,
           "Largest request or response message (bytes). Raw 1080p RGB8 frames need 6.3 MB.");
 ABSL_FLAG(int, max_samples, 64, "Largest num_samples per request.");
@@ -160,6 +169,8 @@ int main(int argc, char** argv) {
   options.tls.cert_file = absl::GetFlag(FLAGS_tls_cert);
   options.tls.key_file = absl::GetFlag(FLAGS_tls_key);
   options.tls.client_ca_file = absl::GetFlag(FLAGS_tls_client_ca);
+  options.max_connection_age = absl::GetFlag(FLAGS_max_connection_age);
+  options.max_connection_age_grace = absl::GetFlag(FLAGS_max_connection_age_grace);
   const absl::Duration grace = absl::GetFlag(FLAGS_grace_period);
   if (const std::string p = absl::GetFlag(FLAGS_encoder_precision); p == "f32") {
     options.encoder_precision = diffclone::EncoderPrecision::kF32;

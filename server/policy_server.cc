@@ -1,5 +1,6 @@
 #include "server/policy_server.h"
 
+#include <limits>
 #include <thread>
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
@@ -12,6 +13,14 @@ namespace {
 
 constexpr char kServiceName[] = "diffclone.v1.Policy";
 
+// gRPC's channel arguments are int milliseconds; INT_MAX is its own "never".
+int ChannelArgMillis(absl::Duration d) {
+  if (d >= absl::Milliseconds(std::numeric_limits<int>::max())) {
+    return std::numeric_limits<int>::max();
+  }
+  return static_cast<int>(absl::ToInt64Milliseconds(d));
+}
+
 void SetHealth(grpc::Server* server, bool serving) {
   grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
   if (health == nullptr) return;
@@ -22,6 +31,14 @@ void SetHealth(grpc::Server* server, bool serving) {
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOptions& options) {
+  if (options.max_connection_age < absl::Milliseconds(1)) {
+    return absl::InvalidArgumentError(
+        "--max_connection_age must be at least 1ms (inf: connections are never aged out)");
+  }
+  if (options.max_connection_age_grace < absl::ZeroDuration()) {
+    return absl::InvalidArgumentError(
+        "--max_connection_age_grace must not be negative (inf: calls end on their own)");
+  }
   // Before the models load, so a wrong certificate or key fails at once.
   absl::StatusOr<std::shared_ptr<grpc::ServerCredentials>> credentials =
       MakeServerCredentials(options.tls);
@@ -71,6 +88,12 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 20000);
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
   builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
+  if (options.max_connection_age != absl::InfiniteDuration()) {
+    builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_MS,
+                               ChannelArgMillis(options.max_connection_age));
+    builder.AddChannelArgument(GRPC_ARG_MAX_CONNECTION_AGE_GRACE_MS,
+                               ChannelArgMillis(options.max_connection_age_grace));
+  }
   server->server_ = builder.BuildAndStart();
   if (server->server_ == nullptr || server->port_ == 0) {
     server->registry_->Stop();

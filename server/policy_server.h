@@ -36,6 +36,14 @@ struct ServerOptions {
   // Bearer tokens (--auth_tokens; server/auth.h has the file's format): when set, every
   // diffclone.v1.Policy call and server reflection need one of its tokens; health stays open.
   std::string auth_tokens_file;
+  // Connections older than this (gRPC adds +-10% jitter) are sent a GOAWAY, so clients
+  // reconnect and resolve the target again: behind a headless Service, that is how they find
+  // replicas added since they connected (docs/deploy.md). Infinite: never.
+  absl::Duration max_connection_age = absl::InfiniteDuration();
+  // After that GOAWAY, how long the connection's calls in flight, Control streams included,
+  // may go on before it is closed under them. Infinite: until they end, so a robot's session
+  // is never cut; its next stream goes on the new connection.
+  absl::Duration max_connection_age_grace = absl::InfiniteDuration();
 };
 
 class PolicyServer {

@@ -28,6 +28,7 @@ set(DIFFCLONE_TEST_LIBS_chunk_executor_test diffclone_client_lib)
 set(DIFFCLONE_TEST_LIBS_camera_test diffclone_camera)
 set(DIFFCLONE_TEST_LIBS_tls_test diffclone_client_lib diffclone_server_core)
 set(DIFFCLONE_TEST_LIBS_auth_test diffclone_client_lib diffclone_server_core)
+set(DIFFCLONE_TEST_LIBS_discovery_test diffclone_server_core diffclone_client_lib)
 set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge diffclone_server_core)
 
 # One executable per tests/*_test.cc. Tests that need fixtures read DIFFCLONE_TESTDATA.
@@ -49,6 +50,7 @@ endforeach()
 # Tests that run the programs themselves.
 add_dependencies(server_test diffclone_infer diffclone_server)
 add_dependencies(auth_test diffclone_server)
+add_dependencies(tls_test diffclone_loadgen)
 add_dependencies(sim_eval_test diffclone_sim)
 add_dependencies(robot_test diffclone_robot diffclone_sim)
 

@@ -309,6 +309,8 @@ TEST(TokenSetTest, FileErrorsNameTheFlagAndPath) {
               HasSubstr("auth tokens file (--auth_tokens) '" + missing + "': no such file"));
   set = TokenSet::ReadFile(dir.path());
   EXPECT_THAT(std::string(set.status().message()), HasSubstr("is a directory"));
+  set = TokenSet::ReadFile("/dev/zero");
+  EXPECT_THAT(std::string(set.status().message()), HasSubstr("too large for a tokens file"));
   const std::string bad = dir.Write("bad.txt", absl::StrCat("robot-a ", kTokenA, "\nshort\n"));
   set = TokenSet::ReadFile(bad);
   EXPECT_THAT(std::string(set.status().message()),
@@ -552,6 +554,9 @@ TEST(PolicyClientTokenTest, BadTokenOptionsAreRefusedAtCreate) {
       {{.target = "127.0.0.1:1", .token_file = dir.path() + "/missing.token"},
        "token_file (--token_file) '" + dir.path() + "/missing.token': no such file"},
       {{.target = "127.0.0.1:1", .token_file = dir.path()}, "is a directory"},
+      // A file without an end (or a wrong path into /dev) is refused, not read forever.
+      {{.target = "127.0.0.1:1", .token_file = "/dev/zero"},
+       "'/dev/zero': too large for a token file"},
       {{.target = "127.0.0.1:1", .token_file = two},
        "'" + two + "': holds more than one token (lines 1 and 3)"},
       {{.target = "127.0.0.1:1", .token_file = none}, "'" + none + "': holds no token"},

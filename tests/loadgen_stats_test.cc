@@ -547,7 +547,7 @@ TEST(CheckCommandLineTest, NamesTheBadFlag) {
 }
 
 TEST(HelpTextTest, ListsFlagsWithDashesAsTyped) {
-  const std::string help = HelpText("usage line", "loadgen_stats_test");
+  const std::string help = HelpText("usage line", {"loadgen_stats_test"});
   EXPECT_THAT(help, HasSubstr("usage line\n\nFlags:\n"));
   EXPECT_THAT(help, HasSubstr("  --lgtest_count (default: 1)\n      Test flag: an int.\n"));
   EXPECT_THAT(help, ::testing::Not(HasSubstr("--helpfull")));

@@ -3,10 +3,10 @@
 // never sends.
 #include "client/policy_client.h"
 
-#include <netinet/in.h>
 #include <sys/socket.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <functional>
@@ -16,7 +16,9 @@
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
+#include "client/connection.h"
 #include "diffclone/v1/policy.grpc.pb.h"
+#include "grpc/health/v1/health.grpc.pb.h"
 #include "server/policy_server.h"
 #include "tests/test_util.h"
 
@@ -54,17 +56,7 @@ std::vector<double> TestJoints(int n = kJoints) {
 // so no other process can take it meanwhile.
 class DeadPort {
  public:
-  DeadPort() {
-    fd_ = ::socket(AF_INET, SOCK_STREAM, 0);
-    sockaddr_in addr{};
-    addr.sin_family = AF_INET;
-    addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    addr.sin_port = 0;
-    EXPECT_EQ(::bind(fd_, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
-    socklen_t len = sizeof(addr);
-    EXPECT_EQ(::getsockname(fd_, reinterpret_cast<sockaddr*>(&addr), &len), 0);
-    port_ = ntohs(addr.sin_port);
-  }
+  DeadPort() { fd_ = testing::BindLoopback(SOCK_STREAM, &port_); }
   ~DeadPort() { Release(); }
   // Frees the port for a server to take.
   void Release() {
@@ -689,6 +681,124 @@ TEST_F(FakeServerTest, AMalformedResponseIsInternalNamingTheField) {
     EXPECT_THAT(chunk.status().message(), HasSubstr("Act on " + server_.target())) << c.name;
     EXPECT_THAT(chunk.status().message(), HasSubstr(c.message)) << c.name;
   }
+}
+
+// The retry policy every PolicyClient channel has (ApplyRetryPolicy): against a service that
+// fails the first attempts of each call as told, and counts the attempts.
+class FlakyPolicy final : public v1::Policy::Service {
+ public:
+  int fail_first = 0;         // Attempts that end UNAVAILABLE.
+  bool answer_first = false;  // Whether those send a response before failing.
+  std::atomic<int> attempts{0};
+
+  grpc::Status Act(grpc::ServerContext*, const v1::ActRequest*,
+                   grpc::ServerWriter<v1::ActResponse>* writer) override {
+    v1::ActResponse response;
+    if (++attempts <= fail_first) {
+      response.set_model("partial");
+      if (answer_first) writer->Write(response);
+      return grpc::Status(grpc::StatusCode::UNAVAILABLE, "flaky");
+    }
+    response.set_model("pour");
+    writer->Write(response);
+    return grpc::Status::OK;
+  }
+  grpc::Status GetModelInfo(grpc::ServerContext*, const v1::GetModelInfoRequest*,
+                            v1::ModelInfo* info) override {
+    if (++attempts <= fail_first) return grpc::Status(grpc::StatusCode::UNAVAILABLE, "flaky");
+    info->set_name("pour");
+    return grpc::Status::OK;
+  }
+};
+
+class FlakyHealth final : public grpc::health::v1::Health::Service {
+ public:
+  std::atomic<int> attempts{0};
+  grpc::Status Check(grpc::ServerContext*, const grpc::health::v1::HealthCheckRequest*,
+                     grpc::health::v1::HealthCheckResponse*) override {
+    ++attempts;
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "flaky");
+  }
+};
+
+class RetryPolicyTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    grpc::EnableDefaultHealthCheckService(false);  // FlakyHealth stands in for it.
+    grpc::ServerBuilder builder;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port_);
+    builder.RegisterService(&policy_);
+    builder.RegisterService(&health_);
+    server_ = builder.BuildAndStart();
+    ASSERT_NE(server_, nullptr);
+    grpc::ChannelArguments args;
+    ApplyRetryPolicy(&args);
+    channel_ = grpc::CreateCustomChannel(absl::StrCat("127.0.0.1:", port_),
+                                         grpc::InsecureChannelCredentials(), args);
+  }
+  void TearDown() override {
+    if (server_ != nullptr) server_->Shutdown(std::chrono::system_clock::now());
+  }
+  // One Act call: the models of the responses received, and the status.
+  std::pair<std::vector<std::string>, grpc::Status> Act() {
+    grpc::ClientContext context;
+    context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
+    auto reader = v1::Policy::NewStub(channel_)->Act(&context, v1::ActRequest());
+    std::vector<std::string> models;
+    for (v1::ActResponse r; reader->Read(&r);) models.push_back(r.model());
+    return {models, reader->Finish()};
+  }
+
+  FlakyPolicy policy_;
+  FlakyHealth health_;
+  int port_ = 0;
+  std::unique_ptr<grpc::Server> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+};
+
+TEST_F(RetryPolicyTest, AFailureBeforeAnyAnswerIsRetried) {
+  policy_.fail_first = 2;
+  auto [models, status] = Act();
+  EXPECT_TRUE(status.ok()) << status.error_message();
+  EXPECT_EQ(models, std::vector<std::string>{"pour"});
+  EXPECT_EQ(policy_.attempts, 3);
+}
+
+TEST_F(RetryPolicyTest, AtMostThreeAttempts) {
+  policy_.fail_first = 10;
+  auto [models, status] = Act();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::UNAVAILABLE);
+  EXPECT_TRUE(models.empty());
+  EXPECT_EQ(policy_.attempts, 3);
+}
+
+// Once a response has arrived the call is the client's: never repeated, never answered twice.
+TEST_F(RetryPolicyTest, AFailureAfterAnAnswerIsNotRetried) {
+  policy_.fail_first = 1;
+  policy_.answer_first = true;
+  auto [models, status] = Act();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::UNAVAILABLE);
+  EXPECT_EQ(models, std::vector<std::string>{"partial"});
+  EXPECT_EQ(policy_.attempts, 1);
+}
+
+TEST_F(RetryPolicyTest, HealthChecksAreNotRetried) {
+  grpc::ClientContext context;
+  grpc::health::v1::HealthCheckResponse response;
+  const grpc::Status status = grpc::health::v1::Health::NewStub(channel_)->Check(
+      &context, grpc::health::v1::HealthCheckRequest(), &response);
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::UNAVAILABLE);
+  EXPECT_EQ(health_.attempts, 1);
+}
+
+TEST_F(RetryPolicyTest, PolicyClientChannelsHaveIt) {
+  policy_.fail_first = 1;
+  auto client = PolicyClient::Create({.target = absl::StrCat("127.0.0.1:", port_)});
+  ASSERT_TRUE(client.ok()) << client.status();
+  absl::StatusOr<v1::ModelInfo> info = (*client)->GetModelInfo();
+  ASSERT_TRUE(info.ok()) << info.status();
+  EXPECT_EQ(info->name(), "pour");
+  EXPECT_EQ(policy_.attempts, 2);
 }
 
 }  // namespace

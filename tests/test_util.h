@@ -38,6 +38,10 @@ std::string WithWeightsMetadata(const std::string& weights_bytes, const nlohmann
 std::string BuildWeightsFile(
     nlohmann::json meta, const std::vector<std::pair<std::string, std::vector<float>>>& tensors);
 
+// A socket of `type` (SOCK_STREAM, SOCK_DGRAM) bound to a free port of 127.0.0.1, which is
+// stored in *port; fails the current test and returns -1 on error.
+int BindLoopback(int type, int* port);
+
 }  // namespace diffclone::testing
 
 #endif  // DIFFCLONE_TESTS_TEST_UTIL_H_

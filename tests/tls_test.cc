@@ -4,6 +4,7 @@
 // client certificate from the same CA, and an unrelated CA with a client certificate of its
 // own. Keys are EC P-256, so making them takes milliseconds.
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <chrono>
@@ -15,6 +16,7 @@
 #include <gmock/gmock.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "client/policy_client.h"
@@ -315,6 +317,43 @@ TEST_F(TlsServerTest, PolicyClientActsOverMutualTls) {
   EXPECT_THAT(bad.status().message(), ::testing::HasSubstr("--tls_key"));
 }
 
+// diffclone_loadgen takes the clients' --tls* flags: a load run over mutual TLS, refused
+// without the client certificate, and a usage error for a file that is not a certificate.
+TEST_F(TlsServerTest, LoadGeneratorRunsOverMutualTls) {
+  const std::string loadgen =
+      std::string(DIFFCLONE_BINARY_DIR) + "/client/loadgen/diffclone_loadgen";
+  const auto run = [&](const std::string& flags, std::string* output) {
+    std::filesystem::remove(P("report.json"));
+    const std::string command =
+        absl::StrCat(loadgen, " --target ", Target(mtls_), " -n 20 -c 2 --steps 2 --scheduler ddim",
+                     " --connect_timeout 3s --format json --output ", P("report.json"), " ", flags,
+                     " > ", P("loadgen.out"), " 2>&1");
+    const int rc = std::system(command.c_str());
+    *output = testing::ReadFile(P("loadgen.out"));  // Its messages; the report is apart.
+    return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
+  };
+  std::string out;
+  ASSERT_EQ(run(absl::StrCat("--tls_ca ", P("ca.pem"), " --tls_cert ", P("client.pem"),
+                             " --tls_key ", P("client.key")),
+                &out),
+            0)
+      << out;
+  const nlohmann::json report =
+      nlohmann::json::parse(testing::ReadFile(P("report.json")), nullptr, false);
+  ASSERT_FALSE(report.is_discarded()) << out;
+  EXPECT_EQ(report["count"], 20) << out;
+  EXPECT_EQ(report["statusCodeDistribution"]["OK"], 20) << out;
+  EXPECT_EQ(report["options"]["insecure"], false) << out;
+  EXPECT_EQ(report["options"]["cacert"], P("ca.pem")) << out;
+
+  EXPECT_EQ(run(absl::StrCat("--tls_ca ", P("ca.pem")), &out), 1) << out;  // No client cert.
+  EXPECT_THAT(out, HasSubstr("cannot connect"));
+  EXPECT_EQ(run("", &out), 1) << out;  // Plaintext to a TLS port.
+  EXPECT_EQ(run(absl::StrCat("--tls_ca ", P("server.der")), &out), 2) << out;
+  EXPECT_THAT(out, HasSubstr("--tls_ca"));
+  EXPECT_THAT(out, HasSubstr("server.der"));
+}
+
 // Bearer tokens on a TLS port: checked as over plaintext (auth_test.cc), through the client
 // library; health checks need none.
 TEST_F(TlsServerTest, BearerTokensOverTls) {
@@ -396,6 +435,7 @@ TEST_F(TlsFilesTest, BadServerOptionsNameTheFlagAndFile) {
        "cert_file (--tls_cert) '" + P("server.der") + "': is not PEM (no '-----BEGIN' line)"},
       {{.cert_file = P("empty.pem"), .key_file = key}, "'" + P("empty.pem") + "': is empty"},
       {{.cert_file = P(""), .key_file = key}, "is a directory"},
+      {{.cert_file = "/dev/zero", .key_file = key}, "'/dev/zero': too large for a PEM file"},
       {{.cert_file = key, .key_file = cert},
        "cert_file (--tls_cert) '" + key + "': holds a private key, not a certificate"},
       {{.cert_file = cert, .key_file = P("ca.pem")},

@@ -14,6 +14,8 @@ target_link_libraries(diffclone_loadgen_core
   PRIVATE absl::flags absl::flags_reflection absl::flat_hash_set)
 
 add_executable(diffclone_loadgen diffclone_loadgen.cc)
-# diffclone_client_lib for the token file and load-balancing checks (client/connection.h).
-target_link_libraries(diffclone_loadgen PRIVATE diffclone_loadgen_core diffclone_client_lib absl::flags
+# The client library for TLS, the token file and load balancing, with the command-line
+# clients' shared flags (client/connection_flags.h).
+target_link_libraries(diffclone_loadgen PRIVATE diffclone_loadgen_core diffclone_client_lib
+                      diffclone_client_connection_flags absl::flags
                       absl::flags_parse absl::flags_usage)

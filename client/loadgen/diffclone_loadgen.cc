@@ -25,15 +25,18 @@
 #include "absl/strings/str_cat.h"
 #include "absl/time/time.h"
 #include "client/connection.h"
+#include "client/connection_flags.h"
 #include "client/loadgen/flag_check.h"
 #include "client/loadgen/ghz_report.h"
 #include "client/loadgen/load_runner.h"
 #include "client/loadgen/request_builder.h"
+#include "client/tls.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 
 ABSL_FLAG(std::string, target, "",
           "Server address, HOST:PORT (any gRPC target). Required; a single positional "
-          "HOST:PORT, as ghz takes it, works too. Plaintext (ghz's --insecure).");
+          "HOST:PORT, as ghz takes it, works too. Plaintext (ghz's --insecure) unless a --tls* "
+          "flag is given (ghz's --cacert, --cert, --key, --cname).");
 ABSL_FLAG(std::string, call, "Act",
           "Act or Control; ghz's full names diffclone.v1.Policy.Act / "
           "diffclone.v1.Policy.Control (also with '/') are accepted.");
@@ -58,14 +61,6 @@ ABSL_FLAG(int, connections, 1,
 ABSL_FLAG(int64_t, stream_call_count, 0,
           "Control only: calls made on one stream before the worker closes it and opens a new "
           "one (0: one stream per worker for the whole run).");
-ABSL_FLAG(std::string, token_file, "",
-          "A file holding the bearer token for a server run with --auth_tokens (the token "
-          "alone, or a NAME TOKEN line of the server's file): every call then carries "
-          "\"authorization: Bearer TOKEN\" (ghz: -m '{\"authorization\": \"Bearer TOKEN\"}').");
-ABSL_FLAG(std::string, load_balancing, "",
-          "The channels' load balancing: empty (gRPC's default, pick_first) or round_robin, "
-          "which spreads each connection's calls over every address the target resolves to "
-          "(dns:///policy-headless:50051: every pod).");
 ABSL_FLAG(std::string, model, "", "Model name (default: the server's default model).");
 ABSL_FLAG(std::string, image, "",
           "JPEG or PNG file sent as the observation's image bytes on every call (decoded by "
@@ -97,6 +92,7 @@ constexpr char kUsage[] = R"(ghz-compatible load generator for the diffclone.v1.
 
   diffclone_loadgen --target HOST:PORT [--call Act|Control] [-c 50] [-n 200 | -z 10s]
                     [--rps R] [-t 20s] [--image FILE | --embedding_zeros] [--format json]
+                    [--tls_ca CA.pem [--tls_cert C.pem --tls_key K.pem]] [--token_file F]
 
 What a call is (the unit that -n counts, --rps paces and the latencies measure):
   Act      one Act RPC: the observation sent, all --samples action chunks received, the
@@ -161,6 +157,7 @@ struct Settings {
   int connections = 1;
   std::string load_balancing;
   std::string token_file;
+  diffclone::client::ClientTlsOptions tls;
   lg::RequestSpec request;
   std::string image_path;
   std::string format;
@@ -234,12 +231,13 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   }
   o.stream_call_count = static_cast<uint64_t>(per_stream);
 
-  s.load_balancing = absl::GetFlag(FLAGS_load_balancing);
+  s.load_balancing = diffclone::client::LoadBalancingFromFlags();
   grpc::ChannelArguments check;  // Only to check the name here; MakeChannels applies it.
   if (absl::Status st = diffclone::client::ApplyLoadBalancing(s.load_balancing, &check); !st.ok()) {
     return st;
   }
-  s.token_file = absl::GetFlag(FLAGS_token_file);
+  s.tls = diffclone::client::TlsOptionsFromFlags();
+  s.token_file = diffclone::client::TokenFileFromFlags();
   if (!s.token_file.empty()) {
     absl::StatusOr<std::string> token = diffclone::client::ReadBearerTokenFile(s.token_file);
     if (!token.ok()) return token.status();
@@ -293,7 +291,12 @@ nlohmann::ordered_json OptionsJson(const Settings& s) {
   nlohmann::ordered_json j;
   j["call"] = std::string(lg::CallName(o.call));
   j["host"] = s.target;
-  j["insecure"] = true;
+  j["insecure"] = !s.tls.enabled();
+  // ghz's names for the TLS files (paths only, as ghz reports them).
+  if (!s.tls.ca_file.empty()) j["cacert"] = s.tls.ca_file;
+  if (!s.tls.cert_file.empty()) j["cert"] = s.tls.cert_file;
+  if (!s.tls.key_file.empty()) j["key"] = s.tls.key_file;
+  if (!s.tls.server_name.empty()) j["cname"] = s.tls.server_name;
   if (o.rps > 0) j["rps"] = o.rps;
   j["concurrency"] = o.concurrency;
   if (o.duration == absl::ZeroDuration()) j["total"] = o.total;
@@ -328,7 +331,7 @@ nlohmann::ordered_json OptionsJson(const Settings& s) {
 int Run(int argc, char** argv) {
   absl::SetProgramUsageMessage(kUsage);
   if (lg::WantsHelp(argc, argv)) {
-    std::cout << lg::HelpText(kUsage, "diffclone_loadgen.cc");
+    std::cout << lg::HelpText(kUsage, {"diffclone_loadgen.cc", "client/connection_flags.cc"});
     return 0;
   }
   if (absl::Status s = lg::CheckCommandLine(argc, argv); !s.ok()) return UsageError(s.message());
@@ -337,6 +340,13 @@ int Run(int argc, char** argv) {
   if (!settings.ok()) return UsageError(settings.status().message());
   Settings& s = *settings;
 
+  // Read and checked before the run, like --image: a bad certificate is a usage error.
+  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials =
+      diffclone::client::MakeChannelCredentials(s.tls);
+  if (!credentials.ok()) return UsageError(credentials.status().message());
+  grpc::ChannelArguments args;
+  diffclone::client::ApplyTlsChannelArguments(s.tls, &args);
+  (void)diffclone::client::ApplyLoadBalancing(s.load_balancing, &args);  // Checked above.
   // Opened before the run so a bad path does not cost a whole run.
   std::ofstream file;
   if (!s.output.empty()) {
@@ -345,7 +355,7 @@ int Run(int argc, char** argv) {
   }
 
   std::vector<std::shared_ptr<grpc::Channel>> channels =
-      lg::MakeChannels(s.target, s.connections, s.load_balancing);
+      lg::MakeChannels(s.target, s.connections, *credentials, args);
   const auto connect_deadline =
       std::chrono::system_clock::now() + absl::ToChronoNanoseconds(s.load.connect_timeout);
   for (const auto& channel : channels) {

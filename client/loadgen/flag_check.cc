@@ -54,10 +54,15 @@ bool WantsHelp(int argc, char** argv) {
   return false;
 }
 
-std::string HelpText(absl::string_view usage, absl::string_view file_substring) {
+std::string HelpText(absl::string_view usage, absl::Span<const absl::string_view> file_substrings) {
   std::vector<const absl::CommandLineFlag*> flags;
   for (const auto& [name, flag] : absl::GetAllFlags()) {
-    if (absl::StrContains(flag->Filename(), file_substring)) flags.push_back(flag);
+    for (absl::string_view file : file_substrings) {
+      if (absl::StrContains(flag->Filename(), file)) {
+        flags.push_back(flag);
+        break;
+      }
+    }
   }
   std::sort(flags.begin(), flags.end(),
             [](const auto* a, const auto* b) { return a->Name() < b->Name(); });

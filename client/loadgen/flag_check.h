@@ -12,6 +12,7 @@
 
 #include "absl/status/status.h"
 #include "absl/strings/string_view.h"
+#include "absl/types/span.h"
 
 namespace diffclone::loadgen {
 
@@ -24,9 +25,10 @@ absl::Status CheckCommandLine(int argc, char** argv);
 // --help exits with status 1, which this tool reserves for an unreachable server.
 bool WantsHelp(int argc, char** argv);
 
-// `usage` followed by the flags defined in files whose path contains `file_substring`,
-// sorted, with their defaults; one-letter flags are shown with one dash, as they are typed.
-std::string HelpText(absl::string_view usage, absl::string_view file_substring);
+// `usage` followed by the flags defined in files whose path contains one of
+// `file_substrings`, sorted, with their defaults; one-letter flags are shown with one dash, as
+// they are typed.
+std::string HelpText(absl::string_view usage, absl::Span<const absl::string_view> file_substrings);
 
 }  // namespace diffclone::loadgen
 

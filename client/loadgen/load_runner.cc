@@ -429,14 +429,14 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
   return result;
 }
 
-std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count,
-                                                         const std::string& load_balancing) {
+std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(
+    const std::string& target, int count, std::shared_ptr<grpc::ChannelCredentials> credentials,
+    const grpc::ChannelArguments& args) {
   std::vector<std::shared_ptr<grpc::Channel>> channels;
   for (int i = 0; i < count; ++i) {
-    grpc::ChannelArguments args;
-    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
-    if (!load_balancing.empty()) args.SetLoadBalancingPolicyName(load_balancing);
-    channels.push_back(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
+    grpc::ChannelArguments own = args;
+    own.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    channels.push_back(grpc::CreateCustomChannel(target, credentials, own));
   }
   return channels;
 }

@@ -30,6 +30,8 @@
 #include <vector>
 
 #include <grpcpp/channel.h>
+#include <grpcpp/security/credentials.h>
+#include <grpcpp/support/channel_arguments.h>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -90,12 +92,14 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
 absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
                                    std::shared_ptr<grpc::Channel> channel);
 
-// `count` insecure channels to `target`, each with its own connection (gRPC would otherwise
-// share one subchannel, hence one TCP connection, between channels with equal arguments).
-// `load_balancing` is the channels' policy name: "" (gRPC's default, pick_first) or one of
-// gRPC's, e.g. "round_robin" (checked by the caller).
-std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(const std::string& target, int count,
-                                                         const std::string& load_balancing = "");
+// `count` channels to `target`, each with its own connection (gRPC would otherwise share one
+// subchannel, hence one TCP connection, between channels with equal arguments), with
+// `credentials` (plaintext by default; client/tls.h makes TLS ones) and `args` (say, the
+// load-balancing policy and the TLS name override, set by the caller).
+std::vector<std::shared_ptr<grpc::Channel>> MakeChannels(
+    const std::string& target, int count,
+    std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::InsecureChannelCredentials(),
+    const grpc::ChannelArguments& args = grpc::ChannelArguments());
 
 }  // namespace diffclone::loadgen
 

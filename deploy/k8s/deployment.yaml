@@ -5,10 +5,13 @@
 #   the init container. To serve your own files, make `models` a PersistentVolumeClaim (or any
 #   volume) holding them and change --weights (docs/deploy.md, "Your own models").
 # - Probes: Kubernetes' native gRPC probes on grpc.health.v1. The server reports NOT_SERVING
-#   until every model is loaded and warmed up, and again as soon as it starts draining.
+#   until every model is loaded and warmed up, and again as soon as it starts draining. With
+#   TLS (the tls/ component) they are exec probes running diffclone_client health.
 # - Shutdown: preStop waits 5 s so the endpoint leaves the Service's DNS before the server
 #   drains; SIGTERM then gives calls in flight --grace_period (20 s) to finish.
 #   terminationGracePeriodSeconds (40) covers both with a margin.
+# - Discovery: --max_connection_age makes round-robin clients re-resolve the headless Service
+#   (service.yaml) regularly, so replicas the autoscaler adds are found.
 # - CPU: --threads equals the CPU limit; the server would otherwise start one compute thread
 #   per CPU of the node.
 apiVersion: apps/v1
@@ -72,10 +75,14 @@ spec:
             - --metrics_port=9090
             - --grace_period=20s
             - --threads=2
-            # TLS (the diffclone-tls Secret, mounted below; docs/deploy.md, "TLS and tokens"):
-            # - --tls_cert=/etc/diffclone/tls/tls.crt
-            # - --tls_key=/etc/diffclone/tls/tls.key
-            # - --tls_client_ca=/etc/diffclone/tls/ca.crt
+            # Clients reconnect, and so resolve the headless Service again, at least this often:
+            # new replicas get calls within about 2 minutes of becoming ready. Control streams
+            # are not cut (--max_connection_age_grace is infinite by default).
+            - --max_connection_age=2m
+            # TLS: not here, but with the tls/ (or mtls/) component in kustomization.yaml. It
+            # adds --tls_cert and --tls_key (the diffclone-tls Secret, mounted below), makes
+            # that Secret required, and swaps the probes below for exec probes, since kubelet's
+            # gRPC probes have no TLS (docs/deploy.md, "TLS and tokens").
             # Bearer tokens (the diffclone-tokens Secret, key `tokens`); health stays open to the
             # probes. Flag names as in `diffclone_server --help`:
             # - --auth_tokens=/etc/diffclone/tokens/tokens
@@ -125,7 +132,8 @@ spec:
           emptyDir: {sizeLimit: 2Gi}
         - name: tmp
           emptyDir: {sizeLimit: 256Mi}
-        # Optional Secrets: the pods start without them; the flags above turn them on.
+        # Optional Secrets: the pods start without them. The tls/ component makes `tls`
+        # required (volumes/2 in its patch); --auth_tokens above turns `tokens` on.
         - name: tls
           secret: {secretName: diffclone-tls, optional: true, defaultMode: 0440}
         - name: tokens

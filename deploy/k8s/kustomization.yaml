@@ -2,6 +2,8 @@
 #   kubectl create namespace robots
 #   kubectl apply -k deploy/k8s -n robots
 # Point the image at your registry with `images` below (or `kustomize edit set image`).
+# TLS: uncomment `components` below (docs/deploy.md, "TLS and tokens"). tls/ serves TLS with
+# exec probes; mtls/ adds client certificates (it includes tls/, so name one of the two).
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:
@@ -13,3 +15,5 @@ images:
   - name: diffclone
     newName: diffclone
     newTag: latest
+# components:
+#   - tls

@@ -1,6 +1,9 @@
 """What the deployment tests share: the programs' flags (from their --helpfull), the Dockerfile's
-instructions, absl durations, and flags in argument lists. Standard library only."""
+instructions, absl durations, flags in argument lists, and the part of kustomize the Kubernetes
+manifests use (JSON 6902 patches, components), so the tests need no kubectl. Standard library
+only (PyYAML for kustomize's files, when they are read from disk)."""
 
+import copy
 import json
 import os
 import re
@@ -237,3 +240,187 @@ def dockerignore_excludes(source_dir, path):
         if hit:
             excluded = not negate
     return excluded
+
+
+def json_pointer(path):
+    """The tokens of a JSON pointer (RFC 6901): "/a/b~1c" -> ["a", "b/c"]."""
+    if path == "":
+        return []
+    if not path.startswith("/"):
+        raise ValueError(f"not a JSON pointer: {path!r}")
+    return [t.replace("~1", "/").replace("~0", "~") for t in path[1:].split("/")]
+
+
+def _array_index(token, size, path, end_ok=False):
+    # RFC 6901: decimal digits without leading zeros; RFC 6902 lets "add" insert at the end.
+    if not re.fullmatch(r"0|[1-9][0-9]*", token) or int(token) > size - (not end_ok):
+        raise IndexError(f"{path}: no element {token!r} in an array of {size}")
+    return int(token)
+
+
+def apply_json6902(doc, ops):
+    """A copy of doc with a JSON patch (RFC 6902) applied: its add, replace and remove
+    operations. Other operations, and paths that do not exist (replace and remove need their
+    target, add its parent), are errors, as they are to kustomize."""
+    doc = copy.deepcopy(doc)
+    if not isinstance(ops, list):
+        raise ValueError(f"a JSON 6902 patch is a list of operations, not {type(ops).__name__}")
+    for op in ops:
+        kind, path = op.get("op"), op.get("path")
+        if kind not in ("add", "replace", "remove") or not isinstance(path, str):
+            raise ValueError(f"unsupported operation {op} (add, replace and remove only)")
+        if kind != "remove" and "value" not in op:
+            raise ValueError(f"{kind} {path} has no value")
+        value = copy.deepcopy(op.get("value"))
+        tokens = json_pointer(path)
+        if not tokens:
+            if kind == "remove":
+                raise ValueError("cannot remove the whole document")
+            doc = value
+            continue
+        parent = doc
+        for i, token in enumerate(tokens[:-1]):
+            where = "/" + "/".join(tokens[:i + 1])
+            if isinstance(parent, list):
+                parent = parent[_array_index(token, len(parent), where)]
+            elif isinstance(parent, dict) and token in parent:
+                parent = parent[token]
+            else:
+                raise KeyError(f"{kind} {path}: {where} does not exist")
+        last = tokens[-1]
+        if isinstance(parent, list):
+            if kind == "add" and last == "-":
+                parent.append(value)
+                continue
+            index = _array_index(last, len(parent), path, end_ok=kind == "add")
+            if kind == "add":
+                parent.insert(index, value)
+            elif kind == "replace":
+                parent[index] = value
+            else:
+                del parent[index]
+        elif isinstance(parent, dict):
+            if kind != "add" and last not in parent:
+                raise KeyError(f"{kind} {path}: {last!r} does not exist")
+            if kind == "remove":
+                del parent[last]
+            else:
+                parent[last] = value
+        else:
+            raise KeyError(f"{kind} {path}: the parent is a {type(parent).__name__}")
+    return doc
+
+
+def read_yaml_documents(path):
+    import yaml
+    with open(path) as f:
+        return [d for d in yaml.safe_load_all(f) if d is not None]
+
+
+# The kustomization fields kustomize() implements. A kustomization with any other field is an
+# error, so it cannot silently render differently from kubectl's.
+KUSTOMIZE_FIELDS = {"apiVersion", "kind", "resources", "components", "patches", "images"}
+
+
+def kustomize(directory, read=read_yaml_documents, components=()):
+    """The documents `kubectl kustomize DIRECTORY` builds, with `components` added to the end of
+    its kustomization's list (as a user who adds `components: [tls]` does). The subset of
+    kustomize that deploy/k8s uses: resources (YAML files, and folders with a
+    kustomization.yaml), components (kind: Component), patches of JSON 6902 operations (a file
+    or inline) whose target is a kind and a name, and images. read(path) gives a file's
+    documents; paths are joined to `directory` as they are given, and normalized."""
+    kust = _kustomization(directory, read, "Kustomization")
+    kust = dict(kust, components=list(kust.get("components", [])) + list(components))
+    return _accumulate(directory, kust, [], read)
+
+
+def _kustomization(directory, read, kind):
+    where = os.path.join(directory, "kustomization.yaml")
+    docs = read(where)
+    if len(docs) != 1 or not isinstance(docs[0], dict):
+        raise ValueError(f"{where}: not one kustomization document")
+    k = docs[0]
+    if k.get("kind", "Kustomization") != kind:
+        raise ValueError(f"{where}: a {k.get('kind', 'Kustomization')}, where a {kind} belongs")
+    unknown = set(k) - KUSTOMIZE_FIELDS
+    if unknown:
+        raise ValueError(f"{where}: {sorted(unknown)} is more than deploy_common.kustomize "
+                         "implements")
+    return k
+
+
+def _accumulate(directory, kust, docs, read):
+    # kustomize's order: the resources, then each component applied to what is there so far,
+    # then this kustomization's own patches, then its images.
+    docs = list(docs)
+    for res in kust.get("resources", []):
+        path = os.path.normpath(os.path.join(directory, res))
+        if res.endswith((".yaml", ".yml")):
+            docs += copy.deepcopy(read(path))
+        else:
+            docs += _accumulate(path, _kustomization(path, read, "Kustomization"), [], read)
+    for comp in kust.get("components", []):
+        path = os.path.normpath(os.path.join(directory, comp))
+        docs = _accumulate(path, _kustomization(path, read, "Component"), docs, read)
+    for patch in kust.get("patches", []):
+        docs = _patch(directory, patch, docs, read)
+    for image in kust.get("images", []):
+        for d in docs:
+            _set_image(d, image)
+    return docs
+
+
+def _patch(directory, patch, docs, read):
+    if set(patch) - {"path", "patch", "target"} or ("path" in patch) == ("patch" in patch):
+        raise ValueError(f"{directory}: patch {patch}: give `path` or `patch`, and `target`")
+    target = patch.get("target") or {}
+    if set(target) - {"kind", "name"} or not target:
+        raise ValueError(f"{directory}: patch target {target}: kind and name only")
+    if "path" in patch:
+        ops = read(os.path.normpath(os.path.join(directory, patch["path"])))
+        ops = ops[0] if len(ops) == 1 else ops
+    else:
+        import yaml
+        ops = yaml.safe_load(patch["patch"])
+    out, hit = [], False
+    for d in docs:
+        meta = d.get("metadata") or {}
+        if all(d.get("kind") == v if k == "kind" else meta.get("name") == v
+               for k, v in target.items()):
+            d, hit = apply_json6902(d, ops), True
+        out.append(d)
+    if not hit:
+        raise ValueError(f"{directory}: patch target {target} matches no resource")
+    return out
+
+
+def _set_image(node, image):
+    """kustomize's images transformer: every container image named image["name"] gets its
+    newName, newTag or digest."""
+    if set(image) - {"name", "newName", "newTag", "digest"}:
+        raise ValueError(f"images: {image}: name, newName, newTag and digest only")
+    if isinstance(node, list):
+        for x in node:
+            _set_image(x, image)
+        return
+    if not isinstance(node, dict):
+        return
+    for key in ("containers", "initContainers"):
+        for c in node.get(key) or []:
+            name, tag = str(c.get("image", "")), ""
+            if "@" in name:
+                name, tag = name.split("@", 1)
+                tag = "@" + tag
+            elif name.rfind(":") > name.rfind("/"):
+                name, tag = name[:name.rfind(":")], name[name.rfind(":"):]
+            if name != image["name"]:
+                continue
+            name = image.get("newName", name)
+            if "digest" in image:
+                tag = "@" + image["digest"]
+            elif "newTag" in image:
+                tag = ":" + str(image["newTag"])
+            c["image"] = name + tag
+    for key, value in node.items():
+        if key not in ("containers", "initContainers"):
+            _set_image(value, image)

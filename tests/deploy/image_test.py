@@ -16,6 +16,12 @@ copies what stage.sh staged):
    (SERVING for diffclone.v1.Policy, and for "" as the liveness probe asks), /metrics, the
    compose file's evaluation job (diffclone_sim eval through the server, one short episode,
    rendered and written to video), then SIGTERM: a drain and exit 0.
+3b. TLS as the Kubernetes components deploy/k8s/tls and deploy/k8s/mtls run it (tls_step):
+   a CA and certificates made with openssl (the server's named by the probes'
+   --tls_server_name), the server started with the built Deployment's args, and each exec
+   probe run as written: exit 0. A plaintext probe, one with a wrong --tls_server_name, and,
+   against mutual TLS, one without a client certificate must fail; without its certificate
+   the server must not start.
 4. Every shared library the programs link (ldd) or load at run time (LD_DEBUG=libs during
    step 3: the renderer's EGL and Mesa's driver, FFmpeg, ...) belongs to a package in
    runtime-packages.txt or in their dependencies (dpkg -S, and the Depends/Pre-Depends closure
@@ -260,6 +266,169 @@ def wait_for_line(path, pattern, proc, seconds):
     return None
 
 
+def make_certificates(folder, server_name):
+    """{what: path} of a CA, the server's certificate (subjectAltName DNS:server_name) and a
+    client certificate, each with its key, made with openssl as docs/deploy.md makes them."""
+    os.makedirs(folder, exist_ok=True)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-noenc"]
+    steps = [["req", "-x509"] + ec + ["-days", "2", "-keyout", "ca.key", "-out", "ca.crt",
+                                      "-subj", "/CN=diffclone-test-ca", "-addext",
+                                      "basicConstraints=critical,CA:TRUE", "-addext",
+                                      "keyUsage=critical,keyCertSign"]]
+    exts = {"server": f"extendedKeyUsage=serverAuth\nsubjectAltName=DNS:{server_name}\n",
+            "probe": "extendedKeyUsage=clientAuth\n"}
+    for who, ext in exts.items():
+        with open(os.path.join(folder, f"{who}.ext"), "w") as f:
+            f.write(ext)
+        steps += [["req"] + ec + ["-keyout", f"{who}.key", "-out", f"{who}.csr", "-subj",
+                                  f"/CN=diffclone-{who}"],
+                  ["x509", "-req", "-in", f"{who}.csr", "-CA", "ca.crt", "-CAkey", "ca.key",
+                   "-CAcreateserial", "-days", "2", "-extfile", f"{who}.ext", "-out",
+                   f"{who}.crt"]]
+    for step in steps:
+        o = subprocess.run(["openssl"] + step, cwd=folder, capture_output=True, text=True,
+                           timeout=60)
+        if not check(o.returncode == 0, f"openssl {' '.join(step)}: {o.stderr[-1000:]}"):
+            return None
+    return {name: os.path.join(folder, name) for name in
+            ("ca.crt", "server.crt", "server.key", "probe.crt", "probe.key")}
+
+
+# What each TLS flag names, as the Secret's keys hold it (docs/deploy.md, "TLS and tokens"):
+# the server's own certificate and key, the CAs, and the probes' client certificate and key.
+SERVER_FILES = {"tls_cert": "server.crt", "tls_key": "server.key", "tls_client_ca": "ca.crt"}
+PROBE_FILES = {"tls_ca": "ca.crt", "tls_cert": "probe.crt", "tls_key": "probe.key"}
+PROBES = ("startupProbe", "readinessProbe", "livenessProbe")
+
+
+def tls_component(src, component):
+    """The server container of deploy/k8s's Deployment built with `component`."""
+    docs = dc.kustomize(os.path.join(src, "deploy", "k8s"), components=[component])
+    dep = next(d for d in docs if d.get("kind") == "Deployment")
+    return next(c for c in dep["spec"]["template"]["spec"]["containers"]
+                if c.get("name") == "server")
+
+
+def run_probe(command, env, cwd):
+    t = time.time()
+    p = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True, timeout=60)
+    return p.returncode, (p.stdout + p.stderr).strip(), time.time() - t
+
+
+def write_secret(container, made, local):
+    """The TLS Secret as the pod sees it: each file a server or probe flag names, holding what
+    that flag wants."""
+    wanted = [(v, SERVER_FILES[n]) for n, v in dc.flags_of(container["args"], {})
+              if n in SERVER_FILES]
+    for probe in PROBES:
+        wanted += [(v, PROBE_FILES[n]) for n, v in dc.flags_of(
+            container[probe]["exec"]["command"], {}) if n in PROBE_FILES]
+    for path, what in wanted:
+        os.makedirs(os.path.dirname(local(path)), exist_ok=True)
+        shutil.copy(made[what], local(path))
+
+
+def check_refuses_without_certificate(comp, argv, env, cwd):
+    """A TLS server whose Secret is empty must exit, naming --tls_cert, not serve plaintext."""
+    try:
+        r = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=30)
+        check(r.returncode != 0 and "--tls_cert" in r.stderr,
+              f"{comp}: without its certificate the server should refuse to start, naming "
+              f"--tls_cert: exit {r.returncode}, {r.stderr[-500:]}")
+    except subprocess.TimeoutExpired:
+        check(False, f"{comp}: the server ran on without its certificate")
+
+
+def check_tls_probes(comp, probe_command, tls_readiness, env, cwd):
+    """Against the running server: each exec probe as written passes; a plaintext probe, one
+    with a wrong --tls_server_name, and (tls_readiness, for mutual TLS) tls's probe without a
+    client certificate are refused. probe_command(probe) gives a probe's local command."""
+    def expect(command, ok, what):
+        rc, out, seconds = run_probe(command, env, cwd)
+        log(f"{comp}: {what}: exit {rc} in {seconds:.2f} s")
+        # Exit 1 is a failed call; 2 would be bad usage, a broken test, not a refusal.
+        check(rc == 0 and out.endswith("SERVING") if ok else rc == 1,
+              f"{comp}: {what}: {' '.join(command)}: exit {rc}, {out[-500:]}")
+
+    for probe in PROBES:
+        expect(probe_command(probe), True, probe)
+    ready = probe_command("readinessProbe")
+    # Plaintext, as the plain Deployment's probes talk.
+    expect(ready[:2] + [f"--{n}={v}" for n, v in dc.flags_of(ready[2:], {})
+                        if not n.startswith("tls")], False, "a plaintext probe")
+    wrong = [a if not a.startswith("--tls_server_name=") else
+             "--tls_server_name=wrong.invalid" for a in ready]
+    if check(wrong != ready, f"{comp}: the readiness probe has no --tls_server_name="):
+        expect(wrong, False, "a probe with a wrong --tls_server_name")
+    if tls_readiness:
+        expect(tls_readiness, False, "tls's probe, without a client certificate")
+    # The server still serves: the refusals were the handshakes'.
+    expect(ready, True, "the readiness probe again")
+
+
+def tls_step(src, server_binary, to_local, work, env, cwd):
+    """Step 3b: deploy/k8s with its tls and mtls components, as a pod runs it. server_binary is
+    the image's ENTRYPOINT here (diffclone_server); to_local maps the image's paths (the
+    probes' /opt/diffclone/bin/diffclone_client, the args' --weights) to local ones, and the
+    Secret's mountPath is mapped into `work` here. Errors go to check()."""
+    containers = {c: tls_component(src, c) for c in ("tls", "mtls")}
+    names = {f for c in containers.values() for probe in PROBES
+             for n, f in dc.flags_of(c[probe]["exec"]["command"], {}) if n == "tls_server_name"}
+    if not check(len(names) == 1, f"the TLS probes' --tls_server_name: {names}, not one name"):
+        return
+    made = make_certificates(os.path.join(work, "certificates"), names.pop())
+    if made is None:
+        return
+    for comp, container in containers.items():
+        args = [str(a) for a in container["args"]]
+        flags = dc.flags_of(args, {})
+        mount = next((vm["mountPath"] for vm in container["volumeMounts"]
+                      if dc.last_flag(flags, "tls_cert", "").startswith(vm["mountPath"] + "/")),
+                     None)
+        if not check(mount is not None, f"{comp}: the server has no --tls_cert on a volume"):
+            continue
+        local = PathMap(to_local.pairs + [(mount, os.path.join(work, f"secret-{comp}"))])
+        write_secret(container, made, local)
+        test_args = ["--host=127.0.0.1", "--port=0", "--metrics_port=0"]
+        if comp == "tls":
+            empty = PathMap(to_local.pairs + [(mount, os.path.join(work, "secret-empty"))])
+            check_refuses_without_certificate(
+                comp, [server_binary] + [empty(a) for a in args] + test_args, env, cwd)
+
+        argv = [server_binary] + [local(a) for a in args] + test_args
+        log(f"{comp}: server: " + " ".join(argv))
+        server_log = os.path.join(work, f"server-{comp}.log")
+        server = subprocess.Popen(argv, cwd=cwd, env=env, stdout=open(server_log, "w"),
+                                  stderr=subprocess.STDOUT)
+        try:
+            m = wait_for_line(server_log, r"on 127\.0\.0\.1:(\d+) \(((?:mutual )?TLS)\), "
+                              r"metrics on :\d+", server, 120)
+            if not check(m is not None, f"{comp}: the server did not start with TLS:\n"
+                         + open(server_log).read()[-3000:]):
+                continue
+            mode = "mutual TLS" if dc.last_flag(flags, "tls_client_ca") else "TLS"
+            check(m.group(2) == mode, f"{comp}: the server serves {m.group(2)}, not {mode}")
+            # The probes as written, with the image's paths mapped and the test's port.
+            image_port, port = dc.last_flag(flags, "port"), m.group(1)
+
+            def probe_command(probe, c=container):
+                return [local(a).replace(f"localhost:{image_port}", f"localhost:{port}")
+                        for a in c[probe]["exec"]["command"]]
+
+            check_tls_probes(comp, probe_command, comp == "mtls" and probe_command(
+                "readinessProbe", containers["tls"]), env, cwd)
+            server.send_signal(signal.SIGTERM)
+            try:
+                rc = server.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                rc = None
+            check(rc == 0, f"{comp}: the server did not exit 0 on SIGTERM (exit {rc})")
+        finally:
+            if server.poll() is None:
+                server.kill()
+                server.wait()
+
+
 def main():
     src, build = (os.path.abspath(a) for a in sys.argv[1:3])
     started = time.time()
@@ -398,6 +567,9 @@ def main():
               f"the server did not drain and exit 0 on SIGTERM (exit {rc}):\n"
               + open(server_log).read()[-2000:])
         server = None
+
+        # 3b. The TLS components' server and exec probes.
+        tls_step(src, to_local(entrypoint[0]), to_local, work, traced, home)
 
         # 4. Every library, linked or loaded, from the runtime packages.
         roots = runtime_packages(os.path.join(src, "deploy", "docker", "runtime-packages.txt"))

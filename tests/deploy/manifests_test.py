@@ -2,9 +2,13 @@
 """The deployment files agree with each other and with the programs they run:
 deploy/k8s/*.yaml, deploy/compose.yaml, deploy/prometheus/prometheus.yml and the Dockerfile,
 against the flags of the built diffclone_server, diffclone_client and diffclone_sim
-(their --helpfull). What is checked is listed in check_all's comments. Then the same checks
-run on broken copies (a wrong port, a missing probe, ...), each of which must fail: the test
-can fail.
+(their --helpfull). The Kubernetes checks run on deploy/k8s as it is, and again on it with each
+of its TLS components (deploy/k8s/tls, deploy/k8s/mtls), as kustomize builds it: the JSON 6902
+patches are applied here in Python (deploy_common.kustomize), since CI has no kubectl. What is
+checked is listed in check_all's and check_k8s's comments. Then the same checks run on broken
+copies (a wrong port, a missing probe, ...), each of which must fail: the test can fail. Where
+kubectl is installed, `kubectl kustomize` must build each variant, and build what the Python
+rendering built.
 
     manifests_test.py SOURCE_DIR BUILD_DIR
 """
@@ -16,6 +20,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 
 import yaml
 
@@ -24,14 +29,31 @@ import deploy_common as dc  # noqa: E402
 
 POLICY_SERVICE = "diffclone.v1.Policy"
 MARGIN_S = 5  # terminationGracePeriodSeconds must exceed preStop + --grace_period by this
+# The probes and the grpc.health.v1 service each checks ("" is the server as a whole).
+PROBES = (("readinessProbe", POLICY_SERVICE), ("livenessProbe", ""),
+          ("startupProbe", POLICY_SERVICE))
+# An exec probe's --timeout must end this much before kubelet's timeoutSeconds: the rest is for
+# the client process to start, inside the container's CPU quota.
+PROBE_MARGIN_S = 0.5
+# The server flags each TLS component of deploy/k8s must turn on.
+COMPONENT_FLAGS = {"tls": ("tls_cert", "tls_key"),
+                   "mtls": ("tls_cert", "tls_key", "tls_client_ca")}
+
+
+def yaml_files(folder):
+    """{file name: its documents} of the YAML files in folder."""
+    return {os.path.basename(path): [d for d in yaml.safe_load_all(open(path)) if d]
+            for path in sorted(glob.glob(os.path.join(folder, "*.y*ml")))}
 
 
 def load(src):
-    k8s = {}
-    for path in sorted(glob.glob(os.path.join(src, "deploy", "k8s", "*.y*ml"))):
-        k8s[os.path.basename(path)] = [d for d in yaml.safe_load_all(open(path)) if d]
+    k8s = os.path.join(src, "deploy", "k8s")
+    components = {os.path.basename(os.path.dirname(k)): yaml_files(os.path.dirname(k))
+                  for k in sorted(glob.glob(os.path.join(k8s, "*", "kustomization.yaml")))}
     return {
-        "k8s": k8s,
+        "k8s": yaml_files(k8s),
+        "components": components,
+        "kustomization_text": open(os.path.join(k8s, "kustomization.yaml")).read(),
         "compose": yaml.safe_load(open(os.path.join(src, "deploy", "compose.yaml"))),
         "prometheus": yaml.safe_load(open(os.path.join(src, "deploy", "prometheus",
                                                        "prometheus.yml"))),
@@ -47,6 +69,42 @@ def proto_policy_service(src):
     package = re.search(r"^package\s+([\w.]+);", text, re.M).group(1)
     service = re.search(r"^service\s+(Policy)\b", text, re.M).group(1)
     return f"{package}.{service}"
+
+
+def reader(m):
+    """deploy_common.kustomize's file reads, served from m (paths relative to deploy/k8s), so
+    that a broken copy of m builds broken."""
+    def read(path):
+        folder, name = os.path.split(os.path.normpath(path))
+        files = m["k8s"] if folder == "" else m["components"].get(folder, {})
+        if name not in files:
+            raise KeyError(f"deploy/k8s/{os.path.normpath(path)} does not exist")
+        return files[name]
+    return read
+
+
+def secret_keys(markdown, secret):
+    """The keys (--from-file=KEY=FILE) of each `create secret generic SECRET` command in the
+    docs, as sets."""
+    text = markdown.replace("\\\n", " ")
+    return [set(re.findall(r"--from-file=([^=\s]+)=", line)) for line in text.splitlines()
+            if re.search(rf"create secret generic {re.escape(secret)}(\s|$)", line)]
+
+
+def uncomment_last(text):
+    """text with its last run of "# " comment lines uncommented: what docs/deploy.md has users
+    do to kustomization.yaml's commented-out `components` to turn TLS on."""
+    lines = text.rstrip("\n").split("\n")
+    i = len(lines)
+    while i > 0 and lines[i - 1].startswith("# "):
+        i -= 1
+    return "\n".join(lines[:i] + [line[2:] for line in lines[i:]]) + "\n"
+
+
+def mount_of(path, mounts):
+    """The mountPath (of {mountPath: volume}) that path lies under, or None."""
+    found = [mp for mp in mounts if str(path).startswith(mp + "/")]
+    return max(found, key=len) if found else None
 
 
 def subset(small, big):
@@ -92,6 +150,123 @@ def check_all(m, programs):
     check(listed == manifests, f"{kust_file}: resources {sorted(listed)} should be every "
           f"manifest {sorted(manifests)}")
 
+    ports = check_k8s(docs, "", m, programs, check, kust)
+    if ports is None:
+        return errors
+    port, metrics_port = ports
+
+    # TLS: deploy/k8s with each of its components, as kustomize builds it, passes the same
+    # checks, with exec probes over TLS in place of kubelet's gRPC probes (check_tls).
+    for comp in COMPONENT_FLAGS:
+        check(comp in m["components"], f"deploy/k8s has no {comp}/ component")
+    # Uncommenting kustomization.yaml's last lines, as the docs say, turns tls on.
+    try:
+        on = yaml.safe_load(uncomment_last(m["kustomization_text"])) or {}
+    except yaml.YAMLError as e:
+        on = {"error": str(e)}
+    check(on.get("components") == ["tls"] and on.get("resources") == kust.get("resources"),
+          f"{kust_file}: uncommenting its last lines should add `components: [tls]`, not "
+          f"{on.get('components', on.get('error'))}")
+    for comp in [c for c in COMPONENT_FLAGS if c in m["components"]] + \
+            sorted(m["components"].keys() - COMPONENT_FLAGS.keys()):
+        where = f"deploy/k8s + {comp}/"
+        try:
+            built = dc.kustomize(".", reader(m), components=[comp])
+        except (KeyError, IndexError, ValueError, TypeError) as e:
+            check(False, f"{where}: does not build: {e}")
+            continue
+        for d in built:
+            check("namespace" not in (d.get("metadata") or {}),
+                  f"{where}: {d.get('kind')} names a namespace")
+        check_k8s([(where, d) for d in built], comp, m, programs, check, kust)
+
+    # The Dockerfile: EXPOSE and HEALTHCHECK on the ports the image's CMD serves.
+    df = m["dockerfile"]
+    cmd = df.exec_form(df.last("CMD", df.final_stage) or "[]") or []
+    img_port, img_metrics = dc.ports_of_service_args(dc.flags_of(cmd, server_flags),
+                                                     server_flags)
+    check(df.exposed_ports() == {img_port, img_metrics}, f"Dockerfile: EXPOSE "
+          f"{sorted(df.exposed_ports())} is not --port {img_port} and --metrics_port "
+          f"{img_metrics}")
+    hc = df.healthcheck()
+    if check(hc is not None, "Dockerfile: no HEALTHCHECK"):
+        hc_flags = dc.flags_of(hc[1], client_flags)
+        for flag, _ in hc_flags:
+            check(flag in client_flags, f"Dockerfile: HEALTHCHECK flag --{flag} is not "
+                  "diffclone_client's")
+        target = dc.last_flag(hc_flags, "target", "")
+        check(target.endswith(f":{img_port}"), f"Dockerfile: HEALTHCHECK --target {target} "
+              f"is not the image's --port {img_port}")
+        check(dc.unquote_default(dc.last_flag(hc_flags, "service",
+                                              client_flags.get("service", ""))) == POLICY_SERVICE,
+              f"Dockerfile: HEALTHCHECK should check {POLICY_SERVICE}")
+    check(port == img_port and metrics_port == img_metrics, f"{by_kind['Deployment'][0][0]}: "
+          f"ports {port}, {metrics_port} differ from the image's {img_port}, {img_metrics}")
+
+    # Compose: the server's flags and ports, a stop grace period above its drain, the eval job
+    # on the server's service name and port with diffclone_sim's flags, Prometheus on the
+    # metrics port.
+    services = m["compose"].get("services", {})
+    if not check({"server", "eval", "prometheus"} <= services.keys(),
+                 "deploy/compose.yaml: needs services server, eval and prometheus"):
+        return errors
+    srv = services["server"]
+    srv_cmd = srv.get("command", cmd)
+    srv_flags = dc.flags_of(srv_cmd, server_flags)
+    for flag, _ in srv_flags:
+        check(flag in server_flags, f"compose.yaml: server flag --{flag} is not diffclone_server's")
+    c_port, c_metrics = dc.ports_of_service_args(srv_flags, server_flags)
+    container_ports = {int(str(p).split(":")[-1].split("/")[0]) for p in srv.get("ports", [])}
+    check(container_ports == {c_port, c_metrics}, f"compose.yaml: server ports "
+          f"{sorted(container_ports)} are not --port {c_port} and --metrics_port {c_metrics}")
+    check((c_port, c_metrics) == (img_port, img_metrics),
+          "compose.yaml: the server's ports differ from the image's EXPOSE")
+    c_grace = dc.parse_duration(dc.last_flag(srv_flags, "grace_period",
+                                             dc.unquote_default(server_flags["grace_period"])))
+    check(dc.parse_duration(srv.get("stop_grace_period", "10s")) > c_grace,
+          f"compose.yaml: stop_grace_period should exceed the server's --grace_period {c_grace:g} s")
+    check("healthcheck" not in srv or not srv["healthcheck"].get("disable"),
+          "compose.yaml: the server should keep the image's HEALTHCHECK")
+    job = services["eval"]
+    prefix = df.image_prefix() or ""
+    check(job.get("entrypoint") == [f"{prefix}/bin/diffclone_sim"],
+          f"compose.yaml: eval's entrypoint should be {prefix}/bin/diffclone_sim")
+    job_cmd = [str(x) for x in job.get("command", [])]
+    check(job_cmd[:1] == ["eval"], "compose.yaml: eval should run diffclone_sim eval")
+    job_flags = dc.flags_of(job_cmd, sim_flags)
+    for flag, _ in job_flags:
+        check(flag in sim_flags, f"compose.yaml: eval flag --{flag} is not diffclone_sim's")
+    check(dc.last_flag(job_flags, "server") == f"server:{c_port}",
+          f"compose.yaml: eval's --server should be server:{c_port}")
+    scene = dc.last_flag(job_flags, "scene") or ""
+    check(scene.startswith(prefix + "/share/")
+          and f"DESTINATION {os.path.dirname(scene[len(prefix) + 1:])}" in m["install_cmake"],
+          f"compose.yaml: eval's --scene {scene} should be the installed scene (the compiled-in "
+          "default points into the source tree)")
+    depends = job.get("depends_on", {})
+    check(isinstance(depends, dict) and depends.get("server", {}).get("condition")
+          == "service_healthy", "compose.yaml: eval should wait for the server's health")
+    targets = [t for sc in m["prometheus"].get("scrape_configs", [])
+               for s in sc.get("static_configs", []) for t in s.get("targets", [])]
+    check(f"server:{c_metrics}" in targets, f"prometheus.yml: no scrape target server:{c_metrics}")
+    prom_mounts = [str(v) for v in services["prometheus"].get("volumes", [])]
+    check(any(v.startswith("./prometheus/prometheus.yml:") for v in prom_mounts),
+          "compose.yaml: Prometheus should mount ./prometheus/prometheus.yml")
+    return errors
+
+
+def check_k8s(docs, component, m, programs, check, kust):
+    """The Kubernetes objects in docs ([(file, document)]): deploy/k8s's own, or those kustomize
+    builds with `component` (tls, mtls) added. (--port, --metrics_port), or None when there is
+    no server to check."""
+    server_flags, client_flags, _ = programs
+    by_kind = {}
+    for f, d in docs:
+        by_kind.setdefault(d.get("kind"), []).append((f, d))
+    for kind in ("Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget"):
+        if not check(kind in by_kind, f"{docs[0][0] if docs else 'deploy/k8s'}: no {kind}"):
+            return None
+
     dep_file, dep = by_kind["Deployment"][0]
     name = dep["metadata"]["name"]
     spec = dep["spec"]
@@ -104,7 +279,7 @@ def check_all(m, programs):
     server = next((c for c in containers if c.get("name") == "server"
                    or "--weights" in " ".join(map(str, c.get("args", [])))), None)
     if not check(server is not None, f"{dep_file}: no server container (with --weights args)"):
-        return errors
+        return None
     args = [str(a) for a in server.get("args", [])]
     check(not server.get("command"), f"{dep_file}: the server container should keep the "
           "image's ENTRYPOINT (diffclone_server) and pass args only")
@@ -117,6 +292,9 @@ def check_all(m, programs):
     for flag in ("port", "metrics_port", "grace_period", "weights"):
         check(dc.last_flag(flags, flag) is not None,
               f"{dep_file}: the args should set --{flag} explicitly")
+    for flag in COMPONENT_FLAGS.get(component, ()):
+        check(dc.last_flag(flags, flag), f"{dep_file}: the {component} component should give "
+              f"the server --{flag}")
     port, metrics_port = dc.ports_of_service_args(flags, server_flags)
     grace = dc.parse_duration(dc.last_flag(flags, "grace_period",
                                            dc.unquote_default(server_flags["grace_period"])))
@@ -132,9 +310,15 @@ def check_all(m, programs):
           f"{dep_file}: container ports {sorted(cports.values())} the server does not serve")
 
     # Probes: native gRPC on the server's port; readiness and startup on the policy service,
-    # liveness on the empty service (the server as a whole).
-    for probe, service in (("readinessProbe", POLICY_SERVICE), ("livenessProbe", ""),
-                           ("startupProbe", POLICY_SERVICE)):
+    # liveness on the empty service (the server as a whole). A TLS server (--tls_cert) has
+    # exec probes instead, checked with its Secret by check_tls.
+    tls_volume = None
+    if dc.last_flag(flags, "tls_cert") is not None:
+        headless = [svc["metadata"]["name"] for _, svc in by_kind["Service"]
+                    if svc["spec"].get("clusterIP") == "None"]
+        tls_volume = check_tls(dep_file, pod["spec"], server, flags, port, headless, m,
+                               client_flags, check)
+    for probe, service in PROBES if tls_volume is None else ():
         p = server.get(probe)
         if not check(p is not None and "grpc" in p, f"{dep_file}: no gRPC {probe}"):
             continue
@@ -202,7 +386,7 @@ def check_all(m, programs):
         check(seeded, f"{dep_file}: nothing puts {os.path.basename(w)} into the "
               f"'{mounts[mount]}' volume (an init container copying the image's model)")
     for v in volumes.values():
-        if "secret" in v:
+        if "secret" in v and v["name"] != tls_volume:
             check(v["secret"].get("optional") is True, f"{dep_file}: Secret volume {v['name']} "
                   "should be optional (TLS and tokens are opt-in)")
 
@@ -213,7 +397,7 @@ def check_all(m, programs):
     image_names = {i["name"] for i in kust.get("images", [])}
     for c in containers + pod_spec.get("initContainers", []):
         check(c["image"].split(":")[0] in image_names, f"{dep_file}: {c['name']}'s image "
-              f"{c['image']} is not in {kust_file}'s images")
+              f"{c['image']} is not in kustomization.yaml's images")
 
     # Prometheus' annotations name the metrics port.
     annotations = pod["metadata"].get("annotations", {})
@@ -271,79 +455,98 @@ def check_all(m, programs):
         check(int(pdb["spec"].get("maxUnavailable", 0)) >= 1, f"{pdb_file}: maxUnavailable "
               "must be at least 1")
 
-    # The Dockerfile: EXPOSE and HEALTHCHECK on the ports the image's CMD serves.
-    df = m["dockerfile"]
-    cmd = df.exec_form(df.last("CMD", df.final_stage) or "[]") or []
-    img_port, img_metrics = dc.ports_of_service_args(dc.flags_of(cmd, server_flags),
-                                                     server_flags)
-    check(df.exposed_ports() == {img_port, img_metrics}, f"Dockerfile: EXPOSE "
-          f"{sorted(df.exposed_ports())} is not --port {img_port} and --metrics_port "
-          f"{img_metrics}")
-    hc = df.healthcheck()
-    if check(hc is not None, "Dockerfile: no HEALTHCHECK"):
-        hc_flags = dc.flags_of(hc[1], client_flags)
-        for flag, _ in hc_flags:
-            check(flag in client_flags, f"Dockerfile: HEALTHCHECK flag --{flag} is not "
-                  "diffclone_client's")
-        target = dc.last_flag(hc_flags, "target", "")
-        check(target.endswith(f":{img_port}"), f"Dockerfile: HEALTHCHECK --target {target} "
-              f"is not the image's --port {img_port}")
-        check(dc.unquote_default(dc.last_flag(hc_flags, "service",
-                                              client_flags.get("service", ""))) == POLICY_SERVICE,
-              f"Dockerfile: HEALTHCHECK should check {POLICY_SERVICE}")
-    check(port == img_port and metrics_port == img_metrics, f"{dep_file}: ports {port}, "
-          f"{metrics_port} differ from the image's {img_port}, {img_metrics}")
+    return port, metrics_port
 
-    # Compose: the server's flags and ports, a stop grace period above its drain, the eval job
-    # on the server's service name and port with diffclone_sim's flags, Prometheus on the
-    # metrics port.
-    services = m["compose"].get("services", {})
-    if not check({"server", "eval", "prometheus"} <= services.keys(),
-                 "deploy/compose.yaml: needs services server, eval and prometheus"):
-        return errors
-    srv = services["server"]
-    srv_cmd = srv.get("command", cmd)
-    srv_flags = dc.flags_of(srv_cmd, server_flags)
-    for flag, _ in srv_flags:
-        check(flag in server_flags, f"compose.yaml: server flag --{flag} is not diffclone_server's")
-    c_port, c_metrics = dc.ports_of_service_args(srv_flags, server_flags)
-    container_ports = {int(str(p).split(":")[-1].split("/")[0]) for p in srv.get("ports", [])}
-    check(container_ports == {c_port, c_metrics}, f"compose.yaml: server ports "
-          f"{sorted(container_ports)} are not --port {c_port} and --metrics_port {c_metrics}")
-    check((c_port, c_metrics) == (img_port, img_metrics),
-          "compose.yaml: the server's ports differ from the image's EXPOSE")
-    c_grace = dc.parse_duration(dc.last_flag(srv_flags, "grace_period",
-                                             dc.unquote_default(server_flags["grace_period"])))
-    check(dc.parse_duration(srv.get("stop_grace_period", "10s")) > c_grace,
-          f"compose.yaml: stop_grace_period should exceed the server's --grace_period {c_grace:g} s")
-    check("healthcheck" not in srv or not srv["healthcheck"].get("disable"),
-          "compose.yaml: the server should keep the image's HEALTHCHECK")
-    job = services["eval"]
-    prefix = df.image_prefix() or ""
-    check(job.get("entrypoint") == [f"{prefix}/bin/diffclone_sim"],
-          f"compose.yaml: eval's entrypoint should be {prefix}/bin/diffclone_sim")
-    job_cmd = [str(x) for x in job.get("command", [])]
-    check(job_cmd[:1] == ["eval"], "compose.yaml: eval should run diffclone_sim eval")
-    job_flags = dc.flags_of(job_cmd, sim_flags)
-    for flag, _ in job_flags:
-        check(flag in sim_flags, f"compose.yaml: eval flag --{flag} is not diffclone_sim's")
-    check(dc.last_flag(job_flags, "server") == f"server:{c_port}",
-          f"compose.yaml: eval's --server should be server:{c_port}")
-    scene = dc.last_flag(job_flags, "scene") or ""
-    check(scene.startswith(prefix + "/share/")
-          and f"DESTINATION {os.path.dirname(scene[len(prefix) + 1:])}" in m["install_cmake"],
-          f"compose.yaml: eval's --scene {scene} should be the installed scene (the compiled-in "
-          "default points into the source tree)")
-    depends = job.get("depends_on", {})
-    check(isinstance(depends, dict) and depends.get("server", {}).get("condition")
-          == "service_healthy", "compose.yaml: eval should wait for the server's health")
-    targets = [t for sc in m["prometheus"].get("scrape_configs", [])
-               for s in sc.get("static_configs", []) for t in s.get("targets", [])]
-    check(f"server:{c_metrics}" in targets, f"prometheus.yml: no scrape target server:{c_metrics}")
-    prom_mounts = [str(v) for v in services["prometheus"].get("volumes", [])]
-    check(any(v.startswith("./prometheus/prometheus.yml:") for v in prom_mounts),
-          "compose.yaml: Prometheus should mount ./prometheus/prometheus.yml")
-    return errors
+
+def check_tls(dep_file, pod_spec, server, flags, port, headless, m, client_flags, check):
+    """A server that serves TLS (--tls_cert). kubelet's gRPC probes cannot speak TLS, and the
+    server refuses plaintext, so its probes must be exec probes: the image's diffclone_client
+    health, over TLS to localhost. Every file the server and the probes read lies in one
+    Secret volume, a required one, whose keys docs/deploy.md's `kubectl create secret` makes.
+    The name of that volume (exempt from "Secret volumes are optional")."""
+    prefix = m["dockerfile"].image_prefix() or ""
+    volumes = {v["name"]: v for v in pod_spec.get("volumes", [])}
+    mounts = {vm["mountPath"].rstrip("/"): vm["name"] for vm in server.get("volumeMounts", [])}
+    check(dc.last_flag(flags, "tls_key"), f"{dep_file}: --tls_cert without --tls_key")
+    files = {}  # path -> who reads it
+    for flag in ("tls_cert", "tls_key", "tls_client_ca"):
+        if dc.last_flag(flags, flag):
+            files[dc.last_flag(flags, flag)] = f"the server's --{flag}"
+    mutual = dc.last_flag(flags, "tls_client_ca") is not None
+    names = set()  # the probes' --tls_server_name
+
+    for probe, service in PROBES:
+        p = server.get(probe) or {}
+        where = f"{dep_file}: {probe}"
+        native = sorted({"grpc", "httpGet", "tcpSocket"} & p.keys())
+        check(not native, f"{where} is a {native} probe; kubelet's probes have no TLS, so it "
+              "should be an exec probe of diffclone_client health")
+        cmd = [str(x) for x in (p.get("exec") or {}).get("command") or []]
+        if not check(cmd[:2] == [f"{prefix}/bin/diffclone_client", "health"],
+                     f"{where} should exec {prefix}/bin/diffclone_client health, not {cmd}"):
+            continue
+        pf = dc.flags_of(cmd[2:], client_flags)
+        for flag, _ in pf:
+            check(flag in client_flags, f"{where}: --{flag} is not a flag of diffclone_client "
+                  "(diffclone_client --helpfull)")
+
+        def value(flag, default=""):
+            return dc.last_flag(pf, flag, dc.unquote_default(client_flags.get(flag, default)))
+
+        # It asks this pod's server, on its --port.
+        host, _, target_port = (value("target") or "").rpartition(":")
+        check(host in ("localhost", "127.0.0.1") and target_port == str(port),
+              f"{where}: --target {value('target')} should be localhost:{port}, the server's "
+              "--port in this pod")
+        check(value("service") == service, f"{where} should check service '{service}', got "
+              f"'{value('service')}'")
+        # Its call ends before kubelet gives up on it, so a slow server reads as a failure of
+        # the probe, not as kubelet killing it.
+        timeout = dc.parse_duration(value("timeout", "30s"))
+        seconds = p.get("timeoutSeconds", 1)
+        check(timeout + PROBE_MARGIN_S <= seconds, f"{where}: --timeout {timeout:g} s should be "
+              f"at least {PROBE_MARGIN_S:g} s below timeoutSeconds {seconds}")
+        # It verifies the server with the Secret's CA, and asks for the name on the certificate:
+        # the probe dials localhost, which is not on it. That name is the headless Service's,
+        # the one every certificate for these pods holds (docs/deploy.md makes it so).
+        check(dc.last_flag(pf, "tls_ca"), f"{where}: no --tls_ca (the CA to verify the server "
+              "with, from the Secret)")
+        name = dc.last_flag(pf, "tls_server_name") or ""
+        check(name in headless or any(name.startswith(h + ".") for h in headless),
+              f"{where}: --tls_server_name '{name}' should be the headless Service's name "
+              f"{headless}, which the certificate must hold")
+        names.add(name)
+        # Mutual TLS: the probe presents a certificate too, or its handshake fails.
+        if mutual:
+            check(dc.last_flag(pf, "tls_cert") and dc.last_flag(pf, "tls_key"),
+                  f"{where}: the server asks for client certificates (--tls_client_ca), so the "
+                  "probe needs --tls_cert and --tls_key")
+        for flag in ("tls_ca", "tls_cert", "tls_key"):
+            if dc.last_flag(pf, flag):
+                files.setdefault(dc.last_flag(pf, flag), f"{probe}'s --{flag}")
+
+    for name in sorted(names - {""}):
+        check(f"DNS:{name}" in m["deploy_md"], f"docs/deploy.md: the certificate it makes "
+              f"should hold DNS:{name}, the probes' --tls_server_name")
+
+    # One Secret volume holds them all, and the pod does not start without it: a TLS server
+    # without its certificate cannot serve.
+    mount = mount_of(dc.last_flag(flags, "tls_cert"), mounts)
+    volume = volumes.get(mounts.get(mount)) or {}
+    if not check("secret" in volume, f"{dep_file}: --tls_cert {dc.last_flag(flags, 'tls_cert')} "
+                 "is on no Secret volume of the server"):
+        return None
+    for path, who in files.items():
+        check(mount_of(path, mounts) == mount, f"{dep_file}: {who} {path} is not under the "
+              f"TLS Secret's mountPath {mount}")
+    check(volume["secret"].get("optional") is not True, f"{dep_file}: Secret volume "
+          f"{volume['name']} is optional: a TLS pod must not start without its certificate")
+    secret = volume["secret"].get("secretName")
+    keys = {os.path.relpath(p, mount) for p in files if mount_of(p, mounts) == mount}
+    check(any(keys <= made for made in secret_keys(m["deploy_md"], secret)),
+          f"docs/deploy.md: no `kubectl create secret generic {secret}` makes the keys "
+          f"{sorted(keys)} that {dep_file} reads")
+    return volume["name"]
 
 
 def mutations():
@@ -368,6 +571,28 @@ def mutations():
     def pdb(m):
         return next(d for ds in m["k8s"].values() for d in ds
                     if d.get("kind") == "PodDisruptionBudget")
+
+    # The TLS components' patches: their operations, the value of one, a probe's command.
+    def ops(m, comp="tls"):
+        return next(ds[0] for f, ds in m["components"][comp].items()
+                    if f != "kustomization.yaml")
+
+    def op(m, path_end, comp="tls"):
+        return next(o for o in ops(m, comp) if o["path"].endswith(path_end))
+
+    def drop_op(m, path_end, comp="tls", value=None):
+        ops(m, comp)[:] = [o for o in ops(m, comp) if not (
+            o["path"].endswith(path_end) and (value is None or str(o["value"]).startswith(value)))]
+
+    def probe_flag(m, probe, flag, value=None):
+        """Sets (or, value None, drops) --flag in the tls component's `probe` command."""
+        cmd = op(m, "/" + probe)["value"]["exec"]["command"]
+        cmd[:] = [a for a in cmd if not a.startswith(f"--{flag}=")] + \
+            ([f"--{flag}={value}"] if value is not None else [])
+
+    def tls_arg(m, old, new):
+        o = next(o for o in ops(m) if str(o.get("value", "")).startswith(old))
+        o["value"] = o["value"].replace(old, new)
 
     return [
         ("containerPort", lambda m: server(m)[1]["ports"][0].update(containerPort=50052)),
@@ -404,6 +629,49 @@ def mutations():
             (m["dockerfile"].final_stage, "HEALTHCHECK",
              'CMD ["/opt/diffclone/bin/diffclone_client", "health", "--target", '
              '"localhost:50052"]'))),
+        # The TLS components.
+        ("no tls component", lambda m: m["components"].pop("tls")),
+        ("tls commented out", lambda m: m.update(kustomization_text=m["kustomization_text"]
+                                                  .replace("#   - tls", "#   - tsl"))),
+        ("tls patch path", lambda m: op(m, "/readinessProbe").update(
+            path="/spec/template/spec/containers/0/readinesProbe")),
+        ("tls patch target", lambda m: m["components"]["tls"]["kustomization.yaml"][0]
+         ["patches"][0]["target"].update(name="diffclone-server")),
+        ("tls server flag", lambda m: tls_arg(m, "--tls_cert=", "--tls_certificate=")),
+        ("tls no server key", lambda m: drop_op(m, "/args/-", value="--tls_key=")),
+        ("tls cert off the Secret", lambda m: tls_arg(m, "--tls_cert=/etc/diffclone/tls/",
+                                                      "--tls_cert=/etc/ssl/private/")),
+        ("tls Secret optional", lambda m: drop_op(m, "/secret/optional")),
+        ("tls wrong volume", lambda m: op(m, "/secret/optional").update(
+            path="/spec/template/spec/volumes/3/secret/optional")),
+        ("tls gRPC probe left", lambda m: drop_op(m, "/livenessProbe")),
+        ("tls probe port", lambda m: probe_flag(m, "readinessProbe", "target",
+                                                "localhost:50052")),
+        ("tls probe remote", lambda m: probe_flag(m, "startupProbe", "target",
+                                                  "diffclone-headless:50051")),
+        ("tls probe flag", lambda m: probe_flag(m, "livenessProbe", "ca_cert", "/x")),
+        ("tls probe timeout", lambda m: probe_flag(m, "readinessProbe", "timeout", "3s")),
+        ("tls probe no timeout", lambda m: probe_flag(m, "livenessProbe", "timeout")),
+        ("tls probe no CA", lambda m: probe_flag(m, "readinessProbe", "tls_ca")),
+        ("tls probe CA path", lambda m: probe_flag(m, "startupProbe", "tls_ca",
+                                                   "/etc/ssl/certs/ca.crt")),
+        ("tls probe Secret key", lambda m: probe_flag(m, "startupProbe", "tls_ca",
+                                                      "/etc/diffclone/tls/ca.pem")),
+        ("tls probe no name", lambda m: probe_flag(m, "livenessProbe", "tls_server_name")),
+        ("tls probe name", lambda m: probe_flag(m, "readinessProbe", "tls_server_name",
+                                                "diffclone")),
+        ("tls liveness service", lambda m: probe_flag(m, "livenessProbe", "service")),
+        ("tls readiness service", lambda m: probe_flag(m, "readinessProbe", "service", "")),
+        ("tls docs Secret keys", lambda m: m.update(deploy_md=m["deploy_md"].replace(
+            "--from-file=ca.crt=", "--from-file=ca.pem="))),
+        ("tls docs certificate name", lambda m: m.update(deploy_md=m["deploy_md"].replace(
+            "DNS:diffclone-headless", "DNS:policy"))),
+        ("mtls probe without certificate", lambda m: drop_op(
+            m, "/readinessProbe/exec/command/-", "mtls", value="--tls_cert=")),
+        ("mtls client CA key", lambda m: op(m, "/args/-", "mtls").update(
+            value="--tls_client_ca=/etc/diffclone/tls/clients.crt")),
+        ("mtls without tls", lambda m: m["components"]["mtls"]["kustomization.yaml"][0]
+         .pop("components")),
     ]
 
 
@@ -423,7 +691,8 @@ def main():
     if errors:
         return 1
     print(f"manifests_test: {sum(len(d) for d in manifests['k8s'].values())} Kubernetes "
-          "documents, compose.yaml, prometheus.yml and the Dockerfile agree with the programs")
+          f"documents (alone, and with each of the components {sorted(manifests['components'])}),"
+          " compose.yaml, prometheus.yml and the Dockerfile agree with the programs")
     uncaught = []
     for what, change in mutations():
         broken = copy.deepcopy(manifests)
@@ -436,15 +705,58 @@ def main():
         print(f"FAIL: the checks missed these breakages: {uncaught}")
         return 1
     print(f"manifests_test: all {len(mutations())} breakages caught")
-    # Where kubectl is installed (CI has none), the kustomization must also build.
+    # Where kubectl is installed (CI has none), the kustomization must also build, alone and
+    # with each component, and build what deploy_common.kustomize builds (so the checks above
+    # saw what kubectl applies).
     if shutil.which("kubectl"):
-        k = subprocess.run(["kubectl", "kustomize", os.path.join(src, "deploy", "k8s")],
-                           capture_output=True, text=True, timeout=60)
-        if k.returncode != 0:
-            print(f"FAIL: kubectl kustomize deploy/k8s: {k.stderr.strip()}")
+        failed = False
+        for components in [[]] + [[c] for c in sorted(manifests["components"])]:
+            for route in ("edit", "own") if components else ("edit",):
+                what, error = kubectl_differs(src, components, route)
+                print(f"{'FAIL' if error else 'manifests_test'}: {what}"
+                      f"{': ' + error if error else ' builds what deploy_common builds'}")
+                failed |= bool(error)
+        if failed:
             return 1
-        print("manifests_test: kubectl kustomize deploy/k8s builds")
     return 0
+
+
+def kubectl_differs(src, components, route):
+    """(what was built, None or what went wrong): `kubectl kustomize` of deploy/k8s with
+    `components` as docs/deploy.md adds them, against deploy_common.kustomize. route "edit":
+    a copy of deploy/k8s with the components added to its kustomization.yaml; "own": a
+    kustomization of one's own outside the checkout, naming deploy/k8s and the components."""
+    k8s = os.path.join(src, "deploy", "k8s")
+    with tempfile.TemporaryDirectory() as tmp:
+        if route == "edit":
+            folder = os.path.join(tmp, "k8s")
+            shutil.copytree(k8s, folder)
+            path = os.path.join(folder, "kustomization.yaml")
+            kust = yaml.safe_load(open(path))
+            kust["components"] = kust.get("components", []) + components
+            yaml.safe_dump(kust, open(path, "w"))
+        else:
+            folder = os.path.join(tmp, "own")
+            os.makedirs(folder)
+            rel = os.path.relpath(k8s, folder)
+            yaml.safe_dump({"apiVersion": "kustomize.config.k8s.io/v1beta1",
+                            "kind": "Kustomization", "resources": [rel],
+                            "components": [os.path.join(rel, c) for c in components]},
+                           open(os.path.join(folder, "kustomization.yaml"), "w"))
+        k = subprocess.run(["kubectl", "kustomize", folder], capture_output=True, text=True,
+                           timeout=60)
+    what = "kubectl kustomize deploy/k8s" + (f" + {components} ({route})" if components else "")
+    if k.returncode != 0:
+        return what, k.stderr.strip()
+
+    def by_name(docs):
+        return {(d.get("kind"), (d.get("metadata") or {}).get("name")): d for d in docs}
+
+    theirs = by_name(d for d in yaml.safe_load_all(k.stdout) if d)
+    ours = by_name(dc.kustomize(k8s, components=components))
+    differ = sorted(str(key) for key in theirs.keys() | ours.keys()
+                    if theirs.get(key) != ours.get(key))
+    return what, f"differs from deploy_common.kustomize in {differ}" if differ else None
 
 
 if __name__ == "__main__":
