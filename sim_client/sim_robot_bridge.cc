@@ -187,10 +187,17 @@ grpc::Status SimRobotBridge::GetState(grpc::ServerContext*, const v1::GetStateRe
                                       v1::RobotState* state) {
   absl::Status status;
   RunOnSimThread([&] {
-    for (double q : env_->Observe().joint_positions) state->add_joint_positions(q);
-    state->set_timestamp_ns(
-        std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - start_).count());
-    state->set_step(static_cast<uint64_t>(env_->steps()));
+    if (frozen_.has_value()) {
+      *state = *frozen_;
+    } else {
+      for (double q : env_->Observe().joint_positions) state->add_joint_positions(q);
+      state->set_timestamp_ns(
+          std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - start_).count());
+      state->set_step(static_cast<uint64_t>(env_->steps()));
+      if (options_.freeze_state_at_step > 0 && env_->steps() >= options_.freeze_state_at_step) {
+        frozen_ = *state;
+      }
+    }
     state->set_session_active(session_open_);
     if (!request->with_image()) return;
     absl::StatusOr<Frame> frame = renderer_->Render(env_->data(), options_.camera);

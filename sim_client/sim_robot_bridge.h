@@ -22,6 +22,7 @@
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
@@ -48,6 +49,9 @@ struct SimBridgeOptions {
   absl::Duration hold_after = absl::Milliseconds(200);
   // For fault tests: every n-th frame (n > 0) is sent as bytes that do not decode.
   int corrupt_every_nth_frame = 0;
+  // For fault tests: from control step n on (n > 0), GetState serves step n's joint state,
+  // step and timestamp again and again, as a driver that hung would.
+  int freeze_state_at_step = 0;
 };
 
 // One finished (or, in episodes(), the current) episode.
@@ -107,6 +111,7 @@ class SimRobotBridge final : public v1::RobotBridge::Service {
   std::unique_ptr<PourEnv> env_;
   std::unique_ptr<OffscreenRenderer> renderer_;
   uint64_t frames_ = 0;
+  std::optional<v1::RobotState> frozen_;  // With freeze_state_at_step: the reading served.
 
   // Guarded by mu_.
   SimEpisode current_;

@@ -484,6 +484,20 @@ TEST_F(RobotLoopTest, FramesThatDoNotDecodeAreSkipped) {
   EXPECT_EQ(summary->call_failures, 0);  // Bad frames never reach the server.
 }
 
+// A driver that hangs while the bridge keeps serving its last reading: the state stops
+// advancing, which counts as no state, and the session ends after bridge_timeout.
+TEST_F(RobotLoopTest, AStateThatStopsAdvancingEndsTheSession) {
+  Bridge bridge({.freeze_state_at_step = 30});
+  RobotLoopOptions options = Options(absl::Seconds(20));
+  const absl::Time start = absl::Now();
+  absl::StatusOr<RobotSessionSummary> summary = RunLoop(bridge, ViaAct(policy_.get()), options);
+  EXPECT_EQ(summary.status().code(), absl::StatusCode::kUnavailable) << summary.status();
+  EXPECT_THAT(summary.status().message(), HasSubstr("the state has not advanced for"));
+  EXPECT_THAT(summary.status().message(), HasSubstr("step 30"));
+  // About 0.3 s to step 30, then the 1 s bridge_timeout; far below the 20 s session.
+  EXPECT_LT(absl::Now() - start, absl::Seconds(10));
+}
+
 TEST_F(RobotLoopTest, AStalledLoopIsStoppedByTheWatchdog) {
   Bridge bridge;
   std::atomic<int> frames{0};
@@ -511,6 +525,10 @@ TEST_F(RobotLoopTest, OptionsAndRobotsThatDoNotFitAreRefused) {
   options.watchdog = absl::Milliseconds(5);
   EXPECT_THAT(RunLoop(bridge, ViaAct(policy_.get()), options).status().message(),
               HasSubstr("watchdog"));
+  options = RobotLoopOptions{};
+  options.state_stall = absl::ZeroDuration();
+  EXPECT_THAT(RunLoop(bridge, ViaAct(policy_.get()), options).status().message(),
+              HasSubstr("state_stall"));
   v1::RobotInfo no_camera = bridge.info;
   no_camera.set_has_camera(false);
   EXPECT_THAT(

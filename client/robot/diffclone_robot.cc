@@ -79,6 +79,10 @@ ABSL_FLAG(absl::Duration, watchdog, absl::Milliseconds(500),
           "run: cancel the target stream (the bridge holds) when a tick stalls this long.");
 ABSL_FLAG(absl::Duration, bridge_timeout, absl::Seconds(1),
           "run: end the session when the bridge gives no state for this long.");
+ABSL_FLAG(absl::Duration, state_stall, absl::Milliseconds(250),
+          "run: a state whose step and timestamp_ns stay the same this long counts as no state "
+          "(a hung driver serving its last reading); not checked when the bridge leaves both "
+          "at 0.");
 ABSL_FLAG(std::string, record_dir, "diffclone_sessions",
           "run: every session is recorded under this folder (empty: not recorded).");
 ABSL_FLAG(bool, record_frames, false, "run: also save the JPEG frames sent to the server.");
@@ -210,6 +214,7 @@ int Run() {
   options.hold_after = absl::GetFlag(FLAGS_hold_after);
   options.watchdog = absl::GetFlag(FLAGS_watchdog);
   options.bridge_timeout = absl::GetFlag(FLAGS_bridge_timeout);
+  options.state_stall = absl::GetFlag(FLAGS_state_stall);
   options.jpeg_quality = absl::GetFlag(FLAGS_jpeg_quality);
   options.image_short_side = absl::GetFlag(FLAGS_image_short_side);
 

@@ -93,7 +93,8 @@ absl::StatusOr<std::unique_ptr<RobotLoop>> RobotLoop::Create(BridgeClient* bridg
   for (auto [name, d] :
        {std::pair{"watchdog", options.watchdog}, std::pair{"hold_after", options.hold_after},
         std::pair{"state_timeout", options.state_timeout},
-        std::pair{"bridge_timeout", options.bridge_timeout}}) {
+        std::pair{"bridge_timeout", options.bridge_timeout},
+        std::pair{"state_stall", options.state_stall}}) {
     if (d <= absl::ZeroDuration() || d == absl::InfiniteDuration()) {
       return absl::InvalidArgumentError(
           absl::StrCat(name, ": ", absl::FormatDuration(d), " is not positive and finite"));
@@ -173,6 +174,9 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
 
   const Clock::time_point start = Clock::now();
   Clock::time_point last_state = start;
+  // When the state last advanced (its step or timestamp changed), and to what.
+  Clock::time_point last_advance = start;
+  std::pair<uint64_t, int64_t> last_reading{first->step(), first->timestamp_ns()};
   Clock::time_point retry_after = start;
   absl::Duration backoff = options_.retry_min;
   bool server_up = true;
@@ -209,6 +213,18 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
     if (state.ok() && state->joint_positions_size() != safety_.joints()) {
       state = absl::InternalError(
           absl::StrCat("the state has ", state->joint_positions_size(), " joint positions"));
+    }
+    if (state.ok() && (state->step() != 0 || state->timestamp_ns() != 0)) {
+      const std::pair<uint64_t, int64_t> reading{state->step(), state->timestamp_ns()};
+      if (reading != last_reading) {
+        last_reading = reading;
+        last_advance = tick_start;
+      } else if (tick_start - last_advance > absl::ToChronoNanoseconds(options_.state_stall)) {
+        state = absl::UnavailableError(absl::StrCat(
+            "the state has not advanced for ",
+            absl::FormatDuration(absl::FromChrono(tick_start - last_advance)), " (step ",
+            reading.first, ", timestamp_ns ", reading.second, "): is the driver hung?"));
+      }
     }
     nlohmann::json tick_log = {{"tick", tick}, {"t_ms", MsSince(start)}};
     if (!state.ok()) {

@@ -13,6 +13,9 @@
 //   - targets outside the limits or too far from the last one: clamped and rate limited;
 //   - the loop itself stalling (a hung call, a starved CPU): the watchdog thread cancels the
 //     target stream, and the bridge, seeing it break, holds the arm;
+//   - a state that stops advancing (neither its step nor its timestamp changes for
+//     state_stall: a driver that hung while its last reading is served again) counts as no
+//     state;
 //   - the bridge silent for bridge_timeout: the session ends with UNAVAILABLE.
 #ifndef DIFFCLONE_CLIENT_ROBOT_ROBOT_LOOP_H_
 #define DIFFCLONE_CLIENT_ROBOT_ROBOT_LOOP_H_
@@ -43,9 +46,12 @@ struct RobotLoopOptions {
   absl::Duration duration = absl::InfiniteDuration();      // Per session.
   absl::Duration state_timeout = absl::Milliseconds(100);  // Each GetState's deadline.
   absl::Duration bridge_timeout = absl::Seconds(1);        // No state for this long: give up.
-  absl::Duration hold_after = absl::Milliseconds(200);     // The bridge's watchdog.
-  absl::Duration watchdog = absl::Milliseconds(500);       // The loop's own.
-  absl::Duration retry_min = absl::Milliseconds(50);       // After a failed policy call.
+  // The state's step and timestamp_ns unchanged for this long: no state (a frozen driver).
+  // Not checked for bridges that leave both at 0.
+  absl::Duration state_stall = absl::Milliseconds(250);
+  absl::Duration hold_after = absl::Milliseconds(200);  // The bridge's watchdog.
+  absl::Duration watchdog = absl::Milliseconds(500);    // The loop's own.
+  absl::Duration retry_min = absl::Milliseconds(50);    // After a failed policy call.
   absl::Duration retry_max = absl::Seconds(1);
   int jpeg_quality = 90;     // Frames to the server as JPEG; 0: raw RGB.
   int image_short_side = 0;  // Resize frames so their short side is this (0: as captured).
