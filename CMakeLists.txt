@@ -56,9 +56,9 @@ find_package(mujoco CONFIG REQUIRED)
 # The Python used for the export and reference tools: Debian's, which has python3-torch.
 set(DIFFCLONE_PYTHON /usr/bin/python3 CACHE FILEPATH "Python with torch, torchvision and PIL")
 
+add_subdirectory(common)
 add_subdirectory(model)
 add_subdirectory(proto)
-add_subdirectory(common)
 add_subdirectory(server)
 add_subdirectory(client)
 add_subdirectory(sim_client)

@@ -8,7 +8,7 @@ target_include_directories(diffclone_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_model
   PUBLIC Eigen3::Eigen absl::status absl::statusor absl::strings absl::str_format absl::span
          ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads
-  PRIVATE ZLIB::ZLIB)
+  PRIVATE diffclone_common ZLIB::ZLIB)
 target_include_directories(diffclone_model SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 if(dnnl_FOUND)
   target_compile_definitions(diffclone_model PRIVATE DIFFCLONE_HAVE_DNNL)

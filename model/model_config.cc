@@ -5,6 +5,7 @@
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -117,13 +118,6 @@ class FieldReader {
   const json& object_;
   std::string path_;
 };
-
-#define DC_RETURN_IF_ERROR(expr)              \
-  do {                                        \
-    if (absl::Status _s = (expr); !_s.ok()) { \
-      return _s;                              \
-    }                                         \
-  } while (0)
 
 absl::StatusOr<const json*> Section(const json& metadata, const char* key, bool required) {
   auto it = metadata.find(key);

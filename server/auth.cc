@@ -59,10 +59,6 @@ absl::Status Unauthenticated(absl::string_view what) {
   return absl::UnauthenticatedError(absl::StrCat("authorization metadata: ", what, kHowTo));
 }
 
-absl::StatusOr<std::string> ReadWholeFile(const std::string& path) {
-  return ReadSmallFile(kFlag, path, "tokens file", kMaxTokensFileBytes);
-}
-
 }  // namespace
 
 absl::StatusOr<TokenSet> TokenSet::Parse(absl::string_view text, absl::string_view file) {
@@ -126,7 +122,7 @@ absl::StatusOr<TokenSet> TokenSet::Parse(absl::string_view text, absl::string_vi
 }
 
 absl::StatusOr<TokenSet> TokenSet::ReadFile(const std::string& path) {
-  absl::StatusOr<std::string> text = ReadWholeFile(path);
+  absl::StatusOr<std::string> text = ReadSmallFile(kFlag, path, "tokens file", kMaxTokensFileBytes);
   if (!text.ok()) return text.status();
   return Parse(*text, absl::StrCat(kFlag, " ", path));
 }

@@ -20,7 +20,6 @@
 #include <vector>
 
 #include <gmock/gmock.h>
-#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 
@@ -31,6 +30,7 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/auth.h"
 #include "server/policy_server.h"
+#include "tests/reflection_call.h"
 #include "tests/test_util.h"
 
 namespace diffclone {
@@ -187,42 +187,13 @@ grpc::Status HealthCheck(const std::shared_ptr<grpc::Channel>& channel) {
   return status;
 }
 
-// Server reflection's list_services (hand-encoded as in server_test.cc): the raw response
-// and the call's status.
+// Server reflection's list_services (tests/reflection_call.h) with `authorization`: the raw
+// response and the call's status.
 grpc::Status ListServices(const std::shared_ptr<grpc::Channel>& channel,
                           const std::string& authorization, std::string* response) {
-  grpc::GenericStub generic(channel);
-  grpc::CompletionQueue cq;
   grpc::ClientContext context;
   PrepareContext(&context, authorization);
-  auto call = generic.PrepareCall(
-      &context, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
-  auto step = [&](intptr_t tag) {
-    void* got = nullptr;
-    bool ok = false;
-    return cq.Next(&got, &ok) && got == reinterpret_cast<void*>(tag) && ok;
-  };
-  call->StartCall(reinterpret_cast<void*>(1));
-  EXPECT_TRUE(step(1));
-  const char request[] = {0x3a, 0x00};
-  grpc::Slice slice(request, sizeof(request));
-  call->Write(grpc::ByteBuffer(&slice, 1), reinterpret_cast<void*>(2));
-  EXPECT_TRUE(step(2));
-  grpc::ByteBuffer in;
-  call->Read(&in, reinterpret_cast<void*>(3));
-  if (step(3)) {
-    std::vector<grpc::Slice> slices;
-    EXPECT_TRUE(in.Dump(&slices).ok());
-    for (const grpc::Slice& s : slices) {
-      response->append(reinterpret_cast<const char*>(s.begin()), s.size());
-    }
-  }
-  call->WritesDone(reinterpret_cast<void*>(4));
-  step(4);
-  grpc::Status status;
-  call->Finish(&status, reinterpret_cast<void*>(5));
-  EXPECT_TRUE(step(5));
-  return status;
+  return testing::ListServices(channel, &context, response);
 }
 
 // The value of one series in the server's metrics text, or -1 when absent.

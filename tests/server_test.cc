@@ -12,7 +12,6 @@
 #include <thread>
 
 #include <google/protobuf/util/json_util.h>
-#include <grpcpp/generic/generic_stub.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
@@ -21,6 +20,7 @@
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/policy_server.h"
+#include "tests/reflection_call.h"
 #include "tests/test_util.h"
 
 // Last: <resolv.h>, which httplib includes, defines a macro `_res` that breaks Eigen's headers.
@@ -181,43 +181,15 @@ TEST_F(ServerTest, HealthIsServingAfterStart) {
 }
 
 // Server reflection answers list_services with our service and health, as grpcurl and ghz
-// ask it. The reflection protos are not installed with gRPC, so the request is hand-encoded:
-// ServerReflectionRequest{list_services: ""} is field 7, an empty string.
+// ask it (tests/reflection_call.h).
 TEST_F(ServerTest, ReflectionListsTheServices) {
   StartTiny();
-  grpc::GenericStub generic(channel_);
-  grpc::CompletionQueue cq;
   grpc::ClientContext context;
   context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
-  auto call = generic.PrepareCall(
-      &context, "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", &cq);
-  auto step = [&](int tag) {
-    void* got = nullptr;
-    bool ok = false;
-    return cq.Next(&got, &ok) && got == reinterpret_cast<void*>(tag) && ok;
-  };
-  call->StartCall(reinterpret_cast<void*>(1));
-  ASSERT_TRUE(step(1));
-  const char request[] = {0x3a, 0x00};
-  grpc::Slice slice(request, sizeof(request));
-  grpc::ByteBuffer out(&slice, 1);
-  call->Write(out, reinterpret_cast<void*>(2));
-  ASSERT_TRUE(step(2));
-  grpc::ByteBuffer in;
-  call->Read(&in, reinterpret_cast<void*>(3));
-  ASSERT_TRUE(step(3));
-  std::vector<grpc::Slice> slices;
-  ASSERT_TRUE(in.Dump(&slices).ok());
   std::string response;
-  for (const grpc::Slice& s : slices)
-    response.append(reinterpret_cast<const char*>(s.begin()), s.size());
+  grpc::Status status = testing::ListServices(channel_, &context, &response);
   EXPECT_NE(response.find("diffclone.v1.Policy"), std::string::npos);
   EXPECT_NE(response.find("grpc.health.v1.Health"), std::string::npos);
-  call->WritesDone(reinterpret_cast<void*>(4));
-  ASSERT_TRUE(step(4));
-  grpc::Status status;
-  call->Finish(&status, reinterpret_cast<void*>(5));
-  ASSERT_TRUE(step(5));
   EXPECT_TRUE(status.ok()) << status.error_message();
 }
 

@@ -16,4 +16,4 @@ add_library(diffclone_dataset STATIC
 target_include_directories(diffclone_dataset PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_dataset
   PUBLIC absl::status absl::statusor absl::strings
-  PRIVATE absl::str_format nlohmann_json::nlohmann_json)
+  PRIVATE diffclone_common absl::str_format nlohmann_json::nlohmann_json)

@@ -14,18 +14,12 @@
 #include "client/dataset/pickle_globals.h"
 #include "client/dataset/pickle_opcodes.h"
 #include "client/dataset/read_file.h"
+#include "common/status_macros.h"
 
 namespace diffclone::dataset {
 namespace {
 
 using Kind = PickleValue::Kind;
-
-#define DC_RETURN_IF_ERROR(expr)              \
-  do {                                        \
-    if (absl::Status _s = (expr); !_s.ok()) { \
-      return _s;                              \
-    }                                         \
-  } while (0)
 
 // Names from the file, quoted safely into an error (they may hold anything).
 std::string Printable(absl::string_view text) {
@@ -425,8 +419,6 @@ class Machine {
   std::vector<size_t> marks_;
   std::unordered_map<uint64_t, PickleValue*> memo_;
 };
-
-#undef DC_RETURN_IF_ERROR
 
 }  // namespace
 

@@ -158,6 +158,7 @@ struct Settings {
   std::string load_balancing;
   std::string token_file;
   diffclone::client::ClientTlsOptions tls;
+  grpc::ChannelArguments channel_args;  // Load balancing and the TLS name, for MakeChannels.
   lg::RequestSpec request;
   std::string image_path;
   std::string format;
@@ -232,11 +233,12 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   o.stream_call_count = static_cast<uint64_t>(per_stream);
 
   s.load_balancing = diffclone::client::LoadBalancingFromFlags();
-  grpc::ChannelArguments check;  // Only to check the name here; MakeChannels applies it.
-  if (absl::Status st = diffclone::client::ApplyLoadBalancing(s.load_balancing, &check); !st.ok()) {
+  if (absl::Status st = diffclone::client::ApplyLoadBalancing(s.load_balancing, &s.channel_args);
+      !st.ok()) {
     return st;
   }
   s.tls = diffclone::client::TlsOptionsFromFlags();
+  diffclone::client::ApplyTlsChannelArguments(s.tls, &s.channel_args);
   s.token_file = diffclone::client::TokenFileFromFlags();
   if (!s.token_file.empty()) {
     absl::StatusOr<std::string> token = diffclone::client::ReadBearerTokenFile(s.token_file);
@@ -344,9 +346,6 @@ int Run(int argc, char** argv) {
   absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials =
       diffclone::client::MakeChannelCredentials(s.tls);
   if (!credentials.ok()) return UsageError(credentials.status().message());
-  grpc::ChannelArguments args;
-  diffclone::client::ApplyTlsChannelArguments(s.tls, &args);
-  (void)diffclone::client::ApplyLoadBalancing(s.load_balancing, &args);  // Checked above.
   // Opened before the run so a bad path does not cost a whole run.
   std::ofstream file;
   if (!s.output.empty()) {
@@ -355,7 +354,7 @@ int Run(int argc, char** argv) {
   }
 
   std::vector<std::shared_ptr<grpc::Channel>> channels =
-      lg::MakeChannels(s.target, s.connections, *credentials, args);
+      lg::MakeChannels(s.target, s.connections, *credentials, s.channel_args);
   const auto connect_deadline =
       std::chrono::system_clock::now() + absl::ToChronoNanoseconds(s.load.connect_timeout);
   for (const auto& channel : channels) {
