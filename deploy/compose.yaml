@@ -6,15 +6,15 @@
 # Ports on the host: 50051 gRPC, 9090 the server's metrics, 9091 Prometheus' web UI.
 name: diffclone
 
-x-diffclone-image: &diffclone-image
-  build:
-    context: ..
-    dockerfile: Dockerfile
-  image: diffclone:latest
-
+# Two images of the one Dockerfile: the server's (no simulation run-time in it) and the
+# simulation's, each under its own name.
 services:
   server:
-    <<: *diffclone-image
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      target: server
+    image: diffclone:latest
     command: ["--weights", "/models/pour.bin", "--port", "50051", "--metrics_port", "9090",
               "--grace_period", "10s"]
     ports:
@@ -30,7 +30,11 @@ services:
     # The image's HEALTHCHECK (diffclone_client health) marks it healthy once it serves.
 
   eval:
-    <<: *diffclone-image
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      target: sim
+    image: diffclone-sim:latest
     depends_on:
       server:
         condition: service_healthy
@@ -42,8 +46,6 @@ services:
               "--video", "/var/lib/diffclone/rollout0.mp4"]
     volumes:
       - eval:/var/lib/diffclone
-    healthcheck:
-      disable: true
     restart: "no"
 
   prometheus:

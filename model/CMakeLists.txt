@@ -5,9 +5,11 @@ add_library(diffclone_model STATIC ${DIFFCLONE_MODEL_SOURCES})
 set_source_files_properties(${CMAKE_CURRENT_SOURCE_DIR}/gemm_avx512.cc PROPERTIES
                             COMPILE_OPTIONS "-mavx512f;-mavx512bw;-mavx512vl;-mavx512dq")
 target_include_directories(diffclone_model PUBLIC ${PROJECT_SOURCE_DIR})
+# OpenCV: decoding (imdecode) and colour conversion only. Not ${OpenCV_LIBS}, whose video I/O
+# would otherwise reach the server's link line, and its image, wherever --as-needed is off.
 target_link_libraries(diffclone_model
   PUBLIC Eigen3::Eigen absl::status absl::statusor absl::strings absl::str_format absl::span
-         ${OpenCV_LIBS} nlohmann_json::nlohmann_json Threads::Threads
+         opencv_core opencv_imgproc opencv_imgcodecs nlohmann_json::nlohmann_json Threads::Threads
   PRIVATE diffclone_common ZLIB::ZLIB)
 target_include_directories(diffclone_model SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 if(dnnl_FOUND)

@@ -9,7 +9,7 @@ packages=(
   libgtest-dev libgmock-dev libbenchmark-dev
   libssl-dev libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libcpp-httplib-dev
   libmujoco-dev libqhull-dev libegl-dev libegl-mesa0 libosmesa6-dev libgl1-mesa-dri
-  python3-torch python3-torchvision python3-pil python3-numpy python3-yaml
+  python3-torch python3-torchvision python3-pil python3-numpy python3-yaml python3-matplotlib
   libopenblas0-pthread
 )
 
@@ -17,6 +17,9 @@ missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
+# npm, for buf (proto/check.sh): any install will do. A machine with another vendor's nodejs has
+# its npm already, and Debian's npm package would conflict with it.
+command -v npm >/dev/null || missing+=(npm)
 if ((${#missing[@]} == 0)); then
   exit 0
 fi

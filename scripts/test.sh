@@ -2,7 +2,10 @@
 # The README's test command: installs what is missing, builds, and runs every test.
 #   scripts/test.sh             Release build in build/, all tests (parity fixtures included).
 #   scripts/test.sh --sanitize  AddressSanitizer + UBSan build in build-asan/; reuses build/'s
-#                               fixtures and skips the full-size model cases (too slow there).
+#                               fixtures and skips the full-size model cases (label `full`, too
+#                               slow there), the Python tests (label `python`) and the proto
+#                               check (label `proto`), which the Release run has done.
+# ctest labels (tests/CMakeLists.txt): full, python, slow, proto, deploy; e.g. `ctest -LE slow`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/install_deps.sh
@@ -13,8 +16,7 @@ if [[ ${1:-} == --sanitize ]]; then
     -DDIFFCLONE_BUILD_BENCH=OFF -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
   export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
   export LSAN_OPTIONS=suppressions=$PWD/tests/lsan.supp
-  export GTEST_FILTER='-*Full*'
-  ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE python
+  ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE 'full|python|proto'
 else
   scripts/build.sh
   ctest --test-dir build --output-on-failure -j "$jobs"

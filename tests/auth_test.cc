@@ -30,8 +30,8 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/auth.h"
 #include "server/policy_server.h"
+#include "tests/harness.h"
 #include "tests/reflection_call.h"
-#include "tests/test_util.h"
 
 namespace diffclone {
 namespace {
@@ -51,9 +51,7 @@ constexpr char kTokenB[] = "Zm9vYmFyYmF6cXV4LXJvYm90LWI_~+/==";
 constexpr char kTokenC[] = "c0ffee00c0ffee00c0ffee00c0ffee00";
 constexpr char kWrongToken[] = "3f9c1e7a5b2d48e6a0c4b9d17e2f5a84";  // kTokenA's last digit off.
 
-std::string TinyModel(const std::string& file = "model.bin") {
-  return testing::FixtureDir("tiny") + "/" + file;
-}
+using testing::TinyModel;
 
 // A directory for the test's files, removed at exit.
 class TempDir {
@@ -80,21 +78,12 @@ std::string TokensFile() {
                       kTokenB, "  \r\n", "# A token without a name:\n", kTokenC, "\n");
 }
 
+// One compute thread and no batching delay: these tests are about the calls, not the batches.
 ServerOptions TinyServer() {
-  ServerOptions options;
-  options.weights = {TinyModel()};
-  options.host = "127.0.0.1";
-  options.port = 0;
-  options.metrics_port = -1;
+  ServerOptions options = testing::TestServerOptions();
   options.threads = 1;
   options.batcher.max_queue_delay = std::chrono::microseconds(0);
   return options;
-}
-
-std::unique_ptr<PolicyServer> StartServer(const ServerOptions& options) {
-  absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
-  EXPECT_TRUE(server.ok()) << server.status();
-  return server.ok() ? *std::move(server) : nullptr;
 }
 
 std::string Target(const PolicyServer& server) { return absl::StrCat("127.0.0.1:", server.port()); }
@@ -350,7 +339,7 @@ class AuthServerTest : public ::testing::Test {
     ServerOptions options = TinyServer();
     options.auth_tokens_file = dir_->Write("tokens.txt", TokensFile());
     options.limits.max_streams_per_client = 2;
-    server_ = StartServer(options).release();
+    server_ = testing::StartTestServer(options).release();
   }
   static void TearDownTestSuite() {
     delete server_;
@@ -587,7 +576,7 @@ TEST(AuthReloadTest, ReloadSwapsTheTokens) {
   TempDir dir;
   ServerOptions options = TinyServer();
   options.auth_tokens_file = dir.Write("tokens.txt", absl::StrCat("robot-a ", kTokenA, "\n"));
-  std::unique_ptr<PolicyServer> server = StartServer(options);
+  std::unique_ptr<PolicyServer> server = testing::StartTestServer(options);
   ASSERT_NE(server, nullptr);
   auto stub =
       v1::Policy::NewStub(grpc::CreateChannel(Target(*server), grpc::InsecureChannelCredentials()));
@@ -606,7 +595,7 @@ TEST(AuthReloadTest, ReloadSwapsTheTokens) {
   EXPECT_THAT(std::string(s.message()), HasSubstr("tokens.txt:1: the token is 8 characters"));
   EXPECT_TRUE(CallGetModelInfo(*stub, Bearer(kTokenB)).ok());
 
-  std::unique_ptr<PolicyServer> open = StartServer(TinyServer());
+  std::unique_ptr<PolicyServer> open = testing::StartTestServer(TinyServer());
   ASSERT_NE(open, nullptr);
   EXPECT_EQ(open->ReloadAuthTokens().code(), absl::StatusCode::kFailedPrecondition);
   EXPECT_EQ(open->authenticator(), nullptr);
@@ -637,7 +626,7 @@ TEST(AuthProcessTest, WarnsOverPlaintextAndReloadsOnSighup) {
   posix_spawn_file_actions_addclose(&actions, out[0]);
   posix_spawn_file_actions_addopen(&actions, STDERR_FILENO, err_path.c_str(),
                                    O_WRONLY | O_CREAT | O_TRUNC, 0600);
-  const std::string binary = std::string(DIFFCLONE_BINARY_DIR) + "/server/diffclone_server";
+  const std::string binary = testing::BinaryPath("server/diffclone_server");
   std::vector<std::string> args = {binary,
                                    "--weights=" + TinyModel(),
                                    "--host=127.0.0.1",
@@ -706,7 +695,7 @@ class LimitsTest : public ::testing::Test {
     options.limits.max_samples = 2;
     options.limits.max_steps = 5;
     options.limits.max_streams_per_client = 2;
-    server_ = StartServer(options).release();
+    server_ = testing::StartTestServer(options).release();
   }
   static void TearDownTestSuite() {
     delete server_;
@@ -863,7 +852,7 @@ class LoadBalancingTest : public ::testing::Test {
     for (const char* file : {"model.bin", "model_scoop.bin"}) {
       ServerOptions options = TinyServer();
       options.weights = {TinyModel(file)};
-      servers_.push_back(StartServer(options).release());
+      servers_.push_back(testing::StartTestServer(options).release());
     }
   }
   static void TearDownTestSuite() {

@@ -14,7 +14,7 @@
 
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "server/policy_server.h"
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone::server {
 namespace {
@@ -28,7 +28,7 @@ namespace v1 = diffclone::v1;
 
 constexpr int kJoints = 7, kEmbedding = 32, kChunk = 16 * 7;
 
-std::string Tiny(const std::string& file) { return FixtureDir("tiny") + "/" + file; }
+using diffclone::testing::TinyModel;
 
 struct ActResult {
   grpc::Status status;
@@ -53,17 +53,13 @@ std::vector<float> Actions(const ActResponse& r) {
 class BaselineServerTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    ServerOptions options;
-    options.port = 0;
-    options.host = "127.0.0.1";
-    options.metrics_port = -1;
-    options.threads = 2;
     // The diffusion model first: it is the default.
-    options.weights = {Tiny("model_spatial.bin"), Tiny("model_bc.bin"), Tiny("model_vinn.bin")};
+    ServerOptions options = diffclone::testing::TestServerOptions(
+        {TinyModel("model_spatial.bin"), TinyModel("model_bc.bin"), TinyModel("model_vinn.bin")});
+    options.threads = 2;
     options.batcher.max_batch_size = 8;
-    absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
-    ASSERT_TRUE(server.ok()) << server.status();
-    server_ = server->release();
+    server_ = diffclone::testing::StartTestServer(options).release();
+    if (server_ == nullptr) return;
     channel_ = new std::shared_ptr<grpc::Channel>(grpc::CreateChannel(
         absl::StrCat("127.0.0.1:", server_->port()), grpc::InsecureChannelCredentials()));
   }
@@ -78,7 +74,7 @@ class BaselineServerTest : public ::testing::Test {
 
   // Observation b of the reference (joints + the reference encoder's keypoints).
   static ActRequest EmbeddingRequest(const std::string& model, int b) {
-    const NpyArray obs = LoadNpy(Tiny("ref/baseline_obs.npy"));
+    const NpyArray obs = LoadNpy(FixtureDir("tiny") + "/ref/baseline_obs.npy");
     ActRequest r;
     r.set_model(model);
     const float* row = obs.f32.data() + b * (kJoints + kEmbedding);
@@ -88,7 +84,8 @@ class BaselineServerTest : public ::testing::Test {
   }
   static std::vector<float> Expected(const std::string& model, int b) {
     const NpyArray ref =
-        LoadNpy(Tiny(model == "pour_bc" ? "ref/bc_actions.npy" : "ref/vinn_actions.npy"));
+        LoadNpy(FixtureDir("tiny") +
+                (model == "pour_bc" ? "/ref/bc_actions.npy" : "/ref/vinn_actions.npy"));
     return {ref.f32.begin() + b * kChunk, ref.f32.begin() + (b + 1) * kChunk};
   }
   v1::ModelInfo Info(const std::string& model) {
@@ -180,7 +177,8 @@ TEST_F(BaselineServerTest, AllThreeKindsServeTheSameImage) {
     ActRequest request;
     request.set_model(model);
     for (int j = 0; j < kJoints; ++j) request.mutable_observation()->add_joint_positions(0.1f * j);
-    request.mutable_observation()->set_image(ReadFile(Tiny("images/rocket_640x480.jpg")));
+    request.mutable_observation()->set_image(
+        ReadFile(FixtureDir("tiny") + "/images/rocket_640x480.jpg"));
     request.set_scheduler(v1::SCHEDULER_DDIM);
     request.set_num_inference_steps(10);
     request.set_seed(5);

@@ -307,7 +307,7 @@ TEST(VinnSearch, TiesGoToTheLowerIndexAndWeightsAreExpMinusD2) {
 
 // 40,000 keys of 64 dims (e.g. 200 demonstrations of 200 frames, spatial-softmax embeddings):
 // the k nearest match a brute-force search in double, and the time for one observation.
-TEST(VinnSearch, FortyThousandKeysMatchBruteForceAndAreFast) {
+TEST(VinnSearch, FortyThousandKeysMatchBruteForce) {
   const int n = 40000, dim = 64, k = 5;
   std::mt19937 rng(7);
   std::uniform_real_distribution<float> uniform(-1.0f, 1.0f);
@@ -357,28 +357,9 @@ TEST(VinnSearch, FortyThousandKeysMatchBruteForceAndAreFast) {
       EXPECT_NEAR(batched[q * kChunk + j], expected[j] / total, 1e-5) << "query " << q;
     }
   }
-
-  // Timing: one observation, the server's batch-1 case, and a batch of 16.
-  auto time_ms = [&](int batch) {
-    std::vector<float> one(obs.begin(), obs.begin() + size_t(batch) * policy.observation_size());
-    std::vector<float> actions(size_t(batch) * kChunk);
-    std::vector<double> ms;
-    for (int rep = 0; rep < 30; ++rep) {
-      const auto t0 = std::chrono::steady_clock::now();
-      EXPECT_TRUE(policy.Denoise(one.data(), batch, {}, {}, actions.data()).ok());
-      ms.push_back(
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-    }
-    std::sort(ms.begin(), ms.end());
-    return ms[ms.size() / 2];
-  };
-  const double b1 = time_ms(1), b16 = time_ms(16);
-  std::printf("[vinn 40000 x 64, k 5, 1 thread] median %.3f ms at batch 1, %.3f ms at batch 16\n",
-              b1, b16);
-  EXPECT_LT(b1, 100.0);  // A few ms on one core; generous for shared CI machines.
 }
 
-TEST(BcMlpSpeed, PaperSizedMlpAtBatchOne) {
+TEST(BcMlpTest, PaperSizedMlpLoadsAndRuns) {
   // TOTO's size: 2055 inputs (7 joints + a 2048-d MoCo embedding), 512-512 hidden, 112 out.
   const int in = kJoints + 2048, hidden = 512;
   std::mt19937 rng(3);
@@ -406,17 +387,10 @@ TEST(BcMlpSpeed, PaperSizedMlpAtBatchOne) {
   ASSERT_TRUE(loaded.ok()) << loaded.status();
   EXPECT_EQ((*loaded)->bc_mlp()->num_parameters(),
             int64_t{hidden} * (in + 1) + hidden * (hidden + 1) + kChunk * (hidden + 1));
-  std::vector<float> obs = random(in), actions(kChunk);
-  std::vector<double> ms;
-  for (int rep = 0; rep < 50; ++rep) {
-    const auto t0 = std::chrono::steady_clock::now();
-    ASSERT_TRUE((*loaded)->Denoise(obs.data(), 1, {}, {}, actions.data()).ok());
-    ms.push_back(
-        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-  }
-  std::sort(ms.begin(), ms.end());
-  std::printf("[bc_mlp 2055-512-512-112, 1 thread] median %.3f ms at batch 1\n", ms[ms.size() / 2]);
-  EXPECT_LT(ms[ms.size() / 2], 100.0);
+  // Its speed is bench/model_bench's to measure (--weights on such a file).
+  std::vector<float> obs = random(in), actions(kChunk, std::nanf(""));
+  ASSERT_TRUE((*loaded)->Denoise(obs.data(), 1, {}, {}, actions.data()).ok());
+  for (float a : actions) EXPECT_TRUE(std::isfinite(a));
 }
 
 }  // namespace

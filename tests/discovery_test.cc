@@ -32,7 +32,7 @@
 #include "client/connection.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "server/policy_server.h"
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone {
 namespace {
@@ -116,18 +116,14 @@ class FakeDns {
 std::unique_ptr<PolicyServer> StartReplica(const std::string& host, int port,
                                            const std::string& model_file, absl::Duration age,
                                            absl::Duration grace = absl::InfiniteDuration()) {
-  ServerOptions options;
-  options.weights = {testing::FixtureDir("tiny") + "/" + model_file};
+  ServerOptions options = testing::TestServerOptions({testing::TinyModel(model_file)});
   options.host = host;
   options.port = port;
-  options.metrics_port = -1;
   options.threads = 1;
   options.batcher.max_queue_delay = std::chrono::microseconds(0);
   options.max_connection_age = age;
   options.max_connection_age_grace = grace;
-  absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
-  EXPECT_TRUE(server.ok()) << host << ":" << port << ": " << server.status();
-  return server.ok() ? *std::move(server) : nullptr;
+  return testing::StartTestServer(options);
 }
 
 ActRequest SmallRequest() {
@@ -231,7 +227,10 @@ TEST_F(DiscoveryTest, ANewReplicaGetsCallsWithinTheConnectionAge) {
 
 TEST_F(DiscoveryTest, WithoutAConnectionAgeClientsKeepTheReplicasTheyResolved) {
   ASSERT_NO_FATAL_FAILURE(StartReplicas(absl::InfiniteDuration()));
-  EXPECT_GT(CallFor(absl::Milliseconds(300))["pour"], 3);
+  // (How many calls fit in a span is the machine's load; that they all reach "pour" is not.)
+  std::map<std::string, int> before = CallFor(absl::Milliseconds(300));
+  EXPECT_EQ(before.size(), 1u) << Describe(before);
+  EXPECT_GT(before["pour"], 0);
   dns_.SetAddresses({"127.0.0.2", "127.0.0.3"});
   // Three times the age the other test finds the second replica within.
   std::map<std::string, int> seen = CallFor(absl::Seconds(3));
@@ -329,10 +328,7 @@ TEST(ConnectionAgeTest, AFiniteGraceEndsStreamsThatOutliveIt) {
 }
 
 TEST(ConnectionAgeTest, BadValuesAreRefusedNamingTheFlag) {
-  ServerOptions options;
-  options.weights = {testing::FixtureDir("tiny") + "/model.bin"};
-  options.port = 0;
-  options.metrics_port = -1;
+  ServerOptions options = testing::TestServerOptions();
   options.max_connection_age = absl::ZeroDuration();
   absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
   ASSERT_FALSE(server.ok());

@@ -20,7 +20,7 @@
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/policy_server.h"
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone::client {
 namespace {
@@ -29,8 +29,6 @@ using ::testing::HasSubstr;
 namespace v1 = diffclone::v1;
 
 constexpr int kJoints = 7;
-
-std::string TinyModel() { return diffclone::testing::FixtureDir("tiny") + "/model.bin"; }
 
 // A 64 x 48 gradient with some structure, so the encoder sees more than a flat colour.
 std::vector<uint8_t> TestPixels(int width = 64, int height = 48) {
@@ -75,16 +73,9 @@ class DeadPort {
 class PolicyClientTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    server::ServerOptions options;
-    options.weights = {TinyModel()};
-    options.host = "127.0.0.1";
-    options.port = 0;
-    options.metrics_port = -1;
+    server::ServerOptions options = diffclone::testing::TestServerOptions();
     options.batcher.max_queue_delay = std::chrono::microseconds(0);
-    absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
-        server::PolicyServer::Start(options);
-    ASSERT_TRUE(server.ok()) << server.status();
-    server_ = server->release();
+    server_ = diffclone::testing::StartTestServer(options).release();
   }
   static void TearDownTestSuite() {
     delete server_;
@@ -352,14 +343,9 @@ TEST(ControlStreamTest, ReopensWhenTheServerComesBack) {
   const int port = reserved.port();
   reserved.Release();
   auto start = [&] {
-    server::ServerOptions options;
-    options.weights = {TinyModel()};
-    options.host = "127.0.0.1";
+    server::ServerOptions options = diffclone::testing::TestServerOptions();
     options.port = port;
-    options.metrics_port = -1;
-    absl::StatusOr<std::unique_ptr<server::PolicyServer>> s = server::PolicyServer::Start(options);
-    EXPECT_TRUE(s.ok()) << s.status();
-    return s.ok() ? *std::move(s) : nullptr;
+    return diffclone::testing::StartTestServer(options);
   };
   std::unique_ptr<server::PolicyServer> server = start();
   ASSERT_NE(server, nullptr);
@@ -372,20 +358,32 @@ TEST(ControlStreamTest, ReopensWhenTheServerComesBack) {
   std::vector<double> joints = TestJoints();
   std::vector<uint8_t> pixels = TestPixels();
   const Observation obs{.joint_positions = joints, .image = RgbImageView{64, 48, pixels}};
-  ASSERT_TRUE(stream->Send(obs).get().ok());
+  absl::StatusOr<ActionChunk> first = stream->Send(obs).get();
+  ASSERT_TRUE(first.ok()) << first.status();
   server->Drain(absl::Milliseconds(100));
   server.reset();
   absl::StatusOr<ActionChunk> lost = stream->Send(obs).get();
   EXPECT_EQ(lost.status().code(), absl::StatusCode::kUnavailable) << lost.status();
   server = start();
   ASSERT_NE(server, nullptr);
+  // The channel reconnects on its own backoff (at most 1 s between attempts), so how many
+  // Sends fail before one is answered is scheduling; what is behaviour is that one is, by this
+  // stream object, on a stream it opened again. The 60 s bound only stops a hung test.
   absl::StatusOr<ActionChunk> back = absl::UnavailableError("not tried");
-  for (int i = 0; i < 100 && !back.ok(); ++i) {
+  for (const absl::Time give_up = absl::Now() + absl::Seconds(60);
+       !back.ok() && absl::Now() < give_up;) {
     back = stream->Send(obs).get();
-    if (!back.ok()) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    if (!back.ok()) {
+      EXPECT_EQ(back.status().code(), absl::StatusCode::kUnavailable) << back.status();
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
   }
   ASSERT_TRUE(back.ok()) << back.status();
-  EXPECT_GE(stream->streams_opened(), 3);
+  EXPECT_EQ(back->horizon, first->horizon);
+  EXPECT_EQ(back->actions.size(), first->actions.size());
+  // The first stream broke with the server; answering now took at least one more. (Whether
+  // the Send during the outage opened one too depends on when its reader saw the break.)
+  EXPECT_GE(stream->streams_opened(), 2);
 }
 
 // A Control service that reads requests and never answers.

@@ -10,7 +10,7 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone {
 namespace {
@@ -71,9 +71,9 @@ void ExpectSamplerParity(const std::string& size, const std::string& file, doubl
 }
 
 TEST(PolicyParity, TinySamplersMatchPyTorch) { ExpectSamplerParity("tiny", "model.bin", 1e-4); }
-TEST(PolicyParity, FullSamplersMatchPyTorch) { ExpectSamplerParity("full", "model.bin", 1e-4); }
+TEST(PolicyParityFull, SamplersMatchPyTorch) { ExpectSamplerParity("full", "model.bin", 1e-4); }
 // Half-precision weights: reported, loosely bounded (fp32 is the exact-parity mode).
-TEST(PolicyParity, FullBf16SamplersStayClose) {
+TEST(PolicyParityFull, Bf16SamplersStayClose) {
   ExpectSamplerParity("full", "model_bf16.bin", 5e-2);
 }
 
@@ -315,14 +315,10 @@ TEST_F(InconsistentWeights, ConfigShapeDisagreementNamesTensorAndShapes) {
 
 // The CLI end to end: the same chunk as the library, and clear errors.
 std::string RunCli(const std::string& args, int* status) {
-  const std::string cmd =
-      std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer " + args + " 2>&1";
-  FILE* pipe = ::popen(cmd.c_str(), "r");
-  std::string out;
-  char buf[4096];
-  while (size_t n = std::fread(buf, 1, sizeof(buf), pipe)) out.append(buf, n);
-  *status = ::pclose(pipe);
-  return out;
+  testing::ProgramResult result =
+      testing::RunProgram(testing::BinaryPath("model/diffclone_infer") + " " + args);
+  *status = result.exit_code;
+  return std::move(result.output);
 }
 
 TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {

@@ -221,7 +221,7 @@ TEST(ResNetTest, ResNet18DeltasHeadMatchesPyTorch) {
   CheckParity("tiny", "model_deltas.bin", "deltas_");
 }
 
-TEST(ResNetTest, FullResNet50MatchesPyTorch) { CheckParity("full", "model.bin", ""); }
+TEST(ResNetFull, ResNet50MatchesPyTorch) { CheckParity("full", "model.bin", ""); }
 
 // Narrow ResNet-18 (width 16) with the spatial softmax head (16 keypoints, temperature 0.6
 // folded at export): keypoint coordinates [x_0, y_0, ...] in [-1, 1].
@@ -342,7 +342,7 @@ TEST(ResNetTest, WidthMetadataIsOptionalAndChecked) {
 
 // The bf16 speed mode (oneDNN builds; fp32 otherwise) is not a parity mode: its error against
 // PyTorch's fp32 features is reported and bounded loosely, to catch a broken path.
-TEST(ResNetTest, FullResNet50Bf16SpeedModeIsClose) {
+TEST(ResNetFull, ResNet50Bf16SpeedModeIsClose) {
   const std::string dir = testing::FixtureDir("full");
   Loaded m;
   ASSERT_NO_FATAL_FAILURE(
@@ -446,55 +446,6 @@ TEST(ResNetTest, LoadRejectsConfigsThatDisagreeWithTheWeights) {
   absl::Status unused = ResNetEncoder::Load(**deltas, no_head).status();
   EXPECT_FALSE(unused.ok());
   EXPECT_THAT(unused.message(), HasSubstr("encoder.fc"));
-}
-
-// A quick timing of the narrow spatial model at two input sizes, batch 1, one thread.
-TEST(ResNetTest, NarrowSpatialSoftmaxTiming) {
-  Loaded m;
-  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("tiny") + "/model_spatial.bin", &m));
-  ResNetEncoder::Workspace ws;
-  std::vector<float> features(m.encoder->output_dim());
-  for (int size : {224, 128}) {
-    std::vector<float> input(3 * size * size, 0.1f);
-    m.encoder->Forward(input.data(), 1, size, size, features.data(), &ws);  // Warm-up.
-    double best = 1e30;
-    for (int i = 0; i < 5; ++i) {
-      const auto t0 = std::chrono::steady_clock::now();
-      m.encoder->Forward(input.data(), 1, size, size, features.data(), &ws);
-      best = std::min(
-          best,
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-    }
-    std::printf(
-        "  %s width %d + spatial softmax %d keypoints, %dx%d B=1, 1 thread: best %.2f ms "
-        "(%.3f GFLOP)\n",
-        m.encoder->arch().c_str(), m.encoder->width(), m.encoder->output_dim() / 2, size, size,
-        best, 2 * m.encoder->MacsPerImage(size, size) / 1e9);
-  }
-}
-
-// A quick timing, not a benchmark: ResNet-50 at 224x224, batch 1, one thread and two.
-TEST(ResNetTest, FullResNet50Timing) {
-  Loaded m;
-  ASSERT_NO_FATAL_FAILURE(LoadEncoder(testing::FixtureDir("full") + "/model.bin", &m));
-  std::vector<float> input(3 * 224 * 224, 0.1f), features(m.encoder->output_dim());
-  ResNetEncoder::Workspace ws;
-  TestPool pool(2);
-  const ParallelFor two = pool.parallel();
-  for (const ParallelFor* p : {static_cast<const ParallelFor*>(nullptr), &two}) {
-    m.encoder->Forward(input.data(), 1, 224, 224, features.data(), &ws, p);  // Warm-up.
-    double best = 1e30;
-    for (int i = 0; i < 5; ++i) {
-      const auto t0 = std::chrono::steady_clock::now();
-      m.encoder->Forward(input.data(), 1, 224, 224, features.data(), &ws, p);
-      best = std::min(
-          best,
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-    }
-    const double gflop = 2 * m.encoder->MacsPerImage(224, 224) / 1e9;
-    std::printf("  resnet50 224x224 B=1, %d thread(s): best %.1f ms (%.2f GFLOP, %.0f GFLOP/s)\n",
-                p == nullptr ? 1 : p->num_threads, best, gflop, gflop / best * 1e3);
-  }
 }
 
 }  // namespace

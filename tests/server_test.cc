@@ -20,8 +20,8 @@
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/policy_server.h"
+#include "tests/harness.h"
 #include "tests/reflection_call.h"
-#include "tests/test_util.h"
 
 // Last: <resolv.h>, which httplib includes, defines a macro `_res` that breaks Eigen's headers.
 #include <httplib.h>
@@ -29,8 +29,9 @@
 namespace diffclone::server {
 namespace {
 
-using diffclone::testing::FixtureDir;
 using diffclone::testing::ReadFile;
+using diffclone::testing::TinyModel;
+using diffclone::testing::WaitFor;
 using diffclone::v1::ActRequest;
 using diffclone::v1::ActResponse;
 namespace v1 = diffclone::v1;
@@ -38,9 +39,6 @@ namespace v1 = diffclone::v1;
 constexpr int kJoints = 7;
 constexpr int kChunk = 16 * 7;
 
-std::string TinyModel(const std::string& file = "model.bin") {
-  return FixtureDir("tiny") + "/" + file;
-}
 std::string Photo(const std::string& name) {
   return std::string(DIFFCLONE_SOURCE_DIR) + "/tests/data/photos/" + name;
 }
@@ -86,24 +84,14 @@ ActResult CallAct(v1::Policy::Stub& stub, const ActRequest& request,
   return result;
 }
 
-// Polls `condition` for up to 20 s.
-bool WaitFor(const std::function<bool()>& condition) {
-  for (int i = 0; i < 2000; ++i) {
-    if (condition()) return true;
-    std::this_thread::sleep_for(std::chrono::milliseconds(10));
-  }
-  return condition();
-}
-
 class ServerTest : public ::testing::Test {
  protected:
   void StartServer(ServerOptions options) {
     options.port = 0;
     options.host = "127.0.0.1";
     if (options.metrics_port != -1) options.metrics_port = 0;
-    absl::StatusOr<std::unique_ptr<PolicyServer>> server = PolicyServer::Start(options);
-    ASSERT_TRUE(server.ok()) << server.status();
-    server_ = *std::move(server);
+    server_ = diffclone::testing::StartTestServer(options);
+    ASSERT_NE(server_, nullptr);
     channel_ = grpc::CreateChannel(absl::StrCat("127.0.0.1:", server_->port()),
                                    grpc::InsecureChannelCredentials());
     stub_ = v1::Policy::NewStub(channel_);
@@ -217,16 +205,12 @@ TEST_F(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
   EXPECT_GT(r.timings().denoise_ms(), 0);
   EXPECT_GE(r.timings().total_ms(), r.timings().denoise_ms());
 
-  const std::string cmd = std::string(DIFFCLONE_BINARY_DIR) + "/model/diffclone_infer --weights " +
-                          TinyModel() + " --image " + Photo("rocket.jpg") +
-                          " --joints 0,0.1,0.2,0.3,0.4,0.5,0.6 --scheduler ddim --steps 10 "
-                          "--seed 11";
-  FILE* pipe = ::popen(cmd.c_str(), "r");
-  ASSERT_NE(pipe, nullptr);
-  std::string out;
-  char buf[4096];
-  while (size_t n = fread(buf, 1, sizeof(buf), pipe)) out.append(buf, n);
-  ASSERT_EQ(::pclose(pipe), 0) << out;
+  const diffclone::testing::ProgramResult cli_run = diffclone::testing::RunProgram(
+      diffclone::testing::BinaryPath("model/diffclone_infer") + " --weights " + TinyModel() +
+      " --image " + Photo("rocket.jpg") +
+      " --joints 0,0.1,0.2,0.3,0.4,0.5,0.6 --scheduler ddim --steps 10 --seed 11");
+  ASSERT_EQ(cli_run.exit_code, 0) << cli_run.output;
+  const std::string& out = cli_run.output;
   const nlohmann::json cli = nlohmann::json::parse(out);
   std::vector<float> expected;
   for (const auto& row : cli["actions"]) {

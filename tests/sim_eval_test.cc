@@ -23,7 +23,7 @@
 #include "sim_client/pour_expert.h"
 #include "sim_client/renderer.h"
 #include "sim_client/server_driver.h"
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone::sim {
 namespace {
@@ -288,15 +288,8 @@ TEST(DemoRecorder, WritesTheTrajectoriesTheExpertDrove) {
 class ClosedLoopTest : public ::testing::Test {
  protected:
   void SetUp() override {
-    server::ServerOptions options;
-    options.weights = {diffclone::testing::FixtureDir("tiny") + "/model.bin"};
-    options.host = "127.0.0.1";
-    options.port = 0;
-    options.metrics_port = -1;
-    absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
-        server::PolicyServer::Start(options);
-    ASSERT_TRUE(server.ok()) << server.status();
-    server_ = *std::move(server);
+    server_ = diffclone::testing::StartTestServer(diffclone::testing::TestServerOptions());
+    ASSERT_NE(server_, nullptr);
     absl::StatusOr<std::unique_ptr<client::PolicyClient>> made = client::PolicyClient::Create(
         {.target = absl::StrCat("127.0.0.1:", server_->port()), .seed = 5});
     ASSERT_TRUE(made.ok()) << made.status();
@@ -421,18 +414,13 @@ TEST_F(ClosedLoopTest, OptionsThatDoNotFitTheModelAreRefused) {
 // with its default sampler, on fixed seeds. The bound sits well below the rate measured over
 // 25 rollouts (docs/results.md), so only a real regression fails it.
 TEST(PourModel, PoursThroughTheServerOnFixedSeeds) {
-  const std::string model = std::string(DIFFCLONE_SOURCE_DIR) + "/models/pour.bin";
+  const std::string model = diffclone::testing::PourModel();
   ASSERT_TRUE(fs::exists(model)) << model << " is missing: scripts/train_pour.sh makes it";
-  server::ServerOptions options;
-  options.weights = {model};
-  options.host = "127.0.0.1";
-  options.port = 0;
-  options.metrics_port = -1;
-  absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
-      server::PolicyServer::Start(options);
-  ASSERT_TRUE(server.ok()) << server.status();
+  std::unique_ptr<server::PolicyServer> server =
+      diffclone::testing::StartTestServer(diffclone::testing::TestServerOptions({model}));
+  ASSERT_NE(server, nullptr);
   auto client = client::PolicyClient::Create(
-      {.target = absl::StrCat("127.0.0.1:", (*server)->port()), .seed = 0});
+      {.target = diffclone::testing::LoopbackTarget(server->port()), .seed = 0});
   ASSERT_TRUE(client.ok());
   auto [env, renderer] = RenderedEnv();
   ASSERT_NE(renderer, nullptr);
@@ -453,17 +441,15 @@ TEST(PourModel, PoursThroughTheServerOnFixedSeeds) {
 }
 
 // The program itself, as the README runs it.
-std::string SimBinary() { return std::string(DIFFCLONE_BINARY_DIR) + "/sim_client/diffclone_sim"; }
+std::string SimBinary() { return diffclone::testing::BinaryPath("sim_client/diffclone_sim"); }
 
 TEST(DiffcloneSim, ExpertEvalWritesTheTableAndJson) {
   const std::string dir = TempDir("cli");
   fs::create_directories(dir);
   const std::string json = dir + "/eval.json";
-  const std::string command =
-      absl::StrCat(SimBinary(), " eval --expert --episodes 2 --seed 1 --json ", json, " > ", dir,
-                   "/out.txt 2>&1");
-  ASSERT_EQ(std::system(command.c_str()), 0) << diffclone::testing::ReadFile(dir + "/out.txt");
-  const std::string out = diffclone::testing::ReadFile(dir + "/out.txt");
+  const auto [rc, out] = diffclone::testing::RunProgram(
+      absl::StrCat(SimBinary(), " eval --expert --episodes 2 --seed 1 --json ", json));
+  ASSERT_EQ(rc, 0) << out;
   EXPECT_THAT(out, HasSubstr("| expert | 2 | 100.00 | 100% |"));
   const nlohmann::json result = nlohmann::json::parse(diffclone::testing::ReadFile(json));
   EXPECT_EQ(result["mean_reward"], 100.0);
@@ -474,12 +460,10 @@ TEST(DiffcloneSim, ExpertEvalWritesTheTableAndJson) {
 }
 
 TEST(DiffcloneSim, BadCommandLinesSayWhatIsWrong) {
-  const std::string dir = TempDir("cli_bad");
-  fs::create_directories(dir);
-  auto run = [&](const std::string& args) {
-    const std::string command = absl::StrCat(SimBinary(), " ", args, " > ", dir, "/out.txt 2>&1");
-    const int rc = std::system(command.c_str());
-    return std::pair{rc, diffclone::testing::ReadFile(dir + "/out.txt")};
+  auto run = [](const std::string& args) {
+    diffclone::testing::ProgramResult result =
+        diffclone::testing::RunProgram(absl::StrCat(SimBinary(), " ", args));
+    return std::pair{result.exit_code, std::move(result.output)};
   };
   auto [rc, out] = run("eval");
   EXPECT_NE(rc, 0);
@@ -493,7 +477,6 @@ TEST(DiffcloneSim, BadCommandLinesSayWhatIsWrong) {
   std::tie(rc, out) = run("eval --expert --scene /no/such/scene.xml");
   EXPECT_NE(rc, 0);
   EXPECT_THAT(out, HasSubstr("/no/such/scene.xml"));
-  fs::remove_all(dir);
 }
 
 }  // namespace

@@ -25,7 +25,7 @@
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "server/policy_server.h"
 #include "server/tls_credentials.h"
-#include "tests/test_util.h"
+#include "tests/harness.h"
 
 namespace diffclone {
 namespace {
@@ -127,11 +127,7 @@ Pki* Pki::instance_ = nullptr;
 std::string P(const std::string& name) { return Pki::Get().Path(name); }
 
 server::ServerOptions TinyServer(const ServerTlsOptions& tls) {
-  server::ServerOptions options;
-  options.weights = {testing::FixtureDir("tiny") + "/model.bin"};
-  options.host = "127.0.0.1";
-  options.port = 0;
-  options.metrics_port = -1;
+  server::ServerOptions options = testing::TestServerOptions();
   options.threads = 1;
   options.tls = tls;
   return options;
@@ -173,10 +169,7 @@ class TlsServerTest : public ::testing::Test {
     for (bool mutual : {false, true}) {
       ServerTlsOptions tls{.cert_file = P("server.pem"), .key_file = P("server.key")};
       if (mutual) tls.client_ca_file = P("ca.pem");
-      absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
-          server::PolicyServer::Start(TinyServer(tls));
-      ASSERT_TRUE(server.ok()) << server.status();
-      (mutual ? mtls_ : tls_) = server->release();
+      (mutual ? mtls_ : tls_) = testing::StartTestServer(TinyServer(tls)).release();
     }
   }
   static void TearDownTestSuite() {
@@ -320,17 +313,14 @@ TEST_F(TlsServerTest, PolicyClientActsOverMutualTls) {
 // diffclone_loadgen takes the clients' --tls* flags: a load run over mutual TLS, refused
 // without the client certificate, and a usage error for a file that is not a certificate.
 TEST_F(TlsServerTest, LoadGeneratorRunsOverMutualTls) {
-  const std::string loadgen =
-      std::string(DIFFCLONE_BINARY_DIR) + "/client/loadgen/diffclone_loadgen";
+  const std::string loadgen = testing::BinaryPath("client/loadgen/diffclone_loadgen");
   const auto run = [&](const std::string& flags, std::string* output) {
     std::filesystem::remove(P("report.json"));
-    const std::string command =
-        absl::StrCat(loadgen, " --target ", Target(mtls_), " -n 20 -c 2 --steps 2 --scheduler ddim",
-                     " --connect_timeout 3s --format json --output ", P("report.json"), " ", flags,
-                     " > ", P("loadgen.out"), " 2>&1");
-    const int rc = std::system(command.c_str());
-    *output = testing::ReadFile(P("loadgen.out"));  // Its messages; the report is apart.
-    return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
+    testing::ProgramResult result = testing::RunProgram(absl::StrCat(
+        loadgen, " --target ", Target(mtls_), " -n 20 -c 2 --steps 2 --scheduler ddim",
+        " --connect_timeout 3s --format json --output ", P("report.json"), " ", flags));
+    *output = std::move(result.output);  // Its messages; the report is apart.
+    return result.exit_code;
   };
   std::string out;
   ASSERT_EQ(run(absl::StrCat("--tls_ca ", P("ca.pem"), " --tls_cert ", P("client.pem"),
@@ -362,10 +352,9 @@ TEST_F(TlsServerTest, BearerTokensOverTls) {
   server::ServerOptions options =
       TinyServer({.cert_file = P("server.pem"), .key_file = P("server.key")});
   options.auth_tokens_file = P("tokens.txt");
-  absl::StatusOr<std::unique_ptr<server::PolicyServer>> server =
-      server::PolicyServer::Start(options);
-  ASSERT_TRUE(server.ok()) << server.status();
-  std::shared_ptr<grpc::Channel> channel = Channel(Target(server->get()), {.ca_file = P("ca.pem")});
+  std::unique_ptr<server::PolicyServer> server = testing::StartTestServer(options);
+  ASSERT_NE(server, nullptr);
+  std::shared_ptr<grpc::Channel> channel = Channel(Target(server.get()), {.ca_file = P("ca.pem")});
   ASSERT_NE(channel, nullptr);
   std::string security;
   EXPECT_TRUE(Check(channel, &security).ok());
@@ -376,7 +365,7 @@ TEST_F(TlsServerTest, BearerTokensOverTls) {
   const client::Observation obs{.joint_positions = joints, .embedding = embedding};
   for (const std::string& sent :
        {std::string(), std::string("0123456789abcdef0123456789abcdee"), token}) {
-    auto client = client::PolicyClient::Create({.target = Target(server->get()),
+    auto client = client::PolicyClient::Create({.target = Target(server.get()),
                                                 .scheduler = "ddim",
                                                 .num_inference_steps = 2,
                                                 .tls = {.ca_file = P("ca.pem")},

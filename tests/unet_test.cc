@@ -684,7 +684,7 @@ TEST(UnetParityTest, TinyConcurrentForward) {
   EXPECT_EQ(f.unet->TimestepCacheSize(), f.t.i64.size());
 }
 
-TEST(UnetParityTest, FullFp32) {
+TEST(UnetParityFull, Fp32) {
   Fixture f;
   if (!LoadFixture("full", "model.bin", &f)) {
     if (!HasFailure()) GTEST_SKIP() << "full fixture missing";
@@ -693,48 +693,13 @@ TEST(UnetParityTest, FullFp32) {
   EXPECT_LT(ParityError(f, "full f32"), 1e-4);
 }
 
-TEST(UnetParityTest, FullBf16) {
+TEST(UnetParityFull, Bf16) {
   Fixture f;
   if (!LoadFixture("full", "model_bf16.bin", &f)) {
     if (!HasFailure()) GTEST_SKIP() << "full fixture missing";
     return;
   }
   EXPECT_LT(ParityError(f, "full bf16"), 3e-2);
-}
-
-// Informational: the time of one U-Net step (fp32 weights) at batch 1 and 16.
-TEST(UnetParityTest, FullStepTiming) {
-  Fixture f;
-  if (!LoadFixture("full", "model.bin", &f)) {
-    if (!HasFailure()) GTEST_SKIP() << "full fixture missing";
-    return;
-  }
-  const UnetConfig& c = f.unet->config();
-  f.unet->WarmTimestepCache(100);
-  for (int batch : {1, 16}) {
-    const std::vector<float> x = RandomVector(size_t(batch) * f.horizon * c.input_dim, 3);
-    const std::vector<float> gc = RandomVector(size_t(batch) * c.global_cond_dim, 4);
-    const ConditionalUnet1D::CondCache cond = f.unet->PrecomputeCond(gc.data(), batch);
-    std::vector<float> out(x.size());
-    ConditionalUnet1D::Workspace ws;
-    f.unet->Forward(x.data(), batch, f.horizon, 10, cond, out.data(), &ws);  // Warm-up.
-    // The minimum over repetitions: the least disturbed by other load on the machine.
-    const int reps = batch == 1 ? 30 : 8;
-    double best = 1e30, sum = 0;
-    for (int r = 0; r < reps; ++r) {
-      const auto start = std::chrono::steady_clock::now();
-      f.unet->Forward(x.data(), batch, f.horizon, 2 * r, cond, out.data(), &ws);
-      const double ms =
-          std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start)
-              .count();
-      best = std::min(best, ms);
-      sum += ms;
-    }
-    const double ms = best;
-    for (float v : out) ASSERT_TRUE(std::isfinite(v));
-    std::cout << "full U-Net step, batch " << batch << ", horizon " << f.horizon << ": min " << ms
-              << " ms, mean " << sum / reps << " ms\n";
-  }
 }
 
 }  // namespace

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Stages the container image's contents into PREFIX: a Release build of the programs the image
-# ships, then `cmake --install` of them with the default model and the simulation's scene
-# (the rules are in cmake/install.cmake). The Dockerfile's build stage runs this script, and so
-# does the CI test tests/deploy/image_test.py, which then checks what it staged.
+# Stages the container images' contents into PREFIX: a Release build of the programs the images
+# ship, then `cmake --install` of each image's component into its own folder (the rules are in
+# cmake/install.cmake): PREFIX/server (the server, the client, the load generator and the
+# default model) and PREFIX/sim (the simulation, the robot client and the scene). The
+# Dockerfile's build stage runs this script, and its server and sim stages each copy their
+# folder; the CI test tests/deploy/image_test.py runs it too, and checks what it staged.
 #   deploy/docker/stage.sh PREFIX [CMAKE_ARGS...]
 # PREFIX must be empty or absent. Environment: BUILD_DIR (default build/), the build folder.
 # It needs the packages scripts/install_deps.sh installs, and downloads nothing.
@@ -25,8 +27,11 @@ if grep -q '^DIFFCLONE_SANITIZE:BOOL=ON' "$build_dir/CMakeCache.txt"; then
   echo "stage.sh: $build_dir is a sanitizer build; the image ships a plain Release build" >&2
   exit 1
 fi
-# Only the programs the image ships (target diffclone_image), not the tests and benchmarks.
+# Only the programs the images ship (target diffclone_image), not the tests and benchmarks.
 cmake --build "$build_dir" --target diffclone_image -j "$(nproc)"
-cmake --install "$build_dir" --prefix "$prefix" --component diffclone --strip >/dev/null
+for component in server sim; do
+  cmake --install "$build_dir" --prefix "$prefix/$component" --component "$component" --strip \
+    >/dev/null
+done
 echo "stage.sh: staged into $prefix:" >&2
 (cd "$prefix" && find . -type f | sort | sed 's|^\./|  |' >&2)

@@ -96,7 +96,9 @@ def last_flag(flags, name, default=None):
 
 class Dockerfile:
     """The instructions of a Dockerfile: [(stage index, INSTRUCTION, text)]. Handles comments,
-    line continuations and exec-form (JSON) arguments."""
+    line continuations and exec-form (JSON) arguments. A stage's settings (ENV, USER, WORKDIR,
+    ENTRYPOINT, CMD, HEALTHCHECK, EXPOSE) include those of the stages it is built FROM, as
+    Docker's are."""
 
     def __init__(self, path):
         self.path = path
@@ -126,13 +128,35 @@ class Dockerfile:
                 self.stages.append((m.group(1), m.group(2)))
             self.instructions.append((len(self.stages) - 1, word, rest))
 
+    def stage(self, name):
+        """The index of the stage named `name` (FROM ... AS name), or None."""
+        return next((i for i, (_, n) in enumerate(self.stages) if n == name), None)
+
+    def lineage(self, stage):
+        """[stage, the stage it is built FROM, ...]: the stages whose settings it has."""
+        chain = [stage]
+        while True:
+            parent = self.stage(self.stages[chain[-1]][0])
+            if parent is None or parent in chain or parent >= chain[-1]:
+                return chain
+            chain.append(parent)
+
+    def base_image(self, stage):
+        """The image (not a stage) a stage is built on, through the stages it is FROM."""
+        return self.stages[self.lineage(stage)[-1]][0]
+
     def all(self, word, stage=None):
         return [text for s, w, text in self.instructions
                 if w == word and (stage is None or s == stage)]
 
     def last(self, word, stage=None):
-        found = self.all(word, stage)
-        return found[-1] if found else None
+        """The last `word` instruction of a stage or, failing that, of the stages it is built
+        FROM (None: of the whole file)."""
+        for s in [None] if stage is None else self.lineage(stage):
+            found = self.all(word, s)
+            if found:
+                return found[-1]
+        return None
 
     @property
     def final_stage(self):
@@ -146,9 +170,10 @@ class Dockerfile:
             return None
         return json.loads(text)
 
-    def healthcheck(self):
-        """(options {name: value}, command list) of the final stage's HEALTHCHECK CMD."""
-        text = self.last("HEALTHCHECK", self.final_stage)
+    def healthcheck(self, stage=None):
+        """(options {name: value}, command list) of a stage's HEALTHCHECK CMD (the final
+        stage's by default)."""
+        text = self.last("HEALTHCHECK", self.final_stage if stage is None else stage)
         if text is None:
             return None
         options = {}
@@ -164,43 +189,62 @@ class Dockerfile:
         return options, as_list if as_list is not None else ["/bin/sh", "-c", cmd]
 
     def env(self, stage=None):
-        """ENV of a stage as {name: value} ($NAME references left as they are)."""
+        """ENV of a stage, with the stages it is built FROM, as {name: value} ($NAME references
+        left as they are)."""
         stage = self.final_stage if stage is None else stage
         env = {}
-        for text in self.all("ENV", stage):
-            words = shlex.split(text)
-            if len(words) == 2 and "=" not in words[0]:
-                env[words[0]] = words[1]
-                continue
-            for w in words:
-                k, _, v = w.partition("=")
-                env[k] = v
+        for s in reversed(self.lineage(stage)):
+            for text in self.all("ENV", s):
+                words = shlex.split(text)
+                if len(words) == 2 and "=" not in words[0]:
+                    env[words[0]] = words[1]
+                    continue
+                for w in words:
+                    k, _, v = w.partition("=")
+                    env[k] = v
         return env
 
     def image_prefix(self):
-        """The PREFIX the build stage passes to deploy/docker/stage.sh."""
+        """The PREFIX the build stage passes to deploy/docker/stage.sh (the staging folder,
+        holding one folder per image)."""
         for _, word, text in self.instructions:
             m = re.search(r"deploy/docker/stage\.sh\s+(\S+)", text) if word == "RUN" else None
             if m:
                 return m.group(1)
         return None
 
-    def copies_from(self, stage_name):
-        """(source, destination) of the final stage's COPY --from=stage_name instructions."""
+    def copies_from(self, stage_name, stage=None):
+        """(source, destination) of a stage's (the final one's by default) COPY
+        --from=stage_name instructions, with those of the stages it is built FROM."""
+        stage = self.final_stage if stage is None else stage
         pairs = []
-        for text in self.all("COPY", self.final_stage):
-            words = shlex.split(text)
-            opts = [w for w in words if w.startswith("--")]
-            paths = [w for w in words if not w.startswith("--")]
-            if f"--from={stage_name}" in opts and len(paths) == 2:
-                pairs.append((paths[0], paths[1]))
+        for s in reversed(self.lineage(stage)):
+            for text in self.all("COPY", s):
+                words = shlex.split(text)
+                opts = [w for w in words if w.startswith("--")]
+                paths = [w for w in words if not w.startswith("--")]
+                if f"--from={stage_name}" in opts and len(paths) == 2:
+                    pairs.append((paths[0], paths[1]))
         return pairs
 
-    def exposed_ports(self):
+    def image_root(self, stage=None):
+        """(component, folder): the stage's copy of the build stage's PREFIX/component (what
+        stage.sh staged for that image), and where in the image it lies; None if none."""
+        prefix = self.image_prefix()
+        build = self.stages[0][1]
+        for source, dest in self.copies_from(build, stage):
+            rest = source[len(prefix):] if prefix and source.startswith(prefix + "/") else ""
+            if re.fullmatch(r"/[\w.-]+/?", rest):
+                return rest.strip("/"), dest.rstrip("/")
+        return None
+
+    def exposed_ports(self, stage=None):
         ports = set()
-        for text in self.all("EXPOSE", self.final_stage):
-            for w in text.split():
-                ports.add(int(w.split("/")[0]))
+        stage = self.final_stage if stage is None else stage
+        for s in self.lineage(stage):
+            for text in self.all("EXPOSE", s):
+                for w in text.split():
+                    ports.add(int(w.split("/")[0]))
         return ports
 
 

@@ -1,31 +1,35 @@
 #!/usr/bin/python3
-"""The container image's steps, without a Docker engine (the Dockerfile's build stage runs
-deploy/docker/stage.sh, its runtime stage apt-installs deploy/docker/runtime-packages.txt and
-copies what stage.sh staged):
+"""The container images' steps, without a Docker engine. The Dockerfile's build stage runs
+deploy/docker/stage.sh, which stages each image's folder (PREFIX/server, PREFIX/sim); its
+`server` and `sim` stages each apt-install their package list (deploy/docker/server-packages.txt,
+sim-packages.txt) and copy their folder:
 
-1. The Dockerfile, minimally linted: two Debian 12 stages, the build stage runs stage.sh, the
-   runtime stage installs the package list, a numeric non-root USER, EXPOSE of the server's
-   gRPC and metrics ports, a HEALTHCHECK with diffclone_client health on the port the server
-   serves, diffclone_server as the ENTRYPOINT, nothing the build needs left out by
+1. The Dockerfile, minimally linted: a Debian 12 build stage that runs stage.sh, and the two
+   image stages on debian:12-slim (the server the last, the default target), each installing
+   its package list and copying its staged folder, with a numeric non-root USER and its program
+   as the ENTRYPOINT; the server's EXPOSE of its gRPC and metrics ports, a HEALTHCHECK with
+   diffclone_client health on the port it serves; nothing the build needs left out by
    .dockerignore; that build context (the tree less .dockerignore) configures with CMake.
 2. stage.sh into a scratch prefix, with the build folder given (a no-op build when it is up to
-   date): the programs, the default model (the same bytes as models/pour.bin) and the scene;
-   no RPATH into the build or source tree; every program starts (--help).
-3. The server started as the image starts it (ENTRYPOINT + CMD, with the image's paths mapped
-   into the prefix and a free port), the HEALTHCHECK command run as the image runs it
+   date): each image's programs, the default model (the same bytes as models/pour.bin) in the
+   server's, the scene in the simulation's; no RPATH into the build or source tree; every
+   program starts (--help).
+3. The server started as its image starts it (ENTRYPOINT + CMD, with the image's paths mapped
+   into its staged folder and a free port), the HEALTHCHECK command run as the image runs it
    (SERVING for diffclone.v1.Policy, and for "" as the liveness probe asks), /metrics, the
-   compose file's evaluation job (diffclone_sim eval through the server, one short episode,
-   rendered and written to video), then SIGTERM: a drain and exit 0.
+   compose file's evaluation job as the sim image runs it (diffclone_sim eval through the
+   server, one short episode, rendered and written to video), then SIGTERM: a drain and exit 0.
 3b. TLS as the Kubernetes components deploy/k8s/tls and deploy/k8s/mtls run it (tls_step):
    a CA and certificates made with openssl (the server's named by the probes'
    --tls_server_name), the server started with the built Deployment's args, and each exec
    probe run as written: exit 0. A plaintext probe, one with a wrong --tls_server_name, and,
    against mutual TLS, one without a client certificate must fail; without its certificate
    the server must not start.
-4. Every shared library the programs link (ldd) or load at run time (LD_DEBUG=libs during
-   step 3: the renderer's EGL and Mesa's driver, FFmpeg, ...) belongs to a package in
-   runtime-packages.txt or in their dependencies (dpkg -S, and the Depends/Pre-Depends closure
-   from dpkg's database of this machine; any installed alternative of an OR dependency counts).
+4. Per image: every shared library its programs link (ldd) or load at run time (LD_DEBUG=libs
+   during step 3: the renderer's EGL and Mesa's driver, FFmpeg, ...) belongs to a package in
+   its list or in their dependencies (dpkg -S, and the Depends/Pre-Depends closure from dpkg's
+   database of this machine; any installed alternative of an OR dependency counts). The
+   server's list brings in none of the simulation's run-time (MuJoCo, video I/O, EGL, OSMesa).
 
     image_test.py SOURCE_DIR BUILD_DIR
 """
@@ -47,8 +51,14 @@ import yaml
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import deploy_common as dc  # noqa: E402
 
-PROGRAMS = ["diffclone_server", "diffclone_client", "diffclone_sim", "diffclone_robot",
-            "diffclone_loadgen"]
+# Each image (its Dockerfile stage, its stage.sh folder, its package list) and its programs; the
+# first is its ENTRYPOINT.
+IMAGES = {"server": ["diffclone_server", "diffclone_client", "diffclone_loadgen"],
+          "sim": ["diffclone_sim", "diffclone_robot"]}
+# Packages of the simulation's run-time that the server's image must not bring in: they are
+# what made the single image 1.12 GB (docs/deploy.md, "Image sizes").
+SIM_ONLY = ("libmujoco", "libopencv-videoio", "libavcodec", "libavformat", "libegl-mesa",
+            "libosmesa")
 errors = []
 
 
@@ -70,75 +80,93 @@ def runtime_packages(path):
     return pkgs
 
 
+def package_list(name):
+    return os.path.join("deploy", "docker", f"{name}-packages.txt")
+
+
 def lint_dockerfile(src, df, server_defaults):
-    check(len(df.stages) == 2, f"Dockerfile: expected 2 stages (build, runtime), got {df.stages}")
-    if len(df.stages) < 2:
+    """The staging PREFIX and {image: (stage index, folder in the image)}, or None."""
+    build_image, build_name = df.stages[0] if df.stages else (None, None)
+    if not check(build_image == "debian:12" and build_name, f"Dockerfile: the first stage "
+                 f"should be 'FROM debian:12 AS build', got {df.stages[:1]}"):
         return None
-    build_image, build_name = df.stages[0]
-    check(build_image == "debian:12" and build_name, f"Dockerfile: the build stage should be "
-          f"'FROM debian:12 AS build', got {df.stages[0]}")
-    check(df.stages[-1][0] == "debian:12-slim",
-          f"Dockerfile: the runtime stage should be FROM debian:12-slim, got {df.stages[-1]}")
     runs = " ".join(df.all("RUN", 0))
     check("scripts/install_deps.sh" in runs,
           "Dockerfile: the build stage should install with scripts/install_deps.sh, as CI does")
     prefix = df.image_prefix()
     check(prefix is not None and prefix.startswith("/"),
           "Dockerfile: the build stage should run deploy/docker/stage.sh /ABSOLUTE/PREFIX")
-    final = df.final_stage
-    final_copies = " ".join(df.all("COPY", final))
-    final_runs = " ".join(df.all("RUN", final))
-    check("deploy/docker/runtime-packages.txt" in final_copies
-          and "runtime-packages.txt" in final_runs and "--no-install-recommends" in final_runs,
-          "Dockerfile: the runtime stage should apt-get install --no-install-recommends the "
-          "packages of deploy/docker/runtime-packages.txt")
-    check(any(s == prefix for s, _ in df.copies_from(build_name)),
-          f"Dockerfile: the runtime stage should COPY --from={build_name} {prefix}")
-    user = df.last("USER", final)
-    uid = (user or "").split(":")[0]
-    check(uid.isdigit() and int(uid) != 0,
-          f"Dockerfile: USER should be a numeric non-root id (Kubernetes' runAsNonRoot), got {user}")
+    # `docker build -t diffclone:latest .` (docs, compose, Kubernetes) gives the server.
+    check(df.stages[-1][1] == "server", f"Dockerfile: the last stage, the default target, "
+          f"should be the server's ('AS server'), got {df.stages[-1]}")
+    images = {}
+    for name, programs in IMAGES.items():
+        stage = df.stage(name)
+        if not check(stage is not None, f"Dockerfile: no stage 'AS {name}'"):
+            continue
+        where = f"Dockerfile, stage {name}"
+        check(df.base_image(stage) == "debian:12-slim",
+              f"{where}: should be built on debian:12-slim, not {df.base_image(stage)}")
+        copies = " ".join(df.all("COPY", stage))
+        installs = " ".join(df.all("RUN", stage))
+        check(package_list(name) in copies and "packages.txt" in installs
+              and "--no-install-recommends" in installs, f"{where}: should apt-get install "
+              f"--no-install-recommends the packages of {package_list(name)}")
+        root = df.image_root(stage)
+        if not check(root is not None and root[0] == name, f"{where}: should COPY "
+                     f"--from={build_name} {prefix}/{name} (stage.sh's folder for it), got "
+                     f"{df.copies_from(build_name, stage)}"):
+            continue
+        user = df.last("USER", stage)
+        uid = (user or "").split(":")[0]
+        check(uid.isdigit() and int(uid) != 0, f"{where}: USER should be a numeric non-root id "
+              f"(Kubernetes' runAsNonRoot), got {user}")
+        entrypoint = df.exec_form(df.last("ENTRYPOINT", stage) or "")
+        check(entrypoint == [f"{root[1]}/bin/{programs[0]}"], f"{where}: ENTRYPOINT should be "
+              f"[\"{root[1]}/bin/{programs[0]}\"], got {entrypoint}")
+        images[name] = (stage, root[1])
+    if "server" not in images:
+        return None
 
-    entrypoint = df.exec_form(df.last("ENTRYPOINT", final) or "")
-    check(entrypoint == [f"{prefix}/bin/diffclone_server"],
-          f"Dockerfile: ENTRYPOINT should be [\"{prefix}/bin/diffclone_server\"], got {entrypoint}")
-    cmd = df.exec_form(df.last("CMD", final) or "[]") or []
+    stage, root = images["server"]
+    where = "Dockerfile, stage server"
+    cmd = df.exec_form(df.last("CMD", stage) or "[]") or []
     flags = dc.flags_of(cmd, server_defaults)
     for name, _ in flags:
-        check(name in server_defaults, f"Dockerfile: CMD flag --{name} is not diffclone_server's")
+        check(name in server_defaults, f"{where}: CMD flag --{name} is not diffclone_server's")
     port, metrics_port = dc.ports_of_service_args(flags, server_defaults)
     expected = {port} | ({metrics_port} if metrics_port > 0 else set())
-    check(df.exposed_ports() == expected,
-          f"Dockerfile: EXPOSE {sorted(df.exposed_ports())} should be the server's ports "
+    check(df.exposed_ports(stage) == expected,
+          f"{where}: EXPOSE {sorted(df.exposed_ports(stage))} should be the server's ports "
           f"{sorted(expected)} (--port, --metrics_port)")
-    hc = df.healthcheck()
-    check(hc is not None, "Dockerfile: no HEALTHCHECK")
+    hc = df.healthcheck(stage)
+    check(hc is not None, f"{where}: no HEALTHCHECK")
     if hc:
         options, command = hc
-        check(command[:2] == [f"{prefix}/bin/diffclone_client", "health"],
-              f"Dockerfile: HEALTHCHECK should run {prefix}/bin/diffclone_client health, "
+        check(command[:2] == [f"{root}/bin/diffclone_client", "health"],
+              f"{where}: HEALTHCHECK should run {root}/bin/diffclone_client health, "
               f"got {command}")
         target = dc.last_flag(dc.flags_of(command, {}), "target", "")
         check(target.endswith(f":{port}"),
-              f"Dockerfile: HEALTHCHECK --target {target} is not the served port {port}")
-        check("start-period" in options, "Dockerfile: HEALTHCHECK needs a --start-period "
+              f"{where}: HEALTHCHECK --target {target} is not the served port {port}")
+        check("start-period" in options, f"{where}: HEALTHCHECK needs a --start-period "
               "(warm-up takes seconds)")
         timeout = dc.parse_duration(options.get("timeout", "30s"))
         client_timeout = dc.parse_duration(dc.last_flag(dc.flags_of(command, {}), "timeout",
                                                         "30s"))
-        check(client_timeout < timeout, f"Dockerfile: the health command's --timeout "
+        check(client_timeout < timeout, f"{where}: the health command's --timeout "
               f"({client_timeout}s) should be below HEALTHCHECK's --timeout ({timeout}s)")
-    volumes = " ".join(df.all("VOLUME", final))
-    check("/models" in volumes, "Dockerfile: no VOLUME /models")
-    check(any(dst.startswith("/models/") for _, dst in df.copies_from(build_name)),
-          "Dockerfile: the default model should be copied into /models")
+    volumes = " ".join(df.all("VOLUME", stage))
+    check("/models" in volumes, f"{where}: no VOLUME /models")
+    check(any(dst.startswith("/models/") for _, dst in df.copies_from(build_name, stage)),
+          f"{where}: the default model should be copied into /models")
     for needed in ["CMakeLists.txt", "cmake/install.cmake", "models/pour.bin",
                    "sim_client/assets/pour.xml", "scripts/install_deps.sh",
-                   "deploy/docker/stage.sh", "deploy/docker/runtime-packages.txt",
-                   "server/diffclone_server.cc", "tests/CMakeLists.txt"]:
+                   "deploy/docker/stage.sh", "server/diffclone_server.cc",
+                   "tests/CMakeLists.txt"] + [package_list(n) for n in IMAGES]:
         check(not dc.dockerignore_excludes(src, needed),
               f".dockerignore leaves {needed} out of the build context")
-    return prefix
+    return prefix, images
 
 
 class PathMap:
@@ -429,6 +457,67 @@ def tls_step(src, server_binary, to_local, work, env, cwd):
                 server.wait()
 
 
+class Image:
+    """One image as this test runs it: its Dockerfile stage's paths mapped into its staged
+    folder, its environment (with LD_DEBUG tracing into its own folder) and working folder."""
+
+    def __init__(self, name, df, stage, root, prefix, stage_dir, work):
+        self.name, self.stage = name, stage
+        self.staged = os.path.join(stage_dir, name)
+        pairs = [(root, self.staged)]
+        for source, dest in df.copies_from(df.stages[0][1], stage):
+            mine = f"{prefix}/{name}/"
+            if source.startswith(mine):
+                pairs.append((dest, os.path.join(self.staged, source[len(mine):])))
+        self.home = os.path.join(work, f"workdir-{name}")
+        os.makedirs(self.home)
+        pairs.append((df.last("WORKDIR", stage) or "/", self.home))
+        self.to_local = PathMap(pairs)
+        self.env = dict(os.environ)
+        for key, value in df.env(stage).items():
+            if key == "PATH":
+                value = value.replace("$PATH", os.environ.get("PATH", ""))
+                value = ":".join(self.to_local(p) for p in value.split(":"))
+            self.env[key] = value
+        self.ld_debug = os.path.join(work, f"ld_debug-{name}")
+        os.makedirs(self.ld_debug)
+        self.traced = dict(self.env, LD_DEBUG="libs",
+                           LD_DEBUG_OUTPUT=os.path.join(self.ld_debug, "trace"))
+        self.bins = {p: os.path.join(self.staged, "bin", p) for p in IMAGES[name]}
+
+
+def check_libraries(src, image):
+    """Step 4 for one image: what its programs link and loaded, from its package list."""
+    roots = runtime_packages(os.path.join(src, package_list(image.name)))
+    closure, not_installed = package_closure(roots)
+    check(not not_installed, f"{package_list(image.name)} names packages not installed here "
+          f"(scripts/install_deps.sh, or a wrong name): {not_installed}")
+    libs = set()
+    for p, path in image.bins.items():
+        found, missing = ldd_paths(path)
+        check(not missing, f"{image.name}: bin/{p}: {missing}")
+        libs |= found
+    loaded = loaded_by_ld_debug(image.ld_debug)
+    libs |= loaded
+    libs = {x for x in libs if not x.startswith(image.staged)}
+    owned = owners(sorted(libs))
+    failed = len(errors)
+    for lib in sorted(libs):
+        pkgs = owned.get(lib)
+        if not check(pkgs is not None, f"{image.name}: {lib}: no Debian package owns it"):
+            continue
+        check(any(p in closure for p in pkgs), f"{image.name}: {lib} is from {', '.join(pkgs)}, "
+              f"which {package_list(image.name)} does not bring in")
+    if image.name == "server":
+        heavy = sorted(p for p in closure if p.startswith(SIM_ONLY))
+        check(not heavy, f"{package_list('server')} brings in the simulation's run-time: {heavy}")
+    if len(errors) == failed:
+        log(f"{image.name}: {len(libs)} libraries ({len(loaded)} loaded at run time) from "
+            f"{len({p for v in owned.values() for p in v})} packages, all in the closure of "
+            f"{package_list(image.name)} ({len(closure)} packages)")
+    return loaded
+
+
 def main():
     src, build = (os.path.abspath(a) for a in sys.argv[1:3])
     started = time.time()
@@ -437,9 +526,10 @@ def main():
     try:
         df = dc.Dockerfile(os.path.join(src, "Dockerfile"))
         server_defaults = dc.helpfull(os.path.join(build, "server", "diffclone_server"))
-        prefix = lint_dockerfile(src, df, server_defaults)
-        if errors or prefix is None:
+        linted = lint_dockerfile(src, df, server_defaults)
+        if errors or linted is None:
             return 1
+        prefix, stages = linted
 
         # The build context Docker sends (the tree less .dockerignore) configures on its own.
         context = os.path.join(work, "context")
@@ -462,59 +552,53 @@ def main():
         if not check(proc.returncode == 0, "stage.sh failed:\n" + proc.stdout[-3000:]
                      + proc.stderr[-3000:]):
             return 1
-        bins = {p: os.path.join(stage, "bin", p) for p in PROGRAMS}
-        for p, path in bins.items():
-            check(os.access(path, os.X_OK), f"stage.sh staged no bin/{p}")
-        model = os.path.join(stage, "share", "diffclone", "models", "pour.bin")
-        scene = os.path.join(stage, "share", "diffclone", "sim", "pour.xml")
+        check(sorted(os.listdir(stage)) == sorted(IMAGES), f"stage.sh staged "
+              f"{sorted(os.listdir(stage))}, not one folder per image {sorted(IMAGES)}")
+        images = {n: Image(n, df, st, root, prefix, stage, work)
+                  for n, (st, root) in stages.items()}
+        for image in images.values():
+            for p, path in image.bins.items():
+                check(os.access(path, os.X_OK), f"stage.sh staged no {image.name}/bin/{p}")
+            # Each image holds its own programs only: the server's none of the simulation's.
+            staged = sorted(os.listdir(os.path.join(image.staged, "bin")))
+            check(staged == sorted(image.bins), f"stage.sh staged {image.name}/bin/{staged}, "
+                  f"not {sorted(image.bins)}")
+        model = os.path.join(stage, "server", "share", "diffclone", "models", "pour.bin")
+        scene = os.path.join(stage, "sim", "share", "diffclone", "sim", "pour.xml")
         check(os.path.exists(model) and open(model, "rb").read()
               == open(os.path.join(src, "models", "pour.bin"), "rb").read(),
-              "stage.sh: share/diffclone/models/pour.bin is not models/pour.bin")
-        check(os.path.exists(scene), "stage.sh staged no share/diffclone/sim/pour.xml")
-        if errors:
+              "stage.sh: server/share/diffclone/models/pour.bin is not models/pour.bin")
+        check(os.path.exists(scene), "stage.sh staged no sim/share/diffclone/sim/pour.xml")
+        if errors or set(images) != set(IMAGES):
             return 1
-        for p, path in bins.items():
-            dyn = subprocess.run(["readelf", "-d", path], capture_output=True, text=True).stdout
-            for line in dyn.splitlines():
-                if "RPATH" in line or "RUNPATH" in line:
-                    check(src not in line and build not in line,
-                          f"bin/{p} keeps a build-tree RPATH: {line.strip()}")
-            h = subprocess.run([path, "--help"], capture_output=True, text=True, timeout=60)
-            out = h.stdout + h.stderr
-            # absl's --help exits 1; diffclone_loadgen has ghz's own help and exits 0.
-            check(h.returncode in (0, 1) and p in out and "--" in out
-                  and "error while loading shared libraries" not in out,
-                  f"bin/{p} --help: exit {h.returncode}: {out[-500:]}")
+        for image in images.values():
+            for p, path in image.bins.items():
+                dyn = subprocess.run(["readelf", "-d", path], capture_output=True,
+                                     text=True).stdout
+                for line in dyn.splitlines():
+                    if "RPATH" in line or "RUNPATH" in line:
+                        check(src not in line and build not in line,
+                              f"bin/{p} keeps a build-tree RPATH: {line.strip()}")
+                h = subprocess.run([path, "--help"], capture_output=True, text=True, timeout=60,
+                                   env=image.env)
+                out = h.stdout + h.stderr
+                # absl's --help exits 1; diffclone_loadgen has ghz's own help and exits 0.
+                check(h.returncode in (0, 1) and p in out and "--" in out
+                      and "error while loading shared libraries" not in out,
+                      f"bin/{p} --help: exit {h.returncode}: {out[-500:]}")
 
-        # 3. The server as the image runs it.
-        image_paths = [(prefix, stage)]
-        for source, dest in df.copies_from(df.stages[0][1]):
-            if source.startswith(prefix + "/"):
-                image_paths.append((dest, stage + source[len(prefix):]))
-        workdir = df.last("WORKDIR", df.final_stage) or "/"
-        home = os.path.join(work, "workdir")
-        os.makedirs(home)
-        image_paths.append((workdir, home))
-        to_local = PathMap(image_paths)
-        env = dict(os.environ)
-        for key, value in df.env().items():
-            if key == "PATH":
-                value = value.replace("$PATH", os.environ.get("PATH", ""))
-                value = ":".join(to_local(p) for p in value.split(":"))
-            env[key] = value
-        ld_debug = os.path.join(work, "ld_debug")
-        os.makedirs(ld_debug)
-        traced = dict(env, LD_DEBUG="libs", LD_DEBUG_OUTPUT=os.path.join(ld_debug, "trace"))
-        entrypoint = df.exec_form(df.last("ENTRYPOINT", df.final_stage))
-        cmd = df.exec_form(df.last("CMD", df.final_stage)) or []
+        # 3. The server as its image runs it.
+        srv, sim = images["server"], images["sim"]
+        entrypoint = df.exec_form(df.last("ENTRYPOINT", srv.stage))
+        cmd = df.exec_form(df.last("CMD", srv.stage)) or []
         image_port, _ = dc.ports_of_service_args(dc.flags_of(cmd, server_defaults),
                                                  server_defaults)
-        argv = [to_local(a) for a in entrypoint + cmd] + ["--host=127.0.0.1", "--port=0",
-                                                          "--metrics_port=0"]
+        argv = [srv.to_local(a) for a in entrypoint + cmd] + ["--host=127.0.0.1", "--port=0",
+                                                              "--metrics_port=0"]
         log("server: " + " ".join(argv))
         server_log = os.path.join(work, "server.log")
-        server = subprocess.Popen(argv, cwd=home, env=traced, stdout=open(server_log, "w"),
-                                  stderr=subprocess.STDOUT)
+        server = subprocess.Popen(argv, cwd=srv.home, env=srv.traced,
+                                  stdout=open(server_log, "w"), stderr=subprocess.STDOUT)
         m = wait_for_line(server_log, r"on 127\.0\.0\.1:(\d+), metrics on :(\d+)", server, 120)
         if not check(m is not None, "the staged server did not start:\n"
                      + open(server_log).read()[-3000:]):
@@ -523,12 +607,12 @@ def main():
         check(port != image_port, "the server ignored the test's --port=0 after CMD's --port")
         log(f"server: serving on {port}, metrics on {metrics_port}")
 
-        _, health = df.healthcheck()
-        health = [to_local(a).replace(f"localhost:{image_port}", f"localhost:{port}")
+        _, health = df.healthcheck(srv.stage)
+        health = [srv.to_local(a).replace(f"localhost:{image_port}", f"localhost:{port}")
                   for a in health]
         for extra in ([], ["--service="]):
-            h = subprocess.run(health + extra, cwd=home, env=traced, capture_output=True,
-                               text=True, timeout=30)
+            h = subprocess.run(health + extra, cwd=srv.home, env=srv.traced,
+                               capture_output=True, text=True, timeout=30)
             check(h.returncode == 0 and h.stdout.strip() == "SERVING",
                   f"HEALTHCHECK {' '.join(health + extra)}: exit {h.returncode}, "
                   f"{h.stdout.strip()} {h.stderr.strip()}")
@@ -537,25 +621,30 @@ def main():
         check(re.search(r"^diffclone_ready(\{[^}]*\})? 1(\.0)?\s*$", metrics, re.M),
               "/metrics has no diffclone_ready 1")
 
-        # The compose file's evaluation job against it, one short episode.
+        # The compose file's evaluation job against it, one short episode, as the sim image
+        # (the stage compose builds it from) runs it.
         compose = yaml.safe_load(open(os.path.join(src, "deploy", "compose.yaml")))
         job = compose["services"]["eval"]
+        job_image = images.get((job.get("build") or {}).get("target"))
+        if not check(job_image is sim, f"compose's eval job should be built from the "
+                     f"Dockerfile's sim stage, not {job.get('build')}"):
+            return 1
         compose_port = None
         for n, v in dc.flags_of(job["command"], {}):
             if n == "server":
                 compose_port = v
-        eval_argv = [to_local(a) for a in job["entrypoint"] + job["command"]]
+        eval_argv = [sim.to_local(a) for a in job["entrypoint"] + job["command"]]
         eval_argv = [a.replace(compose_port, f"127.0.0.1:{port}") if a == compose_port else a
                      for a in eval_argv] + ["--episodes=1", "--horizon=40"]
         log("eval: " + " ".join(eval_argv))
         t = time.time()
-        e = subprocess.run(eval_argv, cwd=home, env=traced, capture_output=True, text=True,
-                           timeout=300)
+        e = subprocess.run(eval_argv, cwd=sim.home, env=sim.traced, capture_output=True,
+                           text=True, timeout=300)
         log(f"eval: exit {e.returncode} in {time.time() - t:.1f} s")
         check(e.returncode == 0, f"compose's eval job failed: {e.stdout[-2000:]}"
               f"{e.stderr[-2000:]}")
         for flag in ("json", "video"):
-            out = to_local(dc.last_flag(dc.flags_of(job["command"], {}), flag, ""))
+            out = sim.to_local(dc.last_flag(dc.flags_of(job["command"], {}), flag, ""))
             check(out and os.path.getsize(out) > 0, f"the eval job wrote no --{flag} ({out})")
 
         server.send_signal(signal.SIGTERM)
@@ -569,34 +658,14 @@ def main():
         server = None
 
         # 3b. The TLS components' server and exec probes.
-        tls_step(src, to_local(entrypoint[0]), to_local, work, traced, home)
+        tls_step(src, srv.to_local(entrypoint[0]), srv.to_local, work, srv.traced, srv.home)
 
-        # 4. Every library, linked or loaded, from the runtime packages.
-        roots = runtime_packages(os.path.join(src, "deploy", "docker", "runtime-packages.txt"))
-        closure, not_installed = package_closure(roots)
-        check(not not_installed, f"runtime-packages.txt names packages not installed here "
-              f"(scripts/install_deps.sh, or a wrong name): {not_installed}")
-        libs = set()
-        for p, path in bins.items():
-            found, missing = ldd_paths(path)
-            check(not missing, f"bin/{p}: {missing}")
-            libs |= found
-        loaded = loaded_by_ld_debug(ld_debug)
-        check(any("libEGL" in x or "libOSMesa" in x for x in loaded),
-              "LD_DEBUG saw no renderer library load: did the evaluation render?")
-        libs |= loaded
-        libs = {x for x in libs if not x.startswith(stage)}
-        owned = owners(sorted(libs))
-        for lib in sorted(libs):
-            pkgs = owned.get(lib)
-            if not check(pkgs is not None, f"{lib}: no Debian package owns it"):
-                continue
-            check(any(p in closure for p in pkgs),
-                  f"{lib} is from {', '.join(pkgs)}, which runtime-packages.txt does not bring in")
-        log(f"{len(libs)} libraries ({len(loaded)} loaded at run time) from "
-            f"{len({p for v in owned.values() for p in v})} packages, all in the closure of "
-            f"runtime-packages.txt ({len(closure)} packages)" if not errors else
-            f"{len(libs)} libraries checked")
+        # 4. Every library, linked or loaded, from its image's package list.
+        for image in images.values():
+            loaded = check_libraries(src, image)
+            if image is sim:
+                check(any("libEGL" in x or "libOSMesa" in x for x in loaded),
+                      "LD_DEBUG saw no renderer library load: did the evaluation render?")
     finally:
         if server is not None:
             server.kill()

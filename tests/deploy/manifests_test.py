@@ -121,6 +121,16 @@ def sleep_seconds(container):
     return 0.0
 
 
+def image_stage(df, name):
+    """(stage index, stage name, folder in the image) of the Dockerfile stage that copies
+    stage.sh's folder for the image `name` (server, sim); (None, None, "") if none does."""
+    for i, (_, stage_name) in enumerate(df.stages):
+        root = df.image_root(i)
+        if root and root[0] == name:
+            return i, stage_name, root[1]
+    return None, None, ""
+
+
 def check_all(m, programs):
     errors = []
 
@@ -180,15 +190,23 @@ def check_all(m, programs):
                   f"{where}: {d.get('kind')} names a namespace")
         check_k8s([(where, d) for d in built], comp, m, programs, check, kust)
 
-    # The Dockerfile: EXPOSE and HEALTHCHECK on the ports the image's CMD serves.
+    # The Dockerfile: the server's image is the default target (the last stage), with EXPOSE
+    # and HEALTHCHECK on the ports its CMD serves; the simulation's is a stage of its own.
     df = m["dockerfile"]
-    cmd = df.exec_form(df.last("CMD", df.final_stage) or "[]") or []
+    srv_stage, srv_name, _ = image_stage(df, "server")
+    sim_stage, sim_name, sim_root = image_stage(df, "sim")
+    if not check(srv_stage is not None and sim_stage is not None, "Dockerfile: needs a stage "
+                 "that copies stage.sh's server folder and one that copies its sim folder"):
+        return errors
+    check(srv_stage == df.final_stage, f"Dockerfile: the server's stage {srv_name} should be "
+          "the last, so that `docker build -t diffclone:latest .` builds the server")
+    cmd = df.exec_form(df.last("CMD", srv_stage) or "[]") or []
     img_port, img_metrics = dc.ports_of_service_args(dc.flags_of(cmd, server_flags),
                                                      server_flags)
-    check(df.exposed_ports() == {img_port, img_metrics}, f"Dockerfile: EXPOSE "
-          f"{sorted(df.exposed_ports())} is not --port {img_port} and --metrics_port "
+    check(df.exposed_ports(srv_stage) == {img_port, img_metrics}, f"Dockerfile: EXPOSE "
+          f"{sorted(df.exposed_ports(srv_stage))} is not --port {img_port} and --metrics_port "
           f"{img_metrics}")
-    hc = df.healthcheck()
+    hc = df.healthcheck(srv_stage)
     if check(hc is not None, "Dockerfile: no HEALTHCHECK"):
         hc_flags = dc.flags_of(hc[1], client_flags)
         for flag, _ in hc_flags:
@@ -211,6 +229,17 @@ def check_all(m, programs):
                  "deploy/compose.yaml: needs services server, eval and prometheus"):
         return errors
     srv = services["server"]
+    # Each service runs its own image: the server the server's stage, the evaluation job the
+    # simulation's, under two names (one name for both would make each build overwrite the
+    # other's image).
+    job = services["eval"]
+    for service, stage_name in (("server", srv_name), ("eval", sim_name)):
+        target = (services[service].get("build") or {}).get("target")
+        check(target == stage_name, f"compose.yaml: {service} should be built from the "
+              f"Dockerfile's stage {stage_name}, not {target}")
+    check(srv.get("image") and job.get("image") and srv.get("image") != job.get("image"),
+          f"compose.yaml: server and eval should name two images, not {srv.get('image')} and "
+          f"{job.get('image')}")
     srv_cmd = srv.get("command", cmd)
     srv_flags = dc.flags_of(srv_cmd, server_flags)
     for flag, _ in srv_flags:
@@ -227,8 +256,7 @@ def check_all(m, programs):
           f"compose.yaml: stop_grace_period should exceed the server's --grace_period {c_grace:g} s")
     check("healthcheck" not in srv or not srv["healthcheck"].get("disable"),
           "compose.yaml: the server should keep the image's HEALTHCHECK")
-    job = services["eval"]
-    prefix = df.image_prefix() or ""
+    prefix = sim_root
     check(job.get("entrypoint") == [f"{prefix}/bin/diffclone_sim"],
           f"compose.yaml: eval's entrypoint should be {prefix}/bin/diffclone_sim")
     job_cmd = [str(x) for x in job.get("command", [])]
@@ -376,7 +404,7 @@ def check_k8s(docs, component, m, programs, check, kust):
                            for vm in init.get("volumeMounts", [])}
             if mounts[mount] in init_mounts.values() and os.path.basename(w) in " ".join(cmd):
                 seeded = True
-                prefix = m["dockerfile"].image_prefix() or ""
+                prefix = image_stage(m["dockerfile"], "server")[2]
                 for word in cmd:
                     if word.startswith(prefix + "/share/"):
                         dest = os.path.dirname(word[len(prefix) + 1:])
@@ -390,14 +418,19 @@ def check_k8s(docs, component, m, programs, check, kust):
             check(v["secret"].get("optional") is True, f"{dep_file}: Secret volume {v['name']} "
                   "should be optional (TLS and tokens are opt-in)")
 
-    # The pods run as the image's user; the images are the kustomization's.
-    uid = (m["dockerfile"].last("USER", m["dockerfile"].final_stage) or "").split(":")[0]
+    # The pods run as the image's user; the images are the kustomization's, and the server's
+    # image (compose's server image: the init container copies the model out of it too).
+    srv_stage = image_stage(m["dockerfile"], "server")[0]
+    uid = (m["dockerfile"].last("USER", srv_stage) or "").split(":")[0]
     check(str(pod_spec.get("securityContext", {}).get("runAsUser")) == uid,
           f"{dep_file}: runAsUser should be the image's USER {uid}")
     image_names = {i["name"] for i in kust.get("images", [])}
+    server_image = str(m["compose"].get("services", {}).get("server", {}).get("image", ""))
     for c in containers + pod_spec.get("initContainers", []):
         check(c["image"].split(":")[0] in image_names, f"{dep_file}: {c['name']}'s image "
               f"{c['image']} is not in kustomization.yaml's images")
+        check(c["image"].split(":")[0] == server_image.split(":")[0], f"{dep_file}: "
+              f"{c['name']}'s image {c['image']} is not the server's image {server_image}")
 
     # Prometheus' annotations name the metrics port.
     annotations = pod["metadata"].get("annotations", {})
@@ -464,7 +497,7 @@ def check_tls(dep_file, pod_spec, server, flags, port, headless, m, client_flags
     health, over TLS to localhost. Every file the server and the probes read lies in one
     Secret volume, a required one, whose keys docs/deploy.md's `kubectl create secret` makes.
     The name of that volume (exempt from "Secret volumes are optional")."""
-    prefix = m["dockerfile"].image_prefix() or ""
+    prefix = image_stage(m["dockerfile"], "server")[2]
     volumes = {v["name"]: v for v in pod_spec.get("volumes", [])}
     mounts = {vm["mountPath"].rstrip("/"): vm["name"] for vm in server.get("volumeMounts", [])}
     check(dc.last_flag(flags, "tls_key"), f"{dep_file}: --tls_cert without --tls_key")
@@ -625,6 +658,17 @@ def mutations():
          .update(targets=["server:9100"])),
         ("EXPOSE", lambda m: m["dockerfile"].instructions.append(
             (m["dockerfile"].final_stage, "EXPOSE", "8080"))),
+        ("server not the default target", lambda m: (
+            m["dockerfile"].stages.append(("debian:12-slim", "debug")),
+            m["dockerfile"].instructions.append((m["dockerfile"].final_stage, "FROM",
+                                                 "debian:12-slim AS debug")))),
+        ("compose eval from the server's stage", lambda m: m["compose"]["services"]["eval"]
+         ["build"].update(target="server")),
+        ("compose one image name", lambda m: m["compose"]["services"]["eval"].update(
+            image=m["compose"]["services"]["server"]["image"])),
+        ("k8s simulation image", lambda m: (
+            server(m)[1].update(image="diffclone-sim:latest"),
+            m["k8s"]["kustomization.yaml"][0]["images"].append({"name": "diffclone-sim"}))),
         ("HEALTHCHECK port", lambda m: m["dockerfile"].instructions.append(
             (m["dockerfile"].final_stage, "HEALTHCHECK",
              'CMD ["/opt/diffclone/bin/diffclone_client", "health", "--target", '
