@@ -15,6 +15,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "common/image_limits.h"
 #include "model/model_config.h"
 
 namespace diffclone {
@@ -43,11 +44,6 @@ struct RgbImageView {
   int row_bytes() const { return stride > 0 ? stride : width * 3; }
   const uint8_t* row(int y) const { return data + static_cast<int64_t>(y) * row_bytes(); }
 };
-
-// Largest image DecodeImage accepts by default (width * height).
-inline constexpr int64_t kDefaultMaxImagePixels = int64_t{64} * 1024 * 1024;
-// Largest side any function here accepts.
-inline constexpr int kMaxImageSide = 1 << 15;
 
 // Width and height read from a JPEG or PNG header without decoding the pixels.
 struct ImageHeader {

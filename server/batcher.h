@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "absl/status/status.h"
+#include "common/image_limits.h"
 #include "model/policy.h"
 #include "server/inference_request.h"
 #include "server/server_metrics.h"
@@ -24,8 +25,8 @@ namespace diffclone::server {
 struct BatcherOptions {
   int max_batch_size = 16;  // Samples (rows) per batch.
   std::chrono::microseconds max_queue_delay{2000};
-  int max_queue = 256;  // Requests waiting; more are refused at once.
-  int64_t max_image_pixels = int64_t{4096} * 4096;
+  int max_queue = 256;                                // Requests waiting; more are refused at once.
+  int64_t max_image_pixels = kDefaultMaxImagePixels;  // RequestLimits' (the server copies it).
 };
 
 class ModelBatcher {

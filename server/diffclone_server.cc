@@ -14,6 +14,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/time.h"
+#include "common/image_limits.h"
 #include "model/preprocess.h"
 #include "server/policy_server.h"
 
@@ -53,11 +54,12 @@ ABSL_FLAG(absl::Duration, max_connection_age_grace, absl::InfiniteDuration(),
 ABSL_FLAG(int, max_message_bytes, 16 << 20,
           "Largest request or response message (bytes). Raw 1080p RGB8 frames need 6.3 MB.");
 ABSL_FLAG(int, max_samples, 64, "Largest num_samples per request.");
-ABSL_FLAG(int64_t, max_image_pixels, int64_t{4096} * 4096,
+ABSL_FLAG(int64_t, max_image_pixels, diffclone::kDefaultMaxImagePixels,
           "Largest image accepted (width * height, raw or encoded).");
-ABSL_FLAG(int, max_image_width, 4096,
+ABSL_FLAG(int, max_image_width, diffclone::kDefaultMaxImageSide,
           "Widest image accepted, in pixels (raw, or a JPEG/PNG's header, read before decoding).");
-ABSL_FLAG(int, max_image_height, 4096, "Tallest image accepted, in pixels (as --max_image_width).");
+ABSL_FLAG(int, max_image_height, diffclone::kDefaultMaxImageSide,
+          "Tallest image accepted, in pixels (as --max_image_width).");
 ABSL_FLAG(int, max_steps, 0,
           "Most denoising steps (num_inference_steps) per request, a model's default included "
           "when a request sets none; 0: each model's num_train_timesteps.");

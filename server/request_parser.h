@@ -8,6 +8,7 @@
 #include <memory>
 
 #include "absl/status/statusor.h"
+#include "common/image_limits.h"
 #include "diffclone/v1/policy.pb.h"
 #include "server/inference_request.h"
 #include "server/model_registry.h"
@@ -17,10 +18,10 @@ namespace diffclone::server {
 // What one request (and one client) may ask of the server (docs/api.md, "Limits"). Each has
 // a diffclone_server flag of the same name.
 struct RequestLimits {
-  int max_samples = 64;                             // num_samples per request.
-  int64_t max_image_pixels = int64_t{4096} * 4096;  // width * height of any image.
-  int max_image_width = 4096;                       // Of any image, raw or encoded (header).
-  int max_image_height = 4096;
+  int max_samples = 64;                               // num_samples per request.
+  int64_t max_image_pixels = kDefaultMaxImagePixels;  // width * height of any image.
+  int max_image_width = kDefaultMaxImageSide;         // Of any image, raw or encoded (header).
+  int max_image_height = kDefaultMaxImageSide;
   // num_inference_steps per request, the model's default included when the request sets
   // none; 0: each model's num_train_timesteps (which bounds it anyway).
   int max_steps = 0;

@@ -16,11 +16,11 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "common/image_limits.h"
 
 namespace diffclone::camera {
 
-// Largest side accepted anywhere here (as the model's preprocessing).
-inline constexpr int kMaxImageSide = 1 << 15;
+// Sides are checked against kMaxImageSide (common/image_limits.h), as the model's are.
 
 // A borrowed RGB8 image: rgb.size() == width * height * 3.
 struct RgbView {
