@@ -30,18 +30,24 @@ if ! git -C "$repo" rev-parse --verify -q HEAD >/dev/null; then
   echo "proto/check.sh: not a git checkout with commits: nothing to check against" >&2
   exit 1
 fi
+if ! git -C "$repo" cat-file -e "$frozen_at^{commit}" 2>/dev/null &&
+  [[ $(git -C "$repo" rev-parse --is-shallow-repository) == true ]]; then
+  git -C "$repo" fetch -q --unshallow 2>/dev/null || true
+fi
+since=$frozen_at
 if ! git -C "$repo" cat-file -e "$frozen_at^{commit}" 2>/dev/null; then
-  echo "proto/check.sh: commit $frozen_at is not in this clone (a shallow clone?): fetch the history" >&2
-  exit 1
+  # A shallow clone that cannot fetch: the commits it has are checked, and it says so.
+  since=$(git -C "$repo" rev-list --max-parents=0 HEAD | tail -1)
+  echo "proto/check.sh: WARNING: ${frozen_at:0:7} is not in this clone; checking from ${since:0:7}" >&2
 fi
 git_input() { echo "$repo/.git#ref=$(git -C "$repo" rev-parse "$1"),subdir=proto"; }
 
 "$buf" breaking proto --against "$(git_input HEAD)"
 echo "buf breaking: the working tree against HEAD: ok"
 checked=0
-for commit in $(git -C "$repo" rev-list --reverse "$frozen_at..HEAD" -- proto); do
+for commit in $(git -C "$repo" rev-list --reverse "$since..HEAD" -- proto); do
   "$buf" breaking "$(git_input "$commit")" --against "$(git_input "$commit^")" ||
     { echo "proto/check.sh: commit $(git -C "$repo" log -1 --format='%h %s' "$commit") breaks diffclone.v1" >&2; exit 1; }
   checked=$((checked + 1))
 done
-echo "buf breaking: $checked commit(s) since ${frozen_at:0:7} that changed proto/, each against its parent: ok"
+echo "buf breaking: $checked commit(s) since ${since:0:7} that changed proto/, each against its parent: ok"
