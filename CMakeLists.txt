@@ -43,10 +43,11 @@ if(DIFFCLONE_WITH_DNNL)
   endif()
 endif()
 
-# The network side: gRPC 1.51 + Protobuf 3.21 (CMake configs from Debian), cpp-httplib for
-# the metrics endpoint (pkg-config only).
+# The network side: gRPC 1.51 + Protobuf 3.21 (CMake configs from Debian), prometheus-cpp 1.0
+# for the metrics, cpp-httplib for their endpoint (pkg-config only).
 find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
+find_package(prometheus-cpp CONFIG REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 

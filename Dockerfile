@@ -33,12 +33,8 @@ WORKDIR /var/lib/diffclone
 # /opt/diffclone/share/diffclone/sim/pour.xml` (compose.yaml's eval job), and diffclone_robot.
 # It renders on Mesa's software EGL, so it needs no GPU.
 FROM runtime AS sim
-COPY deploy/docker/sim-packages.txt /tmp/packages.txt
-# apt-get clean: a base image without Docker's apt hook (docker-clean) keeps the .deb files.
-RUN apt-get update \
-    && sed 's/#.*//' /tmp/packages.txt \
-       | DEBIAN_FRONTEND=noninteractive xargs apt-get install -y --no-install-recommends \
-    && apt-get clean && rm -rf /var/lib/apt/lists/* /tmp/packages.txt
+COPY deploy/docker/apt-install.sh deploy/docker/sim-packages.txt /tmp/
+RUN sh /tmp/apt-install.sh /tmp/sim-packages.txt && rm /tmp/apt-install.sh /tmp/sim-packages.txt
 COPY --from=build /opt/stage/sim /opt/diffclone
 ENV PATH=/opt/diffclone/bin:$PATH
 USER 10001:10001
@@ -46,11 +42,9 @@ ENTRYPOINT ["/opt/diffclone/bin/diffclone_sim"]
 
 # The policy server, the default target.
 FROM runtime AS server
-COPY deploy/docker/server-packages.txt /tmp/packages.txt
-RUN apt-get update \
-    && sed 's/#.*//' /tmp/packages.txt \
-       | DEBIAN_FRONTEND=noninteractive xargs apt-get install -y --no-install-recommends \
-    && apt-get clean && rm -rf /var/lib/apt/lists/* /tmp/packages.txt
+COPY deploy/docker/apt-install.sh deploy/docker/server-packages.txt /tmp/
+RUN sh /tmp/apt-install.sh /tmp/server-packages.txt \
+    && rm /tmp/apt-install.sh /tmp/server-packages.txt
 COPY --from=build /opt/stage/server /opt/diffclone
 # The default model, in the models volume: a fresh named volume starts with it.
 COPY --from=build /opt/stage/server/share/diffclone/models/pour.bin /models/pour.bin

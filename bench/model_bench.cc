@@ -1,5 +1,7 @@
 // model_bench: the inference core's speed on a weights file (scripts/bench.sh runs it next to
-// PyTorch on the same weights and prints both with the ratios). Prints figures, asserts nothing.
+// PyTorch on the same weights and prints both with the ratios), and DecodeImage on given JPEG
+// and PNG files (--decode_images, no weights needed with --only decode). Prints figures, asserts
+// nothing.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -17,14 +19,19 @@
 #include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
+#include "common/file.h"
 #include "model/noise.h"
 #include "model/parallel.h"
 #include "model/policy.h"
+#include "model/preprocess.h"
 
 ABSL_FLAG(std::string, weights, "", "Weights file (.bin) to measure.");
 ABSL_FLAG(double, min_seconds, 1.0, "Minimum time spent on each measurement.");
 ABSL_FLAG(int, min_iters, 3, "Minimum repetitions of each measurement.");
-ABSL_FLAG(std::string, only, "", "Comma-separated subset: encoder,unet,chunk (default all).");
+ABSL_FLAG(std::string, only, "",
+          "Comma-separated subset: encoder,unet,chunk,decode (default all).");
+ABSL_FLAG(std::string, decode_images, "",
+          "Comma-separated JPEG/PNG files to time DecodeImage on (the decode rows).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of a table.");
 ABSL_FLAG(int, threads, 0,
           "Threads for the encoder rows and the U-Net/chunk maths (0: all CPUs, as "
@@ -89,21 +96,11 @@ double UnetMacsPerSample(const diffclone::WeightsFile& weights, const diffclone:
 
 int main(int argc, char** argv) {
   absl::SetProgramUsageMessage(
-      "Measures the encoder, one U-Net step and whole action chunks on a weights file:\n"
-      "  model_bench --weights full.bin [--only encoder,unet,chunk] [--json]");
+      "Measures the encoder, one U-Net step and whole action chunks on a weights file, and\n"
+      "image decoding on given files:\n"
+      "  model_bench --weights full.bin [--only encoder,unet,chunk] [--json]\n"
+      "  model_bench --only decode --decode_images frame.jpg,frame.png");
   absl::ParseCommandLine(argc, argv);
-  diffclone::PolicyOptions options;
-  options.num_threads = absl::GetFlag(FLAGS_threads) > 0
-                            ? absl::GetFlag(FLAGS_threads)
-                            : std::max(1, int(std::thread::hardware_concurrency()));
-  absl::StatusOr<std::unique_ptr<diffclone::Policy>> loaded =
-      diffclone::Policy::Load(absl::GetFlag(FLAGS_weights), options);
-  if (!loaded.ok()) {
-    std::cerr << "model_bench: " << loaded.status().message() << "\n";
-    return 1;
-  }
-  const diffclone::Policy& policy = **loaded;
-  const diffclone::ModelConfig& config = policy.config();
   const std::string only = absl::GetFlag(FLAGS_only);
   auto wanted = [&](const char* what) { return only.empty() || absl::StrContains(only, what); };
   nlohmann::json rows = nlohmann::json::array();
@@ -119,6 +116,46 @@ int main(int argc, char** argv) {
     }
   };
 
+  // Decoding first: it needs no weights.
+  if (wanted("decode")) {
+    for (absl::string_view path :
+         absl::StrSplit(absl::GetFlag(FLAGS_decode_images), ',', absl::SkipEmpty())) {
+      absl::StatusOr<std::string> bytes = diffclone::ReadWholeFile(std::string(path));
+      if (!bytes.ok()) {
+        std::cerr << "model_bench: " << bytes.status().message() << "\n";
+        return 1;
+      }
+      absl::StatusOr<diffclone::RgbImage> image = diffclone::DecodeImage(*bytes);
+      if (!image.ok()) {
+        std::cerr << "model_bench: " << path << ": " << image.status().message() << "\n";
+        return 1;
+      }
+      const std::string name = std::string(path.substr(path.find_last_of('/') + 1));
+      const double ms = MedianMs([&] {
+        absl::StatusOr<diffclone::RgbImage> decoded = diffclone::DecodeImage(*bytes);
+        if (!decoded.ok()) std::cerr << decoded.status() << "\n";
+      });
+      report("decode " + name + " " + std::to_string(image->width) + "x" +
+                 std::to_string(image->height),
+             1, ms, 0);
+    }
+    if (only == "decode") {
+      if (absl::GetFlag(FLAGS_json)) std::cout << rows.dump(1) << "\n";
+      return 0;
+    }
+  }
+  diffclone::PolicyOptions options;
+  options.num_threads = absl::GetFlag(FLAGS_threads) > 0
+                            ? absl::GetFlag(FLAGS_threads)
+                            : std::max(1, int(std::thread::hardware_concurrency()));
+  absl::StatusOr<std::unique_ptr<diffclone::Policy>> loaded =
+      diffclone::Policy::Load(absl::GetFlag(FLAGS_weights), options);
+  if (!loaded.ok()) {
+    std::cerr << "model_bench: " << loaded.status().message() << "\n";
+    return 1;
+  }
+  const diffclone::Policy& policy = **loaded;
+  const diffclone::ModelConfig& config = policy.config();
   diffclone::GaussianNoise rng(1);
   if (wanted("encoder") && policy.has_encoder()) {
     const int crop = config.encoder.crop;

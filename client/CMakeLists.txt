@@ -14,6 +14,7 @@ target_link_libraries(diffclone_client_connection_flags PUBLIC diffclone_client_
 
 add_executable(diffclone_client cli/diffclone_client.cc)
 target_link_libraries(diffclone_client PRIVATE diffclone_client_lib diffclone_client_connection_flags diffclone_proto
+                      diffclone_common
                       nlohmann_json::nlohmann_json absl::flags absl::flags_parse absl::flags_usage
                       absl::strings absl::time absl::status)
 

@@ -1,9 +1,11 @@
 #include "model/policy.h"
 
+#include <algorithm>
 #include <cmath>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 #include "model/gemm.h"
 #include "model/noise.h"
 
@@ -65,7 +67,7 @@ absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
     return s;
   }
   // A tensor nobody asked for means the file and its configuration disagree.
-  if (absl::Status s = p->weights_->CheckAllUsed(); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(p->weights_->CheckAllUsed());
   // The time part of every FiLM term depends only on the timestep: make them all now so no
   // request pays for it.
   if (p->unet_ != nullptr) p->unet_->WarmTimestepCache(p->config_.scheduler.num_train_timesteps);
@@ -109,9 +111,43 @@ absl::Status Policy::LoadBaseline() {
 }
 
 DenoiseOptions Policy::default_options() const {
-  if (is_deterministic()) return DenoiseOptions{SchedulerKind::kDdpm, 1, 0.0};
+  if (is_deterministic()) return DenoiseOptions{SchedulerKind::kDdpm, 0, 0.0};
   return DenoiseOptions{config_.scheduler.default_kind, config_.scheduler.num_inference_steps,
                         config_.scheduler.eta};
+}
+
+int Policy::num_train_timesteps() const {
+  return is_deterministic() ? 0 : config_.scheduler.num_train_timesteps;
+}
+
+absl::StatusOr<Sampling> Policy::ResolveSampling(const SamplingRequest& request,
+                                                 absl::string_view model,
+                                                 absl::FunctionRef<uint64_t()> draw_seed) const {
+  Sampling out{.options = default_options(), .seed = request.seed.value_or(0)};
+  if (is_deterministic()) {
+    if (request.has_initial_noise) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("initial_noise: model '", model, "' is a ", PolicyKindName(kind()),
+                       " policy, which is deterministic and draws no noise; leave "
+                       "initial_noise empty"));
+    }
+    return out;
+  }
+  if (request.kind.has_value()) out.options.kind = *request.kind;
+  if (request.num_inference_steps.has_value()) {
+    const int64_t steps = *request.num_inference_steps;
+    if (steps < 1 || steps > num_train_timesteps()) {
+      return absl::InvalidArgumentError(absl::StrCat("num_inference_steps: ", steps,
+                                                     " is outside model '", model, "''s [1, ",
+                                                     num_train_timesteps(), "] timesteps"));
+    }
+    out.options.num_inference_steps = static_cast<int>(steps);
+  }
+  if (request.eta.has_value()) out.options.eta = *request.eta;
+  DC_RETURN_IF_ERROR(ValidateOptions(out.options));
+  if (out.options.kind == SchedulerKind::kDdpm) out.options.eta = 0;
+  if (!request.seed.has_value()) out.seed = draw_seed();
+  return out;
 }
 
 absl::Status Policy::ValidateOptions(const DenoiseOptions& options) const {
@@ -132,21 +168,41 @@ absl::Status Policy::Encode(std::span<const RgbImageView> images, float* embeddi
                             ResNetEncoder::Workspace* workspace,
                             const ParallelFor* parallel) const {
   if (parallel == nullptr) parallel = &parallel_;
+  const int64_t per_image = encoder_input_size();
+  std::vector<float> inputs(per_image * images.size());
+  std::vector<absl::Status> errors(images.size());
+  (*parallel)(static_cast<int>(images.size()), [&](int i) {
+    errors[i] = PreprocessImage(images[i], inputs.data() + i * per_image);
+  });
+  for (const absl::Status& s : errors) {
+    if (!s.ok()) return s;
+  }
+  return EncodeInputs(inputs.data(), static_cast<int>(images.size()), embeddings, workspace,
+                      parallel);
+}
+
+int64_t Policy::encoder_input_size() const {
+  return encoder_ == nullptr ? 0 : int64_t{3} * config_.encoder.crop * config_.encoder.crop;
+}
+
+absl::Status Policy::PreprocessImage(const RgbImageView& image, float* encoder_input) const {
+  if (encoder_ == nullptr) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
+  }
+  return Preprocess(image, config_.encoder, encoder_input);
+}
+
+absl::Status Policy::EncodeInputs(const float* encoder_inputs, int count, float* embeddings,
+                                  ResNetEncoder::Workspace* workspace,
+                                  const ParallelFor* parallel) const {
+  if (parallel == nullptr) parallel = &parallel_;
   if (encoder_ == nullptr) {
     return absl::FailedPreconditionError(
         absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
   }
   const int crop = config_.encoder.crop;
-  const int64_t per_image = int64_t{3} * crop * crop;
-  std::vector<float> pixels(per_image * images.size());
-  for (size_t i = 0; i < images.size(); ++i) {
-    if (absl::Status s = Preprocess(images[i], config_.encoder, pixels.data() + i * per_image);
-        !s.ok()) {
-      return s;
-    }
-  }
-  encoder_->Forward(pixels.data(), static_cast<int>(images.size()), crop, crop, embeddings,
-                    workspace, parallel);
+  encoder_->Forward(encoder_inputs, count, crop, crop, embeddings, workspace, parallel);
   return absl::OkStatus();
 }
 
@@ -154,7 +210,7 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
                              std::span<const SampleNoise> noise, float* actions,
                              const ParallelFor* parallel) const {
   if (parallel == nullptr) parallel = &parallel_;
-  if (absl::Status s = ValidateOptions(options); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateOptions(options));
   const bool noise_ok =
       static_cast<int>(noise.size()) == batch || (is_deterministic() && noise.empty());
   if (batch < 1 || !noise_ok) {
@@ -220,11 +276,8 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
         }
       }
       float* xb = x.data() + int64_t{b} * n;
-      if (absl::Status s = scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n, xb,
-                                            zb, options.eta, n, xb);
-          !s.ok()) {
-        return s;
-      }
+      DC_RETURN_IF_ERROR(scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n, xb,
+                                          zb, options.eta, n, xb));
     }
   }
   normalizer_->UnnormalizeActions(x.data(), batch, actions);
@@ -234,6 +287,28 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
 absl::Status Policy::RunBaseline(const float* observations, int batch, float* actions,
                                  const ParallelFor* parallel) const {
   const int obs = observation_size();
+  const int chunk = chunk_size();
+  // Rows equal to the one before: one chunk serves them all.
+  std::vector<int> first;  // The first row of each run of equal rows.
+  for (int i = 0; i < batch; ++i) {
+    if (i == 0 || !std::equal(observations + int64_t{i} * obs, observations + int64_t{i + 1} * obs,
+                              observations + int64_t{i - 1} * obs)) {
+      first.push_back(i);
+    }
+  }
+  if (int(first.size()) < batch) {
+    const int unique = static_cast<int>(first.size());
+    std::vector<float> rows(int64_t{unique} * obs), chunks(int64_t{unique} * chunk);
+    for (int u = 0; u < unique; ++u) {
+      std::copy_n(observations + int64_t{first[u]} * obs, obs, rows.begin() + int64_t{u} * obs);
+    }
+    DC_RETURN_IF_ERROR(RunBaseline(rows.data(), unique, chunks.data(), parallel));
+    for (int i = 0, u = -1; i < batch; ++i) {
+      if (u + 1 < unique && first[u + 1] == i) ++u;
+      std::copy_n(chunks.begin() + int64_t{u} * chunk, chunk, actions + int64_t{i} * chunk);
+    }
+    return absl::OkStatus();
+  }
   if (vinn_ != nullptr) {
     // The embedding part of each observation only: VINN's distances ignore the joints.
     vinn_->Predict(observations + config_.layout.joint_dim, obs, batch, actions, parallel);

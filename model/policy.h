@@ -15,8 +15,10 @@
 #include <span>
 #include <string>
 
+#include "absl/functional/function_ref.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "model/bc_mlp.h"
 #include "model/model_config.h"
 #include "model/normalizer.h"
@@ -32,8 +34,23 @@ namespace diffclone {
 
 struct DenoiseOptions {
   SchedulerKind kind = SchedulerKind::kDdpm;
-  int num_inference_steps = 50;
-  double eta = 0.0;  // DDIM only.
+  int num_inference_steps = 50;  // 0: nothing is sampled (the deterministic kinds).
+  double eta = 0.0;              // DDIM only.
+};
+
+// A request's sampling settings, as a client sends them; unset ones take the model's defaults.
+struct SamplingRequest {
+  std::optional<SchedulerKind> kind;
+  std::optional<int64_t> num_inference_steps;
+  std::optional<double> eta;
+  std::optional<uint64_t> seed;
+  bool has_initial_noise = false;
+};
+
+// What a request's chunks are computed with.
+struct Sampling {
+  DenoiseOptions options;
+  uint64_t seed = 0;  // Sample i uses seed + i.
 };
 
 // One sample's randomness: a seed, or injected draws (the parity tests, reproducible clients).
@@ -89,23 +106,45 @@ class Policy {
   int observation_size() const { return config_.layout.n_obs_steps * config_.layout.obs_dim(); }
 
   // The scheduler settings used when a request does not choose. Deterministic kinds have no
-  // scheduler: {kDdpm, 1 step, eta 0}, which they ignore.
+  // scheduler: {kDdpm, 0 steps, eta 0}, which they ignore.
   DenoiseOptions default_options() const;
+  // The scheduler's training timesteps (the most a request may ask for); 0 without one.
+  int num_train_timesteps() const;
+  // The settings a request's chunks are computed with. Diffusion: the request's settings over
+  // the defaults, checked (errors name the field: num_inference_steps, eta), DDPM's eta set to
+  // 0 (it has none, and requests batch by settings), an unset seed from `draw_seed`. The
+  // deterministic kinds sample nothing: the settings are ignored, so a client set up for a
+  // diffusion model works unchanged, and the seed is only echoed (0 when unset); but initial
+  // noise is refused, since dropping it would silently lose the caller's data. `model` names
+  // the model in errors.
+  absl::StatusOr<Sampling> ResolveSampling(const SamplingRequest& request, absl::string_view model,
+                                           absl::FunctionRef<uint64_t()> draw_seed) const;
   // Steps in [1, num_train_timesteps], eta in [0, 1]; errors name the field. Always OK for
   // the deterministic kinds, which ignore the options.
   absl::Status ValidateOptions(const DenoiseOptions& options) const;
 
-  // Preprocess + encoder: embeddings [images.size(), embedding_dim].
+  // Preprocess + encoder: embeddings [images.size(), embedding_dim]. The images are
+  // preprocessed on `parallel`'s threads, one image each.
   absl::Status Encode(std::span<const RgbImageView> images, float* embeddings,
                       ResNetEncoder::Workspace* workspace = nullptr,
                       const ParallelFor* parallel = nullptr) const;  // Null: own pool.
+  // Encode in two halves, for callers that preprocess each image where they decode it (the
+  // server's batcher, on its threads): the encoder input of one image, [3, crop, crop] floats
+  // (resized, cropped, normalized; errors name what is wrong with the image), and the encoder
+  // on `count` such inputs. Both need an encoder (FailedPrecondition otherwise).
+  int64_t encoder_input_size() const;
+  absl::Status PreprocessImage(const RgbImageView& image, float* encoder_input) const;
+  absl::Status EncodeInputs(const float* encoder_inputs, int count, float* embeddings,
+                            ResNetEncoder::Workspace* workspace = nullptr,
+                            const ParallelFor* parallel = nullptr) const;
 
   // The denoising loop for a batch that shares `options`: raw observations
   // [batch, observation_size()] (per observation step: joints, then embedding) ->
   // actions [batch, chunk_size()] in the robot's units. `noise` has one entry per sample.
   // `parallel` splits the maths; null means the Policy's own pool (PolicyOptions).
   // For bc_mlp and vinn the head runs instead (the "denoise" phase of a baseline): `options`
-  // and `noise` are not used (noise may be empty or have one entry per sample).
+  // and `noise` are not used (noise may be empty or have one entry per sample), and a row
+  // equal to the one before it is computed once (a request's samples arrive as such rows).
   absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
                        std::span<const SampleNoise> noise, float* actions,
                        const ParallelFor* parallel = nullptr) const;

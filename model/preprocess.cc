@@ -5,14 +5,9 @@
 #include <cstring>
 #include <string>
 
-// OpenCV's include directory is a SYSTEM one (model/CMakeLists.txt): its 4.6 headers mix enum
-// types in arithmetic, which C++20 deprecates.
-#include <opencv2/core.hpp>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
-
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "model/image_decode.h"
 
 namespace diffclone {
 namespace {
@@ -286,32 +281,8 @@ absl::StatusOr<RgbImage> DecodeImage(std::string_view encoded_bytes, int64_t max
                                                    header->height, " (limit ", max_pixels,
                                                    " pixels, ", kMaxImageSide, " per side)"));
   }
-  cv::Mat bgr;
-  try {
-    const cv::Mat buffer(1, static_cast<int>(encoded_bytes.size()), CV_8UC1,
-                         const_cast<char*>(encoded_bytes.data()));
-    bgr = cv::imdecode(buffer, cv::IMREAD_COLOR | cv::IMREAD_IGNORE_ORIENTATION);
-  } catch (const cv::Exception& e) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("corrupt ", format, " image (", encoded_bytes.size(), " bytes): ", e.what()));
-  }
-  if (bgr.empty()) {
-    return absl::InvalidArgumentError(absl::StrCat("corrupt ", format, " image (",
-                                                   encoded_bytes.size(),
-                                                   " bytes): the decoder rejected the data"));
-  }
-  if (bgr.type() != CV_8UC3 || bgr.cols != header->width || bgr.rows != header->height) {
-    return absl::InternalError(absl::StrCat("decoded ", format, " image is ", bgr.cols, "x",
-                                            bgr.rows, " of type ", bgr.type(), ", header says ",
-                                            header->width, "x", header->height));
-  }
-  RgbImage image;
-  image.width = bgr.cols;
-  image.height = bgr.rows;
-  image.data.resize(static_cast<size_t>(image.width) * image.height * 3);
-  cv::Mat rgb(image.height, image.width, CV_8UC3, image.data.data());
-  cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
-  return image;
+  return header->format == ImageHeader::Format::kPng ? DecodePng(encoded_bytes, *header)
+                                                     : DecodeJpeg(encoded_bytes, *header);
 }
 
 absl::Status ValidateImage(const RgbImageView& image) {

@@ -54,10 +54,13 @@ struct ImageHeader {
 };
 absl::StatusOr<ImageHeader> ProbeImage(std::string_view encoded_bytes);
 
-// Decodes a JPEG or PNG (anything else is refused) into RGB. Grayscale becomes three equal
-// channels, alpha is dropped (as PIL's convert("RGB")), EXIF orientation is ignored (as PIL's
-// Image.open). The size is read from the header first and refused when it exceeds `max_pixels`
-// or kMaxImageSide, so a hostile header cannot make the decoder allocate gigabytes.
+// Decodes a JPEG or PNG (anything else is refused) into RGB with libjpeg-turbo and libpng
+// (model/image_decode.h has the details). Grayscale becomes three equal channels, palettes are
+// expanded, alpha is dropped (as PIL's convert("RGB")), EXIF orientation is ignored (as PIL's
+// Image.open), CMYK JPEGs are converted as PIL does, 16-bit PNGs keep their high byte. The size
+// is read from the header first and refused when it exceeds `max_pixels` or kMaxImageSide, so a
+// hostile header cannot make the decoder allocate gigabytes. Truncated or corrupt data gives
+// an InvalidArgument error that says which, never a crash.
 absl::StatusOr<RgbImage> DecodeImage(std::string_view encoded_bytes,
                                      int64_t max_pixels = kDefaultMaxImagePixels);
 

@@ -6,8 +6,10 @@ set -euo pipefail
 packages=(
   build-essential cmake ninja-build pkg-config git clang-format openssl
   libeigen3-dev libdnnl-dev libabsl-dev libopencv-dev nlohmann-json3-dev zlib1g-dev
+  libjpeg62-turbo-dev libpng-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  libssl-dev libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc libcpp-httplib-dev
+  libssl-dev libgrpc++-dev libprotobuf-dev protobuf-compiler protobuf-compiler-grpc
+  prometheus-cpp-dev libcpp-httplib-dev
   libmujoco-dev libqhull-dev libegl-dev libegl-mesa0 libosmesa6-dev libgl1-mesa-dri
   python3-torch python3-torchvision python3-pil python3-numpy python3-yaml python3-matplotlib
   libopenblas0-pthread

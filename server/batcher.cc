@@ -5,6 +5,7 @@
 #include <utility>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 #include "model/preprocess.h"
 
 namespace diffclone::server {
@@ -108,10 +109,7 @@ absl::Status ModelBatcher::Warmup() {
     for (int b = 1; b <= largest; b *= 2) {
       std::vector<RgbImageView> views(b, RgbImageView(image));
       std::vector<float> embeddings(size_t(b) * layout.embedding_dim);
-      if (absl::Status s = policy_->Encode(views, embeddings.data(), &encoder_workspace_);
-          !s.ok()) {
-        return s;
-      }
+      DC_RETURN_IF_ERROR(policy_->Encode(views, embeddings.data(), &encoder_workspace_));
     }
   }
   // One whole default loop at batch 1, and one step at the largest batch for its buffers.
@@ -119,7 +117,10 @@ absl::Status ModelBatcher::Warmup() {
                                      std::pair{options_.max_batch_size, 1}}) {
     DenoiseOptions options = policy_->default_options();
     options.num_inference_steps = steps;
-    std::vector<float> observations(size_t(batch) * policy_->observation_size(), 0.0f);
+    // Rows that differ, or a baseline would compute one of them only.
+    const int obs_size = policy_->observation_size();
+    std::vector<float> observations(size_t(batch) * obs_size);
+    for (size_t i = 0; i < observations.size(); ++i) observations[i] = 1e-3f * float(i / obs_size);
     std::vector<float> actions(size_t(batch) * policy_->chunk_size());
     std::vector<SampleNoise> noise(batch);
     if (absl::Status s =
@@ -221,76 +222,77 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
     pending.push_back(r);
     owners.push_back(row.request);
   }
-  std::vector<InferenceRequest*> to_encode;
-  std::vector<RgbImage> decoded(pending.size());
-  std::vector<absl::Status> errors(pending.size());
-  for (size_t i = 0; i < pending.size(); ++i) {
-    InferenceRequest* r = pending[i];
+  for (InferenceRequest* r : pending) {
     r->observation = r->joints;
     if (!r->embedding.empty()) {
       r->observation.insert(r->observation.end(), r->embedding.begin(), r->embedding.end());
       r->prepared = true;
     }
   }
-  // Decoding is per request and independent: spread it over the model's threads.
-  (*policy_->parallel())(static_cast<int>(pending.size()), [&](int i) {
-    InferenceRequest* r = pending[i];
-    if (r->prepared || r->raw_width > 0) return;
-    const Clock::time_point t0 = Clock::now();
-    absl::StatusOr<RgbImage> image = DecodeImage(r->image, options_.max_image_pixels);
-    r->decode_ms = MsBetween(t0, Clock::now());
-    if (!image.ok()) {
-      errors[i] =
-          absl::InvalidArgumentError(absl::StrCat("observation.image: ", image.status().message()));
-    } else {
-      decoded[i] = *std::move(image);
-    }
-  });
-  std::vector<RgbImageView> views;
+  // The images to encode, each with its slot in the encoder's input.
+  std::vector<size_t> to_encode;  // Indexes into pending.
   for (size_t i = 0; i < pending.size(); ++i) {
-    InferenceRequest* r = pending[i];
-    if (r->prepared) continue;
-    if (!errors[i].ok()) {
-      failures->push_back({owners[i], errors[i]});
-      continue;
-    }
-    model_metrics_.decode_seconds->Observe(r->decode_ms / 1e3);
-    views.push_back(r->raw_width > 0
-                        ? RgbImageView(reinterpret_cast<const uint8_t*>(r->image.data()),
-                                       r->raw_width, r->raw_height)
-                        : RgbImageView(decoded[i]));
-    to_encode.push_back(r);
+    if (!pending[i]->prepared) to_encode.push_back(i);
   }
   if (to_encode.empty()) return;
+  // Decoding, resizing and cropping are per image and independent: one pass over the model's
+  // threads, each image from its bytes to its encoder input (the decoded frame is dropped as
+  // soon as it is resized).
+  const int64_t per_image = policy_->encoder_input_size();
+  std::vector<float> inputs(to_encode.size() * per_image);
+  std::vector<absl::Status> errors(to_encode.size());
+  (*policy_->parallel())(static_cast<int>(to_encode.size()), [&](int slot) {
+    InferenceRequest* r = pending[to_encode[slot]];
+    const Clock::time_point t0 = Clock::now();
+    float* input = inputs.data() + slot * per_image;
+    if (r->raw_width > 0) {
+      errors[slot] =
+          policy_->PreprocessImage(RgbImageView(reinterpret_cast<const uint8_t*>(r->image.data()),
+                                                r->raw_width, r->raw_height),
+                                   input);
+    } else if (absl::StatusOr<RgbImage> image = DecodeImage(r->image, options_.max_image_pixels);
+               image.ok()) {
+      errors[slot] = policy_->PreprocessImage(RgbImageView(*image), input);
+    } else {
+      errors[slot] = image.status();
+    }
+    r->decode_ms = MsBetween(t0, Clock::now());
+  });
   const Clock::time_point t0 = Clock::now();
   std::vector<float> embeddings(to_encode.size() * size_t(layout.embedding_dim));
-  // Power-of-two pieces: the shapes the warm-up built. A piece that fails is retried one
-  // image at a time, so only the image at fault fails its request.
-  std::vector<absl::Status> encoded(to_encode.size());
+  // Power-of-two pieces: the shapes the warm-up built. The slots of failed images hold zeros
+  // and are encoded with the rest (cheaper than closing the gaps); their embeddings are unused.
   for (size_t first = 0; first < to_encode.size();) {
     const size_t piece =
         std::bit_floor(std::min<size_t>(to_encode.size() - first, kMaxEncodeBatch));
-    auto encode = [&](size_t at, size_t n) {
-      return policy_->Encode(std::span<const RgbImageView>(views).subspan(at, n),
-                             embeddings.data() + at * layout.embedding_dim, &encoder_workspace_);
-    };
-    if (!encode(first, piece).ok()) {
-      for (size_t i = first; i < first + piece; ++i) encoded[i] = encode(i, 1);
+    if (absl::Status s = policy_->EncodeInputs(
+            inputs.data() + first * per_image, static_cast<int>(piece),
+            embeddings.data() + first * layout.embedding_dim, &encoder_workspace_);
+        !s.ok()) {
+      // Not the images' fault (they are preprocessed): the model's.
+      for (size_t slot = first; slot < first + piece; ++slot) {
+        if (errors[slot].ok()) {
+          errors[slot] = absl::InternalError(absl::StrCat("the encoder failed: ", s.message()));
+        }
+      }
     }
     first += piece;
   }
   *encode_ms = MsBetween(t0, Clock::now());
   model_metrics_.encode_seconds->Observe(*encode_ms / 1e3);
-  for (size_t i = 0; i < to_encode.size(); ++i) {
-    InferenceRequest* r = to_encode[i];
-    if (!encoded[i].ok()) {
-      auto owner =
-          std::find_if(owners.begin(), owners.end(), [&](const auto& o) { return o.get() == r; });
-      failures->push_back({*owner, absl::InvalidArgumentError(
-                                       absl::StrCat("observation.image: ", encoded[i].message()))});
+  for (size_t slot = 0; slot < to_encode.size(); ++slot) {
+    InferenceRequest* r = pending[to_encode[slot]];
+    if (!errors[slot].ok()) {
+      const absl::Status& e = errors[slot];
+      failures->push_back(
+          {owners[to_encode[slot]],
+           e.code() == absl::StatusCode::kInternal
+               ? e
+               : absl::InvalidArgumentError(absl::StrCat("observation.image: ", e.message()))});
       continue;
     }
-    const float* e = embeddings.data() + i * layout.embedding_dim;
+    model_metrics_.decode_seconds->Observe(r->decode_ms / 1e3);
+    const float* e = embeddings.data() + slot * layout.embedding_dim;
     r->observation.insert(r->observation.end(), e, e + layout.embedding_dim);
     r->encode_ms = *encode_ms;
     r->prepared = true;
@@ -335,31 +337,9 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
   }
   std::vector<float> actions(size_t(batch) * chunk);
   const Clock::time_point t0 = Clock::now();
-  absl::Status status;
-  if (policy_->is_deterministic()) {
-    // bc_mlp, vinn: a request's samples are the same chunk, computed once. Its rows are
-    // consecutive (TakeBatch takes each request's samples together).
-    std::vector<int> first;  // The first row of each request.
-    for (int i = 0; i < batch; ++i) {
-      if (i == 0 || rows[i].request != rows[i - 1].request) first.push_back(i);
-    }
-    const int unique = static_cast<int>(first.size());
-    for (int u = 0; u < unique; ++u) {
-      if (first[u] == u) continue;  // Already in place.
-      std::copy_n(observations.begin() + size_t(first[u]) * obs_size, obs_size,
-                  observations.begin() + size_t(u) * obs_size);
-    }
-    std::vector<float> chunks(size_t(unique) * chunk);
-    status = policy_->Denoise(observations.data(), unique, rows.front().request->options, {},
-                              chunks.data());
-    for (int i = 0, u = -1; i < batch && status.ok(); ++i) {
-      if (u + 1 < unique && first[u + 1] == i) ++u;
-      std::copy_n(chunks.begin() + size_t(u) * chunk, chunk, actions.begin() + size_t(i) * chunk);
-    }
-  } else {
-    status = policy_->Denoise(observations.data(), batch, rows.front().request->options, noise,
-                              actions.data());
-  }
+  // bc_mlp and vinn compute a request's samples (equal consecutive rows) once.
+  const absl::Status status = policy_->Denoise(
+      observations.data(), batch, rows.front().request->options, noise, actions.data());
   const Clock::time_point done = Clock::now();
   const double denoise_ms = MsBetween(t0, done);
   model_metrics_.denoise_seconds->Observe(denoise_ms / 1e3);

@@ -1,5 +1,5 @@
 // One validated request on its way through a model's batcher, and the sink its results go to.
-// The gRPC handlers build these (request_parser.h); the batcher (batcher.h) computes them. No
+// The gRPC handlers build these (proto_conversions.h); the batcher (batcher.h) computes them. No
 // protobuf types here, so the batcher is testable and reusable without the service.
 #ifndef DIFFCLONE_SERVER_INFERENCE_REQUEST_H_
 #define DIFFCLONE_SERVER_INFERENCE_REQUEST_H_

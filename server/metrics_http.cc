@@ -12,6 +12,7 @@
 #include "absl/status/status.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "prometheus/text_serializer.h"
 
 namespace diffclone::server {
 namespace {
@@ -38,7 +39,7 @@ struct MetricsHttpServer::Impl {
 };
 
 absl::StatusOr<std::unique_ptr<MetricsHttpServer>> MetricsHttpServer::Start(
-    const MetricsRegistry* registry, const std::string& host, int port) {
+    std::shared_ptr<prometheus::Registry> registry, const std::string& host, int port) {
   if (port < 0 || port > 65535) {
     return absl::InvalidArgumentError(absl::StrCat("metrics endpoint: bad port ", port));
   }
@@ -52,8 +53,9 @@ absl::StatusOr<std::unique_ptr<MetricsHttpServer>> MetricsHttpServer::Start(
     setsockopt(sock, SOL_SOCKET, SO_REUSEADDR, &yes, sizeof(yes));
   });
   server.new_task_queue = [] { return new httplib::ThreadPool(kServingThreads); };
-  server.Get("/metrics", [registry](const httplib::Request&, httplib::Response& response) {
-    response.set_content(registry->Render(), kContentType);
+  server.Get("/metrics", [registry = std::move(registry)](const httplib::Request&,
+                                                          httplib::Response& response) {
+    response.set_content(prometheus::TextSerializer().Serialize(registry->Collect()), kContentType);
   });
 
   impl->port =

@@ -1,5 +1,11 @@
-// The metrics endpoint: GET /metrics serves a MetricsRegistry in Prometheus text format over
-// plain HTTP (cpp-httplib), on its own threads, so a scrape never touches the gRPC threads.
+// The metrics endpoint: GET /metrics serves a prometheus-cpp registry in the Prometheus text
+// format over plain HTTP (cpp-httplib), on its own threads, so a scrape never touches the gRPC
+// threads.
+//
+// Not prometheus-cpp's own Exposer (prometheus-pull): its civetweb runs each request on a
+// thread of a fixed 100 KiB stack, from which glibc also carves every loaded library's static
+// TLS. In the server that is OpenCV's OpenBLAS (60 KiB), and a scrape overflowed the rest and
+// crashed the server. httplib's threads have the default 8 MiB stack.
 #ifndef DIFFCLONE_SERVER_METRICS_HTTP_H_
 #define DIFFCLONE_SERVER_METRICS_HTTP_H_
 
@@ -7,18 +13,17 @@
 #include <string>
 
 #include "absl/status/statusor.h"
-#include "server/metrics.h"
+#include "prometheus/registry.h"
 
 namespace diffclone::server {
 
 class MetricsHttpServer {
  public:
   // Listens on host:port (port 0: a free port, see port()) and serves until Stop() or
-  // destruction. Fails (naming the address) when the port cannot be bound. `registry` must
-  // outlive the server.
-  static absl::StatusOr<std::unique_ptr<MetricsHttpServer>> Start(const MetricsRegistry* registry,
-                                                                  const std::string& host,
-                                                                  int port);
+  // destruction. Fails (naming the address) when the port cannot be bound. The endpoint keeps
+  // `registry` alive.
+  static absl::StatusOr<std::unique_ptr<MetricsHttpServer>> Start(
+      std::shared_ptr<prometheus::Registry> registry, const std::string& host, int port);
   ~MetricsHttpServer();
 
   int port() const;

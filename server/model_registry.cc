@@ -28,54 +28,7 @@ uint64_t UnetParameters(const WeightsFile& weights) {
   return n;
 }
 
-diffclone::v1::ModelInfo MakeInfo(const ServedModel& m, bool is_default, int max_batch_size) {
-  const ModelConfig& c = m.policy->config();
-  diffclone::v1::ModelInfo info;
-  info.set_name(m.name);
-  info.set_version(c.version);
-  info.set_task(c.task);
-  info.set_is_default(is_default);
-  info.set_joint_dim(c.layout.joint_dim);
-  info.set_embedding_dim(c.layout.embedding_dim);
-  info.set_has_encoder(m.policy->has_encoder());
-  info.set_encoder(m.policy->has_encoder() ? c.encoder.arch : "none");
-  info.set_image_crop(m.policy->has_encoder() ? c.encoder.crop : 0);
-  info.set_n_obs_steps(c.layout.n_obs_steps);
-  info.set_horizon(c.layout.horizon);
-  info.set_action_dim(c.layout.action_dim);
-  info.set_execute_steps(c.layout.execute_steps);
-  if (m.policy->is_deterministic()) {
-    // No sampling: scheduler, steps, eta and seed of a request are ignored.
-    info.set_default_scheduler(diffclone::v1::SCHEDULER_UNSPECIFIED);
-    info.set_default_num_inference_steps(0);
-    info.set_default_eta(0);
-    info.set_num_train_timesteps(0);
-  } else {
-    info.set_default_scheduler(SchedulerToProto(c.scheduler.default_kind));
-    info.set_default_num_inference_steps(c.scheduler.num_inference_steps);
-    info.set_default_eta(static_cast<float>(c.scheduler.eta));
-    info.set_num_train_timesteps(c.scheduler.num_train_timesteps);
-  }
-  info.set_policy_kind(PolicyKindName(c.policy.kind));
-  if (c.policy.kind == PolicyKind::kBcMlp) {
-    for (int d : c.policy.hidden_dims) info.add_bc_hidden_dims(d);
-  } else if (c.policy.kind == PolicyKind::kVinn) {
-    info.set_vinn_k(c.policy.k);
-    info.set_vinn_keys(c.policy.num_keys);
-  }
-  info.set_weights_dtype(WeightsDtype(m.policy->weights()));
-  info.set_unet_parameters(UnetParameters(m.policy->weights()));
-  info.set_max_batch_size(max_batch_size);
-  info.set_encoder_precision(m.policy->encoder_precision());
-  return info;
-}
-
 }  // namespace
-
-diffclone::v1::Scheduler SchedulerToProto(SchedulerKind kind) {
-  return kind == SchedulerKind::kDdim ? diffclone::v1::SCHEDULER_DDIM
-                                      : diffclone::v1::SCHEDULER_DDPM;
-}
 
 absl::StatusOr<std::unique_ptr<ModelRegistry>> ModelRegistry::Load(
     const std::vector<std::string>& paths, const PolicyOptions& policy_options,
@@ -102,10 +55,13 @@ absl::StatusOr<std::unique_ptr<ModelRegistry>> ModelRegistry::Load(
       }
     }
     model->policy = *std::move(policy);
-    model->info = MakeInfo(*model, registry->models_.empty(), batcher_options.max_batch_size);
+    model->is_default = registry->models_.empty();
+    model->weights_dtype = WeightsDtype(model->policy->weights());
+    model->unet_parameters = UnetParameters(model->policy->weights());
+    model->max_batch_size = batcher_options.max_batch_size;
     model->batcher =
         std::make_unique<ModelBatcher>(model->policy.get(), model->name, batcher_options, metrics);
-    metrics->AddModel(model->name, config.version, config.task, model->info.weights_dtype());
+    metrics->AddModel(model->name, config.version, config.task, model->weights_dtype);
     registry->models_.push_back(std::move(model));
   }
   return registry;

@@ -3,12 +3,12 @@
 #ifndef DIFFCLONE_SERVER_MODEL_REGISTRY_H_
 #define DIFFCLONE_SERVER_MODEL_REGISTRY_H_
 
+#include <cstdint>
 #include <memory>
 #include <string>
 #include <vector>
 
 #include "absl/status/statusor.h"
-#include "diffclone/v1/policy.pb.h"
 #include "model/policy.h"
 #include "server/batcher.h"
 #include "server/server_metrics.h"
@@ -20,10 +20,11 @@ struct ServedModel {
   std::string path;
   std::unique_ptr<Policy> policy;
   std::unique_ptr<ModelBatcher> batcher;
-  diffclone::v1::ModelInfo info;  // What GetModelInfo answers.
+  bool is_default = false;    // The first file given.
+  std::string weights_dtype;  // "f32", "bf16", "f16", or "mixed".
+  uint64_t unet_parameters = 0;
+  int max_batch_size = 0;  // Its batcher's.
 };
-
-diffclone::v1::Scheduler SchedulerToProto(SchedulerKind kind);
 
 class ModelRegistry {
  public:

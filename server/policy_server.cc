@@ -104,7 +104,7 @@ absl::StatusOr<std::unique_ptr<PolicyServer>> PolicyServer::Start(const ServerOp
 
   if (options.metrics_port >= 0) {
     absl::StatusOr<std::unique_ptr<MetricsHttpServer>> http = MetricsHttpServer::Start(
-        &server->metrics_registry_->registry(), options.host, options.metrics_port);
+        server->metrics_registry_->registry(), options.host, options.metrics_port);
     if (!http.ok()) {
       server->Drain(absl::ZeroDuration());
       return http.status();

@@ -16,7 +16,7 @@
 #include "server/metrics_http.h"
 #include "server/model_registry.h"
 #include "server/policy_service.h"
-#include "server/request_parser.h"
+#include "server/request_limits.h"
 #include "server/server_metrics.h"
 #include "server/tls_credentials.h"
 

@@ -5,6 +5,7 @@
 #include <utility>
 
 #include "absl/strings/str_cat.h"
+#include "server/proto_conversions.h"
 
 namespace diffclone::server {
 namespace {
@@ -26,36 +27,6 @@ Clock::time_point DeadlineOf(const grpc::CallbackServerContext* context) {
   if (deadline == std::chrono::system_clock::time_point::max()) return Clock::time_point::max();
   return Clock::now() +
          std::chrono::duration_cast<Clock::duration>(deadline - std::chrono::system_clock::now());
-}
-
-void FillResponse(const ServedModel& model, const InferenceRequest& request,
-                  const SampleResult& result, int64_t timestamp_ns, uint64_t request_index,
-                  ActResponse* out) {
-  const diffclone::v1::ModelInfo& info = model.info;
-  out->mutable_actions()->Assign(result.actions.begin(), result.actions.end());
-  out->set_horizon(info.horizon());
-  out->set_action_dim(info.action_dim());
-  out->set_execute_steps(info.execute_steps());
-  out->set_model(model.name);
-  out->set_model_version(info.version());
-  out->set_sample_index(result.sample_index);
-  out->set_seed(result.seed);
-  if (model.policy->is_deterministic()) {  // bc_mlp, vinn: nothing was sampled.
-    out->set_scheduler(diffclone::v1::SCHEDULER_UNSPECIFIED);
-    out->set_num_inference_steps(0);
-  } else {
-    out->set_scheduler(SchedulerToProto(request.options.kind));
-    out->set_num_inference_steps(request.options.num_inference_steps);
-  }
-  out->set_batch_size(result.batch_size);
-  diffclone::v1::Timings* t = out->mutable_timings();
-  t->set_queue_ms(result.queue_ms);
-  t->set_decode_ms(result.decode_ms);
-  t->set_encode_ms(result.encode_ms);
-  t->set_denoise_ms(result.denoise_ms);
-  t->set_total_ms(result.total_ms);
-  out->set_observation_timestamp_ns(timestamp_ns);
-  out->set_request_index(request_index);
 }
 
 // Responses wait here while one write is in flight (gRPC allows one at a time). Used under
@@ -175,7 +146,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
 
   void OnSample(const SampleResult& result) override {
     ActResponse response;
-    FillResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
+    FillActResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
     const ActResponse* next;
     bool write_and_finish = false;
     {
@@ -277,7 +248,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     if (absl::Status s = service_->AddStream(self_, client_); !s.ok()) return EndNow(ToGrpc(s));
     holds_slot_ = true;
     registered_ = true;
-    service_->metrics().active_streams().Add(1);
+    service_->metrics().active_streams().Increment();
     StartRead(&incoming_);
   }
 
@@ -326,7 +297,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     {
       std::lock_guard<std::mutex> lock(mu_);
       if (finished_ || request_ == nullptr) return;
-      FillResponse(*model_, *request_, result, timestamp_ns_, request_index_, &response);
+      FillActResponse(*model_, *request_, result, timestamp_ns_, request_index_, &response);
       ++delivered_;
       next = writes_.Push(std::move(response));
     }
@@ -386,7 +357,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     BeforeFinish();  // Normally done already; this is in case Finish never ran.
     if (registered_) {
       service_->RemoveStream(this);
-      service_->metrics().active_streams().Add(-1);
+      service_->metrics().active_streams().Decrement();
     }
     // Counted at Finish already, unless it never ran.
     Count("UNKNOWN");
@@ -545,7 +516,7 @@ grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
     status = ToGrpc(client.status());
   } else if (absl::StatusOr<const ServedModel*> model = registry_->Resolve(request->model());
              model.ok()) {
-    *response = (*model)->info;
+    *response = ModelInfoProto(**model);
   } else {
     status = ToGrpc(model.status());
   }
@@ -561,7 +532,7 @@ grpc::ServerUnaryReactor* PolicyService::ListModels(grpc::CallbackServerContext*
   if (absl::StatusOr<std::string> client = Identify(context); !client.ok()) {
     status = ToGrpc(client.status());
   } else {
-    for (const auto& m : registry_->models()) *response->add_models() = m->info;
+    for (const auto& m : registry_->models()) *response->add_models() = ModelInfoProto(*m);
   }
   metrics_->CountRequest("ListModels", CodeName(status));
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();

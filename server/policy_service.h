@@ -13,7 +13,7 @@
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "server/auth.h"
 #include "server/model_registry.h"
-#include "server/request_parser.h"
+#include "server/request_limits.h"
 #include "server/server_metrics.h"
 
 namespace diffclone::server {

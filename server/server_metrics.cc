@@ -1,65 +1,92 @@
 #include "server/server_metrics.h"
 
+#include <vector>
+
+#include "prometheus/text_serializer.h"
+
 namespace diffclone::server {
 namespace {
 
-// 100 us .. ~26 s: loopback overhead at the bottom, a DDPM-100 batch of 64 at the top.
-std::vector<double> LatencyBuckets() { return ExponentialBuckets(1e-4, 2.0, 19); }
+using prometheus::Counter;
+using prometheus::Family;
+using prometheus::Gauge;
+using prometheus::Histogram;
+using prometheus::Registry;
 
-std::vector<double> BatchBuckets() { return {1, 2, 4, 8, 16, 32, 64, 128, 256}; }
+// 100 us .. ~26 s in factors of 2: loopback overhead at the bottom, a DDPM-100 batch of 64 at
+// the top.
+Histogram::BucketBoundaries LatencyBuckets() {
+  Histogram::BucketBoundaries bounds;
+  for (double bound = 1e-4; bounds.size() < 19; bound *= 2) bounds.push_back(bound);
+  return bounds;
+}
+
+const Histogram::BucketBoundaries& BatchBuckets() {
+  static const Histogram::BucketBoundaries kBounds = {1, 2, 4, 8, 16, 32, 64, 128, 256};
+  return kBounds;
+}
+
+Family<Counter>& AddCounter(Registry& registry, const char* name, const char* help) {
+  return prometheus::BuildCounter().Name(name).Help(help).Register(registry);
+}
+Family<Gauge>& AddGauge(Registry& registry, const char* name, const char* help) {
+  return prometheus::BuildGauge().Name(name).Help(help).Register(registry);
+}
+Family<Histogram>& AddHistogram(Registry& registry, const char* name, const char* help) {
+  return prometheus::BuildHistogram().Name(name).Help(help).Register(registry);
+}
 
 }  // namespace
 
 ServerMetrics::ServerMetrics()
-    : requests_(registry_.AddCounter("diffclone_requests_total",
-                                     "Finished calls by method and gRPC status code.",
-                                     {"method", "code"})),
-      queue_seconds_(registry_.AddHistogram("diffclone_queue_seconds",
-                                            "Time a request waited for its batch to start.",
-                                            {"model"}, LatencyBuckets())),
-      decode_seconds_(registry_.AddHistogram(
-          "diffclone_decode_seconds", "Image decoding per request.", {"model"}, LatencyBuckets())),
-      encode_seconds_(registry_.AddHistogram(
-          "diffclone_encode_seconds", "The image encoder per batch.", {"model"}, LatencyBuckets())),
-      denoise_seconds_(registry_.AddHistogram("diffclone_denoise_seconds",
-                                              "The denoising loop per batch.", {"model"},
-                                              LatencyBuckets())),
-      request_seconds_(registry_.AddHistogram(
-          "diffclone_request_seconds", "From a request's arrival to each of its action chunks.",
-          {"model"}, LatencyBuckets())),
-      batch_size_(registry_.AddHistogram("diffclone_batch_size", "Samples per executed batch.",
-                                         {"model"}, BatchBuckets())),
-      queue_depth_(
-          registry_.AddGauge("diffclone_queue_depth", "Requests waiting for a batch.", {"model"})),
-      samples_(
-          registry_.AddCounter("diffclone_samples_total", "Action chunks computed.", {"model"})),
-      model_info_(registry_.AddGauge("diffclone_model_info", "Loaded models (always 1).",
-                                     {"model", "version", "task", "dtype"})),
-      ready_(&registry_.AddGauge("diffclone_ready", "1 once every model is loaded and warmed up.")
-                  .Get()),
+    : registry_(std::make_shared<Registry>()),
+      requests_(AddCounter(*registry_, "diffclone_requests_total",
+                           "Finished calls by method and gRPC status code.")),
+      queue_seconds_(AddHistogram(*registry_, "diffclone_queue_seconds",
+                                  "Time a request waited for its batch to start.")),
+      decode_seconds_(AddHistogram(*registry_, "diffclone_decode_seconds",
+                                   "Image decoding, resizing and cropping per request.")),
+      encode_seconds_(
+          AddHistogram(*registry_, "diffclone_encode_seconds", "The image encoder per batch.")),
+      denoise_seconds_(
+          AddHistogram(*registry_, "diffclone_denoise_seconds", "The denoising loop per batch.")),
+      request_seconds_(AddHistogram(*registry_, "diffclone_request_seconds",
+                                    "From a request's arrival to each of its action chunks.")),
+      batch_size_(AddHistogram(*registry_, "diffclone_batch_size", "Samples per executed batch.")),
+      queue_depth_(AddGauge(*registry_, "diffclone_queue_depth", "Requests waiting for a batch.")),
+      samples_(AddCounter(*registry_, "diffclone_samples_total", "Action chunks computed.")),
+      model_info_(AddGauge(*registry_, "diffclone_model_info", "Loaded models (always 1).")),
+      ready_(AddGauge(*registry_, "diffclone_ready", "1 once every model is loaded and warmed up.")
+                 .Add({})),
       active_streams_(
-          &registry_.AddGauge("diffclone_control_streams", "Open Control streams.").Get()) {}
+          AddGauge(*registry_, "diffclone_control_streams", "Open Control streams.").Add({})) {}
 
 ServerMetrics::ModelMetrics ServerMetrics::ForModel(const std::string& model) {
+  const prometheus::Labels labels = {{"model", model}};
   return ModelMetrics{
-      .queue_seconds = &queue_seconds_.WithLabels({model}),
-      .decode_seconds = &decode_seconds_.WithLabels({model}),
-      .encode_seconds = &encode_seconds_.WithLabels({model}),
-      .denoise_seconds = &denoise_seconds_.WithLabels({model}),
-      .request_seconds = &request_seconds_.WithLabels({model}),
-      .batch_size = &batch_size_.WithLabels({model}),
-      .queue_depth = &queue_depth_.WithLabels({model}),
-      .samples = &samples_.WithLabels({model}),
+      .queue_seconds = &queue_seconds_.Add(labels, LatencyBuckets()),
+      .decode_seconds = &decode_seconds_.Add(labels, LatencyBuckets()),
+      .encode_seconds = &encode_seconds_.Add(labels, LatencyBuckets()),
+      .denoise_seconds = &denoise_seconds_.Add(labels, LatencyBuckets()),
+      .request_seconds = &request_seconds_.Add(labels, LatencyBuckets()),
+      .batch_size = &batch_size_.Add(labels, BatchBuckets()),
+      .queue_depth = &queue_depth_.Add(labels),
+      .samples = &samples_.Add(labels),
   };
 }
 
 void ServerMetrics::CountRequest(const std::string& method, const std::string& code) {
-  requests_.WithLabels({method, code}).Increment();
+  requests_.Add({{"method", method}, {"code", code}}).Increment();
 }
 
 void ServerMetrics::AddModel(const std::string& model, const std::string& version,
                              const std::string& task, const std::string& dtype) {
-  model_info_.WithLabels({model, version, task, dtype}).Set(1);
+  model_info_.Add({{"model", model}, {"version", version}, {"task", task}, {"dtype", dtype}})
+      .Set(1);
+}
+
+std::string ServerMetrics::Render() const {
+  return prometheus::TextSerializer().Serialize(registry_->Collect());
 }
 
 }  // namespace diffclone::server

@@ -1,11 +1,20 @@
-// The policy server's metrics (docs/api.md, "Metrics"): one registry, its families, and the
-// per-model children the batcher updates on every batch.
+// The policy server's metrics (docs/api.md, "Metrics"): one prometheus-cpp registry, its
+// families, and the per-model children the batcher updates on every batch.
+//
+// Updating a child is lock-free in prometheus-cpp; looking one up (Family::Add) takes the
+// family's mutex, so the batcher looks its model's children up once (ForModel) and keeps them.
+// Children live as long as the registry.
 #ifndef DIFFCLONE_SERVER_SERVER_METRICS_H_
 #define DIFFCLONE_SERVER_SERVER_METRICS_H_
 
+#include <memory>
 #include <string>
 
-#include "server/metrics.h"
+#include "prometheus/counter.h"
+#include "prometheus/family.h"
+#include "prometheus/gauge.h"
+#include "prometheus/histogram.h"
+#include "prometheus/registry.h"
 
 namespace diffclone::server {
 
@@ -15,14 +24,14 @@ class ServerMetrics {
 
   // Children of one model, looked up once.
   struct ModelMetrics {
-    Histogram* queue_seconds;
-    Histogram* decode_seconds;
-    Histogram* encode_seconds;
-    Histogram* denoise_seconds;
-    Histogram* request_seconds;  // Arrival to each chunk.
-    Histogram* batch_size;
-    Gauge* queue_depth;
-    Counter* samples;
+    prometheus::Histogram* queue_seconds;
+    prometheus::Histogram* decode_seconds;
+    prometheus::Histogram* encode_seconds;
+    prometheus::Histogram* denoise_seconds;
+    prometheus::Histogram* request_seconds;  // Arrival to each chunk.
+    prometheus::Histogram* batch_size;
+    prometheus::Gauge* queue_depth;
+    prometheus::Counter* samples;
   };
   ModelMetrics ForModel(const std::string& model);
 
@@ -31,25 +40,28 @@ class ServerMetrics {
   // A loaded model (diffclone_model_info{model,version,task,dtype} 1).
   void AddModel(const std::string& model, const std::string& version, const std::string& task,
                 const std::string& dtype);
-  void SetReady(bool ready) { ready_->Set(ready ? 1 : 0); }
-  Gauge& active_streams() { return *active_streams_; }
+  void SetReady(bool ready) { ready_.Set(ready ? 1 : 0); }
+  prometheus::Gauge& active_streams() { return active_streams_; }
 
-  const MetricsRegistry& registry() const { return registry_; }
+  // What the metrics endpoint serves (it holds the registry weakly).
+  std::shared_ptr<prometheus::Registry> registry() const { return registry_; }
+  // Every series in the text exposition format, as a scrape gets it: label names sorted.
+  std::string Render() const;
 
  private:
-  MetricsRegistry registry_;
-  Family<Counter>& requests_;
-  Family<Histogram>& queue_seconds_;
-  Family<Histogram>& decode_seconds_;
-  Family<Histogram>& encode_seconds_;
-  Family<Histogram>& denoise_seconds_;
-  Family<Histogram>& request_seconds_;
-  Family<Histogram>& batch_size_;
-  Family<Gauge>& queue_depth_;
-  Family<Counter>& samples_;
-  Family<Gauge>& model_info_;
-  Gauge* ready_;
-  Gauge* active_streams_;
+  const std::shared_ptr<prometheus::Registry> registry_;
+  prometheus::Family<prometheus::Counter>& requests_;
+  prometheus::Family<prometheus::Histogram>& queue_seconds_;
+  prometheus::Family<prometheus::Histogram>& decode_seconds_;
+  prometheus::Family<prometheus::Histogram>& encode_seconds_;
+  prometheus::Family<prometheus::Histogram>& denoise_seconds_;
+  prometheus::Family<prometheus::Histogram>& request_seconds_;
+  prometheus::Family<prometheus::Histogram>& batch_size_;
+  prometheus::Family<prometheus::Gauge>& queue_depth_;
+  prometheus::Family<prometheus::Counter>& samples_;
+  prometheus::Family<prometheus::Gauge>& model_info_;
+  prometheus::Gauge& ready_;
+  prometheus::Gauge& active_streams_;
 };
 
 }  // namespace diffclone::server

@@ -12,7 +12,7 @@ add_library(diffclone_sim_tools STATIC server_driver.cc demo_recorder.cc
             eval_report.cc rollout_video.cc)
 target_link_libraries(diffclone_sim_tools PUBLIC diffclone_sim_core diffclone_client_lib
                       nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs
-                      opencv_videoio)
+                      opencv_videoio PRIVATE diffclone_common)
 target_include_directories(diffclone_sim_tools SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 
 # The simulated Panda as a RobotBridge service, for diffclone_robot.

@@ -1,8 +1,6 @@
 #include "sim_client/demo_recorder.h"
 
-#include <cstring>
 #include <filesystem>
-#include <fstream>
 
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -10,52 +8,13 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
-#include "absl/strings/str_join.h"
+#include "common/file.h"
+#include "common/npy.h"
+#include "common/status_macros.h"
 
 namespace diffclone::sim {
-namespace {
 
 namespace fs = std::filesystem;
-
-absl::Status WriteFile(const std::string& path, const void* data, size_t size) {
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out.write(static_cast<const char*>(data), static_cast<std::streamsize>(size));
-  out.close();
-  if (!out) return absl::InternalError(absl::StrCat(path, ": cannot write"));
-  return absl::OkStatus();
-}
-
-absl::Status WriteNpyBytes(const std::string& path, const char* descr, const void* data,
-                           size_t bytes, const std::vector<int>& shape) {
-  std::string dims = absl::StrJoin(shape, ", ");
-  if (shape.size() == 1) dims += ",";
-  std::string header =
-      absl::StrCat("{'descr': '", descr, "', 'fortran_order': False, 'shape': (", dims, "), }");
-  // Magic (6) + version (2) + length (2) + header + '\n', padded to a multiple of 64.
-  const size_t unpadded = 10 + header.size() + 1;
-  header.append((64 - unpadded % 64) % 64, ' ');
-  header += '\n';
-  std::string file = "\x93NUMPY";
-  file += '\x01';
-  file += '\x00';
-  file += static_cast<char>(header.size() & 0xff);
-  file += static_cast<char>(header.size() >> 8);
-  file += header;
-  file.append(static_cast<const char*>(data), bytes);
-  return WriteFile(path, file.data(), file.size());
-}
-
-}  // namespace
-
-absl::Status WriteNpy(const std::string& path, const std::vector<float>& data,
-                      const std::vector<int>& shape) {
-  return WriteNpyBytes(path, "<f4", data.data(), data.size() * sizeof(float), shape);
-}
-
-absl::Status WriteNpy(const std::string& path, const std::vector<uint8_t>& data,
-                      const std::vector<int>& shape) {
-  return WriteNpyBytes(path, "|u1", data.data(), data.size(), shape);
-}
 
 absl::StatusOr<std::unique_ptr<DemoRecorder>> DemoRecorder::Create(
     OffscreenRenderer* renderer, const DemoRecorderOptions& options) {
@@ -110,7 +69,8 @@ absl::Status DemoRecorder::BeforeStep(PourEnv& env, const ArmPose& targets) {
     cv::imencode(".jpg", bgr, jpeg, {cv::IMWRITE_JPEG_QUALITY, options_.jpeg_quality});
     const std::string path =
         (fs::path(current_dir_) / "frames" / absl::StrFormat("%06d.jpg", step_)).string();
-    if (absl::Status s = WriteFile(path, jpeg.data(), jpeg.size()); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(WriteWholeFile(
+        path, absl::string_view(reinterpret_cast<const char*>(jpeg.data()), jpeg.size())));
     ++current_.frames;
   }
   return absl::OkStatus();
@@ -130,12 +90,10 @@ absl::Status DemoRecorder::EndTrajectory(const EpisodeResult& result) {
   const fs::path dir(current_dir_);
   for (auto [name, data] :
        {std::pair{"joint_positions.npy", &positions_}, std::pair{"joint_targets.npy", &targets_}}) {
-    if (absl::Status s = WriteNpy((dir / name).string(), *data, {h, kArmJoints}); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(WriteNpy((dir / name).string(), data->data(), {h, kArmJoints}));
   }
-  if (absl::Status s = WriteNpy((dir / "rewards.npy").string(), rewards_, {h}); !s.ok()) return s;
-  if (absl::Status s = WriteNpy((dir / "terminated.npy").string(), terminated_, {h}); !s.ok()) {
-    return s;
-  }
+  DC_RETURN_IF_ERROR(WriteNpy((dir / "rewards.npy").string(), rewards_.data(), {h}));
+  DC_RETURN_IF_ERROR(WriteNpy((dir / "terminated.npy").string(), terminated_.data(), {h}));
   entries_.push_back(current_);
   return absl::OkStatus();
 }
@@ -166,7 +124,7 @@ absl::Status DemoRecorder::Finish(uint64_t first_seed, const std::string& driver
       {"trajectories", trajectories},
   };
   const std::string text = dataset.dump(2) + "\n";
-  return WriteFile((fs::path(options_.dir) / "dataset.json").string(), text.data(), text.size());
+  return WriteWholeFile((fs::path(options_.dir) / "dataset.json").string(), text);
 }
 
 }  // namespace diffclone::sim

@@ -68,12 +68,6 @@ class DemoRecorder : public EpisodeObserver {
   double control_hz_ = 100;
 };
 
-// Writes a C-order .npy file (format 1.0) of float32 or uint8 data with `shape`.
-absl::Status WriteNpy(const std::string& path, const std::vector<float>& data,
-                      const std::vector<int>& shape);
-absl::Status WriteNpy(const std::string& path, const std::vector<uint8_t>& data,
-                      const std::vector<int>& shape);
-
 }  // namespace diffclone::sim
 
 #endif  // DIFFCLONE_SIM_CLIENT_DEMO_RECORDER_H_

@@ -58,12 +58,14 @@ file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*
 foreach(src ${DIFFCLONE_TEST_SOURCES})
   get_filename_component(name ${src} NAME_WE)
   add_executable(${name} ${src} test_util.cc)
-  target_link_libraries(${name} PRIVATE diffclone_model ${DIFFCLONE_TEST_LIBS_${name}} GTest::gtest
-                        GTest::gtest_main GTest::gmock ZLIB::ZLIB)
+  target_link_libraries(${name} PRIVATE diffclone_model diffclone_common
+                        ${DIFFCLONE_TEST_LIBS_${name}} GTest::gtest GTest::gtest_main GTest::gmock
+                        ZLIB::ZLIB)
   target_compile_definitions(${name} PRIVATE
     DIFFCLONE_TESTDATA="${DIFFCLONE_TESTDATA}"
     DIFFCLONE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"
-    DIFFCLONE_BINARY_DIR="${CMAKE_BINARY_DIR}")
+    DIFFCLONE_BINARY_DIR="${CMAKE_BINARY_DIR}"
+    DIFFCLONE_PYTHON="${DIFFCLONE_PYTHON}")
   # gtest_discover_tests takes no list-valued property, so each case needs at most one fixture.
   # A case that GTEST_SKIPs shows as skipped in ctest, not as passed.
   set(small_properties TIMEOUT 900 SKIP_REGULAR_EXPRESSION "\\[  SKIPPED \\]")

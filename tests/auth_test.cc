@@ -1,5 +1,5 @@
 // Bearer-token authentication (server/auth.h, client/connection.h) and the per-request and
-// per-client limits (server/request_parser.h), against real policy servers on loopback serving
+// per-client limits (server/request_limits.h), against real policy servers on loopback serving
 // the tiny parity model (tests/fixtures.md); and client-side load balancing over two servers.
 // TLS with tokens is in tls_test.cc.
 #include <fcntl.h>
@@ -187,7 +187,7 @@ grpc::Status ListServices(const std::shared_ptr<grpc::Channel>& channel,
 
 // The value of one series in the server's metrics text, or -1 when absent.
 double Metric(PolicyServer& server, const std::string& series) {
-  const std::string text = server.metrics().registry().Render();
+  const std::string text = server.metrics().Render();
   const size_t at = text.find(series + " ");
   if (at == std::string::npos) return -1;
   return std::stod(text.substr(at + series.size() + 1));
@@ -402,8 +402,8 @@ TEST_F(AuthServerTest, EveryPolicyCallNeedsAValidToken) {
   // Rejected calls are counted by method and code.
   for (const char* method : {"Act", "Control", "GetModelInfo", "ListModels"}) {
     EXPECT_GE(MetricReaching(*server_,
-                             absl::StrCat("diffclone_requests_total{method=\"", method,
-                                          "\",code=\"UNAUTHENTICATED\"}"),
+                             absl::StrCat("diffclone_requests_total{code=\"UNAUTHENTICATED\",method=\"",
+                                          method, "\"}"),
                              3),
               3)
         << method;
@@ -428,8 +428,8 @@ TEST_F(AuthServerTest, ReflectionNeedsAToken) {
   EXPECT_THAT(response, Not(HasSubstr("diffclone.v1.Policy")));
   EXPECT_THAT(response, HasSubstr("authorization metadata: missing"));
   EXPECT_GE(MetricReaching(*server_,
-                           "diffclone_requests_total{method=\"ServerReflectionInfo\",code="
-                           "\"UNAUTHENTICATED\"}",
+                           "diffclone_requests_total{code=\"UNAUTHENTICATED\",method="
+                           "\"ServerReflectionInfo\"}",
                            1),
             1);
 
@@ -811,8 +811,8 @@ TEST_F(LimitsTest, StreamsPerClientCountByAddressWithoutTokens) {
                                    "another"));
   }
   EXPECT_GE(MetricReaching(*server_,
-                           "diffclone_requests_total{method=\"Control\",code=\"RESOURCE_"
-                           "EXHAUSTED\"}",
+                           "diffclone_requests_total{code=\"RESOURCE_EXHAUSTED\","
+                           "method=\"Control\"}",
                            2),
             2);
   // Act is not limited by streams.
@@ -877,7 +877,7 @@ class LoadBalancingTest : public ::testing::Test {
     EXPECT_TRUE((*client)->WaitForServing(absl::Seconds(20)).ok());
     return *std::move(client);
   }
-  static constexpr char kActsOk[] = "diffclone_requests_total{method=\"Act\",code=\"OK\"}";
+  static constexpr char kActsOk[] = "diffclone_requests_total{code=\"OK\",method=\"Act\"}";
   static double ActsServed(PolicyServer* s) { return std::max(0.0, Metric(*s, kActsOk)); }
 
   static std::vector<PolicyServer*> servers_;

@@ -6,27 +6,23 @@
 #include <cstdint>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
-#include <sstream>
+#include <functional>
 #include <string>
 #include <vector>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "model/image_decode.h"
+#include "model/tensor.h"
 #include "tests/test_util.h"
 
 namespace diffclone {
 namespace {
 
 using ::testing::HasSubstr;
-
-std::string ReadFile(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  return ss.str();
-}
 
 std::string PhotoPath(const std::string& name) {
   return std::string(DIFFCLONE_SOURCE_DIR) + "/tests/data/photos/" + name;
@@ -199,7 +195,7 @@ TEST(PreprocessRulesTest, NormalizeAndSmallInputs) {
 
 TEST(DecodeTest, DecodesShippedPhotos) {
   for (const char* name : {"astronaut.jpg", "chelsea.jpg", "coffee.jpg", "rocket.jpg"}) {
-    const std::string bytes = ReadFile(PhotoPath(name));
+    const std::string bytes = testing::ReadFile(PhotoPath(name));
     ASSERT_FALSE(bytes.empty()) << name;
     absl::StatusOr<ImageHeader> header = ProbeImage(bytes);
     ASSERT_TRUE(header.ok()) << header.status();
@@ -220,7 +216,7 @@ TEST(DecodeTest, ErrorsNameTheProblem) {
   ASSERT_FALSE(garbage.ok());
   EXPECT_THAT(garbage.status().message(), HasSubstr("unsupported image format"));
 
-  const std::string jpeg = ReadFile(PhotoPath("chelsea.jpg"));
+  const std::string jpeg = testing::ReadFile(PhotoPath("chelsea.jpg"));
   ASSERT_GT(jpeg.size(), 1000u);
   absl::StatusOr<RgbImage> header_only = DecodeImage(jpeg.substr(0, 12));
   ASSERT_FALSE(header_only.ok());
@@ -264,6 +260,171 @@ TEST(DecodeTest, ErrorsNameTheProblem) {
   EXPECT_THAT(bad_png.status().message(), HasSubstr("corrupt PNG"));
 }
 
+// tests/data/decode/: small JPEGs and PNGs made by make_decode_cases.py (README.md there).
+std::string DecodeCasePath(const std::string& name) {
+  return std::string(DIFFCLONE_SOURCE_DIR) + "/tests/data/decode/" + name;
+}
+
+uint64_t Fnv1a64(const std::vector<uint8_t>& data) {
+  uint64_t h = 0xCBF29CE484222325ull;
+  for (uint8_t b : data) h = (h ^ b) * 0x100000001B3ull;
+  return h;
+}
+
+// The JPEGs there and the shipped photos decode to PIL's pixels exactly (MANIFEST.txt: size and
+// FNV-1a 64 of PIL's Image.open(f).convert("RGB")): 4:2:0, 4:2:2, 4:4:4, progressive,
+// grayscale, CMYK, and EXIF orientation 6, which stays unrotated.
+TEST(DecodeTest, JpegsMatchPil) {
+  const std::string manifest = testing::ReadFile(DecodeCasePath("MANIFEST.txt"));
+  int count = 0;
+  for (absl::string_view line : absl::StrSplit(manifest, '\n', absl::SkipEmpty())) {
+    if (line[0] == '#') continue;
+    const std::vector<std::string> f = absl::StrSplit(line, ' ');
+    ASSERT_EQ(f.size(), 4u) << line;
+    int width = 0;
+    int height = 0;
+    uint64_t hash = 0;
+    ASSERT_TRUE(absl::SimpleAtoi(f[1], &width) && absl::SimpleAtoi(f[2], &height) &&
+                absl::SimpleHexAtoi(f[3], &hash))
+        << line;
+    absl::StatusOr<RgbImage> image = DecodeImage(testing::ReadFile(DecodeCasePath(f[0])));
+    ASSERT_TRUE(image.ok()) << f[0] << ": " << image.status();
+    EXPECT_EQ(image->width, width) << f[0];
+    EXPECT_EQ(image->height, height) << f[0];
+    EXPECT_EQ(Fnv1a64(image->data), hash) << f[0] << " decodes to other pixels than PIL's";
+    ++count;
+  }
+  EXPECT_EQ(count, 11);
+}
+
+// The PNGs there hold known pixels (the formulas of make_decode_cases.py): each colour type
+// and depth becomes them in RGB, alpha and tRNS dropped, 16 bits reduced to the high byte.
+TEST(DecodeTest, PngsGiveTheirKnownPixels) {
+  constexpr int kW = 23;
+  constexpr int kH = 17;
+  auto p = [](int x, int y, int c) { return (x * 29 + y * 67 + c * 101 + (x * x * y) % 53) % 256; };
+  auto rgb = [&](int x, int y, int c) { return p(x, y, c); };
+  auto gray = [&](int x, int y, int) { return p(x, y, 0); };
+  auto palette = [](int x, int y, int c) {
+    const int i = (x + 3 * y) % 16;
+    const int entry[3] = {(i * 16 + 3) % 256, (255 - i * 16) % 256, (i * 97) % 256};
+    return entry[c];
+  };
+  auto bilevel = [](int x, int y, int) { return (x + 2 * y) % 3 == 0 ? 255 : 0; };
+  // rgba.png has alpha 0 at (0, 0): its colour stays, nothing is composited. gray16.png keeps
+  // the high byte, as OpenCV did (PIL would clip its mode I to 255).
+  const std::vector<std::pair<std::string, std::function<int(int, int, int)>>> cases = {
+      {"rgb.png", rgb},       {"rgb_trns.png", rgb},    {"rgb_interlaced.png", rgb},
+      {"rgba.png", rgb},      {"rgb16.png", rgb},       {"rgba16_interlaced.png", rgb},
+      {"gray.png", gray},     {"gray_alpha.png", gray}, {"gray16.png", gray},
+      {"gray1.png", bilevel}, {"palette.png", palette}, {"palette4_trns.png", palette}};
+  for (const auto& [name, expected] : cases) {
+    absl::StatusOr<RgbImage> image = DecodeImage(testing::ReadFile(DecodeCasePath(name)));
+    ASSERT_TRUE(image.ok()) << name << ": " << image.status();
+    ASSERT_EQ(image->width, kW) << name;
+    ASSERT_EQ(image->height, kH) << name;
+    int wrong = 0;
+    for (int y = 0; y < kH; ++y) {
+      for (int x = 0; x < kW; ++x) {
+        for (int c = 0; c < 3; ++c) {
+          const int got = image->data[(size_t{3} * (y * kW + x)) + c];
+          if (got != expected(x, y, c) && ++wrong <= 3) {
+            ADD_FAILURE() << name << " (" << x << ", " << y << ") channel " << c << ": " << got
+                          << ", expected " << expected(x, y, c);
+          }
+        }
+      }
+    }
+    EXPECT_EQ(wrong, 0) << name;
+  }
+}
+
+// Untrusted bytes: every cut of every file is refused with an error that says so, and damaged
+// bytes give an error or an image of the header's size, never a crash (libjpeg and libpng
+// would print, exit() or abort() with their default handlers).
+TEST(DecodeTest, TruncatedAndDamagedDataAreErrors) {
+  namespace fs = std::filesystem;
+  std::vector<std::string> names = {"../photos/chelsea.jpg"};
+  for (const auto& entry : fs::directory_iterator(DecodeCasePath(""))) {
+    const std::string ext = entry.path().extension().string();
+    if (ext == ".jpg" || ext == ".png") names.push_back(entry.path().filename().string());
+  }
+  std::sort(names.begin(), names.end());
+  ASSERT_EQ(names.size(), 20u);
+  uint64_t rng = 20240611;
+  auto next = [&rng] {
+    rng = rng * 6364136223846793005ull + 1442695040888963407ull;
+    return static_cast<size_t>(rng >> 33);
+  };
+  for (const std::string& name : names) {
+    const std::string bytes = testing::ReadFile(DecodeCasePath(name));
+    ASSERT_GT(bytes.size(), 50u) << name;
+    const bool png = name.ends_with(".png");
+    absl::StatusOr<ImageHeader> header = ProbeImage(bytes);
+    ASSERT_TRUE(header.ok()) << name << ": " << header.status();
+    // Every length from the PNG signature's (shorter is not recognized as either format) for
+    // the small files, about 400 lengths for the photo.
+    const size_t step = std::max<size_t>(1, bytes.size() / 400);
+    for (size_t n = 8; n < bytes.size(); n += step) {
+      absl::StatusOr<RgbImage> cut = DecodeImage(bytes.substr(0, n));
+      ASSERT_FALSE(cut.ok()) << name << " cut to " << n << " bytes decodes";
+      const std::string message(cut.status().message());
+      EXPECT_THAT(message, HasSubstr(png ? "PNG" : "JPEG")) << name << " cut to " << n;
+      EXPECT_TRUE(message.find("truncated") != std::string::npos ||
+                  message.find("corrupt") != std::string::npos)
+          << name << " cut to " << n << ": " << message;
+    }
+    for (int i = 0; i < 300; ++i) {
+      std::string damaged = bytes;
+      for (size_t k = 1 + next() % 8; k > 0; --k) damaged[next() % damaged.size()] = char(next());
+      absl::StatusOr<ImageHeader> probe = ProbeImage(damaged);
+      absl::StatusOr<RgbImage> image = DecodeImage(damaged);
+      if (image.ok()) {
+        ASSERT_TRUE(probe.ok());
+        EXPECT_EQ(image->width, probe->width) << name;
+        EXPECT_EQ(image->height, probe->height) << name;
+        EXPECT_EQ(image->data.size(), size_t{3} * image->width * image->height) << name;
+      } else {
+        EXPECT_FALSE(image.status().message().empty()) << name;
+      }
+    }
+  }
+
+  // The cuts name the problem: the last byte of a JPEG (its EOI marker), the IEND of a PNG.
+  const std::string jpeg = testing::ReadFile(DecodeCasePath("rgb420.jpg"));
+  absl::StatusOr<RgbImage> no_eoi = DecodeImage(jpeg.substr(0, jpeg.size() - 1));
+  ASSERT_FALSE(no_eoi.ok());
+  EXPECT_THAT(no_eoi.status().message(), HasSubstr("JPEG data truncated"));
+  const std::string png = testing::ReadFile(DecodeCasePath("rgb.png"));
+  absl::StatusOr<RgbImage> no_iend = DecodeImage(png.substr(0, png.size() - 12));
+  ASSERT_FALSE(no_iend.ok());
+  EXPECT_THAT(no_iend.status().message(), HasSubstr("PNG data truncated"));
+  // A damaged IDAT: zlib's complaint, through libpng.
+  std::string bad_idat = png;
+  const size_t idat = bad_idat.find("IDAT");
+  ASSERT_NE(idat, std::string::npos);
+  for (size_t i = idat + 6; i < idat + 40; ++i) bad_idat[i] = char(0x5A);
+  absl::StatusOr<RgbImage> bad = DecodeImage(bad_idat);
+  ASSERT_FALSE(bad.ok());
+  EXPECT_THAT(bad.status().message(), HasSubstr("corrupt PNG"));
+}
+
+// A progressive JPEG's scans are counted: one with its last scan repeated past kMaxJpegScans
+// is refused before libjpeg goes over the image that many times.
+TEST(DecodeTest, RefusesJpegsWithTooManyScans) {
+  const std::string jpeg = testing::ReadFile(DecodeCasePath("progressive.jpg"));
+  const size_t last_scan = jpeg.rfind("\xFF\xDA");
+  ASSERT_NE(last_scan, std::string::npos);
+  ASSERT_EQ(jpeg.substr(jpeg.size() - 2), "\xFF\xD9");
+  const std::string scan = jpeg.substr(last_scan, jpeg.size() - 2 - last_scan);
+  std::string many = jpeg.substr(0, jpeg.size() - 2);
+  for (int i = 0; i < kMaxJpegScans; ++i) many += scan;
+  many += "\xFF\xD9";
+  absl::StatusOr<RgbImage> image = DecodeImage(many);
+  ASSERT_FALSE(image.ok());
+  EXPECT_THAT(image.status().message(), HasSubstr("more than 500 progressive scans"));
+}
+
 // torchvision parity on the fixture images: decode + Resize(256) + CenterCrop(224) + ToTensor
 // against ref/pre_<name>.npy made by PIL and torchvision.
 TEST(PreprocessParityTest, MatchesTorchvisionOnFixtureImages) {
@@ -277,7 +438,7 @@ TEST(PreprocessParityTest, MatchesTorchvisionOnFixtureImages) {
   std::sort(files.begin(), files.end());
   for (const fs::path& path : files) {
     const std::string name = path.stem().string();
-    absl::StatusOr<RgbImage> image = DecodeImage(ReadFile(path.string()));
+    absl::StatusOr<RgbImage> image = DecodeImage(testing::ReadFile(path.string()));
     ASSERT_TRUE(image.ok()) << path << ": " << image.status();
     const NpyArray ref = testing::LoadNpy(dir + "/ref/pre_" + name + ".npy");
     ASSERT_EQ(ref.shape, (Shape{3, 224, 224})) << name;
@@ -290,6 +451,7 @@ TEST(PreprocessParityTest, MatchesTorchvisionOnFixtureImages) {
                 path.filename().c_str(), image->width, image->height, err, err * 255, differing,
                 pre.size());
     EXPECT_LE(err, 2.0 / 255) << name;
+    EXPECT_EQ(differing, 0u) << name << ": decoding or resizing differs from PIL's";
     worst = std::max(worst, err);
     ++count;
   }

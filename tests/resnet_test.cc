@@ -11,10 +11,8 @@
 #include <condition_variable>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <mutex>
 #include <span>
-#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -34,13 +32,6 @@ namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 
 constexpr double kBound = 1e-3;
-
-std::string ReadFile(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  std::ostringstream ss;
-  ss << f.rdbuf();
-  return ss.str();
-}
 
 struct Loaded {
   std::unique_ptr<WeightsFile> weights;
@@ -174,7 +165,7 @@ void CheckParity(const std::string& size, const std::string& encoder_file,
     ASSERT_EQ(expected.shape, (Shape{dim})) << name;
 
     // (a) The whole C++ path: decode, preprocess, encode.
-    absl::StatusOr<RgbImage> image = DecodeImage(ReadFile(path.string()));
+    absl::StatusOr<RgbImage> image = DecodeImage(testing::ReadFile(path.string()));
     ASSERT_TRUE(image.ok()) << path << ": " << image.status();
     std::vector<float> input(3 * crop * crop);
     ASSERT_TRUE(Preprocess(*image, m.config, input.data()).ok());

@@ -688,20 +688,26 @@ TEST_F(RobotLoopTest, ReplayReportsTheActionErrorOfARecordedDataset) {
   fs::remove_all(dir);
 }
 
-// TOTO's format: the pickle (read without running code) names its frames relative to itself.
-TEST_F(RobotLoopTest, ReplayReadsTotoPickles) {
+// TOTO's format: the pickle, converted to the simulation's layout (its frames copied from the
+// paths it names relative to itself), replays; the pickle itself is refused with the command that
+// converts it.
+TEST_F(RobotLoopTest, ReplayReadsConvertedTotoPickles) {
   const std::string dir = TempDir("replay_toto");
-  auto [rc, out] = RunCommand(
-      absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(), " --dataset ",
-                   DIFFCLONE_SOURCE_DIR, "/tests/data/toto/toto_replay.pkl --every 3"));
+  const std::string pickle = absl::StrCat(DIFFCLONE_SOURCE_DIR, "/tests/data/toto/toto_replay.pkl");
+  auto [rc, out] = RunCommand(absl::StrCat(DIFFCLONE_PYTHON, " ", DIFFCLONE_SOURCE_DIR,
+                                           "/model/python/train/toto_to_sim.py ", pickle, " --out ",
+                                           dir, "/converted"));
+  ASSERT_EQ(rc, 0) << out;
+  std::tie(rc, out) =
+      RunCommand(absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(),
+                              " --dataset ", dir, "/converted --every 3"));
   ASSERT_EQ(rc, 0) << out;
   EXPECT_THAT(out, HasSubstr("replayed 4 frames of 1 trajectories"));
-  EXPECT_THAT(out, HasSubstr("toto-pickle"));
-  std::tie(rc, out) = RunCommand(
-      absl::StrCat(RobotBinary(), " replay --server 127.0.0.1:", server_->port(), " --dataset ",
-                   DIFFCLONE_SOURCE_DIR, "/tests/data/toto/evil_os_system.pkl"));
+  EXPECT_THAT(out, HasSubstr("diffclone-sim"));
+  std::tie(rc, out) = RunCommand(absl::StrCat(
+      RobotBinary(), " replay --server 127.0.0.1:", server_->port(), " --dataset ", pickle));
   EXPECT_NE(rc, 0);
-  EXPECT_THAT(out, HasSubstr("refusing to unpickle os.system"));
+  EXPECT_THAT(out, HasSubstr("model/python/train/toto_to_sim.py " + pickle));
   fs::remove_all(dir);
 }
 

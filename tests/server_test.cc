@@ -195,7 +195,7 @@ TEST_F(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
   EXPECT_EQ(r.execute_steps(), 8u);
   ASSERT_EQ(r.actions_size(), kChunk);
   EXPECT_EQ(r.model(), "pour");
-  EXPECT_EQ(r.model_version(), server_->registry().models()[0]->info.version());
+  EXPECT_EQ(r.model_version(), server_->registry().models()[0]->policy->config().version);
   EXPECT_EQ(r.seed(), 11u);
   EXPECT_EQ(r.scheduler(), v1::SCHEDULER_DDIM);
   EXPECT_EQ(r.num_inference_steps(), 10u);
@@ -353,7 +353,7 @@ TEST_F(ServerTest, ConcurrentClientsAreBatched) {
   EXPECT_GT(max_batch.load(), 1);
   EXPECT_LE(max_batch.load(), 8);
   const std::string metrics = Metrics();
-  EXPECT_EQ(Metric("diffclone_requests_total{method=\"Act\",code=\"OK\"}"), kClients * kCallsEach)
+  EXPECT_EQ(Metric("diffclone_requests_total{code=\"OK\",method=\"Act\"}"), kClients * kCallsEach)
       << metrics;
   EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), kClients * kCallsEach);
   // Fewer batches than samples: some ran together.
@@ -448,7 +448,7 @@ TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
   }
   ActResult good = CallAct(*stub_, ImageRequest(2));
   EXPECT_TRUE(good.status.ok()) << good.status.error_message();
-  EXPECT_GE(Metric("diffclone_requests_total{method=\"Act\",code=\"INVALID_ARGUMENT\"}"), 14);
+  EXPECT_GE(Metric("diffclone_requests_total{code=\"INVALID_ARGUMENT\",method=\"Act\"}"), 14);
 }
 
 // A JPEG whose header is fine but whose data is not fails alone, in the batcher; the request

@@ -205,27 +205,6 @@ TEST(EvalReport, SummarizesAsThePaperCounts) {
   EXPECT_THAT(FormatTable("test", s), HasSubstr("| test | 4 | 43.75 | 75% | 25% | 100.0 |"));
 }
 
-// The .npy header as numpy writes it: magic, version 1.0, a 64-byte aligned dict.
-TEST(DemoRecorder, NpyFilesFollowTheFormat) {
-  const std::string dir = TempDir("npy");
-  fs::create_directories(dir);
-  ASSERT_TRUE(WriteNpy(dir + "/a.npy", std::vector<float>{1, 2, 3, 4, 5, 6}, {2, 3}).ok());
-  const std::string bytes = diffclone::testing::ReadFile(dir + "/a.npy");
-  ASSERT_GT(bytes.size(), 10u);
-  EXPECT_EQ(bytes.substr(0, 8), std::string("\x93NUMPY\x01\x00", 8));
-  const size_t header = uint8_t(bytes[8]) | uint8_t(bytes[9]) << 8;
-  EXPECT_EQ((10 + header) % 64, 0u);
-  EXPECT_THAT(bytes.substr(10, header),
-              HasSubstr("'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }"));
-  EXPECT_EQ(bytes.size(), 10 + header + 6 * sizeof(float));
-  const NpyArray loaded = diffclone::testing::LoadNpy(dir + "/a.npy");
-  EXPECT_EQ(loaded.shape, (std::vector<int64_t>{2, 3}));
-  ASSERT_TRUE(WriteNpy(dir + "/b.npy", std::vector<uint8_t>{0, 1, 1}, {3}).ok());
-  EXPECT_THAT(diffclone::testing::ReadFile(dir + "/b.npy"),
-              HasSubstr("'descr': '|u1', 'fortran_order': False, 'shape': (3,), }"));
-  fs::remove_all(dir);
-}
-
 TEST(DemoRecorder, WritesTheTrajectoriesTheExpertDrove) {
   auto [env, renderer] = RenderedEnv();
   ASSERT_NE(renderer, nullptr);

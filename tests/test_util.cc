@@ -10,12 +10,13 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
-#include <fstream>
-#include <iterator>
+#include <filesystem>
 
 #include <zlib.h>
 
 #include <gtest/gtest.h>
+
+#include "common/file.h"
 
 namespace diffclone::testing {
 
@@ -50,13 +51,25 @@ double MaxRelativeError(std::span<const float> actual, std::span<const float> ex
   return MaxAbsError(actual, expected) / std::max(scale, 1e-30);
 }
 
+TempDir::TempDir() {
+  std::string pattern = (std::filesystem::temp_directory_path() / "diffclone_test_XXXXXX").string();
+  if (::mkdtemp(pattern.data()) == nullptr) ADD_FAILURE() << "mkdtemp: " << std::strerror(errno);
+  path_ = pattern;
+}
+
+TempDir::~TempDir() {
+  std::error_code error;
+  std::filesystem::remove_all(path_, error);
+}
+
 std::string ReadFile(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  absl::StatusOr<std::string> bytes = ReadWholeFile(path);
+  if (!bytes.ok()) ADD_FAILURE() << bytes.status();
+  return bytes.ok() ? *std::move(bytes) : "";
 }
 
 void WriteFile(const std::string& path, const std::string& bytes) {
-  std::ofstream(path, std::ios::binary).write(bytes.data(), bytes.size());
+  if (absl::Status s = WriteWholeFile(path, bytes); !s.ok()) ADD_FAILURE() << s;
 }
 
 namespace {

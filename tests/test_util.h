@@ -10,7 +10,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "model/npy.h"
+#include "common/npy.h"
 
 namespace diffclone::testing {
 
@@ -23,7 +23,23 @@ double MaxRelativeError(std::span<const float> actual, std::span<const float> ex
 // max |actual - expected|.
 double MaxAbsError(std::span<const float> actual, std::span<const float> expected);
 
-// A whole file's bytes ("" when it cannot be read).
+// A fresh folder under the system's temporary directory, removed with its contents when this
+// goes out of scope; fails the current test if it cannot be made.
+class TempDir {
+ public:
+  TempDir();
+  ~TempDir();
+  TempDir(const TempDir&) = delete;
+  TempDir& operator=(const TempDir&) = delete;
+  const std::string& path() const { return path_; }
+  std::string operator/(const std::string& name) const { return path_ + "/" + name; }
+
+ private:
+  std::string path_;
+};
+
+// A whole file's bytes; fails the current test (ADD_FAILURE) and returns "" when it cannot be
+// read.
 std::string ReadFile(const std::string& path);
 void WriteFile(const std::string& path, const std::string& bytes);
 

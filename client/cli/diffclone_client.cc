@@ -3,9 +3,7 @@
 //   diffclone_client info   --target HOST:PORT     the loaded models, as JSON
 //   diffclone_client act    --target HOST:PORT --image F --joints ...   one chunk, as JSON
 #include <cmath>
-#include <fstream>
 #include <iostream>
-#include <iterator>
 #include <optional>
 #include <string>
 #include <vector>
@@ -25,6 +23,7 @@
 #include "client/connection.h"
 #include "client/connection_flags.h"
 #include "client/tls.h"
+#include "common/file.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 
@@ -130,9 +129,9 @@ int Act(v1::Policy::Stub& stub) {
     for (uint32_t j = 0; j < info.joint_dim(); ++j) obs->add_joint_positions(0);
   }
   if (const std::string path = absl::GetFlag(FLAGS_image); !path.empty()) {
-    std::ifstream in(path, std::ios::binary);
-    if (!in) return Fail(absl::StrCat("--image ", path, ": cannot open"), 2);
-    obs->set_image(std::string(std::istreambuf_iterator<char>(in), {}));
+    absl::StatusOr<std::string> bytes = diffclone::ReadWholeFile(path);
+    if (!bytes.ok()) return Fail(absl::StrCat("--image ", bytes.status().message()), 2);
+    obs->set_image(*std::move(bytes));
   } else {
     for (uint32_t i = 0; i < info.embedding_dim(); ++i) obs->add_embedding(0);
   }

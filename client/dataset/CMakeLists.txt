@@ -1,18 +1,9 @@
-# Recorded demonstration datasets (the simulation's directories, TOTO's pickles), for
-# `diffclone_robot replay`. Only abseil, nlohmann_json and the standard library: no OpenCV (the
-# caller opens the frames) and nothing from model/ (the client does not link the model).
-add_library(diffclone_dataset STATIC
-  array.cc
-  dataset.cc
-  npy_reader.cc
-  pickle_convert.cc
-  pickle_globals.cc
-  pickle_opcodes.cc
-  pickle_reader.cc
-  pickle_value.cc
-  read_file.cc
-  sim_dataset.cc
-  toto_dataset.cc)
+# Recorded demonstration datasets in the simulation's layout, for `diffclone_robot replay`.
+# TOTO's pickles are converted to it in Python (model/python/train/toto_to_sim.py), where a
+# restricted unpickler reads them; nothing here parses a pickle. Only abseil, nlohmann_json,
+# common/ (files, .npy) and the standard library: no OpenCV (the caller opens the frames) and
+# nothing from model/ (the client does not link the model).
+add_library(diffclone_dataset STATIC dataset.cc sim_dataset.cc)
 target_include_directories(diffclone_dataset PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_dataset
   PUBLIC absl::status absl::statusor absl::strings

@@ -8,7 +8,7 @@
 
 namespace diffclone::dataset {
 
-absl::StatusOr<Dataset> LoadDataset(const std::string& path, const LoadOptions& options) {
+absl::StatusOr<Dataset> LoadDataset(const std::string& path) {
   namespace fs = std::filesystem;
   std::error_code error;
   const fs::file_status status = fs::status(path, error);
@@ -21,7 +21,14 @@ absl::StatusOr<Dataset> LoadDataset(const std::string& path, const LoadOptions& 
     const std::string parent = fs::path(path).parent_path().string();
     return LoadSimDataset(parent.empty() ? "." : parent);
   }
-  return LoadTotoPickle(path, options);
+  // Most likely TOTO's pickle, which the C++ side does not read: unpickling safely takes a
+  // Python unpickler restricted to NumPy's globals (model/python/train/numpy_pickle.py).
+  const std::string converted = fs::path(path).replace_extension().string() + "_sim";
+  return absl::InvalidArgumentError(absl::StrCat(
+      path,
+      ": not a dataset directory or its dataset.json. To replay a TOTO pickle, convert it "
+      "first (from the source tree): /usr/bin/python3 model/python/train/toto_to_sim.py ",
+      path, " --out ", converted, ", then replay ", converted));
 }
 
 }  // namespace diffclone::dataset

@@ -1,13 +1,10 @@
-// Recorded demonstration datasets for `diffclone_robot replay`, in one in-memory form from either
-// source the project trains on, read as model/python/train/demos.py reads them (the reference):
-//
-// - The simulation's recordings (`diffclone_sim record`, docs/simulation.md "Demonstrations"): a
-//   directory with dataset.json and, per trajectory, joint_positions.npy, joint_targets.npy,
-//   rewards.npy (float32) and frames/NNNNNN.jpg every `frame_every` steps.
-// - TOTO's pickle: a list of trajectory dicts with `observations` [H, >= joint_dim] (the first
-//   joint_dim columns are the joint positions), `actions` [H, action_dim], `rewards` [H], `cam0c`
-//   (H image paths, relative to the pickle's folder unless absolute) and optionally `embeddings`
-//   [H, E]. It is read by a restricted pickle reader (pickle_reader.h) that never runs code.
+// Recorded demonstration datasets for `diffclone_robot replay`, read as
+// model/python/train/demos.py's load_sim_demos reads them (the reference): the simulation's
+// recordings (`diffclone_sim record`, docs/simulation.md "Demonstrations"), a directory with
+// dataset.json and, per trajectory, joint_positions.npy, joint_targets.npy, rewards.npy
+// (float32) and frames/NNNNNN.jpg every `frame_every` steps. Other datasets are converted to it
+// (model/python/train/toto_to_sim.py for TOTO's pickles), and two optional parts the recorder
+// never writes serve them: a trajectory's embeddings.npy and a trajectory without frames/.
 //
 // The images are not opened here: a Trajectory names its frame files.
 #ifndef DIFFCLONE_CLIENT_DATASET_DATASET_H_
@@ -24,22 +21,22 @@
 namespace diffclone::dataset {
 
 struct Trajectory {
-  std::string name;  // The simulation's trajectory folder ("traj_00000"), or "toto_00000".
+  std::string name;  // The trajectory's folder: "traj_00000" (recorded), "toto_00000" (converted).
   int joint_dim = 0;
   int action_dim = 0;
   std::vector<float> joints;   // [H, joint_dim]: the joint positions before step t.
   std::vector<float> actions;  // [H, action_dim]: the absolute joint targets sent at step t.
   std::vector<float> rewards;  // [H]: the reward after step t.
-  // The steps that have a camera frame, ascending, and the frame files: absolute, or relative to
-  // the working directory when the dataset path was. TOTO trajectories with only embeddings
-  // have every step in frame_steps and no frame_paths.
+  // The steps that have a camera frame (every frame_every-th), ascending, and the frame files:
+  // absolute, or relative to the working directory when the dataset path was. A trajectory
+  // without a frames/ folder (converted with only embeddings) has no frame_paths.
   std::vector<int> frame_steps;
   std::vector<std::string> frame_paths;
-  // [frame_steps.size(), embedding_dim] precomputed image embeddings (TOTO), or empty.
+  // [frame_steps.size(), embedding_dim] precomputed image embeddings (embeddings.npy), or empty.
   std::vector<float> embeddings;
   int embedding_dim = 0;
   std::vector<float> tank_position;  // The simulation's [3] tank position (privileged), or empty.
-  std::optional<int64_t> seed;       // The simulation's episode seed.
+  std::optional<int64_t> seed;       // The simulation's episode seed; none for converted data.
 
   int length() const { return static_cast<int>(rewards.size()); }
   float final_reward() const { return rewards.empty() ? 0.0f : rewards.back(); }
@@ -58,28 +55,19 @@ struct Trajectory {
 
 struct Dataset {
   std::string source;  // The path it was loaded from.
-  std::string format;  // kSimFormat or kTotoFormat.
+  std::string format;  // kSimFormat (the replay report names it).
   std::vector<Trajectory> trajectories;
 };
 
 inline constexpr char kSimFormat[] = "diffclone-sim";
-inline constexpr char kTotoFormat[] = "toto-pickle";
 
-struct LoadOptions {
-  // TOTO pickles do not say how many observation columns are joints (demos.py's joint_dim).
-  int toto_joint_dim = 7;
-  // Where TOTO's relative cam0c paths start; empty: the pickle's folder (demos.py's image_root).
-  std::string toto_image_root;
-};
+// `path` is a dataset directory or its dataset.json. Errors name the file and the problem:
+// NotFound for missing files, InvalidArgument for malformed or disagreeing contents and for any
+// other file (a TOTO pickle, say), whose error gives the command that converts it.
+absl::StatusOr<Dataset> LoadDataset(const std::string& path);
 
-// `path` is a simulation recording directory (or its dataset.json), or a TOTO pickle file.
-// Errors name the file and the problem: NotFound for missing files, InvalidArgument for
-// malformed or disagreeing contents and refused pickle globals.
-absl::StatusOr<Dataset> LoadDataset(const std::string& path, const LoadOptions& options = {});
-
-// The two readers LoadDataset picks between.
+// The directory reader LoadDataset calls.
 absl::StatusOr<Dataset> LoadSimDataset(const std::string& root);
-absl::StatusOr<Dataset> LoadTotoPickle(const std::string& path, const LoadOptions& options = {});
 
 }  // namespace diffclone::dataset
 

@@ -1,4 +1,5 @@
-// The simulation's recordings (sim_client/demo_recorder.cc writes them), read as demos.py's
+// The simulation's recordings (sim_client/demo_recorder.cc writes them) and the datasets
+// converted to their layout (model/python/train/toto_to_sim.py), read as demos.py's
 // load_sim_demos does.
 #include <climits>
 #include <cmath>
@@ -10,8 +11,9 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/dataset/dataset.h"
-#include "client/dataset/npy_reader.h"
-#include "client/dataset/read_file.h"
+#include "common/file.h"
+#include "common/npy.h"
+#include "common/status_macros.h"
 
 namespace diffclone::dataset {
 namespace {
@@ -53,20 +55,34 @@ absl::StatusOr<int64_t> IntField(const json& object, const char* key, const std:
 // A float32 array of shape [H] (columns < 0) or [H, columns], as demos.py's _npy checks it.
 absl::StatusOr<std::vector<float>> ReadFloat32(const std::string& path, int64_t columns,
                                                int64_t* rows) {
-  absl::StatusOr<NpyArray> npy = ReadNpyFile(path);
-  if (!npy.ok()) return npy.status();
-  const DType float32{'<', 'f', 4};
+  DC_ASSIGN_OR_RETURN(NpyArray npy, ReadNpy(path));
   const bool shape_ok =
-      columns < 0 ? npy->shape.size() == 1 : npy->shape.size() == 2 && npy->shape[1] == columns;
-  if (!(npy->dtype == float32) || !shape_ok) {
+      columns < 0 ? npy.shape.size() == 1 : npy.shape.size() == 2 && npy.shape[1] == columns;
+  if (npy.dtype != kNpyFloat32 || !shape_ok) {
     return Bad(path,
                absl::StrCat("expected float32 [H", columns < 0 ? "" : absl::StrCat(", ", columns),
-                            "], got ", npy->dtype.Name(), " ", ShapeString(npy->shape)));
+                            "], got ", npy.Describe()));
   }
-  absl::StatusOr<std::vector<float>> values = ToFloats(npy->bytes());
-  if (!values.ok()) return Bad(path, values.status().message());
-  *rows = npy->shape[0];
-  return values;
+  *rows = npy.shape[0];
+  return std::move(npy.f32);
+}
+
+// embeddings.npy, float32 [frames, E]: precomputed image embeddings (converted datasets have
+// them; recordings do not). Absent: an empty list.
+absl::Status ReadEmbeddings(const fs::path& dir, Trajectory* t) {
+  const fs::path path = dir / "embeddings.npy";
+  std::error_code error;
+  if (!fs::exists(path, error)) return absl::OkStatus();
+  DC_ASSIGN_OR_RETURN(NpyArray npy, ReadNpy(path.string()));
+  const int64_t frames = static_cast<int64_t>(t->frame_steps.size());
+  if (npy.dtype != kNpyFloat32 || npy.shape.size() != 2 || npy.shape[0] != frames ||
+      npy.shape[1] > INT_MAX) {
+    return Bad(path.string(), absl::StrCat("expected float32 [", frames,
+                                           ", E] (one row per frame), got ", npy.Describe()));
+  }
+  t->embedding_dim = static_cast<int>(npy.shape[1]);
+  t->embeddings = std::move(npy.f32);
+  return absl::OkStatus();
 }
 
 absl::StatusOr<Trajectory> ReadTrajectory(const std::string& root, const json& entry,
@@ -81,41 +97,41 @@ absl::StatusOr<Trajectory> ReadTrajectory(const std::string& root, const json& e
   t.action_dim = action_dim;
   const fs::path dir = fs::path(root) / t.name;  // Like os.path.join: an absolute dir wins.
   int64_t joint_rows, action_rows, reward_rows;
-  absl::StatusOr<std::vector<float>> joints =
-      ReadFloat32((dir / "joint_positions.npy").string(), joint_dim, &joint_rows);
-  if (!joints.ok()) return joints.status();
-  absl::StatusOr<std::vector<float>> actions =
-      ReadFloat32((dir / "joint_targets.npy").string(), action_dim, &action_rows);
-  if (!actions.ok()) return actions.status();
-  absl::StatusOr<std::vector<float>> rewards =
-      ReadFloat32((dir / "rewards.npy").string(), -1, &reward_rows);
-  if (!rewards.ok()) return rewards.status();
-  absl::StatusOr<int64_t> length = IntField(entry, "length", absl::StrCat(index, ": ", t.name));
-  if (!length.ok()) return length.status();
-  if (joint_rows != *length || action_rows != *length || reward_rows != *length) {
-    return Bad(dir.string(), absl::StrCat("arrays disagree with dataset.json's length ", *length,
+  DC_ASSIGN_OR_RETURN(t.joints,
+                      ReadFloat32((dir / "joint_positions.npy").string(), joint_dim, &joint_rows));
+  DC_ASSIGN_OR_RETURN(t.actions,
+                      ReadFloat32((dir / "joint_targets.npy").string(), action_dim, &action_rows));
+  DC_ASSIGN_OR_RETURN(t.rewards, ReadFloat32((dir / "rewards.npy").string(), -1, &reward_rows));
+  const std::string where = absl::StrCat(index, ": ", t.name);
+  DC_ASSIGN_OR_RETURN(const int64_t length, IntField(entry, "length", where));
+  if (joint_rows != length || action_rows != length || reward_rows != length) {
+    return Bad(dir.string(), absl::StrCat("arrays disagree with dataset.json's length ", length,
                                           " (joint_positions ", joint_rows, ", joint_targets ",
                                           action_rows, ", rewards ", reward_rows, ")"));
   }
-  if (*length > INT_MAX) return Bad(dir.string(), "too many steps");
-  t.joints = *std::move(joints);
-  t.actions = *std::move(actions);
-  t.rewards = *std::move(rewards);
-  for (int64_t step = 0; step < *length; step += frame_every) {
+  if (length > INT_MAX) return Bad(dir.string(), "too many steps");
+  // A converted trajectory with only embeddings has no frames/ folder.
+  std::error_code error;
+  const bool has_frames = fs::is_directory(dir / "frames", error);
+  for (int64_t step = 0; step < length; step += frame_every) {
     t.frame_steps.push_back(static_cast<int>(step));
-    t.frame_paths.push_back((dir / "frames" / absl::StrFormat("%06d.jpg", step)).string());
+    if (has_frames) {
+      t.frame_paths.push_back((dir / "frames" / absl::StrFormat("%06d.jpg", step)).string());
+    }
   }
+  DC_RETURN_IF_ERROR(ReadEmbeddings(dir, &t));
 
-  const std::string where = absl::StrCat(index, ": ", t.name);
-  auto tank = entry.find("tank_position");
-  if (tank == entry.end() || !tank->is_array()) return Bad(where, "no 'tank_position' list");
-  for (const json& x : *tank) {
-    if (!x.is_number()) return Bad(where, "'tank_position' holds a non-number");
-    t.tank_position.push_back(x.get<float>());
+  // The simulation's privileged state and seed; converted datasets have neither.
+  if (auto tank = entry.find("tank_position"); tank != entry.end()) {
+    if (!tank->is_array()) return Bad(where, "'tank_position' is not a list");
+    for (const json& x : *tank) {
+      if (!x.is_number()) return Bad(where, "'tank_position' holds a non-number");
+      t.tank_position.push_back(x.get<float>());
+    }
   }
-  absl::StatusOr<int64_t> seed = IntField(entry, "seed", where);
-  if (!seed.ok()) return seed.status();
-  t.seed = *seed;
+  if (entry.contains("seed")) {
+    DC_ASSIGN_OR_RETURN(t.seed, IntField(entry, "seed", where));
+  }
   return t;
 }
 
@@ -123,11 +139,10 @@ absl::StatusOr<Trajectory> ReadTrajectory(const std::string& root, const json& e
 
 absl::StatusOr<Dataset> LoadSimDataset(const std::string& root) {
   const std::string index = (fs::path(root) / "dataset.json").string();
-  absl::StatusOr<std::string> text = ReadWholeFile(index);
-  if (!text.ok()) return text.status();
+  DC_ASSIGN_OR_RETURN(const std::string text, ReadWholeFile(index));
   json meta;
   try {
-    meta = json::parse(*text);
+    meta = json::parse(text);
   } catch (const json::exception& e) {
     return Bad(index, absl::StrCat("cannot read: ", e.what()));
   }
@@ -136,21 +151,17 @@ absl::StatusOr<Dataset> LoadSimDataset(const std::string& root) {
       !version->is_number() || version->get<double>() != 1.0) {
     return Bad(index, absl::StrCat("not a ", kIndexFormat, " version 1 index"));
   }
-  absl::StatusOr<int64_t> joint_dim = IntField(meta, "joint_dim", index, 0, INT_MAX);
-  if (!joint_dim.ok()) return joint_dim.status();
-  absl::StatusOr<int64_t> action_dim = IntField(meta, "action_dim", index, 0, INT_MAX);
-  if (!action_dim.ok()) return action_dim.status();
-  absl::StatusOr<int64_t> frame_every = IntField(meta, "frame_every", index, 1, INT_MAX);
-  if (!frame_every.ok()) return frame_every.status();
+  DC_ASSIGN_OR_RETURN(const int64_t joint_dim, IntField(meta, "joint_dim", index, 0, INT_MAX));
+  DC_ASSIGN_OR_RETURN(const int64_t action_dim, IntField(meta, "action_dim", index, 0, INT_MAX));
+  DC_ASSIGN_OR_RETURN(const int64_t frame_every, IntField(meta, "frame_every", index, 1, INT_MAX));
   auto entries = meta.find("trajectories");
   if (entries == meta.end() || !entries->is_array()) return Bad(index, "no 'trajectories' list");
 
   Dataset dataset{root, kSimFormat, {}};
   for (const json& entry : *entries) {
-    absl::StatusOr<Trajectory> t =
-        ReadTrajectory(root, entry, index, *joint_dim, *action_dim, *frame_every);
-    if (!t.ok()) return t.status();
-    dataset.trajectories.push_back(*std::move(t));
+    DC_ASSIGN_OR_RETURN(Trajectory t,
+                        ReadTrajectory(root, entry, index, joint_dim, action_dim, frame_every));
+    dataset.trajectories.push_back(std::move(t));
   }
   return dataset;
 }

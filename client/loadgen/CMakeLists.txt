@@ -17,5 +17,5 @@ add_executable(diffclone_loadgen diffclone_loadgen.cc)
 # The client library for TLS, the token file and load balancing, with the command-line
 # clients' shared flags (client/connection_flags.h).
 target_link_libraries(diffclone_loadgen PRIVATE diffclone_loadgen_core diffclone_client_lib
-                      diffclone_client_connection_flags absl::flags
+                      diffclone_client_connection_flags diffclone_common absl::flags
                       absl::flags_parse absl::flags_usage)

@@ -6,7 +6,6 @@
 #include <cmath>
 #include <fstream>
 #include <iostream>
-#include <iterator>
 #include <memory>
 #include <optional>
 #include <string>
@@ -31,6 +30,7 @@
 #include "client/loadgen/load_runner.h"
 #include "client/loadgen/request_builder.h"
 #include "client/tls.h"
+#include "common/file.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 
 ABSL_FLAG(std::string, target, "",
@@ -144,12 +144,6 @@ int Unreachable(absl::string_view message) {
   return kExitUnreachable;
 }
 
-absl::StatusOr<std::string> ReadFileBytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::InvalidArgumentError(absl::StrCat("--image: cannot read ", path));
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-}
-
 // What the command line asked for, checked.
 struct Settings {
   std::string target;
@@ -254,8 +248,10 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
     return absl::InvalidArgumentError("--image and --embedding_zeros exclude each other");
   }
   if (!s.image_path.empty()) {
-    absl::StatusOr<std::string> bytes = ReadFileBytes(s.image_path);
-    if (!bytes.ok()) return bytes.status();
+    absl::StatusOr<std::string> bytes = diffclone::ReadWholeFile(s.image_path);
+    // A flag's error whatever the reason, so the exit code says "bad flags".
+    if (!bytes.ok())
+      return absl::InvalidArgumentError(absl::StrCat("--image: ", bytes.status().message()));
     if (!lg::IsJpegOrPng(*bytes)) {
       return absl::InvalidArgumentError(
           absl::StrCat("--image: ", s.image_path, " is not a JPEG or PNG file"));

@@ -5,7 +5,8 @@ add_library(diffclone_robot_core STATIC safety_filter.cc bridge_client.cc sessio
 target_include_directories(diffclone_robot_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_robot_core PUBLIC diffclone_client_lib diffclone_camera
                       diffclone_dataset nlohmann_json::nlohmann_json absl::status absl::statusor
-                      absl::strings absl::str_format absl::time PRIVATE Threads::Threads)
+                      absl::strings absl::str_format absl::time
+                      PRIVATE diffclone_common Threads::Threads)
 
 add_executable(diffclone_robot diffclone_robot.cc)
 target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_client_connection_flags

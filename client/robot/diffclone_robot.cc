@@ -1,6 +1,6 @@
 // diffclone_robot: the thin client that runs beside a robot (docs/hardware.md).
 //   diffclone_robot run --server HOST:PORT --bridge HOST:PORT [--camera bridge|0|URL|FILE|DIR]
-//   diffclone_robot replay --server HOST:PORT --dataset DIR|FILE.pkl
+//   diffclone_robot replay --server HOST:PORT --dataset DIR
 #include <signal.h>
 
 #include <atomic>
@@ -88,7 +88,8 @@ ABSL_FLAG(std::string, record_dir, "diffclone_sessions",
 ABSL_FLAG(bool, record_frames, false, "run: also save the JPEG frames sent to the server.");
 // replay
 ABSL_FLAG(std::string, dataset, "",
-          "replay: a recorded dataset: a diffclone_sim record folder or a TOTO pickle.");
+          "replay: a dataset folder in the simulation's layout: a diffclone_sim record folder, or "
+          "a TOTO pickle converted by model/python/train/toto_to_sim.py.");
 ABSL_FLAG(int, every, 4, "replay: use every n-th frame of each trajectory.");
 ABSL_FLAG(int, max_frames, 0, "replay: stop after this many frames (0: all).");
 ABSL_FLAG(std::string, json, "", "replay: also write the report as JSON to this file.");
@@ -271,7 +272,7 @@ int Run() {
 
 int Replay() {
   const std::string dataset = absl::GetFlag(FLAGS_dataset);
-  if (dataset.empty()) return Fail("replay: --dataset DIR|FILE.pkl is required");
+  if (dataset.empty()) return Fail("replay: --dataset DIR is required");
   auto policy = ConnectPolicy();
   if (!policy.ok()) return Fail(std::string(policy.status().message()));
   absl::StatusOr<robot::ReplayReport> report = robot::ReplayDataset(
@@ -296,8 +297,7 @@ int main(int argc, char** argv) {
       "  diffclone_robot run --server HOST:PORT --bridge HOST:PORT [--camera "
       "bridge|0|URL|FILE|DIR]\n"
       "      [--rate_hz 100] [--dry_run] [--sessions 1] [--record_dir diffclone_sessions]\n"
-      "  diffclone_robot replay --server HOST:PORT --dataset DIR|FILE.pkl [--every 4] [--json "
-      "OUT]\n"
+      "  diffclone_robot replay --server HOST:PORT --dataset DIR [--every 4] [--json OUT]\n"
       "The server connection takes --tls_ca (and --tls_cert, --tls_key for mutual TLS), "
       "--token_file for a server with --auth_tokens, and --load_balancing round_robin.");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);

@@ -2,24 +2,18 @@
 
 #include <algorithm>
 #include <cmath>
-#include <fstream>
-#include <iterator>
 
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/dataset/dataset.h"
+#include "common/file.h"
+#include "common/status_macros.h"
 
 namespace diffclone::robot {
 
 namespace {
-
-absl::StatusOr<std::string> ReadBytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return absl::NotFoundError(absl::StrCat(path, ": cannot open the frame"));
-  return std::string(std::istreambuf_iterator<char>(in), {});
-}
 
 double Percentile(std::vector<double> v, double p) {
   if (v.empty()) return 0;
@@ -38,40 +32,38 @@ absl::StatusOr<ReplayReport> ReplayDataset(client::PolicyClient* policy, const s
   if (options.max_frames < 0) {
     return absl::InvalidArgumentError(absl::StrCat("max_frames: ", options.max_frames, " < 0"));
   }
-  absl::StatusOr<dataset::Dataset> data = dataset::LoadDataset(path);
-  if (!data.ok()) return data.status();
-  absl::StatusOr<v1::ModelInfo> info = policy->GetModelInfo();
-  if (!info.ok()) return info.status();
+  DC_ASSIGN_OR_RETURN(const dataset::Dataset data, dataset::LoadDataset(path));
+  DC_ASSIGN_OR_RETURN(const v1::ModelInfo info, policy->GetModelInfo());
 
   ReplayReport report;
   report.dataset = path;
-  report.format = data->format;
-  report.model = info->name();
-  report.horizon = static_cast<int>(info->horizon());
-  report.action_dim = static_cast<int>(info->action_dim());
-  report.execute_steps = static_cast<int>(info->execute_steps());
-  const int joint_dim = static_cast<int>(info->joint_dim());
+  report.format = data.format;
+  report.model = info.name();
+  report.horizon = static_cast<int>(info.horizon());
+  report.action_dim = static_cast<int>(info.action_dim());
+  report.execute_steps = static_cast<int>(info.execute_steps());
+  const int joint_dim = static_cast<int>(info.joint_dim());
   const int ad = report.action_dim;
   report.mae_per_joint.assign(ad, 0);
   report.mae_per_row.assign(report.horizon, 0);
   double sum_abs = 0, sum_sq = 0, sum_exec = 0;
   long long n_exec = 0;
 
-  for (const dataset::Trajectory& traj : data->trajectories) {
+  for (const dataset::Trajectory& traj : data.trajectories) {
     if (traj.joint_dim != joint_dim || traj.action_dim != ad) {
       return absl::FailedPreconditionError(
           absl::StrCat(path, ": trajectory ", traj.name, " has ", traj.joint_dim, " joints and ",
-                       traj.action_dim, " actions; model ", info->name(), " takes ", joint_dim,
+                       traj.action_dim, " actions; model ", info.name(), " takes ", joint_dim,
                        " and gives ", ad));
     }
     // Images when the model has an encoder and the trajectory has frames; else the
-    // precomputed embeddings (TOTO's), which the server takes for any model.
-    const bool use_embeddings = !info->has_encoder() || traj.frame_paths.empty();
+    // precomputed embeddings (a converted TOTO dataset's), which the server takes for any model.
+    const bool use_embeddings = !info.has_encoder() || traj.frame_paths.empty();
     if (use_embeddings && traj.embeddings.empty()) {
       return absl::FailedPreconditionError(absl::StrCat(
           "trajectory ", traj.name, " of ", path, " has ",
           traj.frame_paths.empty() ? "no frames" : "frames", " and no precomputed embeddings",
-          info->has_encoder() ? "" : absl::StrCat("; model ", info->name(), " needs embeddings")));
+          info.has_encoder() ? "" : absl::StrCat("; model ", info.name(), " needs embeddings")));
     }
     ++report.trajectories;
     for (size_t f = 0; f < traj.frame_steps.size(); f += options.every) {
@@ -87,9 +79,7 @@ absl::StatusOr<ReplayReport> ReplayDataset(client::PolicyClient* policy, const s
       if (use_embeddings) {
         observation.embedding = traj.embedding_at(static_cast<int>(f));
       } else {
-        absl::StatusOr<std::string> bytes = ReadBytes(traj.frame_paths[f]);
-        if (!bytes.ok()) return bytes.status();
-        image = *std::move(bytes);
+        DC_ASSIGN_OR_RETURN(image, ReadWholeFile(traj.frame_paths[f]));
         observation.encoded_image =
             std::span<const uint8_t>(reinterpret_cast<const uint8_t*>(image.data()), image.size());
       }
@@ -161,10 +151,7 @@ absl::Status WriteReplayJson(const ReplayReport& r, const std::string& path) {
                             {"mae_per_row", r.mae_per_row},
                             {"latency_p50_ms", Percentile(r.latencies_ms, 0.5)},
                             {"latency_p95_ms", Percentile(r.latencies_ms, 0.95)}};
-  std::ofstream out(path);
-  out << j.dump(2) << "\n";
-  if (!out) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot write the report"));
-  return absl::OkStatus();
+  return WriteWholeFile(path, j.dump(2) + "\n");
 }
 
 }  // namespace diffclone::robot

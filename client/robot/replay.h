@@ -1,6 +1,7 @@
-// diffclone_robot replay: a recorded dataset (the simulation's recordings or TOTO's pickle)
-// fed through the policy server, frame by frame, with each chunk compared against the actions
-// that were recorded after that frame. It answers "does the served model reproduce the
+// diffclone_robot replay: a recorded dataset (the simulation's recordings, or TOTO's pickle
+// converted to their layout by model/python/train/toto_to_sim.py) fed through the policy
+// server, frame by frame, with each chunk compared against the actions that were recorded after
+// that frame. It answers "does the served model reproduce the
 // demonstrations" without a robot, e.g. after exporting a new model or changing preprocessing.
 #ifndef DIFFCLONE_CLIENT_ROBOT_REPLAY_H_
 #define DIFFCLONE_CLIENT_ROBOT_REPLAY_H_

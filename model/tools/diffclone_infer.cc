@@ -1,9 +1,7 @@
 // diffclone_infer: one observation through a policy weights file, the action chunk as JSON.
 #include <chrono>
 #include <cstdio>
-#include <fstream>
 #include <iostream>
-#include <iterator>
 #include <optional>
 #include <string>
 #include <thread>
@@ -17,7 +15,8 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
-#include "model/npy.h"
+#include "common/file.h"
+#include "common/npy.h"
 #include "model/policy.h"
 
 ABSL_FLAG(std::string, weights, "", "Policy weights file (.bin, made by model/python/export.py).");
@@ -54,8 +53,9 @@ absl::StatusOr<std::vector<float>> ReadNpyValues(const std::string& flag, const 
                                                  const diffclone::Shape& expected) {
   absl::StatusOr<diffclone::NpyArray> array = diffclone::ReadNpy(path);
   if (!array.ok()) return array.status();
-  if (array->f32.empty() && diffclone::NumElements(array->shape) > 0) {
-    return absl::InvalidArgumentError(absl::StrCat("--", flag, " ", path, ": must be float32"));
+  if (array->dtype != diffclone::kNpyFloat32) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--", flag, " ", path, ": must be float32, not ", array->dtype.Name()));
   }
   // A 1-D embedding may also come as (1, N): only the element count must match for it.
   const bool same = expected.size() == 1 ? diffclone::NumElements(array->shape) == expected[0]
@@ -141,11 +141,10 @@ int main(int argc, char** argv) {
     if (!e.ok()) return Fail(std::string(e.status().message()));
     std::copy(e->begin(), e->end(), observation.begin() + layout.joint_dim);
   } else {
-    std::ifstream in(image_path, std::ios::binary);
-    if (!in) return Fail(absl::StrCat("--image ", image_path, ": cannot open"));
-    const std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    absl::StatusOr<std::string> bytes = diffclone::ReadWholeFile(image_path);
+    if (!bytes.ok()) return Fail(absl::StrCat("--image ", bytes.status().message()));
     Clock::time_point t0 = Clock::now();
-    absl::StatusOr<diffclone::RgbImage> image = diffclone::DecodeImage(bytes);
+    absl::StatusOr<diffclone::RgbImage> image = diffclone::DecodeImage(*bytes);
     if (!image.ok())
       return Fail(absl::StrCat("--image ", image_path, ": ", image.status().message()));
     decode_ms = MsSince(t0);

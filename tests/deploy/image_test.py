@@ -6,10 +6,11 @@ sim-packages.txt) and copy their folder:
 
 1. The Dockerfile, minimally linted: a Debian 12 build stage that runs stage.sh, and the two
    image stages on debian:12-slim (the server the last, the default target), each installing
-   its package list and copying its staged folder, with a numeric non-root USER and its program
-   as the ENTRYPOINT; the server's EXPOSE of its gRPC and metrics ports, a HEALTHCHECK with
-   diffclone_client health on the port it serves; nothing the build needs left out by
-   .dockerignore; that build context (the tree less .dockerignore) configures with CMake.
+   its package list (deploy/docker/apt-install.sh) and copying its staged folder, with a
+   numeric non-root USER and its program as the ENTRYPOINT; the server's EXPOSE of its gRPC
+   and metrics ports, a HEALTHCHECK with diffclone_client health on the port it serves;
+   nothing the build needs left out by .dockerignore; that build context (the tree less
+   .dockerignore) configures with CMake.
 2. stage.sh into a scratch prefix, with the build folder given (a no-op build when it is up to
    date): each image's programs, the default model (the same bytes as models/pour.bin) in the
    server's, the scene in the simulation's; no RPATH into the build or source tree; every
@@ -55,10 +56,12 @@ import deploy_common as dc  # noqa: E402
 # first is its ENTRYPOINT.
 IMAGES = {"server": ["diffclone_server", "diffclone_client", "diffclone_loadgen"],
           "sim": ["diffclone_sim", "diffclone_robot"]}
+# What both run-time stages install their package list with.
+APT_INSTALL = os.path.join("deploy", "docker", "apt-install.sh")
 # Packages of the simulation's run-time that the server's image must not bring in: they are
-# what made the single image 1.12 GB (docs/deploy.md, "Image sizes").
-SIM_ONLY = ("libmujoco", "libopencv-videoio", "libavcodec", "libavformat", "libegl-mesa",
-            "libosmesa")
+# what made the single image 1.12 GB (docs/deploy.md, "Image sizes"). OpenCV among them: its
+# core pulls Mesa and its codecs GDAL, and the server decodes with libjpeg and libpng.
+SIM_ONLY = ("libmujoco", "libopencv", "libavcodec", "libavformat", "libegl-mesa", "libosmesa")
 errors = []
 
 
@@ -99,6 +102,9 @@ def lint_dockerfile(src, df, server_defaults):
     # `docker build -t diffclone:latest .` (docs, compose, Kubernetes) gives the server.
     check(df.stages[-1][1] == "server", f"Dockerfile: the last stage, the default target, "
           f"should be the server's ('AS server'), got {df.stages[-1]}")
+    with open(os.path.join(src, APT_INSTALL)) as f:
+        check("--no-install-recommends" in f.read(),
+              f"{APT_INSTALL}: should apt-get install --no-install-recommends")
     images = {}
     for name, programs in IMAGES.items():
         stage = df.stage(name)
@@ -109,9 +115,10 @@ def lint_dockerfile(src, df, server_defaults):
               f"{where}: should be built on debian:12-slim, not {df.base_image(stage)}")
         copies = " ".join(df.all("COPY", stage))
         installs = " ".join(df.all("RUN", stage))
-        check(package_list(name) in copies and "packages.txt" in installs
-              and "--no-install-recommends" in installs, f"{where}: should apt-get install "
-              f"--no-install-recommends the packages of {package_list(name)}")
+        check(package_list(name) in copies and APT_INSTALL in copies
+              and f"{os.path.basename(APT_INSTALL)} /tmp/{name}-packages.txt" in installs,
+              f"{where}: should install the packages of {package_list(name)} with "
+              f"{APT_INSTALL}")
         root = df.image_root(stage)
         if not check(root is not None and root[0] == name, f"{where}: should COPY "
                      f"--from={build_name} {prefix}/{name} (stage.sh's folder for it), got "

@@ -99,7 +99,7 @@ class TotoPickleTest(unittest.TestCase):
                 demos.load_toto_pickle(path)
 
     def test_every_pickle_protocol_numpy_writes_reads_the_same(self):
-        # The C++ reader's fixtures (tests/data/toto, model/python/tools/make_toto_fixtures.py):
+        # The converter's fixtures (tests/data/toto, model/python/tools/make_toto_fixtures.py):
         # the same dataset under protocols 2, 4 and 5.
         root = os.path.join(os.path.dirname(__file__), "..", "..", "..", "tests", "data", "toto")
         loaded = {p: demos.load_toto_pickle(os.path.join(root, f"toto_p{p}.pkl")) for p in (2, 4, 5)}

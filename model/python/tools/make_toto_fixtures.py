@@ -1,6 +1,7 @@
 #!/usr/bin/python3
-"""Writes tests/data/toto/: small TOTO-format pickles for the C++ dataset reader's tests
-(tests/dataset_test.cc), made with Debian's NumPy (run with /usr/bin/python3).
+"""Writes tests/data/toto/: small TOTO-format pickles for the converter's tests
+(model/python/tests/test_toto_to_sim.py; tests/dataset_test.cc reads what it converts them to),
+made with Debian's NumPy (run with /usr/bin/python3).
 
 - toto_p2.pkl, toto_p4.pkl, toto_p5.pkl: the same two-trajectory dataset (dataset() below)
   under pickle protocols 2, 4 and 5. The values are arange-based and exact in float32, so the
@@ -8,7 +9,8 @@
 - evil_os_system.pkl: a trajectory whose observations would be os.system("touch MARKER"),
   which a restricted reader must refuse without running.
 - toto_replay.pkl: one 12-step trajectory of the Panda's shape (7 joints, 7 actions) whose
-  frames are tests/data/sim/pour_frame.jpg, for `diffclone_robot replay` (tests/robot_test.cc).
+  frames are tests/data/sim/pour_frame.jpg, converted and replayed by `diffclone_robot replay`
+  (tests/robot_test.cc).
 
 Usage: /usr/bin/python3 model/python/tools/make_toto_fixtures.py [--out tests/data/toto]
 """

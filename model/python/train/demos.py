@@ -2,14 +2,17 @@
 
 - The simulation's recordings (`diffclone_sim record`, docs/simulation.md "Demonstrations"):
   DIR/dataset.json plus per trajectory joint_positions.npy, joint_targets.npy, rewards.npy,
-  terminated.npy and frames/NNNNNN.jpg every `frame_every` steps.
+  terminated.npy and frames/NNNNNN.jpg every `frame_every` steps. Datasets converted to this
+  layout (toto_to_sim.py) may add a trajectory's embeddings.npy [frames, E], leave out frames/
+  (embeddings only), and have no seed or tank_position.
 - TOTO's pickle: a list of trajectory dicts with `observations` [H, >= joint_dim] (the first
   joint_dim columns are the joint positions), `actions` [H, action_dim], `rewards` [H],
   `cam0c` (H image paths, relative to the pickle's folder unless absolute) and optionally
   `embeddings` [H, E] (precomputed, e.g. MoCo features).
 
-The TOTO pickle is read with a restricted unpickler (numpy arrays and plain containers only):
-a dataset file never runs code.
+The TOTO pickle is read with a restricted unpickler (numpy_pickle.py: numpy arrays and plain
+containers only, their state checked): a dataset file never runs code. The C++ side reads only
+the simulation's layout; toto_to_sim.py converts a pickle to it.
 """
 import dataclasses
 import json
@@ -17,6 +20,8 @@ import os
 import pickle
 
 import numpy as np
+
+from . import numpy_pickle
 
 
 class DemoError(Exception):
@@ -46,13 +51,14 @@ class Trajectory:
 
 
 def _npy(path, shape_tail, dtype):
+    """The array at `path`, of `dtype` and shape [H, *shape_tail] (any shape if None)."""
     try:
         a = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise DemoError(f"{path}: cannot read: {e}") from None
-    if a.dtype != dtype or a.shape[1:] != shape_tail:
-        raise DemoError(f"{path}: expected {dtype} [H{''.join(', %d' % d for d in shape_tail)}], "
-                        f"got {a.dtype} {list(a.shape)}")
+    if a.dtype != dtype or (shape_tail is not None and a.shape[1:] != shape_tail):
+        tail = ", ..." if shape_tail is None else "".join(", %d" % d for d in shape_tail)
+        raise DemoError(f"{path}: expected {dtype} [H{tail}], got {a.dtype} {list(a.shape)}")
     return a
 
 
@@ -78,42 +84,46 @@ def load_sim_demos(root):
         if not (len(joints) == len(actions) == len(rewards) == h):
             raise DemoError(f"{d}: arrays disagree with dataset.json's length {h}")
         steps = np.arange(0, h, every)
-        paths = [os.path.join(d, "frames", "%06d.jpg" % s) for s in steps]
+        # A converted trajectory with only embeddings has no frames/ folder.
+        paths = ([os.path.join(d, "frames", "%06d.jpg" % s) for s in steps]
+                 if os.path.isdir(os.path.join(d, "frames")) else [])
+        emb = None
+        if os.path.exists(os.path.join(d, "embeddings.npy")):
+            emb = _npy(os.path.join(d, "embeddings.npy"), None, np.float32)
+            if emb.ndim != 2 or len(emb) != len(steps):
+                raise DemoError(f"{d}/embeddings.npy: {list(emb.shape)} for {len(steps)} frames")
+        # The simulation's privileged state and seed; converted datasets have neither.
+        tank, seed = entry.get("tank_position"), entry.get("seed")
+        if tank is not None:
+            tank = np.asarray(tank, np.float32)
         trajs.append(Trajectory(name=entry["dir"], joints=joints, actions=actions,
                                 rewards=rewards, frame_steps=steps, frame_paths=paths,
-                                tank_position=np.asarray(entry["tank_position"], np.float32),
-                                seed=int(entry["seed"])))
+                                embeddings=emb, tank_position=tank,
+                                seed=None if seed is None else int(seed)))
     return trajs, meta
 
 
-class _ArraysOnlyUnpickler(pickle.Unpickler):
-    """numpy arrays, scalars and plain containers: what TOTO's pickles hold, nothing callable."""
-
-    ALLOWED = {
-        ("numpy.core.multiarray", "_reconstruct"), ("numpy", "ndarray"), ("numpy", "dtype"),
-        ("numpy.core.multiarray", "scalar"), ("builtins", "list"), ("builtins", "dict"),
-        ("collections", "OrderedDict"),
-        # What numpy's pickles use under protocols 2 and 5: bytes rebuilt from latin-1 text,
-        # and arrays rebuilt from an in-band buffer. Both build data; neither runs anything.
-        ("_codecs", "encode"), ("builtins", "bytes"), ("__builtin__", "bytes"),
-        ("numpy.core.numeric", "_frombuffer"),
-    }
-
-    def find_class(self, module, name):
-        if (module, name) in self.ALLOWED:
-            return super().find_class(module, name)
-        raise DemoError(f"refusing to unpickle {module}.{name}: only numpy arrays are allowed")
+def _floats(t, key, where):
+    """np.asarray(t[key], np.float32), or a DemoError naming the key."""
+    try:
+        return np.asarray(t[key], np.float32)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise DemoError(f"{where}: '{key}' is not an array of numbers: {e}") from None
 
 
 def load_toto_pickle(path, joint_dim=7, image_root=None):
     """TOTO's list-of-trajectories pickle (see the module doc)."""
     try:
         with open(path, "rb") as f:
-            data = _ArraysOnlyUnpickler(f).load()
-    except DemoError as e:
+            data = numpy_pickle.load(f)
+    except numpy_pickle.UnsafePickleError as e:
         raise DemoError(f"{path}: {e}") from None
     except (OSError, pickle.UnpicklingError, EOFError) as e:
         raise DemoError(f"{path}: cannot read: {e}") from None
+    except Exception as e:  # noqa: BLE001
+        # A malformed stream can make the allowed globals (numpy's rebuilders) raise anything.
+        raise DemoError(f"{path}: cannot read: not a valid pickle "
+                        f"({type(e).__name__}: {e})") from None
     if not isinstance(data, list) or not data:
         raise DemoError(f"{path}: expected a non-empty list of trajectory dicts")
     root = image_root or os.path.dirname(os.path.abspath(path))
@@ -125,9 +135,11 @@ def load_toto_pickle(path, joint_dim=7, image_root=None):
         for key in ("observations", "actions", "rewards"):
             if key not in t:
                 raise DemoError(f"{where}: no '{key}'")
-        obs = np.asarray(t["observations"], np.float32)
-        actions = np.asarray(t["actions"], np.float32)
-        rewards = np.asarray(t["rewards"], np.float32).reshape(-1)
+        obs = _floats(t, "observations", where)
+        actions = _floats(t, "actions", where)
+        rewards = _floats(t, "rewards", where).reshape(-1)
+        if actions.ndim != 2:
+            raise DemoError(f"{where}: actions {list(actions.shape)} are not [H, action_dim]")
         h = len(actions)
         if obs.ndim != 2 or obs.shape[1] < joint_dim or len(obs) != h or len(rewards) != h:
             raise DemoError(f"{where}: observations {list(obs.shape)}, actions "
@@ -137,11 +149,18 @@ def load_toto_pickle(path, joint_dim=7, image_root=None):
         if emb is None and paths is None:
             raise DemoError(f"{where}: neither 'cam0c' image paths nor 'embeddings'")
         if paths is not None:
+            if not (isinstance(paths, (list, tuple)) or
+                    (isinstance(paths, np.ndarray) and paths.ndim == 1)):
+                raise DemoError(f"{where}: 'cam0c' is not a list of image paths")
             if len(paths) != h:
                 raise DemoError(f"{where}: {len(paths)} cam0c paths for {h} steps")
+            for k, p in enumerate(paths):
+                if not isinstance(p, str):
+                    raise DemoError(f"{where}: 'cam0c' item {k} is a {type(p).__name__}, "
+                                    "not a path")
             paths = [p if os.path.isabs(p) else os.path.join(root, p) for p in map(str, paths)]
         if emb is not None:
-            emb = np.asarray(emb, np.float32)
+            emb = _floats(t, "embeddings", where)
             if emb.ndim != 2 or len(emb) != h:
                 raise DemoError(f"{where}: embeddings {list(emb.shape)} for {h} steps")
         trajs.append(Trajectory(name=f"toto_{i:05d}", joints=obs[:, :joint_dim].copy(),

@@ -1,17 +1,25 @@
-#include "server/request_parser.h"
+#include "server/proto_conversions.h"
 
 #include <algorithm>
 #include <cmath>
 #include <random>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 #include "model/preprocess.h"
 
 namespace diffclone::server {
 namespace {
 
 using diffclone::v1::ActRequest;
+using diffclone::v1::ActResponse;
 using diffclone::v1::Observation;
+
+diffclone::v1::Scheduler SchedulerToProto(const DenoiseOptions& options) {
+  if (options.num_inference_steps == 0) return diffclone::v1::SCHEDULER_UNSPECIFIED;  // None ran.
+  return options.kind == SchedulerKind::kDdim ? diffclone::v1::SCHEDULER_DDIM
+                                              : diffclone::v1::SCHEDULER_DDPM;
+}
 
 absl::Status Invalid(auto... parts) { return absl::InvalidArgumentError(absl::StrCat(parts...)); }
 
@@ -37,7 +45,7 @@ absl::Status ParseImage(const Observation& obs, const ServedModel& model,
   if (!model.policy->has_encoder()) {
     return Invalid("observation.image: model '", name,
                    "' has no image encoder; send observation.embedding (",
-                   model.info.embedding_dim(), " floats)");
+                   model.policy->config().layout.embedding_dim, " floats)");
   }
   if (obs.image().empty()) {
     return Invalid(
@@ -82,7 +90,7 @@ absl::Status ParseImage(const Observation& obs, const ServedModel& model,
     return absl::OkStatus();
   };
   if (w > 0) {
-    if (absl::Status s = check_size(w, h); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(check_size(w, h));
     const uint64_t expected = uint64_t(w) * h * 3;
     if (obs.image().size() != expected) {
       return Invalid("observation.image: raw RGB8 of ", w, " x ", h, " needs ", expected,
@@ -94,7 +102,7 @@ absl::Status ParseImage(const Observation& obs, const ServedModel& model,
     // The header only: decoding is compute, done on the batcher's threads.
     absl::StatusOr<ImageHeader> header = ProbeImage(obs.image());
     if (!header.ok()) return Invalid("observation.image: ", header.status().message());
-    if (absl::Status s = check_size(header->width, header->height); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(check_size(header->width, header->height));
   }
   out->image = obs.image();
   return absl::OkStatus();
@@ -114,9 +122,7 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
     return Invalid("observation.joint_positions: got ", obs.joint_positions_size(),
                    " values, model '", model.name, "' takes ", layout.joint_dim);
   }
-  if (absl::Status s = CheckFinite("observation.joint_positions", obs.joint_positions()); !s.ok()) {
-    return s;
-  }
+  DC_RETURN_IF_ERROR(CheckFinite("observation.joint_positions", obs.joint_positions()));
   out->joints.assign(obs.joint_positions().begin(), obs.joint_positions().end());
 
   if (obs.embedding_size() > 0) {
@@ -127,10 +133,10 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
       return Invalid("observation.embedding: got ", obs.embedding_size(), " values, model '",
                      model.name, "' takes ", layout.embedding_dim);
     }
-    if (absl::Status s = CheckFinite("observation.embedding", obs.embedding()); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(CheckFinite("observation.embedding", obs.embedding()));
     out->embedding.assign(obs.embedding().begin(), obs.embedding().end());
-  } else if (absl::Status s = ParseImage(obs, model, limits, out.get()); !s.ok()) {
-    return s;
+  } else {
+    DC_RETURN_IF_ERROR(ParseImage(obs, model, limits, out.get()));
   }
 
   const uint32_t samples = request.num_samples() == 0 ? 1 : request.num_samples();
@@ -140,40 +146,29 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
   }
   out->num_samples = static_cast<int>(samples);
 
-  out->options = policy.default_options();
-  if (policy.is_deterministic()) {
-    // bc_mlp and vinn sample nothing: the sampling settings are ignored (so a client set up
-    // for a diffusion model works unchanged), but injected noise would be silently dropped
-    // data, so it is refused. Samples are identical; the seed is only echoed.
-    if (request.initial_noise_size() > 0) {
-      return Invalid("initial_noise: model '", model.name, "' is a ", PolicyKindName(policy.kind()),
-                     " policy, which is deterministic and draws no noise; leave initial_noise "
-                     "empty");
-    }
-    out->seed = request.has_seed() ? request.seed() : 0;
-    return out;
-  }
+  SamplingRequest sampling;
   switch (request.scheduler()) {
     case diffclone::v1::SCHEDULER_UNSPECIFIED:
       break;
     case diffclone::v1::SCHEDULER_DDPM:
-      out->options.kind = SchedulerKind::kDdpm;
+      sampling.kind = SchedulerKind::kDdpm;
       break;
     case diffclone::v1::SCHEDULER_DDIM:
-      out->options.kind = SchedulerKind::kDdim;
+      sampling.kind = SchedulerKind::kDdim;
       break;
     default:
       return Invalid("scheduler: unknown value ", int(request.scheduler()),
                      " (SCHEDULER_DDPM = 1, SCHEDULER_DDIM = 2)");
   }
-  if (request.num_inference_steps() != 0) {
-    const int max_steps = policy.config().scheduler.num_train_timesteps;
-    if (request.num_inference_steps() > uint32_t(max_steps)) {
-      return Invalid("num_inference_steps: ", request.num_inference_steps(), " is over model '",
-                     model.name, "''s ", max_steps, " training timesteps");
-    }
-    out->options.num_inference_steps = static_cast<int>(request.num_inference_steps());
-  }
+  if (request.num_inference_steps() != 0)
+    sampling.num_inference_steps = request.num_inference_steps();
+  if (request.has_eta()) sampling.eta = request.eta();
+  if (request.has_seed()) sampling.seed = request.seed();
+  sampling.has_initial_noise = request.initial_noise_size() > 0;
+  absl::StatusOr<Sampling> resolved = policy.ResolveSampling(sampling, model.name, DrawSeed);
+  if (!resolved.ok()) return absl::InvalidArgumentError(resolved.status().message());
+  out->options = resolved->options;
+  out->seed = resolved->seed;
   if (limits.max_steps > 0 && out->options.num_inference_steps > limits.max_steps) {
     if (request.num_inference_steps() != 0) {
       return Invalid("num_inference_steps: ", request.num_inference_steps(),
@@ -184,13 +179,6 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
                    " applies, which is over the server's limit of ", limits.max_steps,
                    " (--max_steps); set num_inference_steps to at most ", limits.max_steps);
   }
-  if (request.has_eta()) out->options.eta = request.eta();
-  if (absl::Status s = policy.ValidateOptions(out->options); !s.ok()) {
-    return absl::InvalidArgumentError(s.message());
-  }
-  if (out->options.kind == SchedulerKind::kDdpm) out->options.eta = 0;  // Batches by settings.
-
-  out->seed = request.has_seed() ? request.seed() : DrawSeed();
   if (request.initial_noise_size() > 0) {
     const int64_t expected = int64_t(samples) * policy.chunk_size();
     if (request.initial_noise_size() != expected) {
@@ -198,10 +186,72 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
                      expected, " (num_samples ", samples, " x horizon ", layout.horizon,
                      " x action_dim ", layout.action_dim, ")");
     }
-    if (absl::Status s = CheckFinite("initial_noise", request.initial_noise()); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(CheckFinite("initial_noise", request.initial_noise()));
     out->initial_noise.assign(request.initial_noise().begin(), request.initial_noise().end());
   }
   return out;
+}
+
+void FillActResponse(const ServedModel& model, const InferenceRequest& request,
+                     const SampleResult& result, int64_t timestamp_ns, uint64_t request_index,
+                     ActResponse* out) {
+  const ModelConfig& config = model.policy->config();
+  out->mutable_actions()->Assign(result.actions.begin(), result.actions.end());
+  out->set_horizon(config.layout.horizon);
+  out->set_action_dim(config.layout.action_dim);
+  out->set_execute_steps(config.layout.execute_steps);
+  out->set_model(model.name);
+  out->set_model_version(config.version);
+  out->set_sample_index(result.sample_index);
+  out->set_seed(result.seed);
+  out->set_scheduler(SchedulerToProto(request.options));
+  out->set_num_inference_steps(request.options.num_inference_steps);
+  out->set_batch_size(result.batch_size);
+  diffclone::v1::Timings* t = out->mutable_timings();
+  t->set_queue_ms(result.queue_ms);
+  t->set_decode_ms(result.decode_ms);
+  t->set_encode_ms(result.encode_ms);
+  t->set_denoise_ms(result.denoise_ms);
+  t->set_total_ms(result.total_ms);
+  out->set_observation_timestamp_ns(timestamp_ns);
+  out->set_request_index(request_index);
+}
+
+diffclone::v1::ModelInfo ModelInfoProto(const ServedModel& m) {
+  const Policy& policy = *m.policy;
+  const ModelConfig& c = policy.config();
+  diffclone::v1::ModelInfo info;
+  info.set_name(m.name);
+  info.set_version(c.version);
+  info.set_task(c.task);
+  info.set_is_default(m.is_default);
+  info.set_joint_dim(c.layout.joint_dim);
+  info.set_embedding_dim(c.layout.embedding_dim);
+  info.set_has_encoder(policy.has_encoder());
+  info.set_encoder(policy.has_encoder() ? c.encoder.arch : "none");
+  info.set_image_crop(policy.has_encoder() ? c.encoder.crop : 0);
+  info.set_n_obs_steps(c.layout.n_obs_steps);
+  info.set_horizon(c.layout.horizon);
+  info.set_action_dim(c.layout.action_dim);
+  info.set_execute_steps(c.layout.execute_steps);
+  // The deterministic kinds: no scheduler, 0 steps (a request's settings are ignored).
+  const DenoiseOptions defaults = policy.default_options();
+  info.set_default_scheduler(SchedulerToProto(defaults));
+  info.set_default_num_inference_steps(defaults.num_inference_steps);
+  info.set_default_eta(static_cast<float>(defaults.eta));
+  info.set_num_train_timesteps(policy.num_train_timesteps());
+  info.set_policy_kind(PolicyKindName(c.policy.kind));
+  if (c.policy.kind == PolicyKind::kBcMlp) {
+    for (int d : c.policy.hidden_dims) info.add_bc_hidden_dims(d);
+  } else if (c.policy.kind == PolicyKind::kVinn) {
+    info.set_vinn_k(c.policy.k);
+    info.set_vinn_keys(c.policy.num_keys);
+  }
+  info.set_weights_dtype(m.weights_dtype);
+  info.set_unet_parameters(m.unet_parameters);
+  info.set_max_batch_size(m.max_batch_size);
+  info.set_encoder_precision(policy.encoder_precision());
+  return info;
 }
 
 }  // namespace diffclone::server
