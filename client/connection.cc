@@ -6,6 +6,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "common/small_file.h"
+#include "common/status_macros.h"
 
 namespace diffclone::client {
 namespace {
@@ -45,9 +46,8 @@ absl::StatusOr<std::string> ReadBearerTokenFile(const std::string& path) {
     return absl::InvalidArgumentError(absl::StrCat(kTokenFile, " '", path, "': ", why));
   };
   constexpr size_t kMaxBytes = 64 << 10;  // A token is at most a few hundred bytes.
-  absl::StatusOr<std::string> read = ReadSmallFile(kTokenFile, path, "token file", kMaxBytes);
-  if (!read.ok()) return read.status();
-  const std::string& text = *read;
+  DC_ASSIGN_OR_RETURN(const std::string text,
+                      ReadSmallFile(kTokenFile, path, "token file", kMaxBytes));
   std::string token;
   int token_line = 0, line_number = 0;
   for (absl::string_view line : absl::StrSplit(text, '\n')) {
@@ -68,11 +68,8 @@ absl::StatusOr<std::string> ReadBearerTokenFile(const std::string& path) {
     token_line = line_number;
   }
   if (token_line == 0) return fail("holds no token");
-  if (absl::Status s =
-          CheckBearerToken(token, absl::StrCat(kTokenFile, " '", path, "', line ", token_line));
-      !s.ok()) {
-    return s;
-  }
+  DC_RETURN_IF_ERROR(
+      CheckBearerToken(token, absl::StrCat(kTokenFile, " '", path, "', line ", token_line)));
   return token;
 }
 

@@ -11,6 +11,7 @@
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "client/policy_channel.h"
+#include "common/status_macros.h"
 
 namespace diffclone::client {
 
@@ -126,8 +127,7 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
   if (options.target.empty()) {
     return absl::InvalidArgumentError("target: empty; give HOST:PORT");
   }
-  absl::StatusOr<v1::Scheduler> scheduler = ParseScheduler(options.scheduler);
-  if (!scheduler.ok()) return scheduler.status();
+  DC_ASSIGN_OR_RETURN(v1::Scheduler scheduler, ParseScheduler(options.scheduler));
   if (options.num_inference_steps < 0) {
     return absl::InvalidArgumentError(
         absl::StrCat("num_inference_steps: ", options.num_inference_steps, " is negative"));
@@ -142,29 +142,26 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
   }
   std::string token = options.bearer_token;
   if (!token.empty()) {
-    if (absl::Status s = CheckBearerToken(token, "bearer_token"); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(CheckBearerToken(token, "bearer_token"));
   } else if (!options.token_file.empty()) {
-    absl::StatusOr<std::string> read = ReadBearerTokenFile(options.token_file);
-    if (!read.ok()) return read.status();
-    token = *std::move(read);
+    DC_ASSIGN_OR_RETURN(token, ReadBearerTokenFile(options.token_file));
   }
   grpc::ChannelArguments args;
   // gRPC backs off up to 120 s between reconnections by default; a robot should find a
   // restarted server within a second, and one channel per robot costs the server nothing.
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 1000);
-  if (absl::Status s = ApplyLoadBalancing(options.load_balancing, &args); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ApplyLoadBalancing(options.load_balancing, &args));
   ApplyRetryPolicy(&args);
-  absl::StatusOr<std::shared_ptr<grpc::Channel>> grpc_channel =
-      MakeChannel(options.target, options.tls, args);
-  if (!grpc_channel.ok()) return grpc_channel.status();
+  DC_ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> grpc_channel,
+                      MakeChannel(options.target, options.tls, args));
   auto channel = std::make_shared<Channel>();
   channel->target = options.target;
   channel->timeout = options.timeout;
   if (!token.empty()) channel->authorization = BearerAuthorization(token);
-  channel->channel = *std::move(grpc_channel);
+  channel->channel = std::move(grpc_channel);
   channel->policy = v1::Policy::NewStub(channel->channel);
   channel->health = health::Health::NewStub(channel->channel);
-  return std::unique_ptr<PolicyClient>(new PolicyClient(options, *scheduler, std::move(channel)));
+  return std::unique_ptr<PolicyClient>(new PolicyClient(options, scheduler, std::move(channel)));
 }
 
 PolicyClient::PolicyClient(const PolicyClientOptions& options, v1::Scheduler scheduler,
@@ -266,9 +263,8 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
 }
 
 absl::StatusOr<ActionChunk> PolicyClient::Act(const Observation& observation) {
-  absl::StatusOr<v1::ActRequest> request = MakeRequest(observation);
-  if (!request.ok()) return request.status();
-  return RunAct(*channel_, *request);
+  DC_ASSIGN_OR_RETURN(v1::ActRequest request, MakeRequest(observation));
+  return RunAct(*channel_, request);
 }
 
 std::unique_ptr<ControlStream> PolicyClient::OpenControl() {

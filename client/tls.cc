@@ -8,6 +8,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/string_view.h"
 #include "common/pem.h"
+#include "common/status_macros.h"
 
 namespace diffclone::client {
 namespace {
@@ -30,18 +31,15 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> MakeChannelCredentials
   }
   grpc::SslCredentialsOptions ssl;
   if (!options.ca_file.empty()) {
-    absl::StatusOr<std::string> ca = ReadPemFile(kCa, options.ca_file, PemKind::kCertificates);
-    if (!ca.ok()) return ca.status();
-    ssl.pem_root_certs = *std::move(ca);
+    DC_ASSIGN_OR_RETURN(ssl.pem_root_certs,
+                        ReadPemFile(kCa, options.ca_file, PemKind::kCertificates));
   }
   if (!options.cert_file.empty()) {
-    absl::StatusOr<std::string> cert =
-        ReadPemFile(kCert, options.cert_file, PemKind::kCertificates);
-    if (!cert.ok()) return cert.status();
-    absl::StatusOr<std::string> key = ReadPemFile(kKey, options.key_file, PemKind::kPrivateKey);
-    if (!key.ok()) return key.status();
-    ssl.pem_cert_chain = *std::move(cert);
-    ssl.pem_private_key = *std::move(key);
+    DC_ASSIGN_OR_RETURN(std::string cert,
+                        ReadPemFile(kCert, options.cert_file, PemKind::kCertificates));
+    DC_ASSIGN_OR_RETURN(std::string key, ReadPemFile(kKey, options.key_file, PemKind::kPrivateKey));
+    ssl.pem_cert_chain = std::move(cert);
+    ssl.pem_private_key = std::move(key);
   }
   std::shared_ptr<grpc::ChannelCredentials> credentials = grpc::SslCredentials(ssl);
   if (credentials == nullptr) return absl::InternalError("gRPC refused the TLS settings");
@@ -57,11 +55,10 @@ void ApplyTlsChannelArguments(const ClientTlsOptions& options, grpc::ChannelArgu
 absl::StatusOr<std::shared_ptr<grpc::Channel>> MakeChannel(const std::string& target,
                                                            const ClientTlsOptions& options,
                                                            grpc::ChannelArguments args) {
-  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials =
-      MakeChannelCredentials(options);
-  if (!credentials.ok()) return credentials.status();
+  DC_ASSIGN_OR_RETURN(std::shared_ptr<grpc::ChannelCredentials> credentials,
+                      MakeChannelCredentials(options));
   ApplyTlsChannelArguments(options, &args);
-  return grpc::CreateCustomChannel(target, *credentials, args);
+  return grpc::CreateCustomChannel(target, credentials, args);
 }
 
 }  // namespace diffclone::client

@@ -5,6 +5,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "common/small_file.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -29,9 +30,7 @@ std::vector<std::string> PemLabels(const std::string& text) {
 
 absl::StatusOr<std::string> ReadPemFile(absl::string_view what, const std::string& path,
                                         PemKind kind) {
-  absl::StatusOr<std::string> read = ReadSmallFile(what, path, "PEM file", kMaxPemBytes);
-  if (!read.ok()) return read.status();
-  const std::string& text = *read;
+  DC_ASSIGN_OR_RETURN(std::string text, ReadSmallFile(what, path, "PEM file", kMaxPemBytes));
   auto error = [&](absl::string_view why) { return SmallFileError(what, path, why); };
 
   if (text.empty()) return error("is empty");
@@ -53,7 +52,7 @@ absl::StatusOr<std::string> ReadPemFile(absl::string_view what, const std::strin
   // Traditional (PKCS#1, SEC1) keys say they are encrypted in a header.
   if (key && absl::StrContains(text, "Proc-Type: 4,ENCRYPTED")) encrypted_key = true;
   if (kind == PemKind::kCertificates) {
-    if (certificate) return read;
+    if (certificate) return text;
     if (key || encrypted_key) {
       return error("holds a private key, not a certificate (swapped with the key?)");
     }
@@ -66,7 +65,7 @@ absl::StatusOr<std::string> ReadPemFile(absl::string_view what, const std::strin
         "the private key is encrypted; gRPC needs it unencrypted (e.g. 'openssl pkey -in KEY "
         "-out KEY.plain', and keep that file readable only by its owner)");
   }
-  if (key) return read;
+  if (key) return text;
   if (certificate) return error("holds a certificate, not a private key (swapped with the cert?)");
   return error(absl::StrCat(
       "holds no private key (no '-----BEGIN ... PRIVATE KEY-----'; its first PEM block is '",

@@ -4,6 +4,7 @@
 #include <string>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 
@@ -16,11 +17,9 @@ absl::StatusOr<std::unique_ptr<BcMlp>> BcMlp::Load(const WeightsFile& weights,
   for (size_t i = 0; i + 1 < dims.size(); ++i) {
     const std::string prefix = absl::StrCat("bc_mlp.layers.", i, ".");
     const int in = dims[i], out = dims[i + 1];
-    absl::StatusOr<const TensorInfo*> w = weights.GetRaw(prefix + "weight", {out, in});
-    if (!w.ok()) return w.status();
-    absl::StatusOr<TensorRef> b = weights.Get(prefix + "bias", {out});
-    if (!b.ok()) return b.status();
-    mlp->layers_.push_back({MakeWeightMatrix(weights, **w, out, in), b->data});
+    DC_ASSIGN_OR_RETURN(const TensorInfo* w, weights.GetRaw(prefix + "weight", {out, in}));
+    DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + "bias", {out}));
+    mlp->layers_.push_back({MakeWeightMatrix(weights, *w, out, in), b.data});
   }
   return mlp;
 }

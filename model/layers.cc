@@ -11,6 +11,7 @@
 #endif
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -36,7 +37,7 @@ absl::Status CheckConvDims(const std::string& prefix, int in_channels, int out_c
                          {"out_channels", out_channels},
                          {"kernel_size", kernel_size},
                          {"stride", stride}}) {
-    if (absl::Status s = CheckPositive(prefix, what, v); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(CheckPositive(prefix, what, v));
   }
   return absl::OkStatus();
 }
@@ -192,23 +193,18 @@ void AddRows(const float* bias, int64_t m, int64_t n, float* out) {
 absl::StatusOr<Conv1d> Conv1d::Load(const WeightsFile& weights, const std::string& prefix,
                                     int in_channels, int out_channels, int kernel_size, int stride,
                                     int padding) {
-  if (absl::Status s = CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride);
-      !s.ok()) {
-    return s;
-  }
+  DC_RETURN_IF_ERROR(CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride));
   Conv1d conv;
   conv.cin_ = in_channels;
   conv.cout_ = out_channels;
   conv.k_ = kernel_size;
   conv.stride_ = stride;
   conv.pad_ = padding < 0 ? kernel_size / 2 : padding;
-  absl::StatusOr<const TensorInfo*> w =
-      weights.GetRaw(prefix + ".weight", {out_channels, in_channels, kernel_size});
-  if (!w.ok()) return w.status();
-  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
-  if (!b.ok()) return b.status();
-  conv.weight_ = MakeWeightMatrix(weights, **w, out_channels, int64_t(in_channels) * kernel_size);
-  conv.bias_ = *std::move(b);
+  DC_ASSIGN_OR_RETURN(const TensorInfo* w,
+                      weights.GetRaw(prefix + ".weight", {out_channels, in_channels, kernel_size}));
+  DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + ".bias", {out_channels}));
+  conv.weight_ = MakeWeightMatrix(weights, *w, out_channels, int64_t(in_channels) * kernel_size);
+  conv.bias_ = std::move(b);
   return conv;
 }
 
@@ -268,10 +264,7 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
                                                       const std::string& prefix, int in_channels,
                                                       int out_channels, int kernel_size, int stride,
                                                       int padding) {
-  if (absl::Status s = CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride);
-      !s.ok()) {
-    return s;
-  }
+  DC_RETURN_IF_ERROR(CheckConvDims(prefix, in_channels, out_channels, kernel_size, stride));
   if (padding < 0) {
     return absl::InvalidArgumentError(absl::StrCat(prefix, ": padding must be >= 0"));
   }
@@ -281,24 +274,22 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
   conv.k_ = kernel_size;
   conv.stride_ = stride;
   conv.pad_ = padding;
-  absl::StatusOr<const TensorInfo*> w =
-      weights.GetRaw(prefix + ".weight", {in_channels, out_channels, kernel_size});
-  if (!w.ok()) return w.status();
-  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_channels});
-  if (!b.ok()) return b.status();
+  DC_ASSIGN_OR_RETURN(const TensorInfo* w,
+                      weights.GetRaw(prefix + ".weight", {in_channels, out_channels, kernel_size}));
+  DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + ".bias", {out_channels}));
   // W^T[(co*K + j), ci] = W[ci, co, j]: rows of W^T are the columns of W read as [in, out*K].
   const int64_t rows = int64_t(out_channels) * kernel_size;
-  const int elem = DTypeSize((*w)->dtype);
-  const std::byte* src = weights.RawData(**w);
+  const int elem = DTypeSize(w->dtype);
+  const std::byte* src = weights.RawData(*w);
   auto wt = std::make_shared<std::vector<std::byte>>(size_t(rows) * in_channels * elem);
   for (int64_t r = 0; r < rows; ++r) {
     for (int ci = 0; ci < in_channels; ++ci) {
       std::memcpy(wt->data() + (r * in_channels + ci) * elem, src + (ci * rows + r) * elem, elem);
     }
   }
-  conv.weight_ = WeightMatrix{wt->data(), (*w)->dtype, rows, in_channels, in_channels};
+  conv.weight_ = WeightMatrix{wt->data(), w->dtype, rows, in_channels, in_channels};
   conv.weight_t_ = std::move(wt);
-  conv.bias_ = *std::move(b);
+  conv.bias_ = std::move(b);
   return conv;
 }
 
@@ -336,8 +327,8 @@ void ConvTranspose1d::Forward(const float* in, int batch, int t, float* scratch,
 
 absl::StatusOr<GroupNorm> GroupNorm::Load(const WeightsFile& weights, const std::string& prefix,
                                           int groups, int channels, float eps) {
-  if (absl::Status s = CheckPositive(prefix, "groups", groups); !s.ok()) return s;
-  if (absl::Status s = CheckPositive(prefix, "channels", channels); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(CheckPositive(prefix, "groups", groups));
+  DC_RETURN_IF_ERROR(CheckPositive(prefix, "channels", channels));
   if (channels % groups != 0) {
     return absl::InvalidArgumentError(absl::StrCat(prefix, ": channels (", channels,
                                                    ") must be divisible by groups (", groups, ")"));
@@ -346,12 +337,10 @@ absl::StatusOr<GroupNorm> GroupNorm::Load(const WeightsFile& weights, const std:
   gn.groups_ = groups;
   gn.channels_ = channels;
   gn.eps_ = eps;
-  absl::StatusOr<TensorRef> w = weights.Get(prefix + ".weight", {channels});
-  if (!w.ok()) return w.status();
-  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {channels});
-  if (!b.ok()) return b.status();
-  gn.weight_ = *std::move(w);
-  gn.bias_ = *std::move(b);
+  DC_ASSIGN_OR_RETURN(TensorRef w, weights.Get(prefix + ".weight", {channels}));
+  DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + ".bias", {channels}));
+  gn.weight_ = std::move(w);
+  gn.bias_ = std::move(b);
   return gn;
 }
 
@@ -389,17 +378,15 @@ void GroupNorm::Forward(float* x, int batch, int t, bool mish) const {
 
 absl::StatusOr<Linear> Linear::Load(const WeightsFile& weights, const std::string& prefix,
                                     int in_features, int out_features) {
-  if (absl::Status s = CheckPositive(prefix, "in_features", in_features); !s.ok()) return s;
-  if (absl::Status s = CheckPositive(prefix, "out_features", out_features); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(CheckPositive(prefix, "in_features", in_features));
+  DC_RETURN_IF_ERROR(CheckPositive(prefix, "out_features", out_features));
   Linear lin;
   lin.in_ = in_features;
   lin.out_ = out_features;
-  absl::StatusOr<TensorRef> w = weights.Get(prefix + ".weight", {out_features, in_features});
-  if (!w.ok()) return w.status();
-  absl::StatusOr<TensorRef> b = weights.Get(prefix + ".bias", {out_features});
-  if (!b.ok()) return b.status();
-  lin.weight_ = *std::move(w);
-  lin.bias_ = *std::move(b);
+  DC_ASSIGN_OR_RETURN(TensorRef w, weights.Get(prefix + ".weight", {out_features, in_features}));
+  DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + ".bias", {out_features}));
+  lin.weight_ = std::move(w);
+  lin.bias_ = std::move(b);
   return lin;
 }
 

@@ -148,9 +148,8 @@ absl::Status CheckAbsent(const json& metadata, const char* key, const std::strin
 }
 
 absl::Status ParsePolicy(const json& metadata, PolicyConfig* p) {
-  absl::StatusOr<const json*> section = Section(metadata, "policy", false);
-  if (!section.ok()) return section.status();
-  FieldReader r(**section, "policy.");
+  DC_ASSIGN_OR_RETURN(const json* section, Section(metadata, "policy", false));
+  FieldReader r(*section, "policy.");
   std::string kind = "diffusion";
   DC_RETURN_IF_ERROR(r.String("kind", &kind));
   DC_RETURN_IF_ERROR(r.OneOf("kind", kind, {"diffusion", "bc_mlp", "vinn"}));
@@ -161,7 +160,7 @@ absl::Status ParsePolicy(const json& metadata, PolicyConfig* p) {
   std::vector<std::string> allowed = {"kind"};
   if (p->kind == PolicyKind::kBcMlp) allowed.push_back("hidden_dims");
   if (p->kind == PolicyKind::kVinn) allowed.insert(allowed.end(), {"k", "num_keys"});
-  for (const auto& [key, value] : (*section)->items()) {
+  for (const auto& [key, value] : section->items()) {
     if (std::find(allowed.begin(), allowed.end(), key) == allowed.end()) {
       return absl::InvalidArgumentError(absl::StrCat(
           "metadata field 'policy.", key, "' is not a field of policy.kind '", kind, "'"));
@@ -170,7 +169,7 @@ absl::Status ParsePolicy(const json& metadata, PolicyConfig* p) {
   if (p->kind == PolicyKind::kBcMlp) {
     DC_RETURN_IF_ERROR(r.IntList("hidden_dims", &p->hidden_dims, /*allow_empty=*/true));
   } else if (p->kind == PolicyKind::kVinn) {
-    if (!(*section)->contains("num_keys") || !(*section)->contains("k")) {
+    if (!section->contains("num_keys") || !section->contains("k")) {
       return absl::InvalidArgumentError(
           "metadata fields 'policy.k' and 'policy.num_keys' are required for policy.kind 'vinn'");
     }
@@ -185,9 +184,8 @@ absl::Status ParsePolicy(const json& metadata, PolicyConfig* p) {
 }
 
 absl::Status ParseNormalizer(const json& metadata, NormalizerConfig* out) {
-  absl::StatusOr<const json*> norm = Section(metadata, "normalizer", false);
-  if (!norm.ok()) return norm.status();
-  FieldReader n(**norm, "normalizer.");
+  DC_ASSIGN_OR_RETURN(const json* norm, Section(metadata, "normalizer", false));
+  FieldReader n(*norm, "normalizer.");
   DC_RETURN_IF_ERROR(n.String("type", &out->type));
   return n.OneOf("type", out->type, {"mean_std", "min_max"});
 }
@@ -265,9 +263,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(top.String("version", &c.version));
   if (c.name.empty()) c.name = c.task;
 
-  absl::StatusOr<const json*> layout = Section(metadata, "layout", true);
-  if (!layout.ok()) return layout.status();
-  FieldReader l(**layout, "layout.");
+  DC_ASSIGN_OR_RETURN(const json* layout, Section(metadata, "layout", true));
+  FieldReader l(*layout, "layout.");
   DC_RETURN_IF_ERROR(l.Int("joint_dim", &c.layout.joint_dim, 1, 1024));
   DC_RETURN_IF_ERROR(l.Int("embedding_dim", &c.layout.embedding_dim, 0));
   DC_RETURN_IF_ERROR(l.Int("horizon", &c.layout.horizon, 1, 4096));
@@ -276,9 +273,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.Int("image_size", &c.layout.image_size, 1));
   DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
 
-  absl::StatusOr<const json*> encoder = Section(metadata, "encoder", true);
-  if (!encoder.ok()) return encoder.status();
-  FieldReader e(**encoder, "encoder.");
+  DC_ASSIGN_OR_RETURN(const json* encoder, Section(metadata, "encoder", true));
+  FieldReader e(*encoder, "encoder.");
   DC_RETURN_IF_ERROR(e.String("arch", &c.encoder.arch));
   DC_RETURN_IF_ERROR(e.OneOf("arch", c.encoder.arch, {"resnet18", "resnet34", "resnet50", "none"}));
   DC_RETURN_IF_ERROR(e.String("head", &c.encoder.head));
@@ -296,9 +292,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
     return ParseBaselineTail(metadata, std::move(c));
   }
 
-  absl::StatusOr<const json*> unet = Section(metadata, "unet", true);
-  if (!unet.ok()) return unet.status();
-  FieldReader u(**unet, "unet.");
+  DC_ASSIGN_OR_RETURN(const json* unet, Section(metadata, "unet", true));
+  FieldReader u(*unet, "unet.");
   DC_RETURN_IF_ERROR(u.Int("input_dim", &c.unet.input_dim, 1, 1024));
   DC_RETURN_IF_ERROR(u.Int("global_cond_dim", &c.unet.global_cond_dim, 0, 1 << 24));
   DC_RETURN_IF_ERROR(u.Int("diffusion_step_embed_dim", &c.unet.diffusion_step_embed_dim, 4));
@@ -309,9 +304,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
 
   DC_RETURN_IF_ERROR(ParseNormalizer(metadata, &c.normalizer));
 
-  absl::StatusOr<const json*> sched = Section(metadata, "scheduler", true);
-  if (!sched.ok()) return sched.status();
-  FieldReader s(**sched, "scheduler.");
+  DC_ASSIGN_OR_RETURN(const json* sched, Section(metadata, "scheduler", true));
+  FieldReader s(*sched, "scheduler.");
   SchedulerConfig& sc = c.scheduler;
   DC_RETURN_IF_ERROR(s.Int("num_train_timesteps", &sc.num_train_timesteps, 1, kMaxTrainTimesteps));
   DC_RETURN_IF_ERROR(s.String("beta_schedule", &sc.beta_schedule));

@@ -3,14 +3,14 @@
 #include <cmath>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
 
 absl::StatusOr<std::vector<float>> Read(const WeightsFile& w, const std::string& name, int n) {
-  absl::StatusOr<TensorRef> t = w.Get(name, {n});
-  if (!t.ok()) return t.status();
-  std::vector<float> v(t->data, t->data + n);
+  DC_ASSIGN_OR_RETURN(TensorRef t, w.Get(name, {n}));
+  std::vector<float> v(t.data, t.data + n);
   for (int i = 0; i < n; ++i) {
     if (!std::isfinite(v[i])) {
       return absl::InvalidArgumentError(
@@ -29,48 +29,43 @@ absl::StatusOr<Normalizer> Normalizer::Load(const WeightsFile& w, const ModelCon
   n.action_total_ = l.horizon * l.action_dim;
   if (config.normalizer.type == "mean_std") {
     // DiffClone: obs_n = (obs - mean) / std; a = mean + std * x over the flat chunk.
-    absl::StatusOr<std::vector<float>> mean = Read(w, "normalizer.inp_mean", l.obs_dim());
-    if (!mean.ok()) return mean.status();
-    absl::StatusOr<std::vector<float>> std = Read(w, "normalizer.inp_std", l.obs_dim());
-    if (!std.ok()) return std.status();
-    absl::StatusOr<std::vector<float>> out_mean = Read(w, "normalizer.out_mean", n.action_total_);
-    if (!out_mean.ok()) return out_mean.status();
-    absl::StatusOr<std::vector<float>> out_std = Read(w, "normalizer.out_std", n.action_total_);
-    if (!out_std.ok()) return out_std.status();
+    DC_ASSIGN_OR_RETURN(std::vector<float> mean, Read(w, "normalizer.inp_mean", l.obs_dim()));
+    DC_ASSIGN_OR_RETURN(std::vector<float> std, Read(w, "normalizer.inp_std", l.obs_dim()));
+    DC_ASSIGN_OR_RETURN(std::vector<float> out_mean,
+                        Read(w, "normalizer.out_mean", n.action_total_));
+    DC_ASSIGN_OR_RETURN(std::vector<float> out_std, Read(w, "normalizer.out_std", n.action_total_));
     n.obs_scale_.resize(l.obs_dim());
     n.obs_offset_.resize(l.obs_dim());
     for (int i = 0; i < l.obs_dim(); ++i) {
-      if ((*std)[i] == 0) {
+      if (std[i] == 0) {
         return absl::InvalidArgumentError(
             absl::StrCat(w.path(), ": tensor 'normalizer.inp_std'[", i, "] is 0"));
       }
       // Kept as a division so fp32 results equal PyTorch's (x - m) / s bit for bit.
-      n.obs_scale_[i] = (*std)[i];
-      n.obs_offset_[i] = (*mean)[i];
+      n.obs_scale_[i] = std[i];
+      n.obs_offset_[i] = mean[i];
     }
-    n.action_scale_ = *std::move(out_std);
-    n.action_offset_ = *std::move(out_mean);
+    n.action_scale_ = std::move(out_std);
+    n.action_offset_ = std::move(out_mean);
     n.mean_std_ = true;
   } else {
     // LinearNormalizer: y = x * scale + offset per feature; actions invert it.
-    absl::StatusOr<std::vector<float>> scale = Read(w, "normalizer.obs.scale", l.obs_dim());
-    if (!scale.ok()) return scale.status();
-    absl::StatusOr<std::vector<float>> offset = Read(w, "normalizer.obs.offset", l.obs_dim());
-    if (!offset.ok()) return offset.status();
-    absl::StatusOr<std::vector<float>> ascale = Read(w, "normalizer.action.scale", l.action_dim);
-    if (!ascale.ok()) return ascale.status();
-    absl::StatusOr<std::vector<float>> aoffset = Read(w, "normalizer.action.offset", l.action_dim);
-    if (!aoffset.ok()) return aoffset.status();
+    DC_ASSIGN_OR_RETURN(std::vector<float> scale, Read(w, "normalizer.obs.scale", l.obs_dim()));
+    DC_ASSIGN_OR_RETURN(std::vector<float> offset, Read(w, "normalizer.obs.offset", l.obs_dim()));
+    DC_ASSIGN_OR_RETURN(std::vector<float> ascale,
+                        Read(w, "normalizer.action.scale", l.action_dim));
+    DC_ASSIGN_OR_RETURN(std::vector<float> aoffset,
+                        Read(w, "normalizer.action.offset", l.action_dim));
     for (int i = 0; i < l.action_dim; ++i) {
-      if ((*ascale)[i] == 0) {
+      if (ascale[i] == 0) {
         return absl::InvalidArgumentError(
             absl::StrCat(w.path(), ": tensor 'normalizer.action.scale'[", i, "] is 0"));
       }
     }
-    n.obs_scale_ = *std::move(scale);
-    n.obs_offset_ = *std::move(offset);
-    n.action_scale_ = *std::move(ascale);
-    n.action_offset_ = *std::move(aoffset);
+    n.obs_scale_ = std::move(scale);
+    n.obs_offset_ = std::move(offset);
+    n.action_scale_ = std::move(ascale);
+    n.action_offset_ = std::move(aoffset);
     n.mean_std_ = false;
   }
   return n;

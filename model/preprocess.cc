@@ -7,6 +7,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "common/status_macros.h"
 #include "model/image_decode.h"
 
 namespace diffclone {
@@ -272,17 +273,16 @@ absl::StatusOr<ImageHeader> ProbeImage(std::string_view encoded_bytes) {
 }
 
 absl::StatusOr<RgbImage> DecodeImage(std::string_view encoded_bytes, int64_t max_pixels) {
-  absl::StatusOr<ImageHeader> header = ProbeImage(encoded_bytes);
-  if (!header.ok()) return header.status();
-  const char* format = header->format == ImageHeader::Format::kPng ? "PNG" : "JPEG";
-  const int64_t pixels = int64_t{header->width} * header->height;
-  if (header->width > kMaxImageSide || header->height > kMaxImageSide || pixels > max_pixels) {
-    return absl::InvalidArgumentError(absl::StrCat(format, " image too large: ", header->width, "x",
-                                                   header->height, " (limit ", max_pixels,
+  DC_ASSIGN_OR_RETURN(ImageHeader header, ProbeImage(encoded_bytes));
+  const char* format = header.format == ImageHeader::Format::kPng ? "PNG" : "JPEG";
+  const int64_t pixels = int64_t{header.width} * header.height;
+  if (header.width > kMaxImageSide || header.height > kMaxImageSide || pixels > max_pixels) {
+    return absl::InvalidArgumentError(absl::StrCat(format, " image too large: ", header.width, "x",
+                                                   header.height, " (limit ", max_pixels,
                                                    " pixels, ", kMaxImageSide, " per side)"));
   }
-  return header->format == ImageHeader::Format::kPng ? DecodePng(encoded_bytes, *header)
-                                                     : DecodeJpeg(encoded_bytes, *header);
+  return header.format == ImageHeader::Format::kPng ? DecodePng(encoded_bytes, header)
+                                                    : DecodeJpeg(encoded_bytes, header);
 }
 
 absl::Status ValidateImage(const RgbImageView& image) {
@@ -301,7 +301,7 @@ absl::Status ValidateImage(const RgbImageView& image) {
 
 absl::StatusOr<RgbImage> ResizeBilinearPil(const RgbImageView& image, int out_width,
                                            int out_height) {
-  if (absl::Status s = ValidateImage(image); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateImage(image));
   if (out_width <= 0 || out_height <= 0 || out_width > kMaxImageSide ||
       out_height > kMaxImageSide) {
     return absl::InvalidArgumentError(
@@ -328,8 +328,8 @@ int CenterCropOffset(int in_size, int crop_size) {
 
 absl::Status PreprocessUnnormalized(const RgbImageView& image, const EncoderConfig& config,
                                     float* chw_out) {
-  if (absl::Status s = ValidateImage(image); !s.ok()) return s;
-  if (absl::Status s = ValidateConfig(config); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateImage(image));
+  DC_RETURN_IF_ERROR(ValidateConfig(config));
   if (chw_out == nullptr) return absl::InvalidArgumentError("null output buffer");
   const Size2 resized = TorchvisionResizeSize(image.width, image.height, config.resize);
   if (resized.width <= 0 || resized.height <= 0 || resized.width > kMaxImageSide ||
@@ -364,7 +364,7 @@ void NormalizeChw(const EncoderConfig& config, int height, int width, float* chw
 }
 
 absl::Status Preprocess(const RgbImageView& image, const EncoderConfig& config, float* chw_out) {
-  if (absl::Status s = PreprocessUnnormalized(image, config, chw_out); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(PreprocessUnnormalized(image, config, chw_out));
   NormalizeChw(config, config.crop, config.crop, chw_out);
   return absl::OkStatus();
 }

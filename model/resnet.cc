@@ -16,6 +16,7 @@
 #ifdef DIFFCLONE_HAVE_DNNL
 #include <omp.h>
 
+#include "common/status_macros.h"
 #include "oneapi/dnnl/dnnl.hpp"
 #endif
 
@@ -394,18 +395,16 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
   auto load_conv = [&](const std::string& name, int cin, int cout, int k, int stride,
                        int pad) -> absl::StatusOr<Conv> {
     const std::string full = kPrefix + name;
-    absl::StatusOr<TensorRef> w = weights.Get(full + ".weight", {cout, cin, k, k});
-    if (!w.ok()) return w.status();
-    absl::StatusOr<TensorRef> b = weights.Get(full + ".bias", {cout});
-    if (!b.ok()) return b.status();
+    DC_ASSIGN_OR_RETURN(TensorRef w, weights.Get(full + ".weight", {cout, cin, k, k}));
+    DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(full + ".bias", {cout}));
     Conv c;
     c.cin = cin;
     c.cout = cout;
     c.k = k;
     c.stride = stride;
     c.pad = pad;
-    c.weight = w->data;
-    c.bias = b->data;
+    c.weight = w.data;
+    c.bias = b.data;
     return c;
   };
 
@@ -423,28 +422,20 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
       const int stride = (i == 0 && layer > 0) ? 2 : 1;
       const std::string name = absl::StrCat("layer", layer + 1, ".", i, ".");
       Block block;
-      absl::StatusOr<Conv> c1, c2, c3;
       if (spec->bottleneck) {
-        c1 = load_conv(name + "conv1", inplanes, planes, 1, 1, 0);
-        c2 = load_conv(name + "conv2", planes, planes, 3, stride, 1);
-        c3 = load_conv(name + "conv3", planes, planes * expansion, 1, 1, 0);
-      } else {
-        c1 = load_conv(name + "conv1", inplanes, planes, 3, stride, 1);
-        c2 = load_conv(name + "conv2", planes, planes, 3, 1, 1);
-        c3 = Conv{};
+        DC_ASSIGN_OR_RETURN(block.conv1, load_conv(name + "conv1", inplanes, planes, 1, 1, 0));
+        DC_ASSIGN_OR_RETURN(block.conv2, load_conv(name + "conv2", planes, planes, 3, stride, 1));
+        DC_ASSIGN_OR_RETURN(block.conv3,
+                            load_conv(name + "conv3", planes, planes * expansion, 1, 1, 0));
+      } else {  // block.conv3 stays the default Conv.
+        DC_ASSIGN_OR_RETURN(block.conv1, load_conv(name + "conv1", inplanes, planes, 3, stride, 1));
+        DC_ASSIGN_OR_RETURN(block.conv2, load_conv(name + "conv2", planes, planes, 3, 1, 1));
       }
-      if (!c1.ok()) return c1.status();
-      if (!c2.ok()) return c2.status();
-      if (!c3.ok()) return c3.status();
-      block.conv1 = *c1;
-      block.conv2 = *c2;
-      block.conv3 = *c3;
       if (stride != 1 || inplanes != planes * expansion) {
-        absl::StatusOr<Conv> ds =
-            load_conv(name + "downsample", inplanes, planes * expansion, 1, stride, 0);
-        if (!ds.ok()) return ds.status();
+        DC_ASSIGN_OR_RETURN(
+            Conv ds, load_conv(name + "downsample", inplanes, planes * expansion, 1, stride, 0));
         block.has_downsample = true;
-        block.downsample = *ds;
+        block.downsample = ds;
       }
       enc->blocks_.push_back(block);
       inplanes = planes * expansion;
@@ -459,24 +450,20 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     }
     auto load_linear = [&](const std::string& name, int in, int out) -> absl::StatusOr<Linear> {
       const std::string full = kPrefix + name;
-      absl::StatusOr<TensorRef> w = weights.Get(full + ".weight", {out, in});
-      if (!w.ok()) return w.status();
-      absl::StatusOr<TensorRef> b = weights.Get(full + ".bias", {out});
-      if (!b.ok()) return b.status();
+      DC_ASSIGN_OR_RETURN(TensorRef w, weights.Get(full + ".weight", {out, in}));
+      DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(full + ".bias", {out}));
       Linear l;
       l.in = in;
       l.out = out;
-      l.weight = w->data;
-      l.bias = b->data;
+      l.weight = w.data;
+      l.bias = b.data;
       return l;
     };
-    absl::StatusOr<Linear> fc0 = load_linear("fc.0", enc->feature_dim_, d);
-    if (!fc0.ok()) return fc0.status();
-    absl::StatusOr<Linear> fc2 = load_linear("fc.2", d, d);
-    if (!fc2.ok()) return fc2.status();
+    DC_ASSIGN_OR_RETURN(Linear fc0, load_linear("fc.0", enc->feature_dim_, d));
+    DC_ASSIGN_OR_RETURN(Linear fc2, load_linear("fc.2", d, d));
     enc->has_head_ = true;
-    enc->fc0_ = *fc0;
-    enc->fc2_ = *fc2;
+    enc->fc0_ = fc0;
+    enc->fc2_ = fc2;
     enc->output_dim_ = d;
   } else if (config.head == "spatial_softmax") {
     const int d = config.output_dim;
@@ -487,12 +474,10 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     }
     const int k = d / 2;
     const std::string name = absl::StrCat(kPrefix, "spatial_softmax.keypoints");
-    absl::StatusOr<TensorRef> kw = weights.Get(name + ".weight", {k, enc->feature_dim_, 1, 1});
-    if (!kw.ok()) return kw.status();
-    absl::StatusOr<TensorRef> kb = weights.Get(name + ".bias", {k});
-    if (!kb.ok()) return kb.status();
+    DC_ASSIGN_OR_RETURN(TensorRef kw, weights.Get(name + ".weight", {k, enc->feature_dim_, 1, 1}));
+    DC_ASSIGN_OR_RETURN(TensorRef kb, weights.Get(name + ".bias", {k}));
     enc->spatial_softmax_ = true;
-    enc->keypoints_ = Linear{enc->feature_dim_, k, kw->data, kb->data};
+    enc->keypoints_ = Linear{enc->feature_dim_, k, kw.data, kb.data};
     enc->output_dim_ = d;
   } else {
     if (config.output_dim != enc->feature_dim_) {
@@ -502,7 +487,7 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     }
     enc->output_dim_ = enc->feature_dim_;
   }
-  if (absl::Status s = weights.CheckAllUsed(kPrefix); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(weights.CheckAllUsed(kPrefix));
   return enc;
 }
 

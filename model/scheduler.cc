@@ -14,6 +14,7 @@
 #include <numbers>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -187,7 +188,7 @@ absl::Status Scheduler::CheckStep(int t, int num_inference_steps) const {
 }
 
 absl::StatusOr<Scheduler::DdpmCoefficients> Scheduler::Ddpm(int t, int num_inference_steps) const {
-  if (absl::Status s = CheckStep(t, num_inference_steps); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(CheckStep(t, num_inference_steps));
   const int prev_t = PrevTimestep(t, num_inference_steps);
   DdpmCoefficients c;
   c.alpha_prod_t = alphas_cumprod_[t];
@@ -208,7 +209,7 @@ absl::StatusOr<Scheduler::DdpmCoefficients> Scheduler::Ddpm(int t, int num_infer
 absl::Status Scheduler::Step(SchedulerKind kind, int t, int num_inference_steps,
                              const float* model_output, const float* sample, const float* noise,
                              double eta, int64_t n, float* prev_sample) const {
-  if (absl::Status s = CheckStep(t, num_inference_steps); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(CheckStep(t, num_inference_steps));
   if (n < 0) return Invalid("element count must be >= 0, got ", n);
   if (!(eta >= 0) || !std::isfinite(eta)) return Invalid("eta must be >= 0, got ", eta);
   if (NeedsNoise(kind, t, eta) && noise == nullptr) {
@@ -220,17 +221,16 @@ absl::Status Scheduler::Step(SchedulerKind kind, int t, int num_inference_steps,
   const bool epsilon = config_.prediction_type == "epsilon";  // Else "sample".
 
   if (kind == SchedulerKind::kDdpm) {
-    absl::StatusOr<DdpmCoefficients> c = Ddpm(t, num_inference_steps);
-    if (!c.ok()) return c.status();
-    const float sqrt_a = std::sqrt(c->alpha_prod_t);
-    const float sqrt_b = std::sqrt(1.0f - c->alpha_prod_t);
+    DC_ASSIGN_OR_RETURN(DdpmCoefficients c, Ddpm(t, num_inference_steps));
+    const float sqrt_a = std::sqrt(c.alpha_prod_t);
+    const float sqrt_b = std::sqrt(1.0f - c.alpha_prod_t);
     const bool add_noise = t > 0;
     for (int64_t i = 0; i < n; ++i) {
       const float x = sample[i], m = model_output[i];
       float x0 = epsilon ? (x - sqrt_b * m) / sqrt_a : m;
       if (clip) x0 = std::clamp(x0, -lim, lim);
-      float prev = c->c_x0 * x0 + c->c_xt * x;
-      if (add_noise) prev = prev + c->sigma * noise[i];
+      float prev = c.c_x0 * x0 + c.c_xt * x;
+      if (add_noise) prev = prev + c.sigma * noise[i];
       prev_sample[i] = prev;
     }
     return absl::OkStatus();

@@ -6,6 +6,7 @@
 #include <string>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -53,34 +54,23 @@ absl::Status ConditionalUnet1D::LoadBlock(const WeightsFile& weights, const std:
   const int g = config_.n_groups;
   rb->cin = cin;
   rb->cout = cout;
-  absl::StatusOr<Conv1d> conv0 = Conv1d::Load(weights, prefix + "blocks.0.block.0", cin, cout, k);
-  if (!conv0.ok()) return conv0.status();
-  rb->conv0 = *std::move(conv0);
-  absl::StatusOr<GroupNorm> norm0 = GroupNorm::Load(weights, prefix + "blocks.0.block.1", g, cout);
-  if (!norm0.ok()) return norm0.status();
-  rb->norm0 = *std::move(norm0);
-  absl::StatusOr<Conv1d> conv1 = Conv1d::Load(weights, prefix + "blocks.1.block.0", cout, cout, k);
-  if (!conv1.ok()) return conv1.status();
-  rb->conv1 = *std::move(conv1);
-  absl::StatusOr<GroupNorm> norm1 = GroupNorm::Load(weights, prefix + "blocks.1.block.1", g, cout);
-  if (!norm1.ok()) return norm1.status();
-  rb->norm1 = *std::move(norm1);
+  DC_ASSIGN_OR_RETURN(rb->conv0, Conv1d::Load(weights, prefix + "blocks.0.block.0", cin, cout, k));
+  DC_ASSIGN_OR_RETURN(rb->norm0, GroupNorm::Load(weights, prefix + "blocks.0.block.1", g, cout));
+  DC_ASSIGN_OR_RETURN(rb->conv1, Conv1d::Load(weights, prefix + "blocks.1.block.0", cout, cout, k));
+  DC_ASSIGN_OR_RETURN(rb->norm1, GroupNorm::Load(weights, prefix + "blocks.1.block.1", g, cout));
 
   rb->channels = config_.cond_predict_scale ? 2 * cout : cout;
   const int cond_dim = config_.diffusion_step_embed_dim + config_.global_cond_dim;
-  absl::StatusOr<const TensorInfo*> w =
-      weights.GetRaw(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim});
-  if (!w.ok()) return w.status();
-  absl::StatusOr<TensorRef> b = weights.Get(prefix + "cond_encoder.1.bias", {rb->channels});
-  if (!b.ok()) return b.status();
-  rb->cond_weight = MakeWeightMatrix(weights, **w, rb->channels, cond_dim);
-  rb->cond_bias = *std::move(b);
+  DC_ASSIGN_OR_RETURN(const TensorInfo* w,
+                      weights.GetRaw(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim}));
+  DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + "cond_encoder.1.bias", {rb->channels}));
+  rb->cond_weight = MakeWeightMatrix(weights, *w, rb->channels, cond_dim);
+  rb->cond_bias = std::move(b);
 
   rb->has_residual = cin != cout;
   if (rb->has_residual) {
-    absl::StatusOr<Conv1d> res = Conv1d::Load(weights, prefix + "residual_conv", cin, cout, 1);
-    if (!res.ok()) return res.status();
-    rb->residual = *std::move(res);
+    DC_ASSIGN_OR_RETURN(rb->residual,
+                        Conv1d::Load(weights, prefix + "residual_conv", cin, cout, 1));
   }
   rb->offset = embed_size_;
   embed_size_ += rb->channels;
@@ -89,19 +79,15 @@ absl::Status ConditionalUnet1D::LoadBlock(const WeightsFile& weights, const std:
 
 absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> ConditionalUnet1D::Load(
     const WeightsFile& weights, const UnetConfig& config) {
-  if (absl::Status s = ValidateConfig(config); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateConfig(config));
   std::unique_ptr<ConditionalUnet1D> m(new ConditionalUnet1D(config));
   const std::string p = "unet.";
   const int dsed = config.diffusion_step_embed_dim;
 
-  absl::StatusOr<Linear> fc1 =
-      Linear::Load(weights, p + "diffusion_step_encoder.1", dsed, 4 * dsed);
-  if (!fc1.ok()) return fc1.status();
-  m->step_fc1_ = *std::move(fc1);
-  absl::StatusOr<Linear> fc2 =
-      Linear::Load(weights, p + "diffusion_step_encoder.3", 4 * dsed, dsed);
-  if (!fc2.ok()) return fc2.status();
-  m->step_fc2_ = *std::move(fc2);
+  DC_ASSIGN_OR_RETURN(m->step_fc1_,
+                      Linear::Load(weights, p + "diffusion_step_encoder.1", dsed, 4 * dsed));
+  DC_ASSIGN_OR_RETURN(m->step_fc2_,
+                      Linear::Load(weights, p + "diffusion_step_encoder.3", 4 * dsed, dsed));
 
   // all_dims = [input_dim] + down_dims; in_out = consecutive pairs.
   std::vector<int> dims = {config.input_dim};
@@ -112,30 +98,19 @@ absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> ConditionalUnet1D::Load(
   for (int l = 0; l < levels; ++l) {
     const std::string dp = absl::StrCat(p, "down_modules.", l, ".");
     Level& level = m->down_[l];
-    if (absl::Status s = m->LoadBlock(weights, dp + "0.", dims[l], dims[l + 1], &level.block0);
-        !s.ok()) {
-      return s;
-    }
-    if (absl::Status s = m->LoadBlock(weights, dp + "1.", dims[l + 1], dims[l + 1], &level.block1);
-        !s.ok()) {
-      return s;
-    }
+    DC_RETURN_IF_ERROR(m->LoadBlock(weights, dp + "0.", dims[l], dims[l + 1], &level.block0));
+    DC_RETURN_IF_ERROR(m->LoadBlock(weights, dp + "1.", dims[l + 1], dims[l + 1], &level.block1));
     level.has_down = l < levels - 1;
     if (level.has_down) {
-      absl::StatusOr<Conv1d> down =
-          Conv1d::Load(weights, dp + "2.conv", dims[l + 1], dims[l + 1], 3, 2, 1);
-      if (!down.ok()) return down.status();
-      level.down = *std::move(down);
+      DC_ASSIGN_OR_RETURN(level.down,
+                          Conv1d::Load(weights, dp + "2.conv", dims[l + 1], dims[l + 1], 3, 2, 1));
     }
   }
 
   const int mid = dims.back();
   for (int i = 0; i < 2; ++i) {
-    if (absl::Status s =
-            m->LoadBlock(weights, absl::StrCat(p, "mid_modules.", i, "."), mid, mid, &m->mid_[i]);
-        !s.ok()) {
-      return s;
-    }
+    DC_RETURN_IF_ERROR(
+        m->LoadBlock(weights, absl::StrCat(p, "mid_modules.", i, "."), mid, mid, &m->mid_[i]));
   }
 
   // Up module j mirrors level l = levels-1-j: RB(2*d_l -> d_{l-1}), RB(d_{l-1}), Upsample.
@@ -145,34 +120,21 @@ absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> ConditionalUnet1D::Load(
     const int dim_out = dims[l + 1], dim_in = dims[l];
     const std::string up = absl::StrCat(p, "up_modules.", j, ".");
     UpLevel& u = m->up_[j];
-    if (absl::Status s = m->LoadBlock(weights, up + "0.", 2 * dim_out, dim_in, &u.block0);
-        !s.ok()) {
-      return s;
-    }
-    if (absl::Status s = m->LoadBlock(weights, up + "1.", dim_in, dim_in, &u.block1); !s.ok()) {
-      return s;
-    }
-    absl::StatusOr<ConvTranspose1d> conv =
-        ConvTranspose1d::Load(weights, up + "2.conv", dim_in, dim_in, 4, 2, 1);
-    if (!conv.ok()) return conv.status();
-    u.up = *std::move(conv);
+    DC_RETURN_IF_ERROR(m->LoadBlock(weights, up + "0.", 2 * dim_out, dim_in, &u.block0));
+    DC_RETURN_IF_ERROR(m->LoadBlock(weights, up + "1.", dim_in, dim_in, &u.block1));
+    DC_ASSIGN_OR_RETURN(u.up,
+                        ConvTranspose1d::Load(weights, up + "2.conv", dim_in, dim_in, 4, 2, 1));
   }
 
   const int start = config.down_dims[0];
-  absl::StatusOr<Conv1d> fconv =
-      Conv1d::Load(weights, p + "final_conv.0.block.0", start, start, config.kernel_size);
-  if (!fconv.ok()) return fconv.status();
-  m->final_conv_ = *std::move(fconv);
-  absl::StatusOr<GroupNorm> fnorm =
-      GroupNorm::Load(weights, p + "final_conv.0.block.1", config.n_groups, start);
-  if (!fnorm.ok()) return fnorm.status();
-  m->final_norm_ = *std::move(fnorm);
-  absl::StatusOr<Conv1d> fout =
-      Conv1d::Load(weights, p + "final_conv.1", start, config.input_dim, 1);
-  if (!fout.ok()) return fout.status();
-  m->final_out_ = *std::move(fout);
+  DC_ASSIGN_OR_RETURN(m->final_conv_, Conv1d::Load(weights, p + "final_conv.0.block.0", start,
+                                                   start, config.kernel_size));
+  DC_ASSIGN_OR_RETURN(m->final_norm_,
+                      GroupNorm::Load(weights, p + "final_conv.0.block.1", config.n_groups, start));
+  DC_ASSIGN_OR_RETURN(m->final_out_,
+                      Conv1d::Load(weights, p + "final_conv.1", start, config.input_dim, 1));
 
-  if (absl::Status s = weights.CheckAllUsed(p); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(weights.CheckAllUsed(p));
   return m;
 }
 

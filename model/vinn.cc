@@ -5,6 +5,7 @@
 #include <cmath>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -29,20 +30,12 @@ absl::StatusOr<std::unique_ptr<Vinn>> Vinn::Load(const WeightsFile& weights,
   v->k_ = config.policy.k;
   v->dim_ = config.layout.embedding_dim;
   v->chunk_ = config.layout.horizon * config.layout.action_dim;
-  absl::StatusOr<TensorRef> keys = weights.Get("vinn.keys", {v->num_keys_, v->dim_});
-  if (!keys.ok()) return keys.status();
-  absl::StatusOr<TensorRef> values = weights.Get("vinn.values", {v->num_keys_, v->chunk_});
-  if (!values.ok()) return values.status();
-  if (absl::Status s = CheckFinite(weights, "vinn.keys", keys->data, v->num_keys_, v->dim_);
-      !s.ok()) {
-    return s;
-  }
-  if (absl::Status s = CheckFinite(weights, "vinn.values", values->data, v->num_keys_, v->chunk_);
-      !s.ok()) {
-    return s;
-  }
-  v->keys_ = keys->data;
-  v->values_ = values->data;
+  DC_ASSIGN_OR_RETURN(TensorRef keys, weights.Get("vinn.keys", {v->num_keys_, v->dim_}));
+  DC_ASSIGN_OR_RETURN(TensorRef values, weights.Get("vinn.values", {v->num_keys_, v->chunk_}));
+  DC_RETURN_IF_ERROR(CheckFinite(weights, "vinn.keys", keys.data, v->num_keys_, v->dim_));
+  DC_RETURN_IF_ERROR(CheckFinite(weights, "vinn.values", values.data, v->num_keys_, v->chunk_));
+  v->keys_ = keys.data;
+  v->values_ = values.data;
   v->key_matrix_ = WeightMatrix{
       .data = v->keys_, .dtype = DType::kF32, .rows = v->num_keys_, .cols = v->dim_, .ld = v->dim_};
   v->key_norms_.resize(v->num_keys_);

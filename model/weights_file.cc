@@ -13,6 +13,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/string_view.h"
+#include "common/status_macros.h"
 
 namespace diffclone {
 namespace {
@@ -274,9 +275,8 @@ absl::StatusOr<const TensorInfo*> WeightsFile::GetRaw(std::string_view name,
 }
 
 absl::StatusOr<TensorRef> WeightsFile::Get(std::string_view name, const Shape& expected) const {
-  absl::StatusOr<const TensorInfo*> info = GetRaw(name, expected);
-  if (!info.ok()) return info.status();
-  const TensorInfo& t = **info;
+  DC_ASSIGN_OR_RETURN(const TensorInfo* info, GetRaw(name, expected));
+  const TensorInfo& t = *info;
   if (t.dtype == DType::kF32) return TensorRef{reinterpret_cast<const float*>(RawData(t)), t.shape};
   std::lock_guard<std::mutex> lock(mu_);
   auto it = widened_.find(name);

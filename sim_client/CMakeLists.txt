@@ -3,7 +3,7 @@
 add_library(diffclone_sim_core STATIC pour_env.cc renderer.cc arm_ik.cc pour_expert.cc episode.cc)
 target_include_directories(diffclone_sim_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_sim_core PUBLIC mujoco::mujoco absl::status absl::statusor
-                      absl::strings Eigen3::Eigen PRIVATE ${CMAKE_DL_LIBS})
+                      absl::strings Eigen3::Eigen PRIVATE diffclone_common ${CMAKE_DL_LIBS})
 target_compile_definitions(diffclone_sim_core PRIVATE
                            DIFFCLONE_SIM_ASSETS="${CMAKE_CURRENT_SOURCE_DIR}/assets")
 
@@ -18,8 +18,8 @@ target_include_directories(diffclone_sim_tools SYSTEM PUBLIC ${OpenCV_INCLUDE_DI
 # The simulated Panda as a RobotBridge service, for diffclone_robot.
 add_library(diffclone_sim_bridge STATIC sim_robot_bridge.cc)
 target_link_libraries(diffclone_sim_bridge PUBLIC diffclone_sim_core diffclone_proto
-                      PRIVATE diffclone_camera absl::str_format)
+                      PRIVATE diffclone_camera diffclone_common absl::str_format)
 
 add_executable(diffclone_sim diffclone_sim.cc)
-target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools diffclone_sim_bridge absl::flags absl::flags_parse
-                      absl::flags_usage absl::time)
+target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools diffclone_sim_bridge diffclone_common
+                      absl::flags absl::flags_parse absl::flags_usage absl::time)

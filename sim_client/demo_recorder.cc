@@ -61,9 +61,8 @@ absl::Status DemoRecorder::BeforeStep(PourEnv& env, const ArmPose& targets) {
   for (double q : env.Observe().joint_positions) positions_.push_back(static_cast<float>(q));
   for (double q : targets) targets_.push_back(static_cast<float>(q));
   if (step_ % options_.frame_every == 0) {
-    absl::StatusOr<Frame> frame = renderer_->Render(env.data(), options_.camera);
-    if (!frame.ok()) return frame.status();
-    cv::Mat rgb(frame->height, frame->width, CV_8UC3, frame->rgb.data()), bgr;
+    DC_ASSIGN_OR_RETURN(Frame frame, renderer_->Render(env.data(), options_.camera));
+    cv::Mat rgb(frame.height, frame.width, CV_8UC3, frame.rgb.data()), bgr;
     cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
     std::vector<uchar> jpeg;
     cv::imencode(".jpg", bgr, jpeg, {cv::IMWRITE_JPEG_QUALITY, options_.jpeg_quality});

@@ -24,6 +24,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/time.h"
 #include "client/policy_client.h"
+#include "common/status_macros.h"
 #include "sim_client/demo_recorder.h"
 #include "sim_client/eval_report.h"
 #include "sim_client/pour_expert.h"
@@ -95,16 +96,14 @@ absl::StatusOr<sim::RenderBackend> ParseBackend(const std::string& name) {
 }
 
 absl::StatusOr<std::unique_ptr<sim::OffscreenRenderer>> MakeRenderer(const sim::PourEnv& env) {
-  absl::StatusOr<sim::RenderBackend> backend = ParseBackend(absl::GetFlag(FLAGS_backend));
-  if (!backend.ok()) return backend.status();
+  DC_ASSIGN_OR_RETURN(sim::RenderBackend backend, ParseBackend(absl::GetFlag(FLAGS_backend)));
   return sim::OffscreenRenderer::Create(env.model(), absl::GetFlag(FLAGS_width),
-                                        absl::GetFlag(FLAGS_height), *backend);
+                                        absl::GetFlag(FLAGS_height), backend);
 }
 
 absl::StatusOr<std::unique_ptr<sim::ExpertDriver>> MakeExpert(const sim::PourEnv& env) {
-  absl::StatusOr<std::unique_ptr<sim::PourExpert>> expert = sim::PourExpert::Create(env);
-  if (!expert.ok()) return expert.status();
-  return std::make_unique<sim::ExpertDriver>(*std::move(expert));
+  DC_ASSIGN_OR_RETURN(std::unique_ptr<sim::PourExpert> expert, sim::PourExpert::Create(env));
+  return std::make_unique<sim::ExpertDriver>(std::move(expert));
 }
 
 int Record(sim::PourEnv& env) {

@@ -1,5 +1,7 @@
 #include "sim_client/episode.h"
 
+#include "common/status_macros.h"
+
 namespace diffclone::sim {
 
 absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t seed,
@@ -7,19 +9,17 @@ absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t 
   EpisodeResult result;
   result.seed = seed;
   env.Reset(seed);
-  if (absl::Status s = driver.Begin(env); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(driver.Begin(env));
   while (!env.done() && (max_steps <= 0 || env.steps() < max_steps)) {
-    absl::StatusOr<ArmPose> targets = driver.Act(env);
-    if (!targets.ok()) return targets.status();
+    DC_ASSIGN_OR_RETURN(ArmPose targets, driver.Act(env));
     if (observer != nullptr) {
-      if (absl::Status s = observer->BeforeStep(env, *targets); !s.ok()) return s;
+      DC_RETURN_IF_ERROR(observer->BeforeStep(env, targets));
     }
-    absl::StatusOr<PourStep> step = env.Step(*targets);
-    if (!step.ok()) return step.status();
+    DC_ASSIGN_OR_RETURN(PourStep step, env.Step(targets));
     if (observer != nullptr) {
-      if (absl::Status s = observer->AfterStep(*step); !s.ok()) return s;
+      DC_RETURN_IF_ERROR(observer->AfterStep(step));
     }
-    result.final_reward = step->reward;
+    result.final_reward = step.reward;
   }
   result.length = env.steps();
   result.latencies_ms = driver.TakeLatenciesMs();

@@ -4,6 +4,7 @@
 #include <cmath>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone::sim {
 namespace {
@@ -44,9 +45,7 @@ absl::StatusOr<std::unique_ptr<PourExpert>> PourExpert::Create(const PourEnv& en
   auto expert = std::unique_ptr<PourExpert>(new PourExpert());
   expert->options_ = options;
   expert->control_hz_ = env.options().control_hz;
-  absl::StatusOr<std::unique_ptr<ArmIk>> ik = ArmIk::Create(env.model());
-  if (!ik.ok()) return ik.status();
-  expert->ik_ = *std::move(ik);
+  DC_ASSIGN_OR_RETURN(expert->ik_, ArmIk::Create(env.model()));
   for (int j = 0; j < kArmJoints; ++j) {
     const std::string name = absl::StrCat("joint", j + 1);
     expert->lead_dof_[j] =

@@ -3,6 +3,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone::sim {
 
@@ -27,9 +28,8 @@ absl::StatusOr<std::unique_ptr<RolloutVideo>> RolloutVideo::Create(OffscreenRend
 
 absl::Status RolloutVideo::BeforeStep(PourEnv& env, const ArmPose&) {
   if (step_++ % frame_every_ != 0) return absl::OkStatus();
-  absl::StatusOr<Frame> frame = renderer_->Render(env.data(), "newerview");
-  if (!frame.ok()) return frame.status();
-  cv::Mat rgb(frame->height, frame->width, CV_8UC3, frame->rgb.data()), bgr;
+  DC_ASSIGN_OR_RETURN(Frame frame, renderer_->Render(env.data(), "newerview"));
+  cv::Mat rgb(frame.height, frame.width, CV_8UC3, frame.rgb.data()), bgr;
   cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
   writer_.write(bgr);
   ++frames_;

@@ -1,26 +1,26 @@
 #include "sim_client/server_driver.h"
 
 #include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 
 namespace diffclone::sim {
 
 absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
     client::PolicyClient* client, OffscreenRenderer* renderer, const ServerDriverOptions& options) {
-  absl::StatusOr<v1::ModelInfo> info = client->GetModelInfo();
-  if (!info.ok()) return info.status();
-  const std::string model = info->name();
-  if (info->joint_dim() != kArmJoints || info->action_dim() != kArmJoints) {
+  DC_ASSIGN_OR_RETURN(v1::ModelInfo info, client->GetModelInfo());
+  const std::string model = info.name();
+  if (info.joint_dim() != kArmJoints || info.action_dim() != kArmJoints) {
     return absl::FailedPreconditionError(
-        absl::StrCat("model ", model, " takes ", info->joint_dim(), " joint positions and gives ",
-                     info->action_dim(), " targets; the Panda needs 7 and 7"));
+        absl::StrCat("model ", model, " takes ", info.joint_dim(), " joint positions and gives ",
+                     info.action_dim(), " targets; the Panda needs 7 and 7"));
   }
-  if (!info->has_encoder()) {
+  if (!info.has_encoder()) {
     return absl::FailedPreconditionError(
         absl::StrCat("model ", model, " has no image encoder; the simulation sends images"));
   }
-  const int horizon = info->horizon();
+  const int horizon = info.horizon();
   const int execute_steps =
-      options.execute_steps > 0 ? options.execute_steps : info->execute_steps();
+      options.execute_steps > 0 ? options.execute_steps : info.execute_steps();
   if (execute_steps < 1 || execute_steps > horizon) {
     return absl::InvalidArgumentError(absl::StrCat(
         "execute_steps ", execute_steps, " must be in [1, ", horizon, "], the model's horizon"));
@@ -31,12 +31,11 @@ absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
         "ask_early_steps ", options.ask_early_steps, " must be below execute_steps (",
         execute_steps, ") and leave execute_steps rows of the horizon (", horizon, ") after it"));
   }
-  absl::StatusOr<client::ChunkExecutor> executor =
-      client::ChunkExecutor::Create({.execute_steps = execute_steps,
-                                     .ask_ahead_steps = options.ask_early_steps,
-                                     .blend_steps = options.blend_steps});
-  if (!executor.ok()) return executor.status();
-  auto driver = std::unique_ptr<ServerDriver>(new ServerDriver(*std::move(executor)));
+  DC_ASSIGN_OR_RETURN(client::ChunkExecutor executor,
+                      client::ChunkExecutor::Create({.execute_steps = execute_steps,
+                                                     .ask_ahead_steps = options.ask_early_steps,
+                                                     .blend_steps = options.blend_steps}));
+  auto driver = std::unique_ptr<ServerDriver>(new ServerDriver(std::move(executor)));
   driver->client_ = client;
   driver->renderer_ = renderer;
   driver->options_ = options;
@@ -52,12 +51,11 @@ absl::Status ServerDriver::Begin(PourEnv&) {
 }
 
 absl::Status ServerDriver::Ask(PourEnv& env) {
-  absl::StatusOr<Frame> frame = renderer_->Render(env.data(), options_.camera);
-  if (!frame.ok()) return frame.status();
+  DC_ASSIGN_OR_RETURN(Frame frame, renderer_->Render(env.data(), options_.camera));
   const PourObservation observation = env.Observe();
   client::Observation request;
   request.joint_positions = observation.joint_positions;
-  request.image = client::RgbImageView{frame->width, frame->height, frame->rgb};
+  request.image = client::RgbImageView{frame.width, frame.height, frame.rgb};
   executor_.Submit(env.steps(), client_->ActAsync(request));  // Copies the image.
   return absl::OkStatus();
 }
@@ -65,19 +63,19 @@ absl::Status ServerDriver::Ask(PourEnv& env) {
 absl::StatusOr<ArmPose> ServerDriver::Act(PourEnv& env) {
   const int64_t tick = env.steps();
   if (executor_.WantsObservation(tick)) {
-    if (absl::Status s = Ask(env); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(Ask(env));
   }
   // Simulated time waits for the chunk: the evaluation measures the policy, not this CPU.
-  absl::StatusOr<client::TickTarget> next = executor_.Tick(tick, absl::InfiniteDuration());
-  if (!next.ok()) return next.status();
-  if (next->call_latency_ms.has_value()) latencies_ms_.push_back(*next->call_latency_ms);
-  if (!next->target.has_value() || next->target->size() != kArmJoints) {
+  DC_ASSIGN_OR_RETURN(const client::TickTarget& next,
+                      executor_.Tick(tick, absl::InfiniteDuration()));
+  if (next.call_latency_ms.has_value()) latencies_ms_.push_back(*next.call_latency_ms);
+  if (!next.target.has_value() || next.target->size() != kArmJoints) {
     return absl::InternalError(absl::StrCat(
         "the server's chunk has no ", kArmJoints, "-joint row for step ", tick,
-        next->target.has_value() ? absl::StrCat(" (rows of ", next->target->size(), ")") : ""));
+        next.target.has_value() ? absl::StrCat(" (rows of ", next.target->size(), ")") : ""));
   }
   ArmPose q;
-  for (int j = 0; j < kArmJoints; ++j) q[j] = (*next->target)[j];
+  for (int j = 0; j < kArmJoints; ++j) q[j] = (*next.target)[j];
   return q;
 }
 

@@ -5,6 +5,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/camera/image_codec.h"
+#include "common/status_macros.h"
 
 namespace diffclone::sim {
 
@@ -55,13 +56,12 @@ SimRobotBridge::~SimRobotBridge() {
 
 void SimRobotBridge::Loop() {
   auto init = [&]() -> absl::Status {
-    absl::StatusOr<std::unique_ptr<PourEnv>> env = PourEnv::Create(options_.env);
-    if (!env.ok()) return env.status();
-    absl::StatusOr<std::unique_ptr<OffscreenRenderer>> renderer = OffscreenRenderer::Create(
-        (*env)->model(), options_.width, options_.height, options_.backend);
-    if (!renderer.ok()) return renderer.status();
-    env_ = *std::move(env);
-    renderer_ = *std::move(renderer);
+    DC_ASSIGN_OR_RETURN(std::unique_ptr<PourEnv> env, PourEnv::Create(options_.env));
+    DC_ASSIGN_OR_RETURN(
+        std::unique_ptr<OffscreenRenderer> renderer,
+        OffscreenRenderer::Create(env->model(), options_.width, options_.height, options_.backend));
+    env_ = std::move(env);
+    renderer_ = std::move(renderer);
     return absl::OkStatus();
   };
   const absl::Status status = init();

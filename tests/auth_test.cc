@@ -53,25 +53,7 @@ constexpr char kWrongToken[] = "3f9c1e7a5b2d48e6a0c4b9d17e2f5a84";  // kTokenA's
 
 using testing::TinyModel;
 
-// A directory for the test's files, removed at exit.
-class TempDir {
- public:
-  TempDir() {
-    char dir[] = "/tmp/diffclone_auth_test_XXXXXX";
-    EXPECT_NE(::mkdtemp(dir), nullptr);
-    path_ = dir;
-  }
-  ~TempDir() { std::filesystem::remove_all(path_); }
-  std::string Write(const std::string& name, const std::string& text) const {
-    const std::string path = path_ + "/" + name;
-    testing::WriteFile(path, text);
-    return path;
-  }
-  const std::string& path() const { return path_; }
-
- private:
-  std::string path_;
-};
+using testing::TempDir;
 
 std::string TokensFile() {
   return absl::StrCat("# Robots of the lab.\n", "robot-a ", kTokenA, "\n", "\n", "  robot-b\t",
@@ -401,11 +383,12 @@ TEST_F(AuthServerTest, EveryPolicyCallNeedsAValidToken) {
   }
   // Rejected calls are counted by method and code.
   for (const char* method : {"Act", "Control", "GetModelInfo", "ListModels"}) {
-    EXPECT_GE(MetricReaching(*server_,
-                             absl::StrCat("diffclone_requests_total{code=\"UNAUTHENTICATED\",method=\"",
-                                          method, "\"}"),
-                             3),
-              3)
+    EXPECT_GE(
+        MetricReaching(*server_,
+                       absl::StrCat("diffclone_requests_total{code=\"UNAUTHENTICATED\",method=\"",
+                                    method, "\"}"),
+                       3),
+        3)
         << method;
   }
 }

@@ -62,6 +62,12 @@ TempDir::~TempDir() {
   std::filesystem::remove_all(path_, error);
 }
 
+std::string TempDir::Write(const std::string& name, const std::string& bytes) const {
+  const std::string path = *this / name;
+  WriteFile(path, bytes);
+  return path;
+}
+
 std::string ReadFile(const std::string& path) {
   absl::StatusOr<std::string> bytes = ReadWholeFile(path);
   if (!bytes.ok()) ADD_FAILURE() << bytes.status();

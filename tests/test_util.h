@@ -33,6 +33,8 @@ class TempDir {
   TempDir& operator=(const TempDir&) = delete;
   const std::string& path() const { return path_; }
   std::string operator/(const std::string& name) const { return path_ + "/" + name; }
+  // Writes `bytes` to the file `name` in it (WriteFile) and returns the file's path.
+  std::string Write(const std::string& name, const std::string& bytes) const;
 
  private:
   std::string path_;

@@ -388,20 +388,7 @@ class Reference {
   UnetConfig c_;
 };
 
-class TempDir {
- public:
-  TempDir() {
-    path_ = std::filesystem::temp_directory_path() /
-            ("unet_test_" + std::to_string(::getpid()) + "_" + std::to_string(counter_++));
-    std::filesystem::create_directories(path_);
-  }
-  ~TempDir() { std::filesystem::remove_all(path_); }
-  std::string File(const std::string& name) const { return (path_ / name).string(); }
-
- private:
-  static inline int counter_ = 0;
-  std::filesystem::path path_;
-};
+using testing::TempDir;
 
 struct SyntheticCase {
   const char* name;
@@ -418,7 +405,7 @@ TEST_P(SyntheticTest, MatchesNaiveReference) {
   const UnetConfig& c = tc.config;
   const Params params = MakeParams(c, 1234);
   TempDir dir;
-  const std::string path = dir.File("unet.bin");
+  const std::string path = dir / "unet.bin";
   WriteWeights(path, params);
   absl::StatusOr<std::unique_ptr<WeightsFile>> wf = WeightsFile::Open(path);
   ASSERT_TRUE(wf.ok()) << wf.status();
@@ -475,7 +462,7 @@ TEST(UnetLoadTest, ErrorsNameTheTensorOrField) {
   const UnetConfig c = Config(3, 5, 8, {8, 16}, 3, 2, true);
   TempDir dir;
   auto load_error = [&](const Params& params, const UnetConfig& config) {
-    const std::string path = dir.File("case.bin");
+    const std::string path = dir / "case.bin";
     WriteWeights(path, params);
     absl::StatusOr<std::unique_ptr<WeightsFile>> wf = WeightsFile::Open(path);
     EXPECT_TRUE(wf.ok()) << wf.status();
@@ -511,8 +498,8 @@ TEST(UnetLoadTest, ErrorsNameTheTensorOrField) {
 TEST(UnetLoadTest, CheckShape) {
   const UnetConfig c = Config(3, 5, 8, {8, 16, 16}, 3, 2, true);
   TempDir dir;
-  WriteWeights(dir.File("u.bin"), MakeParams(c, 2));
-  absl::StatusOr<std::unique_ptr<WeightsFile>> wf = WeightsFile::Open(dir.File("u.bin"));
+  WriteWeights(dir / "u.bin", MakeParams(c, 2));
+  absl::StatusOr<std::unique_ptr<WeightsFile>> wf = WeightsFile::Open(dir / "u.bin");
   ASSERT_TRUE(wf.ok()) << wf.status();
   absl::StatusOr<std::unique_ptr<ConditionalUnet1D>> unet = ConditionalUnet1D::Load(**wf, c);
   ASSERT_TRUE(unet.ok()) << unet.status();

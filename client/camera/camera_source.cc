@@ -14,6 +14,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "client/camera/cv_image.h"
+#include "common/status_macros.h"
 
 namespace diffclone::camera {
 
@@ -172,13 +173,12 @@ struct CameraSource::Reader {
 };
 
 absl::StatusOr<std::unique_ptr<CameraSource>> CameraSource::Open(const CameraOptions& options) {
-  if (absl::Status s = CheckOptions(options); !s.ok()) return s;
-  absl::StatusOr<CameraSpec> spec = ResolveCameraSpec(options.spec);
-  if (!spec.ok()) return spec.status();
+  DC_RETURN_IF_ERROR(CheckOptions(options));
+  DC_ASSIGN_OR_RETURN(CameraSpec spec, ResolveCameraSpec(options.spec));
   try {
-    const CameraSpec::Kind kind = spec->kind;
-    auto reader = std::make_unique<Reader>(*std::move(spec), options);
-    if (absl::Status s = reader->Open(); !s.ok()) return s;
+    const CameraSpec::Kind kind = spec.kind;
+    auto reader = std::make_unique<Reader>(std::move(spec), options);
+    DC_RETURN_IF_ERROR(reader->Open());
     double fps = 0;
     if (kind == CameraSpec::Kind::kVideoFile) {
       const double file_fps = reader->capture.get(cv::CAP_PROP_FPS);

@@ -11,6 +11,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "client/camera/cv_image.h"
+#include "common/status_macros.h"
 
 namespace diffclone::camera {
 
@@ -63,7 +64,7 @@ absl::Status ValidateRgb(const RgbView& image) {
 
 absl::StatusOr<RgbFrame> FromRaw(int width, int height, std::string_view rgb) {
   const auto* bytes = reinterpret_cast<const uint8_t*>(rgb.data());
-  if (absl::Status s = ValidateRgb({width, height, {bytes, rgb.size()}}); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateRgb({width, height, {bytes, rgb.size()}}));
   return RgbFrame{width, height, std::vector<uint8_t>(bytes, bytes + rgb.size())};
 }
 
@@ -132,8 +133,8 @@ cv::Mat ResizeMat(const RgbView& image, int short_side) {
 }  // namespace
 
 absl::StatusOr<RgbFrame> ResizeShortSide(const RgbView& image, int short_side) {
-  if (absl::Status s = ValidateRgb(image); !s.ok()) return s;
-  if (absl::Status s = CheckShortSide(image, short_side); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateRgb(image));
+  DC_RETURN_IF_ERROR(CheckShortSide(image, short_side));
   try {
     const cv::Mat out = ResizeMat(image, short_side);
     RgbFrame frame{out.cols, out.rows, {}};
@@ -145,12 +146,12 @@ absl::StatusOr<RgbFrame> ResizeShortSide(const RgbView& image, int short_side) {
 }
 
 absl::StatusOr<std::string> EncodeJpeg(const RgbView& image, int quality, int short_side) {
-  if (absl::Status s = ValidateRgb(image); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateRgb(image));
   if (quality < 1 || quality > 100) {
     return absl::InvalidArgumentError(absl::StrCat("JPEG quality ", quality, " not in 1..100"));
   }
   if (short_side != 0) {
-    if (absl::Status s = CheckShortSide(image, short_side); !s.ok()) return s;
+    DC_RETURN_IF_ERROR(CheckShortSide(image, short_side));
   }
   try {
     const cv::Mat rgb = short_side > 0 ? ResizeMat(image, short_side) : internal::WrapRgb(image);

@@ -11,7 +11,7 @@ target_include_directories(diffclone_loadgen_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_loadgen_core
   PUBLIC diffclone_proto gRPC::grpc++ absl::status absl::statusor absl::strings
          absl::str_format absl::span absl::time nlohmann_json::nlohmann_json Threads::Threads
-  PRIVATE absl::flags absl::flags_reflection absl::flat_hash_set)
+  PRIVATE diffclone_common absl::flags absl::flags_reflection absl::flat_hash_set)
 
 add_executable(diffclone_loadgen diffclone_loadgen.cc)
 # The client library for TLS, the token file and load balancing, with the command-line

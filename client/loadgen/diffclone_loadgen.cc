@@ -31,6 +31,7 @@
 #include "client/loadgen/request_builder.h"
 #include "client/tls.h"
 #include "common/file.h"
+#include "common/status_macros.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 
 ABSL_FLAG(std::string, target, "",
@@ -173,10 +174,9 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   }
   if (s.target.empty()) return absl::InvalidArgumentError("--target HOST:PORT is required");
 
-  absl::StatusOr<lg::CallKind> call = lg::ParseCallKind(absl::GetFlag(FLAGS_call));
-  if (!call.ok()) return call.status();
+  DC_ASSIGN_OR_RETURN(lg::CallKind call, lg::ParseCallKind(absl::GetFlag(FLAGS_call)));
   lg::LoadOptions& o = s.load;
-  o.call = *call;
+  o.call = call;
 
   o.concurrency = absl::GetFlag(FLAGS_c);
   if (o.concurrency < 1) return absl::InvalidArgumentError("-c must be at least 1");
@@ -227,17 +227,12 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   o.stream_call_count = static_cast<uint64_t>(per_stream);
 
   s.load_balancing = diffclone::client::LoadBalancingFromFlags();
-  if (absl::Status st = diffclone::client::ApplyLoadBalancing(s.load_balancing, &s.channel_args);
-      !st.ok()) {
-    return st;
-  }
+  DC_RETURN_IF_ERROR(diffclone::client::ApplyLoadBalancing(s.load_balancing, &s.channel_args));
   s.tls = diffclone::client::TlsOptionsFromFlags();
   diffclone::client::ApplyTlsChannelArguments(s.tls, &s.channel_args);
   s.token_file = diffclone::client::TokenFileFromFlags();
   if (!s.token_file.empty()) {
-    absl::StatusOr<std::string> token = diffclone::client::ReadBearerTokenFile(s.token_file);
-    if (!token.ok()) return token.status();
-    o.bearer_token = *std::move(token);
+    DC_ASSIGN_OR_RETURN(o.bearer_token, diffclone::client::ReadBearerTokenFile(s.token_file));
   }
 
   lg::RequestSpec& r = s.request;
@@ -259,16 +254,12 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
     r.image = *std::move(bytes);
   }
   if (const std::string joints = absl::GetFlag(FLAGS_joints); !joints.empty()) {
-    absl::StatusOr<std::vector<float>> values = lg::ParseJoints(joints);
-    if (!values.ok()) return values.status();
-    r.joints = *std::move(values);
+    DC_ASSIGN_OR_RETURN(r.joints, lg::ParseJoints(joints));
   }
   const int steps = absl::GetFlag(FLAGS_steps);
   if (steps < 0) return absl::InvalidArgumentError("--steps must not be negative");
   r.num_inference_steps = static_cast<uint32_t>(steps);
-  absl::StatusOr<v1::Scheduler> scheduler = lg::ParseScheduler(absl::GetFlag(FLAGS_scheduler));
-  if (!scheduler.ok()) return scheduler.status();
-  r.scheduler = *scheduler;
+  DC_ASSIGN_OR_RETURN(r.scheduler, lg::ParseScheduler(absl::GetFlag(FLAGS_scheduler)));
   const int samples = absl::GetFlag(FLAGS_samples);
   if (samples < 1) return absl::InvalidArgumentError("--samples must be at least 1");
   r.num_samples = static_cast<uint32_t>(samples);

@@ -18,6 +18,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/strip.h"
 #include "client/loadgen/pacer.h"
+#include "common/status_macros.h"
 #include "diffclone/v1/policy.grpc.pb.h"
 
 namespace diffclone::loadgen {
@@ -351,7 +352,7 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
 
 absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
                                    absl::Span<const std::shared_ptr<grpc::Channel>> channels) {
-  if (absl::Status s = ValidateLoadOptions(options); !s.ok()) return s;
+  DC_RETURN_IF_ERROR(ValidateLoadOptions(options));
   if (channels.empty()) return absl::InvalidArgumentError("RunLoad needs at least one channel");
   const auto connect_deadline =
       std::chrono::system_clock::now() + absl::ToChronoNanoseconds(options.connect_timeout);

@@ -10,5 +10,5 @@ target_link_libraries(diffclone_robot_core PUBLIC diffclone_client_lib diffclone
 
 add_executable(diffclone_robot diffclone_robot.cc)
 target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_client_connection_flags
-                      absl::flags absl::flags_parse
+                      diffclone_common absl::flags absl::flags_parse
                       absl::flags_usage)

@@ -26,6 +26,7 @@
 #include "client/robot/replay.h"
 #include "client/robot/robot_loop.h"
 #include "client/robot/session_log.h"
+#include "common/status_macros.h"
 
 // The policy server.
 ABSL_FLAG(std::string, server, "localhost:50051",
@@ -116,11 +117,9 @@ absl::StatusOr<std::unique_ptr<client::PolicyClient>> ConnectPolicy() {
                                       .seed = absl::GetFlag(FLAGS_policy_seed),
                                       .timeout = absl::GetFlag(FLAGS_timeout)};
   client::ApplyConnectionFlags(&options);  // TLS, --token_file, --load_balancing.
-  auto policy = client::PolicyClient::Create(options);
-  if (!policy.ok()) return policy.status();
-  if (absl::Status s = (*policy)->WaitForServing(absl::GetFlag(FLAGS_wait_for_server)); !s.ok()) {
-    return s;
-  }
+  DC_ASSIGN_OR_RETURN(std::unique_ptr<client::PolicyClient> policy,
+                      client::PolicyClient::Create(options));
+  DC_RETURN_IF_ERROR(policy->WaitForServing(absl::GetFlag(FLAGS_wait_for_server)));
   return policy;
 }
 
@@ -179,16 +178,15 @@ int Run() {
     }
     const auto max_age = absl::ToChronoNanoseconds(absl::GetFlag(FLAGS_max_frame_age));
     grabber = [&cam, max_age]() -> absl::StatusOr<camera::RgbFrame> {
-      absl::StatusOr<camera::CapturedFrame> frame = cam->Latest();
-      if (!frame.ok()) return frame.status();
-      const auto age = std::chrono::steady_clock::now() - frame->capture_time;
+      DC_ASSIGN_OR_RETURN(camera::CapturedFrame frame, cam->Latest());
+      const auto age = std::chrono::steady_clock::now() - frame.capture_time;
       if (age > max_age) {
         return absl::UnavailableError(
             absl::StrCat(cam->description(), ": the newest frame is ",
                          std::chrono::duration_cast<std::chrono::milliseconds>(age).count(),
                          " ms old; the camera has stalled"));
       }
-      return std::move(frame->image);
+      return std::move(frame.image);
     };
   }
 

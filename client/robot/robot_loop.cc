@@ -9,6 +9,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "common/status_macros.h"
 
 namespace diffclone::robot {
 
@@ -117,16 +118,16 @@ absl::StatusOr<std::unique_ptr<RobotLoop>> RobotLoop::Create(BridgeClient* bridg
   }
   client::ChunkExecutorOptions executor_options = options.executor;
   executor_options.tick_period = period;
-  absl::StatusOr<client::ChunkExecutor> executor = client::ChunkExecutor::Create(executor_options);
-  if (!executor.ok()) return executor.status();
+  DC_ASSIGN_OR_RETURN(client::ChunkExecutor executor,
+                      client::ChunkExecutor::Create(executor_options));
   return std::unique_ptr<RobotLoop>(new RobotLoop(bridge, std::move(request), std::move(grabber),
                                                   log, options, *std::move(safety),
-                                                  *std::move(executor)));
+                                                  std::move(executor)));
 }
 
 absl::StatusOr<std::string> RobotLoop::FrameFor(const v1::RobotState& state,
                                                 camera::RgbFrame* raw) {
-  absl::StatusOr<camera::RgbFrame> frame = [&]() -> absl::StatusOr<camera::RgbFrame> {
+  auto grab = [&]() -> absl::StatusOr<camera::RgbFrame> {
     if (grabber_) return grabber_();
     if (state.image().empty()) return absl::UnavailableError("the bridge sent no image");
     if (state.image_width() > 0 && state.image_height() > 0) {
@@ -134,20 +135,17 @@ absl::StatusOr<std::string> RobotLoop::FrameFor(const v1::RobotState& state,
                              static_cast<int>(state.image_height()), state.image());
     }
     return camera::DecodeImage(state.image());
-  }();
-  if (!frame.ok()) return frame.status();
+  };
+  DC_ASSIGN_OR_RETURN(camera::RgbFrame frame, grab());
   if (options_.jpeg_quality == 0) {
     if (options_.image_short_side == 0) {
-      *raw = *std::move(frame);
+      *raw = std::move(frame);
     } else {
-      absl::StatusOr<camera::RgbFrame> resized =
-          camera::ResizeShortSide(frame->view(), options_.image_short_side);
-      if (!resized.ok()) return resized.status();
-      *raw = *std::move(resized);
+      DC_ASSIGN_OR_RETURN(*raw, camera::ResizeShortSide(frame.view(), options_.image_short_side));
     }
     return std::string();
   }
-  return camera::EncodeJpeg(frame->view(), options_.jpeg_quality, options_.image_short_side);
+  return camera::EncodeJpeg(frame.view(), options_.jpeg_quality, options_.image_short_side);
 }
 
 absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool>& stop) {
@@ -156,16 +154,15 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
   const absl::Duration period = absl::Seconds(1) / options_.rate_hz;
   const auto period_ns = absl::ToChronoNanoseconds(period);
 
-  absl::StatusOr<v1::RobotState> first = bridge_->GetState(false, options_.bridge_timeout);
-  if (!first.ok()) return first.status();
-  if (first->joint_positions_size() != safety_.joints()) {
+  DC_ASSIGN_OR_RETURN(v1::RobotState first, bridge_->GetState(false, options_.bridge_timeout));
+  if (first.joint_positions_size() != safety_.joints()) {
     return absl::FailedPreconditionError(
-        absl::StrCat("the bridge's state has ", first->joint_positions_size(),
+        absl::StrCat("the bridge's state has ", first.joint_positions_size(),
                      " joint positions; its RobotInfo has ", safety_.joints(), " joints"));
   }
   // Until a chunk arrives the arm holds where it is (moved inside the limits' margin).
-  const std::vector<double> measured(first->joint_positions().begin(),
-                                     first->joint_positions().end());
+  const std::vector<double> measured(first.joint_positions().begin(),
+                                     first.joint_positions().end());
   std::vector<double> last_target = safety_.Clamp(measured);
 
   std::unique_ptr<TargetSession> session;
@@ -176,7 +173,7 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
   Clock::time_point last_state = start;
   // When the state last advanced (its step or timestamp changed), and to what.
   Clock::time_point last_advance = start;
-  std::pair<uint64_t, int64_t> last_reading{first->step(), first->timestamp_ns()};
+  std::pair<uint64_t, int64_t> last_reading{first.step(), first.timestamp_ns()};
   Clock::time_point retry_after = start;
   absl::Duration backoff = options_.retry_min;
   bool server_up = true;
@@ -269,12 +266,12 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
       }
     }
 
-    absl::StatusOr<client::TickTarget> next = executor_.Tick(tick);
-    if (!next.ok()) return next.status();  // Only with a wait, which the loop never gives.
-    if (next->call_latency_ms.has_value()) {
-      if (next->call_status.ok()) {
+    // Tick fails only with a wait, which the loop never gives.
+    DC_ASSIGN_OR_RETURN(client::TickTarget next, executor_.Tick(tick));
+    if (next.call_latency_ms.has_value()) {
+      if (next.call_status.ok()) {
         ++summary.chunks;
-        summary.latencies_ms.push_back(*next->call_latency_ms);
+        summary.latencies_ms.push_back(*next.call_latency_ms);
         backoff = options_.retry_min;
         if (!server_up && log_ != nullptr) {
           log_->Write("event",
@@ -284,7 +281,7 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
         if (log_ != nullptr) {
           log_->Write("chunk", {{"tick", tick},
                                 {"chunk", executor_.chunks_received() - 1},
-                                {"latency_ms", *next->call_latency_ms},
+                                {"latency_ms", *next.call_latency_ms},
                                 {"ask_ahead", executor_.ask_ahead_steps()}});
         }
       } else {
@@ -299,16 +296,16 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
         if (log_ != nullptr) {
           log_->Write(
               "event",
-              {{"tick", tick}, {"event", "call_failed"}, {"status", next->call_status.ToString()}});
+              {{"tick", tick}, {"event", "call_failed"}, {"status", next.call_status.ToString()}});
         }
       }
     }
 
     // This tick's target: the chunk's row, or the last safe target held.
-    const bool holding = !next->target.has_value();
+    const bool holding = !next.target.has_value();
     if (holding) ++summary.hold_ticks;
-    if (next->source == client::TargetSource::kOverrun) ++summary.overrun_ticks;
-    const FilteredTarget safe = safety_.Apply(holding ? last_target : *next->target, last_target);
+    if (next.source == client::TargetSource::kOverrun) ++summary.overrun_ticks;
+    const FilteredTarget safe = safety_.Apply(holding ? last_target : *next.target, last_target);
     summary.clamped_ticks += safe.clamped;
     summary.rate_limited_ticks += safe.rate_limited;
     summary.rejected_ticks += safe.rejected;
@@ -321,10 +318,10 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
     if (log_ != nullptr) {
       tick_log["work_ms"] = MsSince(tick_start);  // Of the period: state, ask, filter, send.
       tick_log["target"] = last_target;
-      tick_log["source"] = client::TargetSourceName(next->source);
-      if (next->chunk >= 0) {
-        tick_log["chunk"] = next->chunk;
-        tick_log["row"] = next->row;
+      tick_log["source"] = client::TargetSourceName(next.source);
+      if (next.chunk >= 0) {
+        tick_log["chunk"] = next.chunk;
+        tick_log["row"] = next.row;
       }
       if (safe.clamped) tick_log["clamped"] = true;
       if (safe.rate_limited) tick_log["rate_limited"] = true;

@@ -17,6 +17,7 @@
 #include "absl/strings/str_split.h"
 #include "common/file.h"
 #include "common/npy.h"
+#include "common/status_macros.h"
 #include "model/policy.h"
 
 ABSL_FLAG(std::string, weights, "", "Policy weights file (.bin, made by model/python/export.py).");
@@ -51,21 +52,20 @@ int Fail(const std::string& message) {
 
 absl::StatusOr<std::vector<float>> ReadNpyValues(const std::string& flag, const std::string& path,
                                                  const diffclone::Shape& expected) {
-  absl::StatusOr<diffclone::NpyArray> array = diffclone::ReadNpy(path);
-  if (!array.ok()) return array.status();
-  if (array->dtype != diffclone::kNpyFloat32) {
+  DC_ASSIGN_OR_RETURN(diffclone::NpyArray array, diffclone::ReadNpy(path));
+  if (array.dtype != diffclone::kNpyFloat32) {
     return absl::InvalidArgumentError(
-        absl::StrCat("--", flag, " ", path, ": must be float32, not ", array->dtype.Name()));
+        absl::StrCat("--", flag, " ", path, ": must be float32, not ", array.dtype.Name()));
   }
   // A 1-D embedding may also come as (1, N): only the element count must match for it.
-  const bool same = expected.size() == 1 ? diffclone::NumElements(array->shape) == expected[0]
-                                         : array->shape == expected;
+  const bool same = expected.size() == 1 ? diffclone::NumElements(array.shape) == expected[0]
+                                         : array.shape == expected;
   if (!same) {
     return absl::InvalidArgumentError(
-        absl::StrCat("--", flag, " ", path, ": shape ", diffclone::ShapeString(array->shape),
+        absl::StrCat("--", flag, " ", path, ": shape ", diffclone::ShapeString(array.shape),
                      ", expected ", diffclone::ShapeString(expected)));
   }
-  return std::move(array->f32);
+  return std::move(array.f32);
 }
 
 }  // namespace
