@@ -193,7 +193,8 @@ absl::Status ReadPreamble(absl::string_view contents, const std::string& source,
 template <typename T>
 std::vector<T> Elements(absl::string_view data) {
   std::vector<T> values(data.size() / sizeof(T));
-  std::memcpy(values.data(), data.data(), values.size() * sizeof(T));
+  // An empty array's data may be null, which memcpy must not be given even for 0 bytes.
+  if (!values.empty()) std::memcpy(values.data(), data.data(), values.size() * sizeof(T));
   return values;
 }
 
