@@ -46,8 +46,8 @@ COPY deploy/docker/apt-install.sh deploy/docker/server-packages.txt /tmp/
 RUN sh /tmp/apt-install.sh /tmp/server-packages.txt \
     && rm /tmp/apt-install.sh /tmp/server-packages.txt
 COPY --from=build /opt/stage/server /opt/diffclone
-# The default model, in the models volume: a fresh named volume starts with it.
-COPY --from=build /opt/stage/server/share/diffclone/models/pour.bin /models/pour.bin
+# The default model, in the models volume, its only copy: a fresh named volume starts with it.
+COPY --from=build /opt/stage/models/pour.bin /models/pour.bin
 ENV PATH=/opt/diffclone/bin:$PATH \
     OMP_WAIT_POLICY=passive
 VOLUME ["/models"]

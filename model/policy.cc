@@ -13,6 +13,12 @@ namespace diffclone {
 
 namespace {
 
+// What a request with an image gets from a model that takes embeddings only.
+absl::Status NoEncoderError(const std::string& model) {
+  return absl::FailedPreconditionError(
+      absl::StrCat("model '", model, "' has no image encoder: send an embedding"));
+}
+
 absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision precision) {
   switch (precision) {
     case EncoderPrecision::kF32:
@@ -187,8 +193,7 @@ int64_t Policy::encoder_input_size() const {
 
 absl::Status Policy::PreprocessImage(const RgbImageView& image, float* encoder_input) const {
   if (encoder_ == nullptr) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
+    return NoEncoderError(config_.name);
   }
   return Preprocess(image, config_.encoder, encoder_input);
 }
@@ -198,8 +203,7 @@ absl::Status Policy::EncodeInputs(const float* encoder_inputs, int count, float*
                                   const ParallelFor* parallel) const {
   if (parallel == nullptr) parallel = &parallel_;
   if (encoder_ == nullptr) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("model '", config_.name, "' has no image encoder: send an embedding"));
+    return NoEncoderError(config_.name);
   }
   const int crop = config_.encoder.crop;
   encoder_->Forward(encoder_inputs, count, crop, crop, embeddings, workspace, parallel);

@@ -12,8 +12,10 @@ scripts/install_deps.sh
 
 jobs=$(nproc)
 if [[ ${1:-} == --sanitize ]]; then
+  # -g1: line tables, enough for the sanitizers' stack traces, at less compile and link time.
   BUILD_DIR=build-asan scripts/build.sh -DCMAKE_BUILD_TYPE=RelWithDebInfo -DDIFFCLONE_SANITIZE=ON \
-    -DDIFFCLONE_BUILD_BENCH=OFF -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
+    -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" -DDIFFCLONE_BUILD_BENCH=OFF \
+    -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
   export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
   export LSAN_OPTIONS=suppressions=$PWD/tests/lsan.supp
   ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE 'full|python|proto'

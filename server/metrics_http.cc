@@ -19,8 +19,8 @@ namespace {
 
 constexpr char kContentType[] = "text/plain; version=0.0.4; charset=utf-8";
 
-// Scrapes are rare and small, but a thread stays with a keep-alive connection until it idles
-// out (5 s), so a few scrapers need a thread each. httplib's default is at least 8.
+// Scrapes are rare and small, and each connection serves one request (below), so a few
+// threads serve several scrapers. httplib's default is at least 8.
 constexpr size_t kServingThreads = 4;
 
 std::string Address(const std::string& host, int port) {
@@ -29,6 +29,10 @@ std::string Address(const std::string& host, int port) {
 }
 
 }  // namespace
+
+std::string ExpositionText(const prometheus::Registry& registry) {
+  return prometheus::TextSerializer().Serialize(registry.Collect());
+}
 
 struct MetricsHttpServer::Impl {
   httplib::Server server;
@@ -53,9 +57,31 @@ absl::StatusOr<std::unique_ptr<MetricsHttpServer>> MetricsHttpServer::Start(
     setsockopt(sock, SOL_SOCKET, SO_REUSEADDR, &yes, sizeof(yes));
   });
   server.new_task_queue = [] { return new httplib::ThreadPool(kServingThreads); };
+  // Scrapes are seconds apart: a connection per scrape costs nothing, and no thread waits on an
+  // idle keep-alive connection.
+  server.set_keep_alive_max_count(1);
+  // Runs before httplib reads a body, which it otherwise does for every POST or PUT, whatever
+  // the path, up to CPPHTTPLIB_PAYLOAD_MAX_LENGTH.
+  server.set_pre_routing_handler([](const httplib::Request& request, httplib::Response& response) {
+    const bool has_body = request.has_header("Transfer-Encoding") ||
+                          request.get_header_value<uint64_t>("Content-Length") > 0;
+    if (has_body) {
+      response.status = 413;
+      response.set_header("Connection", "close");
+      response.set_content("the metrics endpoint takes no request body\n", "text/plain");
+      return httplib::Server::HandlerResponse::Handled;
+    }
+    if (request.method != "GET" && request.method != "HEAD") {
+      response.status = 405;
+      response.set_header("Allow", "GET, HEAD");
+      response.set_content("the metrics endpoint answers GET /metrics\n", "text/plain");
+      return httplib::Server::HandlerResponse::Handled;
+    }
+    return httplib::Server::HandlerResponse::Unhandled;
+  });
   server.Get("/metrics", [registry = std::move(registry)](const httplib::Request&,
                                                           httplib::Response& response) {
-    response.set_content(prometheus::TextSerializer().Serialize(registry->Collect()), kContentType);
+    response.set_content(ExpositionText(*registry), kContentType);
   });
 
   impl->port =

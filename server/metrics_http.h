@@ -17,6 +17,13 @@
 
 namespace diffclone::server {
 
+// Every series of `registry` in the Prometheus text format, as a scrape gets it (label names
+// sorted).
+std::string ExpositionText(const prometheus::Registry& registry);
+
+// GET (and HEAD) /metrics only. A request with a body, whatever its method, is answered 413 at
+// once, before any of the body is read, and its connection closed: a POST announcing a 100 GB
+// body must not hold a serving thread. Each connection serves one request.
 class MetricsHttpServer {
  public:
   // Listens on host:port (port 0: a free port, see port()) and serves until Stop() or

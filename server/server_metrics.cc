@@ -2,7 +2,7 @@
 
 #include <vector>
 
-#include "prometheus/text_serializer.h"
+#include "server/metrics_http.h"
 
 namespace diffclone::server {
 namespace {
@@ -86,7 +86,7 @@ void ServerMetrics::AddModel(const std::string& model, const std::string& versio
 }
 
 std::string ServerMetrics::Render() const {
-  return prometheus::TextSerializer().Serialize(registry_->Collect());
+  return ExpositionText(*registry_);
 }
 
 }  // namespace diffclone::server

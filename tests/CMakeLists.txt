@@ -15,9 +15,18 @@ foreach(size tiny full)
                        LABELS "${size};python" TIMEOUT 1800)
 endforeach()
 
+# What every test shares (tests/test_util.h: fixtures, temporary folders, free ports), built
+# once: with nlohmann/json in its header it costs half a minute a copy under ASan, and it was
+# compiled into each of the 27 executables.
+add_library(diffclone_test_util STATIC test_util.cc)
+target_link_libraries(diffclone_test_util PUBLIC diffclone_common nlohmann_json::nlohmann_json
+                      GTest::gtest ZLIB::ZLIB)
+target_compile_definitions(diffclone_test_util PRIVATE DIFFCLONE_TESTDATA="${DIFFCLONE_TESTDATA}")
+
 # The harness (tests/harness.h): test servers, the tiny model, the programs of this build.
 add_library(diffclone_test_harness STATIC harness.cc)
-target_link_libraries(diffclone_test_harness PUBLIC diffclone_server_core GTest::gtest)
+target_link_libraries(diffclone_test_harness PUBLIC diffclone_server_core diffclone_test_util
+                      GTest::gtest)
 target_compile_definitions(diffclone_test_harness PRIVATE
   DIFFCLONE_SOURCE_DIR="${PROJECT_SOURCE_DIR}" DIFFCLONE_BINARY_DIR="${CMAKE_BINARY_DIR}")
 
@@ -57,10 +66,10 @@ string(JOIN ":" slow_filter ${DIFFCLONE_SLOW_CASES})
 file(GLOB DIFFCLONE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*_test.cc)
 foreach(src ${DIFFCLONE_TEST_SOURCES})
   get_filename_component(name ${src} NAME_WE)
-  add_executable(${name} ${src} test_util.cc)
+  add_executable(${name} ${src})
   target_link_libraries(${name} PRIVATE diffclone_model diffclone_common
-                        ${DIFFCLONE_TEST_LIBS_${name}} GTest::gtest GTest::gtest_main GTest::gmock
-                        ZLIB::ZLIB)
+                        ${DIFFCLONE_TEST_LIBS_${name}} diffclone_test_util GTest::gtest
+                        GTest::gtest_main GTest::gmock ZLIB::ZLIB)
   target_compile_definitions(${name} PRIVATE
     DIFFCLONE_TESTDATA="${DIFFCLONE_TESTDATA}"
     DIFFCLONE_SOURCE_DIR="${PROJECT_SOURCE_DIR}"

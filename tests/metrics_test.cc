@@ -11,6 +11,7 @@
 #include "gmock/gmock.h"
 #include "gtest/gtest.h"
 #include "server/server_metrics.h"
+#include "tests/test_util.h"
 
 // Last: <resolv.h>, which httplib includes, defines macros that break other headers.
 #include <httplib.h>
@@ -18,6 +19,7 @@
 namespace diffclone::server {
 namespace {
 
+using ::diffclone::testing::TcpExchange;
 using ::testing::HasSubstr;
 
 httplib::Client ClientFor(int port) {
@@ -130,6 +132,35 @@ TEST(MetricsHttpTest, OtherPathsAre404) {
     ASSERT_TRUE(result) << path << ": " << httplib::to_string(result.error());
     EXPECT_EQ(result->status, 404) << path;
   }
+}
+
+// A scraper port is reachable by anything on the network: a request that announces a body,
+// whatever its size, is refused before any of it is read, and only GET and HEAD are served.
+TEST(MetricsHttpTest, RequestsWithABodyAreRefusedAtOnce) {
+  ServerMetrics metrics;
+  auto endpoint = MetricsHttpServer::Start(metrics.registry(), "127.0.0.1", 0);
+  ASSERT_TRUE(endpoint.ok()) << endpoint.status();
+  const int port = (*endpoint)->port();
+  // Headers only: the 100 GB never come. The answer must not wait for them (httplib's read
+  // timeout is 5 s; this waits 30 s for the endpoint to answer and close).
+  const std::string huge = TcpExchange(
+      port, "POST /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 100000000000\r\n\r\n", 30);
+  EXPECT_THAT(huge, ::testing::StartsWith("HTTP/1.1 413"));
+  EXPECT_THAT(huge, HasSubstr("takes no request body"));
+  const std::string chunked = TcpExchange(
+      port, "GET /metrics HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n", 30);
+  EXPECT_THAT(chunked, ::testing::StartsWith("HTTP/1.1 413"));
+  const std::string put =
+      TcpExchange(port, "PUT /metrics HTTP/1.1\r\nHost: x\r\nContent-Length: 2\r\n\r\nab", 30);
+  EXPECT_THAT(put, ::testing::StartsWith("HTTP/1.1 413"));
+  const std::string del = TcpExchange(port, "DELETE /metrics HTTP/1.1\r\nHost: x\r\n\r\n", 30);
+  EXPECT_THAT(del, ::testing::StartsWith("HTTP/1.1 405"));
+  EXPECT_THAT(del, HasSubstr("Allow: GET, HEAD"));
+  // Scrapes are still served, one per connection.
+  const std::string get = TcpExchange(port, "GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n", 30);
+  EXPECT_THAT(get, ::testing::StartsWith("HTTP/1.1 200"));
+  EXPECT_THAT(get, HasSubstr("diffclone_ready 0\n"));
+  EXPECT_THAT(Scrape(port), HasSubstr("diffclone_ready 0\n"));
 }
 
 TEST(MetricsHttpTest, SecondServerOnTheSamePortFails) {

@@ -3,6 +3,7 @@
 #include <arpa/inet.h>
 #include <netinet/in.h>
 #include <sys/socket.h>
+#include <sys/time.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -152,6 +153,34 @@ int BindLoopback(int type, int* port) {
   }
   *port = ntohs(addr.sin_port);
   return fd;
+}
+
+std::string TcpExchange(int port, std::string_view request, int timeout_seconds) {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  if (fd < 0 || ::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) {
+    ADD_FAILURE() << "cannot connect to 127.0.0.1:" << port << ": " << std::strerror(errno);
+    if (fd >= 0) ::close(fd);
+    return "";
+  }
+  timeval timeout{};
+  timeout.tv_sec = timeout_seconds;
+  ::setsockopt(fd, SOL_SOCKET, SO_RCVTIMEO, &timeout, sizeof(timeout));
+  std::string_view unsent = request;
+  while (!unsent.empty()) {
+    const ssize_t sent = ::send(fd, unsent.data(), unsent.size(), MSG_NOSIGNAL);
+    if (sent <= 0) break;  // The peer may answer and close before it has read everything.
+    unsent.remove_prefix(static_cast<size_t>(sent));
+  }
+  std::string received;
+  char buffer[4096];
+  ssize_t got;
+  while ((got = ::recv(fd, buffer, sizeof(buffer), 0)) > 0) received.append(buffer, got);
+  ::close(fd);
+  return received;
 }
 
 }  // namespace diffclone::testing

@@ -60,6 +60,11 @@ std::string BuildWeightsFile(
 // stored in *port; fails the current test and returns -1 on error.
 int BindLoopback(int type, int* port);
 
+// Opens a TCP connection to 127.0.0.1:port, sends `request`, and reads until the peer closes
+// the connection or `timeout_seconds` pass without a byte; returns what came back ("" when
+// nothing did; fails the current test when it cannot connect). For raw protocol exchanges.
+std::string TcpExchange(int port, std::string_view request, int timeout_seconds);
+
 }  // namespace diffclone::testing
 
 #endif  // DIFFCLONE_TESTS_TEST_UTIL_H_

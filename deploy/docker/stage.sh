@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # Stages the container images' contents into PREFIX: a Release build of the programs the images
 # ship, then `cmake --install` of each image's component into its own folder (the rules are in
-# cmake/install.cmake): PREFIX/server (the server, the client, the load generator and the
-# default model) and PREFIX/sim (the simulation, the robot client and the scene). The
-# Dockerfile's build stage runs this script, and its server and sim stages each copy their
-# folder; the CI test tests/deploy/image_test.py runs it too, and checks what it staged.
+# cmake/install.cmake): PREFIX/server (the server, the client and the load generator),
+# PREFIX/models (the default model) and PREFIX/sim (the simulation, the robot client and the
+# scene). The Dockerfile's build stage runs this script, and its server and sim stages each copy
+# their folder (the server's the model too); the CI test tests/deploy/image_test.py runs it too, and checks what it staged.
 #   deploy/docker/stage.sh PREFIX [CMAKE_ARGS...]
 # PREFIX must be empty or absent. Environment: BUILD_DIR (default build/), the build folder.
 # It needs the packages scripts/install_deps.sh installs, and downloads nothing.
@@ -29,7 +29,7 @@ if grep -q '^DIFFCLONE_SANITIZE:BOOL=ON' "$build_dir/CMakeCache.txt"; then
 fi
 # Only the programs the images ship (target diffclone_image), not the tests and benchmarks.
 cmake --build "$build_dir" --target diffclone_image -j "$(nproc)"
-for component in server sim; do
+for component in server models sim; do
   cmake --install "$build_dir" --prefix "$prefix/$component" --component "$component" --strip \
     >/dev/null
 done

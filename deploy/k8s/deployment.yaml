@@ -54,8 +54,9 @@ spec:
         - name: default-model
           image: diffclone:latest
           imagePullPolicy: IfNotPresent
-          # Seeds the models volume with the built-in model; leaves files already there alone.
-          command: ["/bin/cp", "-n", "/opt/diffclone/share/diffclone/models/pour.bin", "/models/"]
+          # Seeds the models volume, mounted here on /seed, with the image's own /models/pour.bin;
+          # leaves files already there alone.
+          command: ["/bin/cp", "-n", "/models/pour.bin", "/seed/"]
           resources:
             requests: {cpu: 100m, memory: 64Mi}
             limits: {cpu: 500m, memory: 64Mi}
@@ -64,7 +65,7 @@ spec:
             readOnlyRootFilesystem: true
             capabilities: {drop: [ALL]}
           volumeMounts:
-            - {name: models, mountPath: /models}
+            - {name: models, mountPath: /seed}
       containers:
         - name: server
           image: diffclone:latest

@@ -473,9 +473,8 @@ class Image:
         self.staged = os.path.join(stage_dir, name)
         pairs = [(root, self.staged)]
         for source, dest in df.copies_from(df.stages[0][1], stage):
-            mine = f"{prefix}/{name}/"
-            if source.startswith(mine):
-                pairs.append((dest, os.path.join(self.staged, source[len(mine):])))
+            if source.startswith(prefix + "/") and dest != root:
+                pairs.append((dest, os.path.join(stage_dir, source[len(prefix) + 1:])))
         self.home = os.path.join(work, f"workdir-{name}")
         os.makedirs(self.home)
         pairs.append((df.last("WORKDIR", stage) or "/", self.home))
@@ -559,8 +558,8 @@ def main():
         if not check(proc.returncode == 0, "stage.sh failed:\n" + proc.stdout[-3000:]
                      + proc.stderr[-3000:]):
             return 1
-        check(sorted(os.listdir(stage)) == sorted(IMAGES), f"stage.sh staged "
-              f"{sorted(os.listdir(stage))}, not one folder per image {sorted(IMAGES)}")
+        check(sorted(os.listdir(stage)) == sorted(list(IMAGES) + ["models"]), f"stage.sh staged "
+              f"{sorted(os.listdir(stage))}, not one folder per image {sorted(IMAGES)} and models")
         images = {n: Image(n, df, st, root, prefix, stage, work)
                   for n, (st, root) in stages.items()}
         for image in images.values():
@@ -570,11 +569,11 @@ def main():
             staged = sorted(os.listdir(os.path.join(image.staged, "bin")))
             check(staged == sorted(image.bins), f"stage.sh staged {image.name}/bin/{staged}, "
                   f"not {sorted(image.bins)}")
-        model = os.path.join(stage, "server", "share", "diffclone", "models", "pour.bin")
+        model = os.path.join(stage, "models", "pour.bin")
         scene = os.path.join(stage, "sim", "share", "diffclone", "sim", "pour.xml")
         check(os.path.exists(model) and open(model, "rb").read()
               == open(os.path.join(src, "models", "pour.bin"), "rb").read(),
-              "stage.sh: server/share/diffclone/models/pour.bin is not models/pour.bin")
+              "stage.sh: models/pour.bin is not the repository's models/pour.bin")
         check(os.path.exists(scene), "stage.sh staged no sim/share/diffclone/sim/pour.xml")
         if errors or set(images) != set(IMAGES):
             return 1

@@ -404,13 +404,21 @@ def check_k8s(docs, component, m, programs, check, kust):
                            for vm in init.get("volumeMounts", [])}
             if mounts[mount] in init_mounts.values() and os.path.basename(w) in " ".join(cmd):
                 seeded = True
-                prefix = image_stage(m["dockerfile"], "server")[2]
-                for word in cmd:
-                    if word.startswith(prefix + "/share/"):
-                        dest = os.path.dirname(word[len(prefix) + 1:])
-                        check(f"DESTINATION {dest}" in m["install_cmake"],
-                              f"{dep_file}: {init['name']} copies {word}, which "
-                              "cmake/install.cmake does not install")
+                # It copies from the image's own copy of the model, which its mounts must not
+                # hide: a file the server stage COPYs from the build stage.
+                srv_stage = image_stage(m["dockerfile"], "server")[0]
+                build_stage = m["dockerfile"].stages[0][1]
+                image_files = [dst for _, dst in m["dockerfile"].copies_from(build_stage,
+                                                                            srv_stage)]
+                sources = [word for word in cmd[1:] if word.startswith("/")
+                           and os.path.basename(word) == os.path.basename(w)]
+                check(sources, f"{dep_file}: {init['name']} names no file of the image to copy")
+                for word in sources:
+                    check(word in image_files, f"{dep_file}: {init['name']} copies {word}, "
+                          "which the Dockerfile's server stage does not put in the image")
+                    hidden = [mp for mp in init_mounts if word.startswith(mp + "/")]
+                    check(not hidden, f"{dep_file}: {init['name']} copies {word} from under "
+                          f"its own volume mount {hidden}, not from the image")
         check(seeded, f"{dep_file}: nothing puts {os.path.basename(w)} into the "
               f"'{mounts[mount]}' volume (an init container copying the image's model)")
     for v in volumes.values():
