@@ -85,8 +85,6 @@ void ServerMetrics::AddModel(const std::string& model, const std::string& versio
       .Set(1);
 }
 
-std::string ServerMetrics::Render() const {
-  return ExpositionText(*registry_);
-}
+std::string ServerMetrics::Render() const { return ExpositionText(*registry_); }
 
 }  // namespace diffclone::server
