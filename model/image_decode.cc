@@ -79,13 +79,17 @@ struct JpegJob {
   }
 }
 
-// Warnings (level -1) and trace messages, which libjpeg's default prints to stderr. Data that
-// ends early becomes an error here (libjpeg would pad it with gray); the rest are kept quiet,
-// and the damage they report decoded as libjpeg recovers from it, as under PIL and OpenCV.
+// Warnings (level -1) and trace messages, which libjpeg's default prints to stderr. Every
+// warning is an error here, as under TurboJPEG's TJFLAG_STOPONWARNING: libjpeg warns of damage
+// it then papers over (data that ends early padded with gray, a bad Huffman code or a lost
+// sync decoded as garbage), and a robot must not be driven from the half image that results.
+// Two warnings are about metadata the decoded RGB never uses, and are ignored: an unknown JFIF
+// revision and a damaged ICC profile marker.
 void JpegEmitMessage(j_common_ptr cinfo, int msg_level) {
   if (msg_level >= 0) return;
-  if (cinfo->err->msg_code == JWRN_JPEG_EOF) JpegFail(cinfo, JpegProblem::kTruncated);
-  ++cinfo->err->num_warnings;
+  const int code = cinfo->err->msg_code;
+  if (code == JWRN_JFIF_MAJOR || code == JWRN_BOGUS_ICC) return;
+  JpegFail(cinfo, code == JWRN_JPEG_EOF ? JpegProblem::kTruncated : JpegProblem::kCorrupt);
 }
 
 // Called between the scans of a multi-scan (progressive) JPEG, as djpeg's -maxscans does.
@@ -198,9 +202,16 @@ struct PngJob {
   png_longjmp(png, 1);
 }
 
-// libpng goes on after a warning (a bad ancillary chunk, an extra byte of image data), as
-// OpenCV let it; its default prints them.
-void PngWarning(png_structp, png_const_charp) {}
+// libpng goes on after a warning; its default prints them. A warning about an ancillary chunk
+// ("iCCP: known incorrect sRGB profile", a text chunk's bad CRC: libpng prefixes the chunk's
+// name, which starts with a lowercase letter) concerns data the decoded RGB never uses, and is
+// ignored. Any other (too much image data, a benign error in a critical chunk) means the
+// pixels may not be the camera's: an error.
+void PngWarning(png_structp png, png_const_charp message) {
+  const bool ancillary =
+      std::strlen(message) > 5 && message[4] == ':' && message[0] >= 'a' && message[0] <= 'z';
+  if (!ancillary) PngError(png, message);
+}
 
 void PngRead(png_structp png, png_bytep out, size_t length) {
   auto* job = static_cast<PngJob*>(png_get_io_ptr(png));

@@ -4,13 +4,15 @@
 //
 // - JPEG: libjpeg's defaults, as PIL uses them (ISLOW DCT, fancy upsampling); EXIF orientation
 //   ignored; grayscale expanded to three equal channels; CMYK and YCCK converted as PIL does
-//   (Adobe's inverted CMYK, then PIL's cmyk2rgb). Data that ends before the image does is
-//   refused (PIL refuses it too; libjpeg alone would pad the rest with gray); the other damage
-//   libjpeg recovers from (a corrupt scan) is decoded as libjpeg recovers it, as PIL does.
+//   (Adobe's inverted CMYK, then PIL's cmyk2rgb). Any libjpeg warning is an error: data that
+//   ends before the image does ("truncated"; libjpeg alone would pad the rest with gray), and
+//   damage libjpeg would paper over ("corrupt": a bad Huffman code, extraneous bytes, a lost
+//   sync), which PIL and OpenCV decode into a partly garbage image.
 // - PNG: grayscale (any depth) and palettes expanded to RGB, alpha and tRNS dropped, not
 //   composited; 16-bit samples reduced to their high byte (libpng's strip_16, as OpenCV did;
 //   PIL clips 16-bit grayscale instead, which no camera sends); interlaced images
-//   de-interlaced. The whole file must be there, up to IEND.
+//   de-interlaced. The whole file must be there, up to IEND, and any libpng warning but one
+//   about an ancillary chunk (which the RGB does not use: a colour profile, text) is an error.
 //
 // Untrusted bytes: every libjpeg and libpng error returns here as a status (their handlers
 // longjmp back; none can exit or abort the process), and a progressive JPEG may have at most

@@ -9,15 +9,9 @@ namespace diffclone {
 namespace {
 
 absl::StatusOr<std::vector<float>> Read(const WeightsFile& w, const std::string& name, int n) {
+  // Finite: WeightsFile::Open checks every tensor.
   DC_ASSIGN_OR_RETURN(TensorRef t, w.Get(name, {n}));
-  std::vector<float> v(t.data, t.data + n);
-  for (int i = 0; i < n; ++i) {
-    if (!std::isfinite(v[i])) {
-      return absl::InvalidArgumentError(
-          absl::StrCat(w.path(), ": tensor '", name, "'[", i, "] is not finite"));
-    }
-  }
-  return v;
+  return std::vector<float>(t.data, t.data + n);
 }
 
 }  // namespace

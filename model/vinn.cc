@@ -8,21 +8,6 @@
 #include "common/status_macros.h"
 
 namespace diffclone {
-namespace {
-
-absl::Status CheckFinite(const WeightsFile& weights, const char* name, const float* data,
-                         int64_t rows, int64_t cols) {
-  for (int64_t i = 0; i < rows * cols; ++i) {
-    if (!std::isfinite(data[i])) {
-      return absl::InvalidArgumentError(absl::StrCat(weights.path(), ": tensor '", name, "'[",
-                                                     i / cols, ", ", i % cols, "] is not finite"));
-    }
-  }
-  return absl::OkStatus();
-}
-
-}  // namespace
-
 absl::StatusOr<std::unique_ptr<Vinn>> Vinn::Load(const WeightsFile& weights,
                                                  const ModelConfig& config) {
   std::unique_ptr<Vinn> v(new Vinn());
@@ -32,8 +17,7 @@ absl::StatusOr<std::unique_ptr<Vinn>> Vinn::Load(const WeightsFile& weights,
   v->chunk_ = config.layout.horizon * config.layout.action_dim;
   DC_ASSIGN_OR_RETURN(TensorRef keys, weights.Get("vinn.keys", {v->num_keys_, v->dim_}));
   DC_ASSIGN_OR_RETURN(TensorRef values, weights.Get("vinn.values", {v->num_keys_, v->chunk_}));
-  DC_RETURN_IF_ERROR(CheckFinite(weights, "vinn.keys", keys.data, v->num_keys_, v->dim_));
-  DC_RETURN_IF_ERROR(CheckFinite(weights, "vinn.values", values.data, v->num_keys_, v->chunk_));
+  // Both finite: WeightsFile::Open checks every tensor.
   v->keys_ = keys.data;
   v->values_ = values.data;
   v->key_matrix_ = WeightMatrix{

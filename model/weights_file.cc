@@ -37,6 +37,23 @@ T ReadLE(const std::byte* p) {
   return v;
 }
 
+// The index of `t`'s first NaN or infinity, or -1. An IEEE value is non-finite when its
+// exponent bits are all ones: 0x7f800000 (f32), 0x7c00 (f16), 0x7f80 (bf16).
+int64_t FirstNonFinite(const TensorInfo& t, const std::byte* data) {
+  const int64_t n = static_cast<int64_t>(t.nbytes) / DTypeSize(t.dtype);
+  for (int64_t i = 0; i < n; ++i) {
+    bool finite;
+    if (t.dtype == DType::kF32) {
+      finite = (ReadLE<uint32_t>(data + 4 * i) & 0x7f800000u) != 0x7f800000u;
+    } else {
+      const uint16_t mask = t.dtype == DType::kF16 ? 0x7c00 : 0x7f80;
+      finite = (ReadLE<uint16_t>(data + 2 * i) & mask) != mask;
+    }
+    if (!finite) return i;
+  }
+  return -1;
+}
+
 absl::StatusOr<DType> ParseDType(const std::string& s) {
   if (s == "f32") return DType::kF32;
   if (s == "f16") return DType::kF16;
@@ -247,6 +264,21 @@ absl::Status WeightsFile::Parse() {
     }
     if (!index_.emplace(info.name, tensors_.size()).second) return bad("appears twice");
     tensors_.push_back(std::move(info));
+  }
+  // A checksum only says the bytes are the exporter's: a NaN it wrote (a diverged training run)
+  // would make every chunk NaN. Found here, by name, before the model serves.
+  for (const TensorInfo& t : tensors_) {
+    if (const int64_t at = FirstNonFinite(t, RawData(t)); at >= 0) {
+      // The element's index in the tensor's shape: [2, 1] in a [4, 3] tensor for 7.
+      std::vector<int64_t> index(t.shape.size());
+      for (int64_t d = static_cast<int64_t>(t.shape.size()) - 1, rest = at; d >= 0; --d) {
+        index[d] = rest % t.shape[d];
+        rest /= t.shape[d];
+      }
+      return absl::InvalidArgumentError(
+          absl::StrCat("tensor '", t.name, "'[", absl::StrJoin(index, ", "),
+                       "] is not finite (NaN or infinity); a model's weights must all be finite"));
+    }
   }
   return absl::OkStatus();
 }

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <bit>
+#include <cmath>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
@@ -18,6 +19,21 @@ constexpr int kMaxEncodeBatch = 16;
 
 double MsBetween(Clock::time_point a, Clock::time_point b) {
   return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
+// OK, or INTERNAL naming the first value of the chunk (row by row, action_dim per row) that is
+// not finite. A model whose weights are all finite (checked at load) can still overflow.
+absl::Status CheckFinite(std::span<const float> chunk, int action_dim, const std::string& model,
+                         uint64_t seed) {
+  for (size_t k = 0; k < chunk.size(); ++k) {
+    if (!std::isfinite(chunk[k])) {
+      return absl::InternalError(absl::StrCat(
+          "model '", model, "' computed a non-finite action (", chunk[k], " at step ",
+          k / action_dim, ", joint ", k % action_dim, ", seed ", seed,
+          "): the chunk was not sent; the model's weights or this observation make it overflow"));
+    }
+  }
+  return absl::OkStatus();
 }
 
 bool SameSettings(const DenoiseOptions& a, const DenoiseOptions& b) {
@@ -58,7 +74,7 @@ absl::Status ModelBatcher::Submit(std::shared_ptr<InferenceRequest> request) {
   return absl::OkStatus();
 }
 
-void ModelBatcher::Cancel(const InferenceRequest* request) {
+void ModelBatcher::Cancel(const InferenceRequest* request, const absl::Status& status) {
   std::shared_ptr<InferenceRequest> removed;
   {
     std::lock_guard<std::mutex> lock(mu_);
@@ -70,7 +86,7 @@ void ModelBatcher::Cancel(const InferenceRequest* request) {
     UpdateQueueGauge();
   }
   cv_.notify_one();  // The head may have changed.
-  removed->NotifyFailure(absl::CancelledError("cancelled by the client"));
+  removed->NotifyFailure(status);
 }
 
 void ModelBatcher::Stop() {
@@ -362,10 +378,20 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
       model_metrics_.queue_seconds->Observe(MsBetween(r.arrival, start) / 1e3);
     }
     if (r.cancelled.load()) continue;
+    const std::span<const float> chunk_actions =
+        std::span<const float>(actions).subspan(size_t(i) * chunk, chunk);
+    // No robot is ever sent a NaN or an infinity: such a chunk fails its whole request.
+    if (absl::Status finite = CheckFinite(chunk_actions, policy_->config().layout.action_dim,
+                                          model_name_, noise[i].seed);
+        !finite.ok()) {
+      model_metrics_.nonfinite_chunks->Increment();
+      Fail({{rows[i].request, finite}});
+      continue;
+    }
     SampleResult result;
     result.sample_index = rows[i].sample;
     result.seed = noise[i].seed;
-    result.actions = std::span<const float>(actions).subspan(size_t(i) * chunk, chunk);
+    result.actions = chunk_actions;
     result.batch_size = batch;
     result.queue_ms = MsBetween(r.arrival, start);
     result.decode_ms = r.decode_ms;

@@ -41,8 +41,9 @@ class ModelBatcher {
   // Queues the request. RESOURCE_EXHAUSTED when max_queue requests wait already; UNAVAILABLE
   // after Stop(). On OK, the request's sink gets its results or one failure.
   absl::Status Submit(std::shared_ptr<InferenceRequest> request);
-  // The client gave up: a queued request leaves the queue (its sink gets CANCELLED).
-  void Cancel(const InferenceRequest* request);
+  // The call is ending with `status` (its client cancelled, or its deadline passed): a queued
+  // request leaves the queue, and its sink gets `status`.
+  void Cancel(const InferenceRequest* request, const absl::Status& status);
 
   // Runs every encoder batch shape and a denoising loop once, so the first requests do not
   // pay for oneDNN's kernel generation (seconds). Call before serving.

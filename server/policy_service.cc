@@ -1,11 +1,14 @@
 #include "server/policy_service.h"
 
+#include <algorithm>
+#include <chrono>
 #include <deque>
 #include <memory>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
 #include "server/proto_conversions.h"
+#include "server/wire_messages.h"
 
 namespace diffclone::server {
 namespace {
@@ -17,8 +20,31 @@ grpc::Status ToGrpc(const absl::Status& s) {
   return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
 }
 
+absl::Status FromGrpc(const grpc::Status& s) {
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+}
+
 std::string CodeName(const grpc::Status& s) {
   return absl::StatusCodeToString(static_cast<absl::StatusCode>(s.error_code()));
+}
+
+// How a call that gRPC cancelled ended: its deadline passed, or the client cancelled it (or
+// went away). gRPC reports both as a cancellation, and most deadlines reach the server as the
+// client's cancellation: the client's deadline timer fires first and resets the stream, while
+// the server's copy of the deadline was measured from the call's arrival, one transit later.
+// So a cancellation with at most a tenth of the call's time left (at least 50 ms) counts as
+// DEADLINE_EXCEEDED (docs/api.md, "Metrics"). `arrival`: when the call's handler ran.
+grpc::Status CancelledStatus(const grpc::CallbackServerContext* context,
+                             std::chrono::system_clock::time_point arrival) {
+  const auto deadline = context->deadline();
+  if (deadline != std::chrono::system_clock::time_point::max()) {
+    const auto slack = std::max<std::chrono::system_clock::duration>((deadline - arrival) / 10,
+                                                                     std::chrono::milliseconds(50));
+    if (std::chrono::system_clock::now() >= deadline - slack) {
+      return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, "the call's deadline passed");
+    }
+  }
+  return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client");
 }
 
 // The client's deadline on the batcher's clock (steady), or none.
@@ -29,20 +55,20 @@ Clock::time_point DeadlineOf(const grpc::CallbackServerContext* context) {
          std::chrono::duration_cast<Clock::duration>(deadline - std::chrono::system_clock::now());
 }
 
-// Responses wait here while one write is in flight (gRPC allows one at a time). Used under
-// the call's mutex; the returned pointers stay valid until the next Pop (std::deque keeps
-// references across push_back and pop_front).
+// Responses, serialized, wait here while one write is in flight (gRPC allows one at a time).
+// Used under the call's mutex; the returned pointers stay valid until the next Pop
+// (std::deque keeps references across push_back and pop_front).
 class WriteQueue {
  public:
   // The response to start writing now, or null when a write is already in flight.
-  const ActResponse* Push(ActResponse response) {
-    pending_.push_back(std::move(response));
+  const grpc::ByteBuffer* Push(const ActResponse& response) {
+    pending_.push_back(SerializeWireMessage(response));
     if (writing_) return nullptr;
     writing_ = true;
     return &pending_.front();
   }
   // A write finished: the next one to start, or null (idle).
-  const ActResponse* Pop() {
+  const grpc::ByteBuffer* Pop() {
     pending_.pop_front();
     if (pending_.empty()) {
       writing_ = false;
@@ -57,7 +83,7 @@ class WriteQueue {
   }
 
  private:
-  std::deque<ActResponse> pending_;
+  std::deque<grpc::ByteBuffer> pending_;
   bool writing_ = false;
 };
 
@@ -110,11 +136,11 @@ class ChunkCall : public Reactor {
 // Act: one request, num_samples responses, then OK. Owns itself until gRPC's OnDone; the
 // request it queued points back at it weakly, so results for a call that is gone are dropped,
 // and results for one that finished are ignored.
-class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
+class ActCall final : public ChunkCall<grpc::ServerWriteReactor<grpc::ByteBuffer>>,
                       public ResultSink,
                       public std::enable_shared_from_this<ActCall> {
  public:
-  using Base = ChunkCall<grpc::ServerWriteReactor<ActResponse>>;
+  using Base = ChunkCall<grpc::ServerWriteReactor<grpc::ByteBuffer>>;
   using Base::Count;
   using Base::EndAfterWrite;
   using Base::ending_;
@@ -126,10 +152,12 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
   ActCall(PolicyService* service, grpc::CallbackServerContext* context)
       : Base(&service->metrics(), "Act"), service_(service), context_(context) {}
 
-  void Start(std::shared_ptr<ActCall> self, const ActRequest& request) {
+  void Start(std::shared_ptr<ActCall> self, const grpc::ByteBuffer& bytes) {
     self_ = std::move(self);
     absl::Status status = service_->Identify(context_).status();
     if (status.ok()) status = service_->Admission();
+    ActRequest request;
+    if (status.ok()) status = ParseWireMessage(bytes, &request);
     absl::StatusOr<const ServedModel*> model =
         status.ok() ? service_->registry().Resolve(request.model()) : status;
     if (!model.ok()) return EndAfterWrite(ToGrpc(model.status()));
@@ -147,7 +175,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
   void OnSample(const SampleResult& result) override {
     ActResponse response;
     FillActResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
-    const ActResponse* next;
+    const grpc::ByteBuffer* next;
     bool write_and_finish = false;
     {
       std::lock_guard<std::mutex> lock(mu_);
@@ -157,7 +185,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
       // (no OnWriteDone round through gRPC's threads): the common single-sample Act.
       write_and_finish = delivered_ == request_->num_samples && !writes_.writing();
       if (write_and_finish) finished_ = true;
-      next = writes_.Push(std::move(response));  // Kept until OnDone, as gRPC requires.
+      next = writes_.Push(response);  // Kept until OnDone, as gRPC requires.
     }
     if (write_and_finish) {
       StartWriteAndFinish(next, grpc::WriteOptions(), RecordFinish(grpc::Status::OK));
@@ -169,7 +197,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
   void OnFailure(const absl::Status& status) override { EndAfterWrite(ToGrpc(status)); }
 
   void OnWriteDone(bool ok) override {
-    const ActResponse* next;
+    const grpc::ByteBuffer* next;
     std::optional<grpc::Status> finish;
     {
       std::lock_guard<std::mutex> lock(mu_);
@@ -195,11 +223,12 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
   }
 
   void OnCancel() override {
+    const grpc::Status status = CancelledStatus(context_, arrival_);
     if (request_ != nullptr) {
       request_->cancelled = true;
-      model_->batcher->Cancel(request_.get());  // Frees its queue slot, if still queued.
+      model_->batcher->Cancel(request_.get(), FromGrpc(status));  // Frees its queue slot.
     }
-    EndAfterWrite(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+    EndAfterWrite(status);
   }
 
   void OnDone() override {
@@ -211,6 +240,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
  private:
   PolicyService* service_;
   grpc::CallbackServerContext* context_;
+  const std::chrono::system_clock::time_point arrival_ = std::chrono::system_clock::now();
   std::shared_ptr<ActCall> self_;
   const ServedModel* model_ = nullptr;
   std::shared_ptr<InferenceRequest> request_;
@@ -222,11 +252,12 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<ActResponse>>,
 
 // Control: reads a request, answers it, reads the next. One request is in flight at a time,
 // so responses keep the requests' order and a slow robot link backs up into its own stream.
-class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, ActResponse>>,
-                          public ResultSink,
-                          public std::enable_shared_from_this<ControlCall> {
+class ControlCall final
+    : public ChunkCall<grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>>,
+      public ResultSink,
+      public std::enable_shared_from_this<ControlCall> {
  public:
-  using Base = ChunkCall<grpc::ServerBidiReactor<ActRequest, ActResponse>>;
+  using Base = ChunkCall<grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>>;
   using Base::Count;
   using Base::EndAfterWrite;
   using Base::ending_;
@@ -264,17 +295,19 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
       return;
     }
     const uint64_t index = next_index_++;
-    if (incoming_.observe_only()) {
-      StartRead(&incoming_);
-      return;
-    }
     auto fail = [&](const absl::Status& s) {
       EndNow(ToGrpc(absl::Status(s.code(), absl::StrCat("request ", index, ": ", s.message()))));
     };
-    absl::StatusOr<const ServedModel*> model = service_->registry().Resolve(incoming_.model());
+    if (absl::Status s = ParseWireMessage(incoming_, &request_message_); !s.ok()) return fail(s);
+    if (request_message_.observe_only()) {
+      StartRead(&incoming_);
+      return;
+    }
+    absl::StatusOr<const ServedModel*> model =
+        service_->registry().Resolve(request_message_.model());
     if (!model.ok()) return fail(model.status());
     absl::StatusOr<std::shared_ptr<InferenceRequest>> parsed =
-        ParseActRequest(incoming_, **model, service_->limits());
+        ParseActRequest(request_message_, **model, service_->limits());
     if (!parsed.ok()) return fail(parsed.status());
     std::shared_ptr<InferenceRequest> request = *std::move(parsed);
     request->deadline = DeadlineOf(context_);
@@ -285,7 +318,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
       model_ = *model;
       request_ = request;
       request_index_ = index;
-      timestamp_ns_ = incoming_.observation().timestamp_ns();
+      timestamp_ns_ = request_message_.observation().timestamp_ns();
       delivered_ = 0;
     }
     if (absl::Status s = (*model)->batcher->Submit(request); !s.ok()) fail(s);
@@ -293,13 +326,13 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
 
   void OnSample(const SampleResult& result) override {
     ActResponse response;
-    const ActResponse* next;
+    const grpc::ByteBuffer* next;
     {
       std::lock_guard<std::mutex> lock(mu_);
       if (finished_ || request_ == nullptr) return;
       FillActResponse(*model_, *request_, result, timestamp_ns_, request_index_, &response);
       ++delivered_;
-      next = writes_.Push(std::move(response));
+      next = writes_.Push(response);
     }
     if (next != nullptr) StartWrite(next);
   }
@@ -323,7 +356,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
       }
       return EndNow(grpc::Status(grpc::StatusCode::CANCELLED, "the client went away"));
     }
-    const ActResponse* next;
+    const grpc::ByteBuffer* next;
     std::optional<grpc::Status> finish;
     bool read = false;
     {
@@ -349,9 +382,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     if (finish.has_value()) Finish(RecordFinish(*finish));
   }
 
-  void OnCancel() override {
-    EndNow(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
-  }
+  void OnCancel() override { EndNow(CancelledStatus(context_, arrival_)); }
 
   void OnDone() override {
     BeforeFinish();  // Normally done already; this is in case Finish never ran.
@@ -393,7 +424,7 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
     }
     if (abandoned != nullptr) {
       abandoned->cancelled = true;
-      model->batcher->Cancel(abandoned.get());
+      model->batcher->Cancel(abandoned.get(), FromGrpc(status));
     }
     EndAfterWrite(status);
   }
@@ -406,11 +437,13 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
 
   PolicyService* service_;
   grpc::CallbackServerContext* context_;
+  const std::chrono::system_clock::time_point arrival_ = std::chrono::system_clock::now();
   std::shared_ptr<ControlCall> self_;
   bool registered_ = false;
   std::string client_;  // Identify's name; set before holds_slot_.
   std::atomic<bool> holds_slot_{false};
-  ActRequest incoming_;  // The read buffer; parsed before the next read starts.
+  grpc::ByteBuffer incoming_;   // The read buffer; parsed before the next read starts,
+  ActRequest request_message_;  // into this.
   uint64_t next_index_ = 0;
 
   // Under mu_:
@@ -423,7 +456,9 @@ class ControlCall final : public ChunkCall<grpc::ServerBidiReactor<ActRequest, A
 
 PolicyService::PolicyService(const ModelRegistry* registry, ServerMetrics* metrics,
                              RequestLimits limits, const Authenticator* auth)
-    : registry_(registry), metrics_(metrics), limits_(limits), auth_(auth) {}
+    : registry_(registry), metrics_(metrics), limits_(limits), auth_(auth) {
+  InstallParseLogCapture();  // Before any call is served (wire_messages.h says why).
+}
 
 absl::StatusOr<std::string> PolicyService::Identify(
     const grpc::CallbackServerContext* context) const {
@@ -493,30 +528,33 @@ void PolicyService::RemoveStream(const ControlCall* call) {
   streams_.erase(call);
 }
 
-grpc::ServerWriteReactor<ActResponse>* PolicyService::Act(grpc::CallbackServerContext* context,
-                                                          const ActRequest* request) {
+grpc::ServerWriteReactor<grpc::ByteBuffer>* PolicyService::Act(grpc::CallbackServerContext* context,
+                                                               const grpc::ByteBuffer* request) {
   auto call = std::make_shared<ActCall>(this, context);
   call->Start(call, *request);
   return call.get();
 }
 
-grpc::ServerBidiReactor<ActRequest, ActResponse>* PolicyService::Control(
+grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* PolicyService::Control(
     grpc::CallbackServerContext* context) {
   auto call = std::make_shared<ControlCall>(this, context);
   call->Start(call);
   return call.get();
 }
 
-grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
-    grpc::CallbackServerContext* context, const diffclone::v1::GetModelInfoRequest* request,
-    diffclone::v1::ModelInfo* response) {
+grpc::ServerUnaryReactor* PolicyService::GetModelInfo(grpc::CallbackServerContext* context,
+                                                      const grpc::ByteBuffer* request,
+                                                      grpc::ByteBuffer* response) {
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
   grpc::Status status = grpc::Status::OK;
+  diffclone::v1::GetModelInfoRequest parsed;
   if (absl::StatusOr<std::string> client = Identify(context); !client.ok()) {
     status = ToGrpc(client.status());
-  } else if (absl::StatusOr<const ServedModel*> model = registry_->Resolve(request->model());
+  } else if (absl::Status s = ParseWireMessage(*request, &parsed); !s.ok()) {
+    status = ToGrpc(s);
+  } else if (absl::StatusOr<const ServedModel*> model = registry_->Resolve(parsed.model());
              model.ok()) {
-    *response = ModelInfoProto(**model);
+    *response = SerializeWireMessage(ModelInfoProto(**model));
   } else {
     status = ToGrpc(model.status());
   }
@@ -526,13 +564,18 @@ grpc::ServerUnaryReactor* PolicyService::GetModelInfo(
 }
 
 grpc::ServerUnaryReactor* PolicyService::ListModels(grpc::CallbackServerContext* context,
-                                                    const diffclone::v1::ListModelsRequest*,
-                                                    diffclone::v1::ListModelsResponse* response) {
+                                                    const grpc::ByteBuffer* request,
+                                                    grpc::ByteBuffer* response) {
   grpc::Status status = grpc::Status::OK;
+  diffclone::v1::ListModelsRequest parsed;
   if (absl::StatusOr<std::string> client = Identify(context); !client.ok()) {
     status = ToGrpc(client.status());
+  } else if (absl::Status s = ParseWireMessage(*request, &parsed); !s.ok()) {
+    status = ToGrpc(s);
   } else {
-    for (const auto& m : registry_->models()) *response->add_models() = ModelInfoProto(*m);
+    diffclone::v1::ListModelsResponse list;
+    for (const auto& m : registry_->models()) *list.add_models() = ModelInfoProto(*m);
+    *response = SerializeWireMessage(list);
   }
   metrics_->CountRequest("ListModels", CodeName(status));
   grpc::ServerUnaryReactor* reactor = context->DefaultReactor();

@@ -20,7 +20,15 @@ namespace diffclone::server {
 
 class ControlCall;
 
-class PolicyService final : public diffclone::v1::Policy::CallbackService {
+// Every method takes its request as raw bytes and parses it itself (server/wire_messages.h), so
+// that a request that does not parse is INVALID_ARGUMENT saying where it breaks.
+using RawPolicyService = diffclone::v1::Policy::WithRawCallbackMethod_Act<
+    diffclone::v1::Policy::WithRawCallbackMethod_Control<
+        diffclone::v1::Policy::WithRawCallbackMethod_GetModelInfo<
+            diffclone::v1::Policy::WithRawCallbackMethod_ListModels<
+                diffclone::v1::Policy::Service>>>>;
+
+class PolicyService final : public RawPolicyService {
  public:
   // `registry`, `metrics` and `auth` must outlive the service. `auth` null: no
   // authentication (and clients are told apart by their address).
@@ -34,16 +42,18 @@ class PolicyService final : public diffclone::v1::Policy::CallbackService {
   // another replica). Calls already queued finish normally.
   void BeginDrain();
 
-  grpc::ServerWriteReactor<diffclone::v1::ActResponse>* Act(
-      grpc::CallbackServerContext* context, const diffclone::v1::ActRequest* request) override;
-  grpc::ServerBidiReactor<diffclone::v1::ActRequest, diffclone::v1::ActResponse>* Control(
+  // Act (ActRequest in, ActResponse out), Control (the same, streamed), GetModelInfo
+  // (GetModelInfoRequest, ModelInfo) and ListModels (ListModelsRequest, ListModelsResponse).
+  grpc::ServerWriteReactor<grpc::ByteBuffer>* Act(grpc::CallbackServerContext* context,
+                                                  const grpc::ByteBuffer* request) override;
+  grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* Control(
       grpc::CallbackServerContext* context) override;
   grpc::ServerUnaryReactor* GetModelInfo(grpc::CallbackServerContext* context,
-                                         const diffclone::v1::GetModelInfoRequest* request,
-                                         diffclone::v1::ModelInfo* response) override;
+                                         const grpc::ByteBuffer* request,
+                                         grpc::ByteBuffer* response) override;
   grpc::ServerUnaryReactor* ListModels(grpc::CallbackServerContext* context,
-                                       const diffclone::v1::ListModelsRequest* request,
-                                       diffclone::v1::ListModelsResponse* response) override;
+                                       const grpc::ByteBuffer* request,
+                                       grpc::ByteBuffer* response) override;
 
   // For the calls (policy_service.cc).
   const ModelRegistry& registry() const { return *registry_; }

@@ -55,6 +55,8 @@ ServerMetrics::ServerMetrics()
       batch_size_(AddHistogram(*registry_, "diffclone_batch_size", "Samples per executed batch.")),
       queue_depth_(AddGauge(*registry_, "diffclone_queue_depth", "Requests waiting for a batch.")),
       samples_(AddCounter(*registry_, "diffclone_samples_total", "Action chunks computed.")),
+      nonfinite_chunks_(AddCounter(*registry_, "diffclone_nonfinite_chunks_total",
+                                   "Chunks with a NaN or infinity, failed instead of sent.")),
       model_info_(AddGauge(*registry_, "diffclone_model_info", "Loaded models (always 1).")),
       ready_(AddGauge(*registry_, "diffclone_ready", "1 once every model is loaded and warmed up.")
                  .Add({})),
@@ -72,6 +74,7 @@ ServerMetrics::ModelMetrics ServerMetrics::ForModel(const std::string& model) {
       .batch_size = &batch_size_.Add(labels, BatchBuckets()),
       .queue_depth = &queue_depth_.Add(labels),
       .samples = &samples_.Add(labels),
+      .nonfinite_chunks = &nonfinite_chunks_.Add(labels),
   };
 }
 

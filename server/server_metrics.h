@@ -32,6 +32,9 @@ class ServerMetrics {
     prometheus::Histogram* batch_size;
     prometheus::Gauge* queue_depth;
     prometheus::Counter* samples;
+    // Chunks the model computed with a NaN or an infinity, which no client was sent: each
+    // failed its request with INTERNAL.
+    prometheus::Counter* nonfinite_chunks;
   };
   ModelMetrics ForModel(const std::string& model);
 
@@ -59,6 +62,7 @@ class ServerMetrics {
   prometheus::Family<prometheus::Histogram>& batch_size_;
   prometheus::Family<prometheus::Gauge>& queue_depth_;
   prometheus::Family<prometheus::Counter>& samples_;
+  prometheus::Family<prometheus::Counter>& nonfinite_chunks_;
   prometheus::Family<prometheus::Gauge>& model_info_;
   prometheus::Gauge& ready_;
   prometheus::Gauge& active_streams_;

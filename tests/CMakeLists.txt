@@ -1,4 +1,5 @@
 find_package(GTest REQUIRED)
+find_package(JPEG REQUIRED)
 include(GoogleTest)
 
 # Parity fixtures: random DiffClone-format checkpoints, run through the real exporter, with
@@ -32,6 +33,8 @@ target_compile_definitions(diffclone_test_harness PRIVATE
 
 # Libraries beyond the model core, per test (the rest link diffclone_model only).
 set(DIFFCLONE_TEST_LIBS_metrics_test diffclone_metrics)
+# preprocess_test writes a many-scan progressive JPEG with libjpeg itself.
+set(DIFFCLONE_TEST_LIBS_preprocess_test JPEG::JPEG)
 set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
 set(DIFFCLONE_TEST_LIBS_pour_env_test diffclone_sim_core)
 set(DIFFCLONE_TEST_LIBS_sim_eval_test diffclone_sim_tools diffclone_test_harness)
@@ -45,6 +48,7 @@ set(DIFFCLONE_TEST_LIBS_tls_test diffclone_client_lib diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_auth_test diffclone_client_lib diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_discovery_test diffclone_client_lib diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_policy_test diffclone_test_harness)
+set(DIFFCLONE_TEST_LIBS_hostile_input_test diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge diffclone_test_harness)
 
 # What each executable reads of the parity fixtures (tests/fixtures.md). Its cases in suites
@@ -52,6 +56,7 @@ set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge dif
 # the label `full`, read fixtures_full where listed here, and are left out of sanitizer builds;
 # every other case reads fixtures_tiny where listed. A case that reads none starts at once.
 set(DIFFCLONE_TESTS_READING_TINY auth_test baselines_server_test baselines_test discovery_test
+    hostile_input_test
     policy_client_test policy_test preprocess_test resnet_test robot_test scheduler_test
     server_test sim_eval_test tls_test unet_test weights_file_test)
 set(DIFFCLONE_TESTS_READING_FULL policy_test resnet_test unet_test)

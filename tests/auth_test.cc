@@ -51,6 +51,7 @@ constexpr char kTokenB[] = "Zm9vYmFyYmF6cXV4LXJvYm90LWI_~+/==";
 constexpr char kTokenC[] = "c0ffee00c0ffee00c0ffee00c0ffee00";
 constexpr char kWrongToken[] = "3f9c1e7a5b2d48e6a0c4b9d17e2f5a84";  // kTokenA's last digit off.
 
+using testing::MetricReaching;
 using testing::TinyModel;
 
 using testing::TempDir;
@@ -165,25 +166,6 @@ grpc::Status ListServices(const std::shared_ptr<grpc::Channel>& channel,
   grpc::ClientContext context;
   PrepareContext(&context, authorization);
   return testing::ListServices(channel, &context, response);
-}
-
-// The value of one series in the server's metrics text, or -1 when absent.
-double Metric(PolicyServer& server, const std::string& series) {
-  const std::string text = server.metrics().Render();
-  const size_t at = text.find(series + " ");
-  if (at == std::string::npos) return -1;
-  return std::stod(text.substr(at + series.size() + 1));
-}
-
-// The series once it reaches `at_least`, or its value after 10 s: a call is counted when gRPC
-// is done with it, which may be just after the client has its status.
-double MetricReaching(PolicyServer& server, const std::string& series, double at_least) {
-  double value = Metric(server, series);
-  for (int i = 0; i < 500 && value < at_least; ++i) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(20));
-    value = Metric(server, series);
-  }
-  return value;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -420,6 +402,16 @@ TEST_F(AuthServerTest, ReflectionNeedsAToken) {
   status = ListServices(channel_, Bearer(kWrongToken), &response);
   EXPECT_EQ(status.error_code(), grpc::StatusCode::UNAUTHENTICATED);
   EXPECT_THAT(response, Not(HasSubstr("diffclone.v1.Policy")));
+
+  // A stream that asks nothing has no answer to replace: it gets the status alone, with the
+  // same message (docs/api.md, "Authentication").
+  grpc::ClientContext silent;
+  PrepareContext(&silent, "");
+  testing::RawCallResult asked_nothing =
+      testing::RawCall(channel_, &silent, testing::kReflectionMethod, {});
+  EXPECT_EQ(asked_nothing.status.error_code(), grpc::StatusCode::UNAUTHENTICATED);
+  EXPECT_THAT(asked_nothing.status.error_message(), HasSubstr("authorization metadata: missing"));
+  EXPECT_TRUE(asked_nothing.responses.empty());
 
   response.clear();
   status = ListServices(channel_, Bearer(kTokenB), &response);
@@ -861,7 +853,9 @@ class LoadBalancingTest : public ::testing::Test {
     return *std::move(client);
   }
   static constexpr char kActsOk[] = "diffclone_requests_total{code=\"OK\",method=\"Act\"}";
-  static double ActsServed(PolicyServer* s) { return std::max(0.0, Metric(*s, kActsOk)); }
+  static double ActsServed(PolicyServer* s) {
+    return std::max(0.0, testing::MetricValue(*s, kActsOk));
+  }
 
   static std::vector<PolicyServer*> servers_;
 };

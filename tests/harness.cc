@@ -47,6 +47,23 @@ std::unique_ptr<server::PolicyServer> StartTestServer(const server::ServerOption
   return *std::move(server);
 }
 
+double MetricValue(server::PolicyServer& server, const std::string& series) {
+  const std::string text = server.metrics().Render();
+  const std::string line = "\n" + series + " ";
+  const size_t at = ("\n" + text).find(line);
+  if (at == std::string::npos) return -1;
+  return std::stod(text.substr(at + series.size() + 1));
+}
+
+double MetricReaching(server::PolicyServer& server, const std::string& series, double at_least) {
+  double value = MetricValue(server, series);
+  for (int i = 0; i < 500 && value < at_least; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));
+    value = MetricValue(server, series);
+  }
+  return value;
+}
+
 bool WaitFor(const std::function<bool()>& condition, absl::Duration limit) {
   for (const absl::Time give_up = absl::Now() + limit; absl::Now() < give_up;) {
     if (condition()) return true;

@@ -33,6 +33,13 @@ server::ServerOptions TestServerOptions(std::vector<std::string> weights = {Tiny
 // (ADD_FAILURE: the test goes on) and returns null.
 std::unique_ptr<server::PolicyServer> StartTestServer(const server::ServerOptions& options);
 
+// The value of one series of `server`'s metrics (its exposition line `series value`, e.g.
+// `diffclone_requests_total{code="OK",method="Act"}`), or -1 when the server has no such series.
+double MetricValue(server::PolicyServer& server, const std::string& series);
+// The series once it reaches `at_least`, or its value after 10 s: a call is counted when gRPC is
+// done with it, which may be just after the client has its status.
+double MetricReaching(server::PolicyServer& server, const std::string& series, double at_least);
+
 // Polls `condition` every 10 ms until it holds (true) or `limit` has passed (false). For a test
 // that waits on what another thread or process does: the limit only stops a hung test, so it is
 // generous, and a loaded machine only makes the wait longer.

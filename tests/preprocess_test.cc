@@ -12,8 +12,15 @@
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+#include <zlib.h>
+
+// jpeglib.h wants size_t and FILE declared before it.
+#include <jpeglib.h>
+#include <cstdlib>
 
 #include "absl/strings/numbers.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
 #include "model/image_decode.h"
 #include "model/tensor.h"
@@ -409,20 +416,209 @@ TEST(DecodeTest, TruncatedAndDamagedDataAreErrors) {
   EXPECT_THAT(bad.status().message(), HasSubstr("corrupt PNG"));
 }
 
-// A progressive JPEG's scans are counted: one with its last scan repeated past kMaxJpegScans
-// is refused before libjpeg goes over the image that many times.
+// A camera link that garbles part of a frame: libjpeg would warn, recover, and decode a partly
+// garbage image, which a robot must never be driven from. JPEG has no checksum, so garbage
+// that happens to decode as valid Huffman codes, with the stream in sync again after it, cannot
+// be told from a real image by any decoder; every frame libjpeg finds damaged is refused as
+// corrupt (or truncated, when the garbage holds an EOI marker). Each JPEG here gets 20 random
+// bytes written into its scan data at 5 places, one at a time (fixed seeds: the same frames on
+// every run). While libjpeg's warnings were only counted, 41 of the 45 decoded into robot
+// input; now 10 do, whose garbage the Huffman decoder read as valid codes and resynchronized
+// after. Those are the limit of any JPEG decoder, not of this one.
+TEST(DecodeTest, GarbledScanDataIsAnError) {
+  namespace fs = std::filesystem;
+  std::vector<std::string> paths = {PhotoPath("chelsea.jpg"), PhotoPath("rocket.jpg")};
+  for (const auto& entry : fs::directory_iterator(DecodeCasePath(""))) {
+    if (entry.path().extension() == ".jpg") paths.push_back(entry.path().string());
+  }
+  std::sort(paths.begin(), paths.end());
+  ASSERT_EQ(paths.size(), 9u);
+  int trials = 0;
+  std::vector<std::string> decoded;  // Garbled frames that decode without a warning.
+  uint64_t rng = 20261221;
+  auto next = [&rng] {
+    rng = rng * 6364136223846793005ull + 1442695040888963407ull;
+    return static_cast<size_t>(rng >> 33);
+  };
+  for (const std::string& path : paths) {
+    const std::string bytes = testing::ReadFile(path);
+    const size_t scan = testing::JpegScanStart(bytes);
+    ASSERT_NE(scan, std::string::npos) << path;
+    ASSERT_GT(bytes.size(), scan + 40) << path;
+    ASSERT_TRUE(DecodeImage(bytes).ok()) << path;
+    for (int trial = 0; trial < 5; ++trial) {
+      std::string garbled = bytes;
+      // Inside the scan, before its last 20 bytes (the EOI marker stays).
+      const size_t at = scan + next() % (bytes.size() - scan - 40);
+      for (size_t k = 0; k < 20; ++k) garbled[at + k] = static_cast<char>(next());
+      ++trials;
+      absl::StatusOr<RgbImage> image = DecodeImage(garbled);
+      if (image.ok()) {
+        decoded.push_back(absl::StrCat(path, " at ", at));
+        continue;
+      }
+      EXPECT_THAT(image.status().message(),
+                  ::testing::AnyOf(HasSubstr("corrupt JPEG"), HasSubstr("JPEG data truncated")))
+          << path;
+    }
+  }
+  EXPECT_EQ(trials, 45);
+  EXPECT_LE(decoded.size(), 10u) << "garbled frames that decode: " << absl::StrJoin(decoded, "; ");
+}
+
+// A frame header rewritten to claim a larger image than the data holds: refused (the data ends
+// before the image does), not decoded with the rest padded.
+TEST(DecodeTest, JpegClaimingALargerImageIsAnError) {
+  std::string jpeg = testing::ReadFile(PhotoPath("chelsea.jpg"));
+  size_t sof = std::string::npos;
+  for (size_t i = 2; i + 9 < jpeg.size();) {
+    const uint8_t marker = static_cast<uint8_t>(jpeg[i + 1]);
+    if (marker == 0xC0 || marker == 0xC2) {
+      sof = i;
+      break;
+    }
+    i += 2 + ((static_cast<uint8_t>(jpeg[i + 2]) << 8) | static_cast<uint8_t>(jpeg[i + 3]));
+  }
+  ASSERT_NE(sof, std::string::npos);
+  // SOF: FF Cx, length (2), precision (1), height (2), width (2). 4000 = 0x0FA0.
+  jpeg[sof + 5] = 0x0F;
+  jpeg[sof + 6] = static_cast<char>(0xA0);
+  jpeg[sof + 7] = 0x0F;
+  jpeg[sof + 8] = static_cast<char>(0xA0);
+  absl::StatusOr<ImageHeader> header = ProbeImage(jpeg);
+  ASSERT_TRUE(header.ok()) << header.status();
+  EXPECT_EQ(header->width, 4000);
+  absl::StatusOr<RgbImage> image = DecodeImage(jpeg);
+  ASSERT_FALSE(image.ok());
+  EXPECT_THAT(image.status().message(),
+              ::testing::AnyOf(HasSubstr("corrupt JPEG"), HasSubstr("JPEG data truncated")));
+}
+
+// PNG chunks: [length][type][data][CRC of type and data].
+std::string PngChunk(const std::string& type, const std::string& data) {
+  auto be32 = [](uint32_t v) {
+    return std::string{static_cast<char>(v >> 24), static_cast<char>(v >> 16),
+                       static_cast<char>(v >> 8), static_cast<char>(v)};
+  };
+  const std::string body = type + data;
+  const uint32_t crc = static_cast<uint32_t>(
+      crc32(0, reinterpret_cast<const Bytef*>(body.data()), static_cast<uInt>(body.size())));
+  return be32(static_cast<uint32_t>(data.size())) + body + be32(crc);
+}
+
+// libpng's warnings: one about an ancillary chunk (its text, its colour profile) leaves the
+// pixels alone and is ignored; image data beyond the image's rows ("Too much image data",
+// which libpng only warns of) is an error.
+TEST(DecodeTest, PngWarningsAboutImageDataAreErrors) {
+  const std::string png = testing::ReadFile(DecodeCasePath("rgb.png"));
+  const size_t idat = png.find("IDAT") - 4;  // At its length.
+  ASSERT_LT(idat, png.size());
+  const uint32_t idat_length =
+      (static_cast<uint8_t>(png[idat]) << 24) | (static_cast<uint8_t>(png[idat + 1]) << 16) |
+      (static_cast<uint8_t>(png[idat + 2]) << 8) | static_cast<uint8_t>(png[idat + 3]);
+  const size_t after_idat = idat + 12 + idat_length;
+
+  // A tEXt chunk with a wrong CRC, before the image data: a warning, ignored.
+  std::string text = PngChunk("tEXt", std::string("Comment\0hello", 13));
+  text[text.size() - 1] ^= 0x01;
+  const std::string with_bad_text = png.substr(0, idat) + text + png.substr(idat);
+  absl::StatusOr<RgbImage> decoded = DecodeImage(with_bad_text);
+  ASSERT_TRUE(decoded.ok()) << decoded.status();
+  EXPECT_EQ(decoded->data, DecodeImage(png)->data);
+
+  // The image data recompressed with a row's worth of extra bytes after the image's rows.
+  std::string raw(1 << 16, '\0');
+  uLongf raw_size = raw.size();
+  ASSERT_EQ(uncompress(reinterpret_cast<Bytef*>(raw.data()), &raw_size,
+                       reinterpret_cast<const Bytef*>(png.data() + idat + 8), idat_length),
+            Z_OK);
+  raw.resize(raw_size);
+  raw += std::string(1 + 23 * 3, '\0');
+  std::string packed(compressBound(raw.size()), '\0');
+  uLongf packed_size = packed.size();
+  ASSERT_EQ(compress(reinterpret_cast<Bytef*>(packed.data()), &packed_size,
+                     reinterpret_cast<const Bytef*>(raw.data()), raw.size()),
+            Z_OK);
+  packed.resize(packed_size);
+  const std::string too_much =
+      png.substr(0, idat) + PngChunk("IDAT", packed) + png.substr(after_idat);
+  absl::StatusOr<RgbImage> image = DecodeImage(too_much);
+  ASSERT_FALSE(image.ok()) << "a PNG with extra image data decodes";
+  EXPECT_THAT(image.status().message(), HasSubstr("corrupt PNG"));
+}
+
+// A valid progressive grayscale JPEG of 16x16 with the longest scan script libjpeg accepts for
+// 8-bit data: the DC coefficient and each of the 63 AC coefficients in its own scans, first at
+// point transform 10, then refined one bit at a time: 64 * 11 = 704 scans.
+std::string JpegWith704Scans() {
+  jpeg_compress_struct cinfo;
+  jpeg_error_mgr error;
+  cinfo.err = jpeg_std_error(&error);
+  jpeg_create_compress(&cinfo);
+  unsigned char* out = nullptr;
+  unsigned long size = 0;
+  jpeg_mem_dest(&cinfo, &out, &size);
+  cinfo.image_width = 16;
+  cinfo.image_height = 16;
+  cinfo.input_components = 1;
+  cinfo.in_color_space = JCS_GRAYSCALE;
+  jpeg_set_defaults(&cinfo);
+  std::vector<jpeg_scan_info> script;
+  for (int k = 0; k < 64; ++k) {
+    for (int ah = 0; ah <= 10; ++ah) {
+      jpeg_scan_info scan{};
+      scan.comps_in_scan = 1;
+      scan.component_index[0] = 0;
+      scan.Ss = k;
+      scan.Se = k;
+      scan.Ah = ah == 0 ? 0 : 11 - ah;
+      scan.Al = 10 - ah;
+      script.push_back(scan);
+    }
+  }
+  cinfo.scan_info = script.data();
+  cinfo.num_scans = static_cast<int>(script.size());
+  jpeg_start_compress(&cinfo, TRUE);
+  std::vector<unsigned char> row(16);
+  for (int y = 0; y < 16; ++y) {
+    for (int x = 0; x < 16; ++x) row[x] = static_cast<unsigned char>(x * 13 + y * 7);
+    JSAMPROW rows[1] = {row.data()};
+    jpeg_write_scanlines(&cinfo, rows, 1);
+  }
+  jpeg_finish_compress(&cinfo);
+  jpeg_destroy_compress(&cinfo);
+  std::string jpeg(reinterpret_cast<const char*>(out), size);
+  std::free(out);
+  return jpeg;
+}
+
+// A progressive JPEG's scans are counted: a valid one with more than kMaxJpegScans scans is
+// refused before libjpeg goes over the image that many times. (Repeating a scan of a real
+// file no longer reaches the count: libjpeg warns of the inconsistent progression first.)
 TEST(DecodeTest, RefusesJpegsWithTooManyScans) {
+  const std::string many = JpegWith704Scans();
+  size_t scans = 0;
+  for (size_t at = many.find("\xFF\xDA"); at != std::string::npos;
+       at = many.find("\xFF\xDA", at + 2)) {
+    ++scans;
+  }
+  ASSERT_EQ(scans, 704u);
+  absl::StatusOr<RgbImage> image = DecodeImage(many);
+  ASSERT_FALSE(image.ok());
+  EXPECT_THAT(image.status().message(), HasSubstr("more than 500 progressive scans"));
+
+  // The repeated-scan file of before: refused for its progression.
   const std::string jpeg = testing::ReadFile(DecodeCasePath("progressive.jpg"));
   const size_t last_scan = jpeg.rfind("\xFF\xDA");
   ASSERT_NE(last_scan, std::string::npos);
   ASSERT_EQ(jpeg.substr(jpeg.size() - 2), "\xFF\xD9");
   const std::string scan = jpeg.substr(last_scan, jpeg.size() - 2 - last_scan);
-  std::string many = jpeg.substr(0, jpeg.size() - 2);
-  for (int i = 0; i < kMaxJpegScans; ++i) many += scan;
-  many += "\xFF\xD9";
-  absl::StatusOr<RgbImage> image = DecodeImage(many);
-  ASSERT_FALSE(image.ok());
-  EXPECT_THAT(image.status().message(), HasSubstr("more than 500 progressive scans"));
+  std::string repeated = jpeg.substr(0, jpeg.size() - 2);
+  for (int i = 0; i < 3; ++i) repeated += scan;
+  repeated += "\xFF\xD9";
+  absl::StatusOr<RgbImage> again = DecodeImage(repeated);
+  ASSERT_FALSE(again.ok());
+  EXPECT_THAT(again.status().message(), HasSubstr("corrupt JPEG"));
 }
 
 // torchvision parity on the fixture images: decode + Resize(256) + CenterCrop(224) + ToTensor

@@ -466,14 +466,10 @@ TEST_F(ServerTest, CorruptImageFailsOnlyItsOwnRequest) {
   t.join();
   u.join();
   EXPECT_TRUE(good_result.status.ok()) << good_result.status.error_message();
-  if (bad_result.status.ok()) {
-    // OpenCV may decode a truncated JPEG as a partly grey image: then it is a valid request.
-    EXPECT_EQ(bad_result.responses.size(), 1u);
-  } else {
-    EXPECT_EQ(bad_result.status.error_code(), grpc::INVALID_ARGUMENT);
-    EXPECT_NE(bad_result.status.error_message().find("observation.image"), std::string::npos)
-        << bad_result.status.error_message();
-  }
+  EXPECT_EQ(bad_result.status.error_code(), grpc::INVALID_ARGUMENT);
+  EXPECT_NE(bad_result.status.error_message().find("observation.image"), std::string::npos)
+      << bad_result.status.error_message();
+  EXPECT_TRUE(bad_result.responses.empty());
   std::string garbage = ReadFile(Photo("rocket.jpg")).substr(0, 600);
   garbage += std::string(4000, '\x55');
   bad.mutable_observation()->set_image(garbage);

@@ -155,6 +155,18 @@ int BindLoopback(int type, int* port) {
   return fd;
 }
 
+size_t JpegScanStart(const std::string& jpeg) {
+  for (size_t i = 2; i + 4 < jpeg.size();) {
+    if (static_cast<uint8_t>(jpeg[i]) != 0xFF) return std::string::npos;
+    const uint8_t marker = static_cast<uint8_t>(jpeg[i + 1]);
+    const size_t length =
+        (static_cast<uint8_t>(jpeg[i + 2]) << 8) | static_cast<uint8_t>(jpeg[i + 3]);
+    if (marker == 0xDA) return i + 2 + length;
+    i += 2 + length;
+  }
+  return std::string::npos;
+}
+
 std::string TcpExchange(int port, std::string_view request, int timeout_seconds) {
   const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
   sockaddr_in addr{};

@@ -60,6 +60,10 @@ std::string BuildWeightsFile(
 // stored in *port; fails the current test and returns -1 on error.
 int BindLoopback(int type, int* port);
 
+// Where a JPEG's entropy-coded data starts: just after its first SOS segment's header; npos if
+// the markers before it do not parse.
+size_t JpegScanStart(const std::string& jpeg);
+
 // Opens a TCP connection to 127.0.0.1:port, sends `request`, and reads until the peer closes
 // the connection or `timeout_seconds` pass without a byte; returns what came back ("" when
 // nothing did; fails the current test when it cannot connect). For raw protocol exchanges.
