@@ -17,7 +17,7 @@ import unittest
 import numpy as np
 from PIL import Image
 
-from train import demos, toto_to_sim
+from train import demos, numpy_pickle, toto_to_sim
 
 PYTHON_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REPO = os.path.dirname(os.path.dirname(PYTHON_DIR))
@@ -127,6 +127,24 @@ class HostilePickleTest(unittest.TestCase):
             demos.load_toto_pickle(paths[0])
         with self.assertRaisesRegex(demos.DemoError, "dtype <U3: its state disagrees"):
             demos.load_toto_pickle(paths[1])
+
+    def test_allocations_a_few_bytes_ask_for_are_refused(self):
+        # bytes(10**12) and numpy's _reconstruct of shape (10**12,): a terabyte each, from a
+        # pickle of under 60 bytes. Run in a child, so that a regression fails this test
+        # (MemoryError, or the kernel's OOM killer) instead of the whole suite.
+        tera = b"\x8a\x06\x00\x10\xa5\xd4\xe8\x00"  # LONG1 10**12 (signed, little-endian).
+        paths = [self.write("b.pkl", b"\x80\x02cbuiltins\nbytes\n" + tera + b"\x85R."),
+                 self.write("r.pkl", b"\x80\x02cnumpy.core.multiarray\n_reconstruct\n"
+                            b"cnumpy\nndarray\n" + tera + b"\x85C\x01b\x87R.")]
+        self.assertEqual(load_in_child(paths), {p: "DemoError" for p in paths})
+        with self.assertRaisesRegex(demos.DemoError, "a size would allocate it"):
+            demos.load_toto_pickle(paths[0])
+        with self.assertRaisesRegex(demos.DemoError, r"_reconstruct of shape \(1000000000000,\)"):
+            demos.load_toto_pickle(paths[1])
+        # What Python and NumPy write for bytes still loads: empty, and from latin-1 text.
+        for value in [b"", b"\x00\xffcam", np.arange(3, dtype=np.float32)]:
+            got = numpy_pickle.load(io.BytesIO(pickle.dumps({"x": value}, protocol=2)))
+            np.testing.assert_array_equal(got["x"], value)
 
     def test_truncated_and_corrupted_fixtures_fail_cleanly(self):
         # Every prefix of each fixture, and seeded one-byte corruptions: each loads or raises

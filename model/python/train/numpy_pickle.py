@@ -81,6 +81,24 @@ def _scalar(dtype, data=None):
     return multiarray.scalar(dtype, data)
 
 
+# Two rebuilders would allocate whatever a few bytes of pickle ask for: bytes(n) (n zero bytes)
+# and _reconstruct with a large shape. NumPy's and Python's own pickles never call them so:
+# _reconstruct makes the empty (0,) array that the ndarray's state then fills, and bytes takes
+# nothing (an empty bytes object) or the latin-1 text and encoding that protocol 2 writes.
+def _reconstruct(subtype, shape, dtype_code):
+    if shape != (0,):
+        raise UnsafePickleError(f"numpy's _reconstruct of shape {_printable(shape)}: NumPy's "
+                                "pickles rebuild an empty (0,) array and fill it")
+    return multiarray._reconstruct(subtype, shape, dtype_code)
+
+
+def _bytes(*args):
+    if args and not (len(args) == 2 and all(isinstance(a, str) for a in args)):
+        raise UnsafePickleError(f"bytes{_printable(args)[:60]}: only bytes() and bytes(text, "
+                                "encoding) rebuild bytes; a size would allocate it")
+    return bytes(*args)
+
+
 def _frombuffer(buffer, dtype, shape, order):
     return numeric._frombuffer(buffer, _dtype(dtype), shape, order)
 
@@ -88,7 +106,7 @@ def _frombuffer(buffer, dtype, shape, order):
 # What NumPy's pickles name under protocols 2 to 5, and plain containers. _codecs.encode and
 # bytes rebuild bytes objects from latin-1 text (protocol 2); neither runs anything.
 _ALLOWED = {
-    ("numpy.core.multiarray", "_reconstruct"): multiarray._reconstruct,
+    ("numpy.core.multiarray", "_reconstruct"): _reconstruct,
     ("numpy", "ndarray"): _CheckedArray,
     ("numpy", "dtype"): _PendingDType,
     ("numpy.core.multiarray", "scalar"): _scalar,
@@ -97,8 +115,8 @@ _ALLOWED = {
     ("builtins", "dict"): dict,
     ("collections", "OrderedDict"): collections.OrderedDict,
     ("_codecs", "encode"): _codecs.encode,
-    ("builtins", "bytes"): bytes,
-    ("__builtin__", "bytes"): bytes,
+    ("builtins", "bytes"): _bytes,
+    ("__builtin__", "bytes"): _bytes,
 }
 
 
