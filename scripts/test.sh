@@ -2,9 +2,11 @@
 # The README's test command: installs what is missing, builds, and runs every test.
 #   scripts/test.sh             Release build in build/, all tests (parity fixtures included).
 #   scripts/test.sh --sanitize  AddressSanitizer + UBSan build in build-asan/; reuses build/'s
-#                               fixtures and skips the full-size model cases (label `full`, too
-#                               slow there), the Python tests (label `python`) and the proto
-#                               check (label `proto`), which the Release run has done.
+#                               fixtures and skips the full-size model cases (labels `full` and
+#                               `slow`: the shipped model in closed loop took 286 s there, on
+#                               code the tiny model's cases run too), the Python tests (label
+#                               `python`) and the proto check (label `proto`), which the Release
+#                               run has done.
 # ctest labels (tests/CMakeLists.txt): full, python, slow, proto, deploy; e.g. `ctest -LE slow`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +20,7 @@ if [[ ${1:-} == --sanitize ]]; then
     -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
   export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
   export LSAN_OPTIONS=suppressions=$PWD/tests/lsan.supp
-  ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE 'full|python|proto'
+  ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE 'full|slow|python|proto'
 else
   scripts/build.sh
   ctest --test-dir build --output-on-failure -j "$jobs"

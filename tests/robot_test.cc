@@ -201,17 +201,33 @@ absl::StatusOr<RobotSessionSummary> RunLoop(Bridge& bridge, ChunkRequester reque
   return (*loop)->RunSession(stop != nullptr ? *stop : never);
 }
 
-// What the safety filter promises for every target that reached the arm.
+// What the safety filter promises for every target that reached the arm: inside the position
+// limits, and, differentiated over the targets, within the Franka Panda's velocity (or the
+// lower --max_joint_speed). With `every_tick` (a lockstep bridge: each tick's target reached
+// the arm once, in order) also within its acceleration limits; a real-time bridge inserts its
+// own hold targets when targets pause (--hold_after), which no filter tick made.
 void ExpectWithinLimitsAndSpeed(const std::vector<std::array<double, kArmJoints>>& applied,
-                                const RobotLoopOptions& options) {
-  const double step = options.safety.max_joint_speed / options.rate_hz + 1e-9;
+                                const RobotLoopOptions& options, bool every_tick = false) {
+  const double rate = options.rate_hz;
+  std::array<double, kArmJoints> velocity{};  // From rest.
   for (size_t t = 0; t < applied.size(); ++t) {
     for (int j = 0; j < kArmJoints; ++j) {
       ASSERT_GE(applied[t][j], kJointLower[j] + options.safety.position_margin - 1e-9) << t;
       ASSERT_LE(applied[t][j], kJointUpper[j] - options.safety.position_margin + 1e-9) << t;
-      if (t > 0) {
-        ASSERT_LE(std::abs(applied[t][j] - applied[t - 1][j]), step) << t << " " << j;
+      if (t == 0) continue;
+      double v_max = kFrankaMaxVelocity[j];
+      if (options.safety.max_joint_speed > 0) {
+        v_max = std::min(v_max, options.safety.max_joint_speed);
       }
+      const double v = (applied[t][j] - applied[t - 1][j]) * rate;
+      ASSERT_LE(std::abs(v), v_max + 1e-6) << "velocity, target " << t << ", joint " << j;
+      if (every_tick && options.safety.limit_acceleration && t >= 2) {  // The first target's
+                                                                        // own velocity is not
+                                                                        // recorded.
+        ASSERT_LE(std::abs(v - velocity[j]) * rate, kFrankaMaxAcceleration[j] + 1e-3)
+            << "acceleration, target " << t << ", joint " << j;
+      }
+      velocity[j] = v;
     }
   }
 }
@@ -223,29 +239,198 @@ std::vector<nlohmann::json> ReadLines(const std::string& path) {
   return lines;
 }
 
-TEST(SafetyFilter, ClampsRateLimitsAndRefusesNonFiniteTargets) {
+// The commanded motion of a run of targets, by finite differences over the ticks: the largest
+// |velocity|, |acceleration| and |jerk| of each joint.
+struct MotionPeaks {
+  std::vector<double> velocity, acceleration, jerk;
+};
+MotionPeaks Peaks(const std::vector<std::vector<double>>& targets, double dt) {
+  const size_t n = targets.front().size();
+  MotionPeaks peaks{std::vector<double>(n), std::vector<double>(n), std::vector<double>(n)};
+  for (size_t j = 0; j < n; ++j) {
+    double v_prev = 0, a_prev = 0;
+    for (size_t t = 1; t < targets.size(); ++t) {
+      const double v = (targets[t][j] - targets[t - 1][j]) / dt;
+      const double a = (v - v_prev) / dt;
+      peaks.velocity[j] = std::max(peaks.velocity[j], std::abs(v));
+      peaks.acceleration[j] = std::max(peaks.acceleration[j], std::abs(a));
+      peaks.jerk[j] = std::max(peaks.jerk[j], std::abs(a - a_prev) / dt);
+      v_prev = v;
+      a_prev = a;
+    }
+  }
+  return peaks;
+}
+
+void ExpectWithinFrankaLimits(const MotionPeaks& peaks) {
+  for (size_t j = 0; j < 7; ++j) {
+    EXPECT_LE(peaks.velocity[j], kFrankaMaxVelocity[j] + 1e-9) << "joint " << j;
+    EXPECT_LE(peaks.acceleration[j], kFrankaMaxAcceleration[j] + 1e-6) << "joint " << j;
+    EXPECT_LE(peaks.jerk[j], kFrankaMaxJerk[j] + 1e-3) << "joint " << j;
+  }
+}
+
+SafetyFilter FrankaFilter(double rate_hz = 100) {
+  SafetyOptions options;
+  options.limit_acceleration = true;
+  options.max_joint_speed = 0;
+  options.rate_hz = rate_hz;
+  absl::StatusOr<SafetyFilter> f = SafetyFilter::Create({.lower = std::vector<double>(7, -2.8),
+                                                         .upper = std::vector<double>(7, 2.8),
+                                                         .max_velocity = {}},
+                                                        options);
+  EXPECT_TRUE(f.ok()) << f.status();
+  return *std::move(f);
+}
+
+// A target that moves within the arm's limits reaches it unchanged: the filter does not drive.
+TEST(SafetyFilter, SmoothMotionPassesUnchanged) {
+  const SafetyFilter f = FrankaFilter();
+  MotionState state = f.Start(std::vector<double>(7, 0.0));
+  for (int t = 1; t <= 300; ++t) {
+    std::vector<double> target(7);
+    // 0.3 rad at 0.5 Hz: 0.94 rad/s and 3 rad/s^2 at most.
+    for (int j = 0; j < 7; ++j) target[j] = 0.3 * (1 - std::cos(M_PI * t * 0.01));
+    const FilteredTarget out = f.Apply(target, &state);
+    ASSERT_FALSE(out.rate_limited) << "tick " << t;
+    EXPECT_FALSE(out.clamped);
+    for (int j = 0; j < 7; ++j) EXPECT_NEAR(out.target[j], target[j], 1e-12);
+  }
+}
+
+// A new chunk that starts 0.5 rad away: reached within the Franka limits, without overshoot,
+// and followed exactly once reached. Every joint, with its own limits.
+TEST(SafetyFilter, AJumpIsReachedWithinTheLimitsWithoutOvershoot) {
+  for (double rate_hz : {100.0, 1000.0}) {
+    const SafetyFilter f = FrankaFilter(rate_hz);
+    MotionState state = f.Start(std::vector<double>(7, 0.0));
+    const std::vector<double> goal(7, 0.5);
+    std::vector<std::vector<double>> sent = {state.position};
+    int reached = -1;
+    for (int t = 1; t <= 2 * rate_hz; ++t) {
+      const FilteredTarget out = f.Apply(goal, &state);
+      sent.push_back(out.target);
+      for (int j = 0; j < 7; ++j) {
+        ASSERT_LE(out.target[j], 0.5 + 1e-9) << rate_hz << " Hz: overshoot, joint " << j;
+      }
+      if (reached < 0 && !out.rate_limited) reached = t;
+    }
+    ASSERT_GT(reached, 0) << rate_hz << " Hz: never reached";
+    for (int j = 0; j < 7; ++j) EXPECT_NEAR(sent.back()[j], goal[j], 1e-12);
+    // Joint 2's acceleration limit (7.5 rad/s^2) bounds the time: at least 2 sqrt(0.5 / 7.5) s.
+    EXPECT_GE(reached / rate_hz, 2 * std::sqrt(0.5 / 7.5) - 0.02);
+    EXPECT_LE(reached / rate_hz, 1.0) << rate_hz << " Hz";
+    ExpectWithinFrankaLimits(Peaks(sent, 1 / rate_hz));
+  }
+}
+
+// Chunks that each start somewhere else, every 8 ticks, for 20 s: the commands stay within
+// every limit, whatever the policy asks.
+TEST(SafetyFilter, RandomChunksStayWithinTheLimits) {
+  const SafetyFilter f = FrankaFilter();
+  MotionState state = f.Start(std::vector<double>(7, 0.0));
+  std::vector<std::vector<double>> sent = {state.position};
+  uint64_t rng = 17;
+  auto uniform = [&rng](double lo, double hi) {
+    rng = rng * 6364136223846793005ull + 1442695040888963407ull;
+    return lo + (hi - lo) * static_cast<double>(rng >> 11) / 9007199254740992.0;
+  };
+  std::vector<double> start(7), slope(7);
+  int changed = 0;
+  for (int t = 0; t < 2000; ++t) {
+    if (t % 8 == 0) {
+      for (int j = 0; j < 7; ++j) {
+        start[j] = uniform(-1.5, 1.5);
+        slope[j] = uniform(-0.05, 0.05);  // Up to 5 rad/s: beyond the velocity limit too.
+      }
+    }
+    std::vector<double> target(7);
+    for (int j = 0; j < 7; ++j) target[j] = start[j] + slope[j] * (t % 8);
+    const FilteredTarget out = (t % 400 < 350) ? f.Apply(target, &state) : f.Hold(&state);
+    changed += out.rate_limited;
+    sent.push_back(out.target);
+  }
+  EXPECT_GT(changed, 1000);
+  ExpectWithinFrankaLimits(Peaks(sent, 0.01));
+}
+
+// With nothing to follow, the arm brakes within the limits and stays where it stops.
+TEST(SafetyFilter, HoldBrakesAndStays) {
+  const SafetyFilter f = FrankaFilter();
+  MotionState state = f.Start(std::vector<double>(7, 0.0));
+  std::vector<std::vector<double>> sent = {state.position};
+  for (int t = 1; t <= 100; ++t) {  // Up to speed: 1.5 rad/s.
+    std::vector<double> target(7, 0.015 * t);
+    sent.push_back(f.Apply(target, &state).target);
+  }
+  for (int t = 0; t < 100; ++t) sent.push_back(f.Hold(&state).target);
+  for (int j = 0; j < 7; ++j) {
+    EXPECT_EQ(state.velocity[j], 0) << "joint " << j;
+    EXPECT_EQ(sent.back()[j], sent[sent.size() - 2][j]);
+  }
+  ExpectWithinFrankaLimits(Peaks(sent, 0.01));
+}
+
+// --motion_limits velocity (the default): each joint's speed per tick only, and a hold that
+// stops the target dead.
+TEST(SafetyFilter, VelocityLimitsAloneCapEachTick) {
+  SafetyOptions options;
+  options.position_margin = 0.1;
+  options.max_joint_speed = 1.0;
+  options.rate_hz = 10;
+  absl::StatusOr<SafetyFilter> f = SafetyFilter::Create(
+      {.lower = {-1, -2}, .upper = {1, 2}, .max_velocity = {10, 0.5}}, options);
+  ASSERT_TRUE(f.ok()) << f.status();
+  EXPECT_THAT(f->max_velocity(), ::testing::ElementsAre(1.0, 0.5));
+  MotionState state = f->Start(std::vector<double>{0.85, 0});
+  FilteredTarget out = f->Apply(std::vector<double>{5, 0.01}, &state);
+  EXPECT_TRUE(out.clamped);
+  EXPECT_FALSE(out.rate_limited);
+  EXPECT_DOUBLE_EQ(out.target[0], 0.9);
+  out = f->Apply(std::vector<double>{0.5, -1}, &state);
+  EXPECT_TRUE(out.rate_limited);
+  EXPECT_DOUBLE_EQ(out.target[0], 0.8);  // 1 rad/s for a tick of 0.1 s.
+  EXPECT_DOUBLE_EQ(out.target[1], 0.01 - 0.05);
+  const std::vector<double> before = out.target;
+  out = f->Hold(&state);
+  EXPECT_EQ(out.target, before);
+  out = f->Apply(std::vector<double>{NAN, 0}, &state);
+  EXPECT_TRUE(out.rejected);
+  EXPECT_EQ(out.target, before);
+}
+
+TEST(SafetyFilter, ClampsToTheLimitsAndHoldsOnNonFiniteTargets) {
   absl::StatusOr<SafetyFilter> f =
       SafetyFilter::Create({.lower = {-1, -2}, .upper = {1, 2}, .max_velocity = {10, 0.5}},
-                           {.position_margin = 0.1, .max_joint_speed = 1.0, .rate_hz = 10});
+                           {.position_margin = 0.1,
+                            .limit_acceleration = true,
+                            .max_joint_speed = 1.0,
+                            .max_velocity = {3, 3},
+                            .max_acceleration = {100, 100},
+                            .max_jerk = {1e5, 1e5},
+                            .rate_hz = 10});
   ASSERT_TRUE(f.ok()) << f.status();
-  EXPECT_THAT(f->max_step(), ::testing::ElementsAre(0.1, 0.05));  // Speed capped by the joint.
-  const std::vector<double> prev = {0.85, 0};
-  FilteredTarget out = f->Apply(std::vector<double>{5, 0.01}, prev);
+  // Speed: the lowest of the profile, --max_joint_speed and the bridge's limit.
+  EXPECT_THAT(f->max_velocity(), ::testing::ElementsAre(1.0, 0.5));
+  MotionState state = f->Start(std::vector<double>{0.85, 0});
+  FilteredTarget out = f->Apply(std::vector<double>{5, 0.01}, &state);
   EXPECT_TRUE(out.clamped);
   EXPECT_FALSE(out.rate_limited);
   EXPECT_DOUBLE_EQ(out.target[0], 0.9);  // The limit less the margin.
   EXPECT_DOUBLE_EQ(out.target[1], 0.01);
-  out = f->Apply(std::vector<double>{0.5, -1}, prev);
+  out = f->Apply(std::vector<double>{0.5, -1}, &state);
   EXPECT_TRUE(out.rate_limited);
-  EXPECT_DOUBLE_EQ(out.target[0], 0.75);
-  EXPECT_DOUBLE_EQ(out.target[1], -0.05);
-  out = f->Apply(std::vector<double>{NAN, 0}, prev);
+  EXPECT_GT(out.target[0], 0.5);
+  EXPECT_GE(out.target[1], 0.01 - 0.05 - 1e-12);  // 0.5 rad/s for a tick of 0.1 s.
+  out = f->Apply(std::vector<double>{NAN, 0}, &state);
   EXPECT_TRUE(out.rejected);
-  EXPECT_EQ(out.target, prev);
-  out = f->Apply(std::vector<double>{0}, prev);
+  for (int j = 0; j < 2; ++j) EXPECT_TRUE(std::isfinite(out.target[j]));
+  out = f->Apply(std::vector<double>{0}, &state);
   EXPECT_TRUE(out.rejected);
+  EXPECT_EQ(out.target.size(), 2u);
 
-  EXPECT_THAT(SafetyFilter::Create({.lower = {0}, .upper = {0.01}, .max_velocity = {}}, {})
+  EXPECT_THAT(SafetyFilter::Create({.lower = {0}, .upper = {0.01}, .max_velocity = {}},
+                                   {.max_velocity = {1}, .max_acceleration = {1}, .max_jerk = {1}})
                   .status()
                   .message(),
               HasSubstr("joint 0"));
@@ -253,11 +438,24 @@ TEST(SafetyFilter, ClampsRateLimitsAndRefusesNonFiniteTargets) {
                   .status()
                   .message(),
               HasSubstr("joint_upper"));
-  EXPECT_THAT(
-      SafetyFilter::Create({.lower = {0}, .upper = {1}, .max_velocity = {}}, {.max_joint_speed = 0})
-          .status()
-          .message(),
-      HasSubstr("max_joint_speed"));
+  // Another arm than a Panda names its own limits.
+  SafetyOptions franka;
+  franka.limit_acceleration = true;
+  EXPECT_THAT(SafetyFilter::Create({.lower = {0, 0}, .upper = {1, 1}, .max_velocity = {}}, franka)
+                  .status()
+                  .message(),
+              HasSubstr("the Franka Panda's 7 joints; this arm has 2"));
+  const JointLimits seven{
+      .lower = std::vector<double>(7, -1), .upper = std::vector<double>(7, 1), .max_velocity = {}};
+  SafetyOptions two_values;
+  two_values.limit_acceleration = true;
+  two_values.max_acceleration = {1, 2};
+  EXPECT_THAT(SafetyFilter::Create(seven, two_values).status().message(),
+              HasSubstr("max_acceleration: 2 values for 7 joints"));
+  SafetyOptions negative;
+  negative.max_joint_speed = -1;
+  EXPECT_THAT(SafetyFilter::Create(seven, negative).status().message(),
+              HasSubstr("max_joint_speed"));
 }
 
 TEST(SimRobotBridge, ReportsThePandaAndStepsOncePerTargetInLockstep) {
@@ -341,7 +539,7 @@ TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
   // Lockstep: every tick's target reached the arm, in order, within the limits.
   const int64_t steps = bridge.client->GetState(false, absl::Seconds(1))->step();
   EXPECT_EQ(steps, summary->ticks);
-  ExpectWithinLimitsAndSpeed(bridge.Applied(), options);
+  ExpectWithinLimitsAndSpeed(bridge.Applied(), options, /*every_tick=*/true);
 
   const std::vector<nlohmann::json> lines = ReadLines((*log)->path());
   ASSERT_FALSE(lines.empty());

@@ -16,6 +16,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/time/time.h"
@@ -67,8 +68,22 @@ ABSL_FLAG(int, ask_ahead, -1,
           "run: ticks before a chunk's execute_steps run out at which the next call goes out; "
           "-1: from the measured latency.");
 ABSL_FLAG(int, blend_steps, 0, "run: ticks over which a new chunk takes over from the old one.");
+ABSL_FLAG(std::string, motion_limits, "velocity",
+          "run: what the safety filter limits. velocity: each joint's speed per tick, holding a "
+          "target dead; franka: velocity, acceleration and jerk, as a Franka Panda's controller "
+          "checks them, braking to hold (docs/hardware.md, \"Safety\").");
 ABSL_FLAG(double, max_joint_speed, 2.0,
-          "run: rad/s any joint's target may move (capped by the bridge's velocity limits).");
+          "run: rad/s no joint's target may exceed, on top of --max_joint_velocity and the "
+          "bridge's velocity limits; 0: no such cap.");
+ABSL_FLAG(std::vector<std::string>, max_joint_velocity, {},
+          "run: rad/s per joint, comma-separated (default: the bridge's limits; with "
+          "--motion_limits franka, the Franka Panda's, 2.175 for joints 1-4 and 2.61 for 5-7).");
+ABSL_FLAG(std::vector<std::string>, max_joint_acceleration, {},
+          "run: with --motion_limits franka, rad/s^2 per joint, comma-separated (default: the "
+          "Franka Panda's, 15,7.5,10,12.5,15,20,20).");
+ABSL_FLAG(std::vector<std::string>, max_joint_jerk, {},
+          "run: with --motion_limits franka, rad/s^3 per joint, comma-separated (default: the "
+          "Franka Panda's, 7500,3750,5000,6250,7500,10000,10000).");
 ABSL_FLAG(double, position_margin, 0.01, "run: rad kept clear of every joint limit.");
 ABSL_FLAG(bool, dry_run, false, "run: compute and record targets but send none to the bridge.");
 ABSL_FLAG(absl::Duration, duration, absl::InfiniteDuration(),
@@ -207,6 +222,31 @@ int Run() {
   options.executor.ask_ahead_steps = absl::GetFlag(FLAGS_ask_ahead);
   options.executor.blend_steps = absl::GetFlag(FLAGS_blend_steps);
   options.safety.max_joint_speed = absl::GetFlag(FLAGS_max_joint_speed);
+  if (const std::string limits = absl::GetFlag(FLAGS_motion_limits); limits == "franka") {
+    options.safety.limit_acceleration = true;
+  } else if (limits != "velocity") {
+    return Fail(absl::StrCat("--motion_limits: '", limits, "' is not velocity or franka"));
+  }
+  struct PerJointFlag {
+    const char* name;
+    std::vector<std::string> values;
+    std::vector<double>* out;
+  };
+  for (const PerJointFlag& flag :
+       {PerJointFlag{"max_joint_velocity", absl::GetFlag(FLAGS_max_joint_velocity),
+                     &options.safety.max_velocity},
+        PerJointFlag{"max_joint_acceleration", absl::GetFlag(FLAGS_max_joint_acceleration),
+                     &options.safety.max_acceleration},
+        PerJointFlag{"max_joint_jerk", absl::GetFlag(FLAGS_max_joint_jerk),
+                     &options.safety.max_jerk}}) {
+    for (const std::string& text : flag.values) {
+      double value;
+      if (!absl::SimpleAtod(text, &value)) {
+        return Fail(absl::StrCat("--", flag.name, ": '", text, "' is not a number"));
+      }
+      flag.out->push_back(value);
+    }
+  }
   options.safety.position_margin = absl::GetFlag(FLAGS_position_margin);
   options.dry_run = absl::GetFlag(FLAGS_dry_run);
   options.duration = absl::GetFlag(FLAGS_duration);

@@ -163,7 +163,8 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
   // Until a chunk arrives the arm holds where it is (moved inside the limits' margin).
   const std::vector<double> measured(first.joint_positions().begin(),
                                      first.joint_positions().end());
-  std::vector<double> last_target = safety_.Clamp(measured);
+  MotionState motion = safety_.Start(measured);
+  std::vector<double> last_target = motion.position;
 
   std::unique_ptr<TargetSession> session;
   if (!options_.dry_run) session = bridge_->OpenSession(options_.hold_after);
@@ -179,6 +180,7 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
   bool server_up = true;
   Clock::time_point lost_since = start;
   absl::Status failure;
+  absl::Status outage_cause;  // The first failed state since the last good one.
   bool bridge_ended = false;
 
   for (int64_t tick = 0;; ++tick) {
@@ -226,6 +228,8 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
     nlohmann::json tick_log = {{"tick", tick}, {"t_ms", MsSince(start)}};
     if (!state.ok()) {
       ++summary.state_failures;
+      // What began this outage: later failures (a timeout on a loaded machine) may hide it.
+      if (outage_cause.ok()) outage_cause = state.status();
       if (log_ != nullptr)
         log_->Write(
             "event",
@@ -233,11 +237,15 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
       if (tick_start - last_state > absl::ToChronoNanoseconds(options_.bridge_timeout)) {
         failure = absl::UnavailableError(absl::StrCat(
             "the bridge ", bridge_->target(), " gave no state for ",
-            absl::FormatDuration(options_.bridge_timeout), ": ", state.status().message()));
+            absl::FormatDuration(options_.bridge_timeout), ": ", outage_cause.message(),
+            outage_cause == state.status()
+                ? ""
+                : absl::StrCat(" (last: ", state.status().message(), ")")));
         break;
       }
     } else {
       last_state = tick_start;
+      outage_cause = absl::OkStatus();
       tick_log["q"] = state->joint_positions();
       tick_log["step"] = state->step();
     }
@@ -305,7 +313,8 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
     const bool holding = !next.target.has_value();
     if (holding) ++summary.hold_ticks;
     if (next.source == client::TargetSource::kOverrun) ++summary.overrun_ticks;
-    const FilteredTarget safe = safety_.Apply(holding ? last_target : *next.target, last_target);
+    const FilteredTarget safe =
+        holding ? safety_.Hold(&motion) : safety_.Apply(*next.target, &motion);
     summary.clamped_ticks += safe.clamped;
     summary.rate_limited_ticks += safe.rate_limited;
     summary.rejected_ticks += safe.rejected;

@@ -5,12 +5,14 @@
 //
 // What keeps the arm safe when things go wrong:
 //   - a chunk that is late: the executor follows the current chunk past execute_steps, then
-//     the loop holds the last safe target;
+//     the loop holds: the SafetyFilter keeps the last target, or with acceleration limits
+//     (--motion_limits franka) brakes the arm within them and keeps it where it stops;
 //   - the server lost: calls fail, the loop holds and keeps asking (backing off up to
-//     retry_max), and resumes when the server answers again; the SafetyFilter's speed limit
-//     takes the arm from where it held to the new chunk's rows without a jump;
+//     retry_max), and resumes when the server answers again; the SafetyFilter's motion
+//     limits take the arm from where it held to the new chunk's rows without a jump;
 //   - a frame that does not decode, or no frame: no observation this tick, try again next;
-//   - targets outside the limits or too far from the last one: clamped and rate limited;
+//   - targets outside the limits, or motion beyond the arm's velocity, acceleration or jerk:
+//     clamped and limited by the SafetyFilter;
 //   - the loop itself stalling (a hung call, a starved CPU): the watchdog thread cancels the
 //     target stream, and the bridge, seeing it break, holds the arm;
 //   - a state that stops advancing (neither its step nor its timestamp changes for

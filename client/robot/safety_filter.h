@@ -1,10 +1,19 @@
 // The last check between the policy and the arm: every target diffclone_robot sends passes
-// through a SafetyFilter. It keeps targets inside the joint limits (less a margin), limits how
-// far any joint's target may move in one tick, and refuses non-finite values, so that no
-// sample, however wrong, and no jump between chunks reaches the controller.
+// through a SafetyFilter. It keeps targets inside the joint limits (less a margin), refuses
+// non-finite values, and shapes the motion so that the commanded targets, differentiated tick
+// by tick, stay within each joint's velocity, acceleration and jerk limits: what a Franka's
+// controller checks before it stops the arm with a reflex error, and what libfranka's own rate
+// limiter (franka::limitRate) clips. The defaults are the Franka Panda's documented limits.
+//
+// Unlike limitRate, which clips the velocity that the next target asks for and so rings around
+// a target that jumped, the filter tracks the target with a velocity it can brake from: the
+// target's own velocity, plus a correction toward it no faster than what the acceleration limit
+// can stop within the remaining distance. A target that moves within the limits passes
+// unchanged; a jump (a new chunk that starts elsewhere) is reached smoothly, without overshoot.
 #ifndef DIFFCLONE_CLIENT_ROBOT_SAFETY_FILTER_H_
 #define DIFFCLONE_CLIENT_ROBOT_SAFETY_FILTER_H_
 
+#include <array>
 #include <span>
 #include <string>
 #include <vector>
@@ -13,6 +22,15 @@
 
 namespace diffclone::robot {
 
+// The Franka Panda's joint limits (Franka's "Robot and interface specifications").
+inline constexpr std::array<double, 7> kFrankaMaxVelocity = {2.175, 2.175, 2.175, 2.175,
+                                                             2.61,  2.61,  2.61};  // rad/s
+inline constexpr std::array<double, 7> kFrankaMaxAcceleration = {15, 7.5, 10, 12.5,
+                                                                 15, 20,  20};  // rad/s^2
+inline constexpr std::array<double, 7> kFrankaMaxJerk = {7500, 3750,  5000, 6250,
+                                                         7500, 10000, 10000};  // rad/s^3
+
+// What the robot reports of itself (RobotInfo).
 struct JointLimits {
   std::vector<double> lower, upper;  // rad, one per joint.
   std::vector<double> max_velocity;  // rad/s, one per joint, or empty: no per-joint limit.
@@ -20,37 +38,68 @@ struct JointLimits {
 
 struct SafetyOptions {
   double position_margin = 0.01;  // rad kept clear of each position limit.
-  double max_joint_speed = 2.0;   // rad/s for any joint's target (capped by max_velocity).
-  double rate_hz = 100;           // Ticks per second: the speed becomes a step per tick.
+  // true: velocity, acceleration and jerk limits, and a hold that brakes (the Franka profile
+  // below). false: the velocity limit alone, per tick, and a hold that stops the target dead:
+  // what diffclone_robot did before, and still does by default (--motion_limits), because
+  // today's policy at this machine's latency does not pour under the Franka profile
+  // (docs/hardware.md, "Safety").
+  bool limit_acceleration = false;
+  // rad/s for every joint, on top of the per-joint limits; 0: none.
+  double max_joint_speed = 2.0;
+  // Per joint; empty: the Franka Panda's (for a 7-joint arm; any other arm must name its own),
+  // except max_velocity without limit_acceleration, which is then unlimited. The velocity is
+  // also capped by JointLimits::max_velocity and max_joint_speed.
+  std::vector<double> max_velocity;      // rad/s
+  std::vector<double> max_acceleration;  // rad/s^2
+  std::vector<double> max_jerk;          // rad/s^3
+  double rate_hz = 100;                  // Ticks per second.
+};
+
+// Where the commanded motion is: the last target sent, its velocity and acceleration (finite
+// differences over the ticks), and the last target the policy proposed. The control loop keeps
+// one per session; SafetyFilter::Start makes it.
+struct MotionState {
+  std::vector<double> position, velocity, acceleration;
+  std::vector<double> proposed;  // The last proposed target, inside the position limits.
 };
 
 struct FilteredTarget {
   std::vector<double> target;
-  bool clamped = false;       // Some joint was outside its limits.
-  bool rate_limited = false;  // Some joint moved further than a tick allows.
-  bool rejected = false;      // Non-finite or wrong size: the previous target is kept.
+  bool clamped = false;       // Some joint's proposed target was outside its limits.
+  bool rate_limited = false;  // The motion limits changed the target (beyond 1e-9 rad).
+  bool rejected = false;      // Non-finite or wrong size: the filter held instead.
 };
 
 class SafetyFilter {
  public:
-  // INVALID_ARGUMENT, naming the field, for limits that are empty, of different sizes, not
-  // lower < upper after the margin, or not finite, and for options that are not positive.
+  // INVALID_ARGUMENT, naming the field, for limits or options that are empty where needed, of
+  // the wrong size, not lower < upper after the margin, not finite or not positive.
   static absl::StatusOr<SafetyFilter> Create(const JointLimits& limits,
                                              const SafetyOptions& options);
 
-  // The target to send this tick, given the one sent last tick.
-  FilteredTarget Apply(std::span<const double> proposed, std::span<const double> previous) const;
-  // `q` moved inside the limits: where to hold when the arm starts outside them.
-  std::vector<double> Clamp(std::span<const double> q) const;
+  // The motion at rest at `measured`, moved inside the limits' margin.
+  MotionState Start(std::span<const double> measured) const;
+  // This tick's target toward `proposed`; advances `state`.
+  FilteredTarget Apply(std::span<const double> proposed, MotionState* state) const;
+  // This tick's target when there is nothing to follow (no chunk, a lost server): the arm
+  // brakes as hard as the limits allow and stays where it stops. Advances `state`.
+  FilteredTarget Hold(MotionState* state) const;
 
   int joints() const { return static_cast<int>(lower_.size()); }
-  const std::vector<double>& max_step() const { return max_step_; }  // rad per tick.
-  const std::vector<double>& lower() const { return lower_; }        // With the margin.
+  const std::vector<double>& lower() const { return lower_; }  // With the margin.
   const std::vector<double>& upper() const { return upper_; }
+  const std::vector<double>& max_velocity() const { return max_velocity_; }  // Effective.
+  const std::vector<double>& max_acceleration() const { return max_acceleration_; }
+  const std::vector<double>& max_jerk() const { return max_jerk_; }
 
  private:
   SafetyFilter() = default;
-  std::vector<double> lower_, upper_, max_step_;
+  // One tick toward the velocity `desired` (per joint), within the limits.
+  FilteredTarget Step(const std::vector<double>& desired, MotionState* state) const;
+
+  std::vector<double> lower_, upper_, max_velocity_, max_acceleration_, max_jerk_;
+  bool limit_acceleration_ = false;
+  double dt_ = 0.01;
 };
 
 }  // namespace diffclone::robot
