@@ -8,6 +8,8 @@
 #include <google/protobuf/io/coded_stream.h>
 #include <google/protobuf/stubs/logging.h>
 #include <google/protobuf/wire_format_lite.h>
+#include <grpcpp/impl/codegen/proto_utils.h>
+#include <grpcpp/support/proto_buffer_reader.h>
 
 #include "absl/strings/str_cat.h"
 
@@ -148,30 +150,23 @@ std::string FindWireFault(const std::string& bytes, const Descriptor& descriptor
 absl::Status ParseWireMessage(const grpc::ByteBuffer& bytes, google::protobuf::Message* message) {
   InstallParseLogCapture();
   message->Clear();
-  std::vector<grpc::Slice> slices;
-  if (!bytes.Dump(&slices).ok()) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("the request could not be read as ", message->GetTypeName()));
-  }
-  std::string joined;  // Only when the bytes came in several slices.
-  const char* data = nullptr;
-  size_t size = 0;
-  if (slices.size() == 1) {
-    data = reinterpret_cast<const char*>(slices[0].begin());
-    size = slices[0].size();
-  } else {
-    for (const grpc::Slice& s : slices)
-      joined.append(reinterpret_cast<const char*>(s.begin()), s.size());
-    data = joined.data();
-    size = joined.size();
-  }
+  // Parsed in place over the buffer's slices, as gRPC's own deserializer does; the bytes are
+  // gathered into one string only for a request that does not parse, to say where it breaks.
+  grpc::ByteBuffer view(bytes);  // A reference to the same slices, for the non-const reader.
+  grpc::ProtoBufferReader reader(&view);
   std::string log;
   parse_log = &log;
-  const bool parsed = size <= static_cast<size_t>(INT32_MAX) &&
-                      message->ParseFromArray(data, static_cast<int>(size));
+  const bool parsed = message->ParseFromZeroCopyStream(&reader) && reader.status().ok();
   parse_log = nullptr;
   if (parsed) return absl::OkStatus();
-  std::string reason = FindWireFault(std::string(data, size), *message->GetDescriptor());
+  std::vector<grpc::Slice> slices;
+  std::string data;
+  if (bytes.Dump(&slices).ok()) {
+    for (const grpc::Slice& s : slices)
+      data.append(reinterpret_cast<const char*>(s.begin()), s.size());
+  }
+  const size_t size = data.size();
+  std::string reason = FindWireFault(data, *message->GetDescriptor());
   if (reason.empty()) reason = log.empty() ? "protobuf gives no reason" : Reason(log);
   message->Clear();
   return absl::InvalidArgumentError(absl::StrCat(
@@ -179,8 +174,12 @@ absl::Status ParseWireMessage(const grpc::ByteBuffer& bytes, google::protobuf::M
 }
 
 grpc::ByteBuffer SerializeWireMessage(const google::protobuf::Message& message) {
-  grpc::Slice slice(message.SerializeAsString());
-  return grpc::ByteBuffer(&slice, 1);
+  // gRPC's own serializer: straight into the buffer's slices, no intermediate string.
+  grpc::ByteBuffer bytes;
+  bool own_buffer;
+  grpc::SerializationTraits<google::protobuf::Message>::Serialize(message, &bytes, &own_buffer)
+      .IgnoreError();  // Fails only for a message over 2 GB, which no response is.
+  return bytes;
 }
 
 }  // namespace diffclone::server
