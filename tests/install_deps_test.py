@@ -80,15 +80,21 @@ def dependency_closure(roots, installed):
     return seen
 
 
-def owning_package(path):
-    """The Debian package that installed `path`, or None (a file no package owns)."""
+def owning_packages(path):
+    """The Debian packages that installed `path` ([] when none owns it). A file has one; a
+    directory such as /usr/include (CMake's *_INCLUDE_DIR entries) is shared by many, and dpkg
+    lists them in no fixed order."""
     real = os.path.realpath(path)
     for candidate in (path, real):
         out = subprocess.run(["dpkg-query", "-S", candidate], capture_output=True, text=True)
         if out.returncode == 0:
-            # "pkg:arch, pkg2: /path" -> the first package.
-            return out.stdout.split(":", 1)[0].split(",")[0].strip()
-    return None
+            owners = []
+            for line in out.stdout.splitlines():  # "pkg:arch, pkg2: /path"
+                names, _, where = line.rpartition(": ")
+                if where.strip() == candidate:
+                    owners += [n.strip().split(":")[0] for n in names.split(",") if n.strip()]
+            return owners
+    return []
 
 
 def project_python_files():
@@ -144,10 +150,10 @@ class InstallDepsTest(unittest.TestCase):
         cls.installed = installed_packages()
         cls.closure = dependency_closure(cls.listed, cls.installed)
 
-    def assert_installed_by_script(self, package, what):
-        self.assertIsNotNone(package, f"{what}: no Debian package owns it (installed by hand?)")
-        self.assertTrue(package in self.closure,
-                        f"{what} comes from the Debian package {package}, which "
+    def assert_installed_by_script(self, packages, what):
+        self.assertTrue(packages, f"{what}: no Debian package owns it (installed by hand?)")
+        self.assertTrue(any(p in self.closure for p in packages),
+                        f"{what} comes from the Debian package {' or '.join(packages)}, which "
                         f"scripts/install_deps.sh neither installs nor depends on: add it there")
 
     def test_every_listed_package_is_installed(self):
@@ -163,7 +169,7 @@ class InstallDepsTest(unittest.TestCase):
                 self.assertIsNotNone(spec, f"{where} imports {module}, which is not installed")
                 origin = spec.origin if spec.origin not in (None, "namespace") else \
                     next(iter(spec.submodule_search_locations))
-                self.assert_installed_by_script(owning_package(origin),
+                self.assert_installed_by_script(owning_packages(origin),
                                                 f"{where} imports {module} ({origin})")
 
     def test_cmake_packages_come_from_listed_packages(self):
@@ -171,7 +177,7 @@ class InstallDepsTest(unittest.TestCase):
         self.assertIn("absl_DIR", dirs)  # The scan itself works.
         for entry, path in sorted(dirs.items()):
             with self.subTest(entry=entry):
-                self.assert_installed_by_script(owning_package(path),
+                self.assert_installed_by_script(owning_packages(path),
                                                 f"CMake's {entry} ({path})")
 
 
