@@ -232,7 +232,7 @@ int main(int argc, char** argv) {
       for (int batch : {1, 16}) {
         std::vector<float> obs(int64_t{batch} * obs_size), actions(int64_t{batch} * n);
         rng.Fill(obs.data(), obs.size());
-        std::vector<diffclone::SampleNoise> noise(batch);
+        std::vector<diffclone::SampleInputs> noise(batch);
         for (int b = 0; b < batch; ++b) noise[b].seed = b;
         const double ms = MedianMs([&] {
           absl::Status s =

@@ -38,6 +38,43 @@ const char* TargetSourceName(TargetSource source) {
   return "?";
 }
 
+absl::StatusOr<Continuation> ParseContinuation(absl::string_view name, absl::string_view flag) {
+  if (name == "none") return Continuation::kNone;
+  if (name == "blend") return Continuation::kBlend;
+  if (name == "inpaint") return Continuation::kInpaint;
+  return absl::InvalidArgumentError(
+      absl::StrCat(flag, ": '", name, "' is not none, blend or inpaint"));
+}
+
+const char* ContinuationName(Continuation continuation) {
+  switch (continuation) {
+    case Continuation::kNone:
+      return "none";
+    case Continuation::kBlend:
+      return "blend";
+    case Continuation::kInpaint:
+      return "inpaint";
+  }
+  return "?";
+}
+
+absl::StatusOr<Continuation> ResolveContinuation(absl::string_view name, bool model_supports_prefix,
+                                                 absl::string_view flag) {
+  if (name == "auto") return model_supports_prefix ? Continuation::kInpaint : Continuation::kNone;
+  absl::StatusOr<Continuation> continuation = ParseContinuation(name, flag);
+  if (continuation.ok() && *continuation == Continuation::kInpaint && !model_supports_prefix) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(flag,
+                     ": inpaint, but the model cannot continue a prefix (its ModelInfo has "
+                     "no supports_prefix_actions); use blend or none"));
+  }
+  if (!continuation.ok()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(flag, ": '", name, "' is not auto, none, blend or inpaint"));
+  }
+  return continuation;
+}
+
 absl::StatusOr<ChunkExecutor> ChunkExecutor::Create(const ChunkExecutorOptions& options) {
   if (options.execute_steps < 0) {
     return absl::InvalidArgumentError(
@@ -51,9 +88,13 @@ absl::StatusOr<ChunkExecutor> ChunkExecutor::Create(const ChunkExecutorOptions& 
     return absl::InvalidArgumentError(
         "tick_period: the adaptive ask-ahead (ask_ahead_steps -1) needs the control period");
   }
-  if (options.blend_steps < 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("blend_steps: ", options.blend_steps, " is negative"));
+  if (options.continuation == Continuation::kBlend && options.blend_steps < 1) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "blend_steps: ", options.blend_steps, " must be at least 1 to blend (continuation blend)"));
+  }
+  if (options.soft_overlap_steps < -1) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "soft_overlap_steps: ", options.soft_overlap_steps, " is neither -1 (all rows) nor >= 0"));
   }
   return ChunkExecutor(options);
 }
@@ -97,6 +138,27 @@ bool ChunkExecutor::PlannedRowsLeft(int64_t tick) const {
   return current_.has_value() && tick - current_->tick0 < current_->execute_end;
 }
 
+ChunkExecutor::Prefix ChunkExecutor::PrefixFor(int64_t tick) const {
+  Prefix prefix;
+  if (options_.continuation != Continuation::kInpaint || !current_.has_value() ||
+      !current_->has_row(tick)) {
+    return prefix;
+  }
+  const int from = static_cast<int>(tick - current_->tick0);
+  const int planned = std::max(current_->execute_end - from, 0);
+  const int left = current_->horizon - from;
+  const int soft = options_.soft_overlap_steps == -1
+                       ? left - planned
+                       : std::min(options_.soft_overlap_steps, left - planned);
+  const int rows = planned + soft;
+  const int dim = current_->action_dim;
+  prefix.actions.assign(current_->actions.begin() + int64_t{from} * dim,
+                        current_->actions.begin() + int64_t{from + rows} * dim);
+  prefix.rows = rows;
+  prefix.soft_rows = soft;
+  return prefix;
+}
+
 bool ChunkExecutor::WantsObservation(int64_t tick) const {
   if (pending_.valid() || next_.has_value()) return false;
   if (!current_.has_value()) return true;
@@ -135,7 +197,7 @@ void ChunkExecutor::SwitchToNext(int64_t tick) {
   // Its planned rows start at the row for this tick (the ones before were for ticks gone by).
   const int entry = static_cast<int>(tick - chunk.tick0);
   chunk.execute_end = std::min(chunk.horizon, entry + chunk.execute);
-  if (options_.blend_steps > 0 && current_.has_value()) {
+  if (options_.continuation == Continuation::kBlend && current_.has_value()) {
     previous_ = std::move(current_);
     blend_start_ = tick;
   }

@@ -11,8 +11,15 @@
 //   - without (a real robot) the executor keeps following the current chunk past
 //     execute_steps, its own prediction for those ticks, and when the chunk's horizon is used
 //     up it has no target: the caller holds the last one.
-// With blend_steps > 0 the first ticks of a new chunk are a linear blend from the old chunk's
-// rows to the new one's, which takes the step out of a switch between two samples.
+// A new chunk is an independent sample and need not start where the old one is: how it takes
+// over is the continuation (--continuation):
+//   - kNone: it takes over at once;
+//   - kBlend: its first blend_steps ticks are a linear blend from the old chunk's rows to the
+//     new one's, which takes the step out of the switch but follows neither sample;
+//   - kInpaint: the request carries the rows of the current chunk that the robot executes
+//     while the new one is computed (PrefixFor, Observation::prefix_actions), and the server
+//     samples a chunk whose first rows are those rows and whose later ones continue from them
+//     (docs/api.md, "Continuing the motion"): no step at the switch, and no blend needed.
 //
 // Not thread-safe: one control loop drives it.
 #ifndef DIFFCLONE_CLIENT_CHUNK_EXECUTOR_H_
@@ -26,17 +33,34 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "absl/time/time.h"
 #include "client/policy_client.h"
 
 namespace diffclone::client {
+
+enum class Continuation { kNone, kBlend, kInpaint };
+// "none", "blend", "inpaint"; INVALID_ARGUMENT naming `flag` otherwise.
+absl::StatusOr<Continuation> ParseContinuation(absl::string_view name,
+                                               absl::string_view flag = "continuation");
+const char* ContinuationName(Continuation continuation);
+// A --continuation flag against the served model: "auto" is inpaint where the model supports
+// it (ModelInfo.supports_prefix_actions), else none; inpaint on a model that does not is an
+// INVALID_ARGUMENT naming `flag`.
+absl::StatusOr<Continuation> ResolveContinuation(absl::string_view name, bool model_supports_prefix,
+                                                 absl::string_view flag = "continuation");
 
 struct ChunkExecutorOptions {
   int execute_steps = 0;  // Rows run per chunk; 0: each chunk's own execute_steps.
   // Ticks before the current chunk's execute_steps run out at which the next call goes out.
   // -1: adapt to the measured latency (needs tick_period); 0: ask when they have run out.
   int ask_ahead_steps = 0;
-  int blend_steps = 0;  // Ticks over which a new chunk takes over from the old one.
+  Continuation continuation = Continuation::kNone;
+  int blend_steps = 4;  // kBlend: ticks over which a new chunk takes over from the old one.
+  // kInpaint: rows of the current chunk past the ones executed during the call that the
+  // request also carries, as a soft guide whose weight decays to zero (soft_overlap_steps);
+  // -1: all the chunk's remaining rows.
+  int soft_overlap_steps = -1;
   // The control period, for ask_ahead_steps = -1.
   absl::Duration tick_period = absl::ZeroDuration();
 };
@@ -81,6 +105,17 @@ class ChunkExecutor {
   // arrived; a call that fails is reported in call_status. With a wait, a failed call is an
   // error of Tick itself (there is nothing to wait for any more).
   absl::StatusOr<TickTarget> Tick(int64_t tick, absl::Duration wait = absl::ZeroDuration());
+
+  // kInpaint: what an observation taken at `tick` carries for the server to continue (the
+  // current chunk's rows from `tick` on: those still planned, which the robot executes before
+  // the new chunk can take over, then soft_rows more). Empty without kInpaint or a current
+  // chunk (the first call, after a hold).
+  struct Prefix {
+    std::vector<float> actions;  // rows x action_dim, row 0 for `tick`.
+    int rows = 0;
+    int soft_rows = 0;  // The last soft_rows of them are the soft guide.
+  };
+  Prefix PrefixFor(int64_t tick) const;
 
   bool call_in_flight() const { return pending_.valid(); }
   int ask_ahead_steps() const;  // The one in use now.

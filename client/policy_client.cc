@@ -253,6 +253,13 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
   } else {
     obs->mutable_embedding()->Add(observation.embedding.begin(), observation.embedding.end());
   }
+  if (observation.soft_overlap_steps < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.soft_overlap_steps: ", observation.soft_overlap_steps, " is negative"));
+  }
+  request.mutable_prefix_actions()->Add(observation.prefix_actions.begin(),
+                                        observation.prefix_actions.end());
+  request.set_soft_overlap_steps(static_cast<uint32_t>(observation.soft_overlap_steps));
   request.set_num_samples(1);
   request.set_scheduler(scheduler_);
   request.set_num_inference_steps(static_cast<uint32_t>(options_.num_inference_steps));

@@ -89,6 +89,13 @@ struct Observation {
   // A precomputed image embedding (the model's embedding_dim floats) instead of the image:
   // for models without an encoder (ModelInfo::has_encoder) and clients that run it themselves.
   std::span<const float> embedding{};
+  // Continuing the motion (docs/api.md): the targets the robot executes from this
+  // observation's tick on while the chunk is computed, rows of action_dim absolute targets
+  // (rad), row 0 for the observation's tick (ChunkExecutor::PrefixFor). The chunk's first rows
+  // then equal them and the later ones continue from them. The last soft_overlap_steps of the
+  // rows are only a guide, with a weight that decays to zero. Empty: an independent chunk.
+  std::span<const float> prefix_actions{};
+  int soft_overlap_steps = 0;
 };
 
 // One action chunk, checked: actions.size() == horizon * action_dim.

@@ -83,4 +83,17 @@ void Normalizer::UnnormalizeActions(const float* x, int batch, float* out) const
   }
 }
 
+void Normalizer::NormalizeActions(const float* actions, int n, float* out) const {
+  const int period = static_cast<int>(action_scale_.size());
+  for (int i = 0; i < n; ++i) {
+    const int f = i % period;
+    if (!mean_std_) {
+      out[i] = actions[i] * action_scale_[f] + action_offset_[f];
+    } else {
+      // A std of 0 (a dimension the data never moved): every sample gives the mean there.
+      out[i] = action_scale_[f] == 0 ? 0.0f : (actions[i] - action_offset_[f]) / action_scale_[f];
+    }
+  }
+}
+
 }  // namespace diffclone

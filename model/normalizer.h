@@ -19,6 +19,8 @@ class Normalizer {
   void NormalizeObservation(const float* obs, int batch, float* out) const;
   // x: [batch, horizon * action_dim] in the model's space -> actions.
   void UnnormalizeActions(const float* x, int batch, float* out) const;
+  // The inverse: the first n values of one chunk of actions -> the model's space.
+  void NormalizeActions(const float* actions, int n, float* out) const;
 
  private:
   // mean_std: obs_scale_/offset_ hold std/mean and actions are offset + scale * x.

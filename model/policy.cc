@@ -39,7 +39,81 @@ absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision 
   return false;
 }
 
+// Keeps one sample consistent with its ActionPrefix: the prefix in the model's space, and
+// the weight each of its values has (1 for the hard rows, decaying over the soft ones).
+class PrefixState {
+ public:
+  PrefixState() = default;
+  // `target`: the prefix's values normalized; `seed`: the sample's.
+  PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed)
+      : target_(std::move(target)),
+        weight_(target_.size(), 1.0f),
+        rng_(seed ^ 0xD1B54A32D192ED03ull),  // Not the sample's own stream (SampleInputs).
+        eps_(target_.size()) {
+    // Real-time chunking's soft mask: c = (s - j) / (s + 1) for soft row j of s, weight
+    // c (e^c - 1) / (e - 1): near 1 next to the hard rows, near 0 at the far end.
+    const int soft_rows = soft_values / action_dim;
+    const size_t hard = target_.size() - soft_values;
+    for (int j = 0; j < soft_rows; ++j) {
+      const double c = double(soft_rows - j) / (soft_rows + 1);
+      const float w = static_cast<float>(c * std::expm1(c) / std::expm1(1.0));
+      std::fill_n(weight_.begin() + hard + size_t(j) * action_dim, action_dim, w);
+    }
+  }
+  bool active() const { return !target_.empty(); }
+  // x's first rows at the noise level alpha_bar: the prefix noised to it, sqrt(abar) y +
+  // sqrt(1 - abar) eps, replacing them (hard rows) or blended in by their weight (soft rows).
+  // alpha_bar = 1 (after the last step) gives the prefix itself.
+  void Impose(float alpha_bar, float* x) {
+    const float a = std::sqrt(alpha_bar), b = std::sqrt(1.0f - alpha_bar);
+    if (b > 0) rng_.Fill(eps_.data(), static_cast<int64_t>(eps_.size()));
+    for (size_t i = 0; i < target_.size(); ++i) {
+      const float noised = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
+      x[i] = weight_[i] == 1.0f ? noised : weight_[i] * noised + (1.0f - weight_[i]) * x[i];
+    }
+  }
+
+ private:
+  std::vector<float> target_, weight_;
+  GaussianNoise rng_{0};
+  std::vector<float> eps_;
+};
+
 }  // namespace
+
+absl::Status Policy::CheckPrefix(const ActionPrefix& prefix) const {
+  const int dim = config_.layout.action_dim, horizon = config_.layout.horizon;
+  if (prefix.actions.empty()) {
+    if (prefix.soft_rows != 0) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("soft_overlap_steps: ", prefix.soft_rows, " without prefix_actions"));
+    }
+    return absl::OkStatus();
+  }
+  if (prefix.actions.size() % dim != 0 || prefix.actions.size() / dim > size_t(horizon)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "prefix_actions: ", prefix.actions.size(), " values are not whole rows of action_dim ", dim,
+        ", at most the horizon's ", horizon, " rows (", int64_t{horizon} * dim, " values)"));
+  }
+  if (!supports_prefix()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("prefix_actions: a ", PolicyKindName(kind()),
+                     " policy computes its chunk in one pass and cannot continue a prefix"));
+  }
+  const int rows = static_cast<int>(prefix.actions.size() / dim);
+  if (prefix.soft_rows < 0 || prefix.soft_rows > rows) {
+    return absl::InvalidArgumentError(absl::StrCat("soft_overlap_steps: ", prefix.soft_rows,
+                                                   " is not in [0, ", rows,
+                                                   "], the rows of prefix_actions"));
+  }
+  for (size_t i = 0; i < prefix.actions.size(); ++i) {
+    if (!std::isfinite(prefix.actions[i])) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("prefix_actions[", i / dim, ", ", i % dim, "] is not finite"));
+    }
+  }
+  return absl::OkStatus();
+}
 
 absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
                                                      const PolicyOptions& options) {
@@ -211,7 +285,7 @@ absl::Status Policy::EncodeInputs(const float* encoder_inputs, int count, float*
 }
 
 absl::Status Policy::Denoise(const float* observations, int batch, const DenoiseOptions& options,
-                             std::span<const SampleNoise> noise, float* actions,
+                             std::span<const SampleInputs> noise, float* actions,
                              const ParallelFor* parallel) const {
   if (parallel == nullptr) parallel = &parallel_;
   DC_RETURN_IF_ERROR(ValidateOptions(options));
@@ -228,6 +302,7 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
           absl::StrCat("observation ", i / obs, " value ", i % obs, " is not finite"));
     }
   }
+  for (const SampleInputs& inputs : noise) DC_RETURN_IF_ERROR(CheckPrefix(inputs.prefix));
   if (is_deterministic()) return RunBaseline(observations, batch, actions, parallel);
   const int n = chunk_size();
   const int steps = options.num_inference_steps;
@@ -264,6 +339,18 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
                 x.begin() + int64_t{b} * n);
     }
   }
+  // The prefixes in the model's space, and their own noise streams.
+  std::vector<PrefixState> prefixes(batch);
+  for (int b = 0; b < batch; ++b) {
+    const ActionPrefix& p = noise[b].prefix;
+    if (p.actions.empty()) continue;
+    std::vector<float> target(p.actions.size());
+    normalizer_->NormalizeActions(p.actions.data(), static_cast<int>(target.size()), target.data());
+    prefixes[b] = PrefixState(std::move(target), p.soft_rows * config_.layout.action_dim,
+                              config_.layout.action_dim, noise[b].seed);
+    // x_T too, at the first step's level.
+    prefixes[b].Impose(scheduler_->alphas_cumprod()[(*timesteps)[0]], x.data() + int64_t{b} * n);
+  }
   const int horizon = config_.layout.horizon;
   for (int i = 0; i < steps; ++i) {
     const int t = (*timesteps)[i];
@@ -282,6 +369,12 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
       float* xb = x.data() + int64_t{b} * n;
       DC_RETURN_IF_ERROR(scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n, xb,
                                           zb, options.eta, n, xb));
+      if (prefixes[b].active()) {
+        // x is now at the previous timestep's level; after the last step, at none.
+        const int prev = scheduler_->PrevTimestep(t, steps);
+        prefixes[b].Impose(i + 1 < steps && prev >= 0 ? scheduler_->alphas_cumprod()[prev] : 1.0f,
+                           xb);
+      }
     }
   }
   normalizer_->UnnormalizeActions(x.data(), batch, actions);

@@ -53,13 +53,31 @@ struct Sampling {
   uint64_t seed = 0;  // Sample i uses seed + i.
 };
 
-// One sample's randomness: a seed, or injected draws (the parity tests, reproducible clients).
-struct SampleNoise {
+// Rows a sample must begin with: real-time chunking the diffusion way, by inpainting
+// (docs/api.md, "Continuing the motion"). A robot executes `rows` more targets of its current
+// chunk while the next one is computed; given them, the denoising loop keeps the sample
+// consistent with them at every step (RePaint, Diffuser): after each scheduler step the first
+// rows - soft_rows rows of x are replaced by the prefix, normalized and noised to that step's
+// level (sqrt(abar) * y + sqrt(1 - abar) * eps), and the soft rows after them are blended
+// toward it with a weight that decays to zero (real-time chunking's soft mask). The final
+// chunk's hard rows equal the prefix (to float rounding); the rows after continue from it.
+struct ActionPrefix {
+  std::span<const float> actions;  // rows * action_dim absolute targets (robot units), row 0
+                                   // the chunk's first; empty: no prefix.
+  int soft_rows = 0;               // The last soft_rows rows only guide.
+};
+
+// One sample's inputs besides the observation: its randomness (a seed, or injected draws: the
+// parity tests, reproducible clients) and the prefix it continues.
+struct SampleInputs {
   uint64_t seed = 0;
   std::span<const float> initial_noise;  // Empty, or horizon * action_dim values: x_T.
   // Empty, or num_inference_steps * horizon * action_dim: the z of each step, in order (the
   // ones at steps that add no noise are ignored).
   std::span<const float> step_noise;
+  // Diffusion policies only. Its noise comes from a stream of its own (seeded from `seed`), so
+  // the sample's other draws are the same with and without it.
+  ActionPrefix prefix;
 };
 
 enum class EncoderPrecision {
@@ -119,6 +137,13 @@ class Policy {
   // the model in errors.
   absl::StatusOr<Sampling> ResolveSampling(const SamplingRequest& request, absl::string_view model,
                                            absl::FunctionRef<uint64_t()> draw_seed) const;
+  // Whether samples can begin with an ActionPrefix: the diffusion policies.
+  bool supports_prefix() const { return !is_deterministic(); }
+  // An ActionPrefix fits the model: whole rows, at most the horizon, finite, soft_rows in
+  // range, and a model that supports it. Errors (INVALID_ARGUMENT) name prefix_actions or
+  // soft_overlap_steps. The server checks each request with it, so that Denoise, which checks
+  // again, never fails a batch for one request's prefix.
+  absl::Status CheckPrefix(const ActionPrefix& prefix) const;
   // Steps in [1, num_train_timesteps], eta in [0, 1]; errors name the field. Always OK for
   // the deterministic kinds, which ignore the options.
   absl::Status ValidateOptions(const DenoiseOptions& options) const;
@@ -142,11 +167,13 @@ class Policy {
   // [batch, observation_size()] (per observation step: joints, then embedding) ->
   // actions [batch, chunk_size()] in the robot's units. `noise` has one entry per sample.
   // `parallel` splits the maths; null means the Policy's own pool (PolicyOptions).
-  // For bc_mlp and vinn the head runs instead (the "denoise" phase of a baseline): `options`
+  // A sample with a prefix (SampleInputs::prefix) begins with it; prefixes are checked here
+  // (INVALID_ARGUMENT naming prefix_actions or soft_overlap_steps). For bc_mlp and vinn the
+  // head runs instead (the "denoise" phase of a baseline): `options`
   // and `noise` are not used (noise may be empty or have one entry per sample), and a row
   // equal to the one before it is computed once (a request's samples arrive as such rows).
   absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
-                       std::span<const SampleNoise> noise, float* actions,
+                       std::span<const SampleInputs> noise, float* actions,
                        const ParallelFor* parallel = nullptr) const;
   // The Policy's pool as a ParallelFor (num_threads 1 and no pool when PolicyOptions said 1).
   const ParallelFor* parallel() const { return &parallel_; }

@@ -138,7 +138,7 @@ absl::Status ModelBatcher::Warmup() {
     std::vector<float> observations(size_t(batch) * obs_size);
     for (size_t i = 0; i < observations.size(); ++i) observations[i] = 1e-3f * float(i / obs_size);
     std::vector<float> actions(size_t(batch) * policy_->chunk_size());
-    std::vector<SampleNoise> noise(batch);
+    std::vector<SampleInputs> noise(batch);
     if (absl::Status s =
             policy_->Denoise(observations.data(), batch, options, noise, actions.data());
         !s.ok()) {
@@ -341,11 +341,12 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
   const int obs_size = policy_->observation_size();
   const int chunk = policy_->chunk_size();
   std::vector<float> observations(size_t(batch) * obs_size);
-  std::vector<SampleNoise> noise(batch);
+  std::vector<SampleInputs> noise(batch);
   for (int i = 0; i < batch; ++i) {
     const InferenceRequest& r = *rows[i].request;
     std::copy(r.observation.begin(), r.observation.end(), observations.begin() + i * obs_size);
     noise[i].seed = r.seed + uint64_t(rows[i].sample);
+    noise[i].prefix = {r.prefix_actions, r.prefix_soft_rows};
     if (!r.initial_noise.empty()) {
       noise[i].initial_noise =
           std::span<const float>(r.initial_noise).subspan(size_t(rows[i].sample) * chunk, chunk);

@@ -49,6 +49,9 @@ struct InferenceRequest {
   int num_samples = 1;
   uint64_t seed = 0;                 // Sample i uses seed + i.
   std::vector<float> initial_noise;  // Empty, or num_samples * chunk_size values.
+  // Rows every sample begins with (ActionPrefix), checked against the model; empty: none.
+  std::vector<float> prefix_actions;
+  int prefix_soft_rows = 0;
 
   Clock::time_point arrival = Clock::now();
   Clock::time_point deadline = Clock::time_point::max();

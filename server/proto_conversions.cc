@@ -189,6 +189,15 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
     DC_RETURN_IF_ERROR(CheckFinite("initial_noise", request.initial_noise()));
     out->initial_noise.assign(request.initial_noise().begin(), request.initial_noise().end());
   }
+  if (request.prefix_actions_size() > 0 || request.soft_overlap_steps() > 0) {
+    if (request.soft_overlap_steps() > uint32_t(layout.horizon)) {
+      return Invalid("soft_overlap_steps: ", request.soft_overlap_steps(),
+                     " is over the horizon of ", layout.horizon);
+    }
+    out->prefix_actions.assign(request.prefix_actions().begin(), request.prefix_actions().end());
+    out->prefix_soft_rows = static_cast<int>(request.soft_overlap_steps());
+    DC_RETURN_IF_ERROR(policy.CheckPrefix({out->prefix_actions, out->prefix_soft_rows}));
+  }
   return out;
 }
 
@@ -251,6 +260,7 @@ diffclone::v1::ModelInfo ModelInfoProto(const ServedModel& m) {
   info.set_unet_parameters(m.unet_parameters);
   info.set_max_batch_size(m.max_batch_size);
   info.set_encoder_precision(policy.encoder_precision());
+  info.set_supports_prefix_actions(policy.supports_prefix());
   return info;
 }
 

@@ -20,6 +20,15 @@ add_library(diffclone_sim_bridge STATIC sim_robot_bridge.cc)
 target_link_libraries(diffclone_sim_bridge PUBLIC diffclone_sim_core diffclone_proto
                       PRIVATE diffclone_camera diffclone_common absl::str_format)
 
+# The fleet harness: N simulated robots in real time, each driven as diffclone_robot drives one
+# (client/'s ChunkExecutor and client/robot/'s SafetyFilter).
+add_library(diffclone_sim_fleet STATIC fleet.cc motion_stats.cc)
+target_link_libraries(diffclone_sim_fleet PUBLIC diffclone_sim_tools diffclone_robot_core
+                      nlohmann_json::nlohmann_json
+                      PRIVATE diffclone_robot_safety_flags diffclone_common absl::str_format
+                      Threads::Threads)
+
 add_executable(diffclone_sim diffclone_sim.cc)
-target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools diffclone_sim_bridge diffclone_common
+target_link_libraries(diffclone_sim PRIVATE diffclone_sim_tools diffclone_sim_bridge
+                      diffclone_sim_fleet diffclone_robot_safety_flags diffclone_common
                       absl::flags absl::flags_parse absl::flags_usage absl::time)

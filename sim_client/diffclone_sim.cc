@@ -3,6 +3,7 @@
 //   diffclone_sim eval --expert --episodes 25 --seed 0         the expert's table, no server
 //   diffclone_sim eval --server HOST:PORT --episodes 25 ...   closed loop through the server
 //   diffclone_sim bridge --listen 0.0.0.0:50061 --episodes 3   the Panda as a RobotBridge
+//   diffclone_sim fleet --server HOST:PORT --robots N ...     N Pandas in real time, one server
 #include <signal.h>
 
 #include <atomic>
@@ -24,17 +25,22 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/time.h"
 #include "client/policy_client.h"
+#include "client/robot/safety_flags.h"
 #include "common/status_macros.h"
 #include "sim_client/demo_recorder.h"
 #include "sim_client/eval_report.h"
+#include "sim_client/fleet.h"
 #include "sim_client/pour_expert.h"
 #include "sim_client/renderer.h"
 #include "sim_client/rollout_video.h"
 #include "sim_client/server_driver.h"
 #include "sim_client/sim_robot_bridge.h"
 
-ABSL_FLAG(int, episodes, 25, "Rollouts to run (record: trajectories to write).");
-ABSL_FLAG(uint64_t, seed, 0, "Seed of the first rollout; rollout i uses seed + i.");
+ABSL_FLAG(int, episodes, 25,
+          "Rollouts to run (record: trajectories to write; fleet: episodes per robot).");
+ABSL_FLAG(uint64_t, seed, 0,
+          "Seed of the first rollout; rollout i uses seed + i (fleet: robot r's episode e uses "
+          "seed + r * episodes + e).");
 ABSL_FLAG(std::string, scene, "", "MJCF scene (default: sim_client/assets/pour.xml).");
 ABSL_FLAG(int, horizon, 2000, "Control steps per episode at most (the task's is 2000, 20 s).");
 ABSL_FLAG(int, width, 320, "Camera image width (pixels).");
@@ -47,26 +53,47 @@ ABSL_FLAG(int, frame_every, 1, "record: control steps between camera frames.");
 ABSL_FLAG(int, jpeg_quality, 90, "record: JPEG quality of the frames (1-100).");
 // eval
 ABSL_FLAG(bool, expert, false, "eval: drive with the scripted expert instead of a server.");
-ABSL_FLAG(std::string, server, "", "eval: the policy server, HOST:PORT.");
+ABSL_FLAG(std::string, server, "", "eval, fleet: the policy server, HOST:PORT.");
 ABSL_FLAG(std::string, token_file, "",
-          "eval: a file holding the bearer token for a server run with --auth_tokens (the "
+          "eval, fleet: a file holding the bearer token for a server run with --auth_tokens (the "
           "token alone, or a NAME TOKEN line of the server's file).");
-ABSL_FLAG(std::string, model, "", "eval: the server's model (default: its default model).");
-ABSL_FLAG(std::string, scheduler, "", "eval: ddpm or ddim (default: the model's).");
-ABSL_FLAG(int, steps, 0, "eval: denoising steps (default: the model's).");
+ABSL_FLAG(std::string, model, "", "eval, fleet: the server's model (default: its default model).");
+ABSL_FLAG(std::string, scheduler, "", "eval, fleet: ddpm or ddim (default: the model's).");
+ABSL_FLAG(int, steps, 0, "eval, fleet: denoising steps (default: the model's).");
 ABSL_FLAG(int, execute_steps, 0,
-          "eval: rows of each chunk executed before asking again (default: the model's).");
+          "eval, fleet: rows of each chunk executed before asking again (default: the "
+          "model's).");
 ABSL_FLAG(int, ask_early_steps, 0,
           "eval: ask for the next chunk this many steps before the current one runs out; the "
           "arm keeps moving meanwhile (0: ask when it has run out, time stands still).");
 ABSL_FLAG(uint64_t, policy_seed, 0,
-          "eval: seed of the server's sampling noise; call i of the run uses policy_seed + i.");
-ABSL_FLAG(absl::Duration, timeout, absl::Seconds(30), "eval: deadline of each Act call.");
+          "eval, fleet: seed of the server's sampling noise; call i of the run uses "
+          "policy_seed + i (fleet: robot r's call i, policy_seed + r * 1000000 + i).");
+ABSL_FLAG(absl::Duration, timeout, absl::Seconds(30), "eval, fleet: deadline of each Act call.");
 ABSL_FLAG(absl::Duration, wait_for_server, absl::Seconds(120),
-          "eval: how long to wait for the server to report SERVING.");
-ABSL_FLAG(std::string, json, "", "eval: write the results as JSON to this file.");
+          "eval, fleet: how long to wait for the server to report SERVING.");
+ABSL_FLAG(std::string, json, "", "eval, fleet: write the results as JSON to this file.");
 ABSL_FLAG(std::string, video, "", "eval: write rollout 0 as an MP4 video to this file.");
-ABSL_FLAG(int, blend_steps, 0, "eval: steps over which a new chunk takes over from the old one.");
+ABSL_FLAG(std::string, continuation, "auto",
+          "eval, fleet: how a new chunk takes over: inpaint (the request carries the rows executed "
+          "while it is computed, with --ask_early_steps), blend (over --blend_steps), none, or "
+          "auto: inpaint where the model supports it, else none.");
+ABSL_FLAG(int, blend_steps, 4, "eval, fleet: --continuation blend: steps of the blend.");
+ABSL_FLAG(
+    int, soft_overlap_steps, -1,
+    "eval, fleet: --continuation inpaint: rows of the current chunk past those executed during "
+    "the call sent as a soft guide; -1: all it has left, which measured smoothest "
+    "(docs/results.md).");
+// fleet, with eval's policy flags above and the safety filter's (client/robot/safety_flags.h:
+// --motion_limits, --max_joint_speed, --max_joint_velocity, --max_joint_acceleration,
+// --max_joint_jerk, --position_margin)
+ABSL_FLAG(int, robots, 2, "fleet: simulated Pandas, each on its own thread and Control stream.");
+ABSL_FLAG(bool, lockstep, false,
+          "fleet: simulated time stands still during calls (eval's semantics: reproducible, the "
+          "zero-latency reference); default: real time, 100 Hz on the wall clock.");
+ABSL_FLAG(double, extra_latency_ms, 0,
+          "fleet: every chunk reaches the robot this many ms after the server's answer (a "
+          "slower server or network).");
 // bridge
 ABSL_FLAG(std::string, listen, "0.0.0.0:50061", "bridge: the RobotBridge's address, HOST:PORT.");
 ABSL_FLAG(bool, realtime, false,
@@ -180,11 +207,17 @@ int Eval(sim::PourEnv& env) {
     }
     auto info = policy->GetModelInfo();
     if (!info.ok()) return Fail(std::string(info.status().message()));
+    absl::StatusOr<client::Continuation> continuation = client::ResolveContinuation(
+        absl::GetFlag(FLAGS_continuation), info->supports_prefix_actions(), "--continuation");
+    if (!continuation.ok()) return Fail(std::string(continuation.status().message()));
     auto server_driver =
         sim::ServerDriver::Create(policy.get(), renderer.get(),
                                   {.execute_steps = absl::GetFlag(FLAGS_execute_steps),
                                    .ask_early_steps = absl::GetFlag(FLAGS_ask_early_steps),
-                                   .blend_steps = absl::GetFlag(FLAGS_blend_steps)});
+                                   .continuation = *continuation,
+                                   .blend_steps = absl::GetFlag(FLAGS_blend_steps),
+                                   .soft_overlap_steps = absl::GetFlag(FLAGS_soft_overlap_steps),
+                                   .camera = "newerview"});
     if (!server_driver.ok()) return Fail(std::string(server_driver.status().message()));
     label = absl::StrCat(info->name(), " via ", server);
     extra = {{"policy", "server"},
@@ -195,7 +228,9 @@ int Eval(sim::PourEnv& env) {
              {"num_inference_steps", absl::GetFlag(FLAGS_steps)},
              {"execute_steps", (*server_driver)->execute_steps()},
              {"ask_early_steps", absl::GetFlag(FLAGS_ask_early_steps)},
+             {"continuation", client::ContinuationName(*continuation)},
              {"blend_steps", absl::GetFlag(FLAGS_blend_steps)},
+             {"soft_overlap_steps", absl::GetFlag(FLAGS_soft_overlap_steps)},
              {"policy_seed", absl::GetFlag(FLAGS_policy_seed)}};
     driver = *std::move(server_driver);
   }
@@ -308,6 +343,62 @@ int Bridge() {
   return 0;
 }
 
+int Fleet() {
+  const std::string server = absl::GetFlag(FLAGS_server);
+  if (server.empty()) return Fail("fleet: --server HOST:PORT is required");
+  absl::StatusOr<sim::RenderBackend> backend = ParseBackend(absl::GetFlag(FLAGS_backend));
+  if (!backend.ok()) return Fail(std::string(backend.status().message()));
+  absl::StatusOr<diffclone::robot::SafetyOptions> safety =
+      diffclone::robot::SafetyOptionsFromFlags();
+  if (!safety.ok()) return Fail(std::string(safety.status().message()));
+  sim::FleetOptions options;
+  options.policy = {.target = server,
+                    .model = absl::GetFlag(FLAGS_model),
+                    .scheduler = absl::GetFlag(FLAGS_scheduler),
+                    .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                    .timeout = absl::GetFlag(FLAGS_timeout)};
+  options.policy.token_file = absl::GetFlag(FLAGS_token_file);
+  options.policy_seed = absl::GetFlag(FLAGS_policy_seed);
+  options.wait_for_server = absl::GetFlag(FLAGS_wait_for_server);
+  options.robots = absl::GetFlag(FLAGS_robots);
+  options.episodes = absl::GetFlag(FLAGS_episodes);
+  options.seed = absl::GetFlag(FLAGS_seed);
+  options.env = {.scene = absl::GetFlag(FLAGS_scene), .horizon = absl::GetFlag(FLAGS_horizon)};
+  options.width = absl::GetFlag(FLAGS_width);
+  options.height = absl::GetFlag(FLAGS_height);
+  options.backend = *backend;
+  options.lockstep = absl::GetFlag(FLAGS_lockstep);
+  options.execute_steps = absl::GetFlag(FLAGS_execute_steps);
+  // "auto" leaves it to the model (RunFleet resolves it against ModelInfo).
+  if (const std::string name = absl::GetFlag(FLAGS_continuation); name != "auto") {
+    absl::StatusOr<client::Continuation> continuation =
+        client::ParseContinuation(name, "--continuation");
+    if (!continuation.ok()) return Fail(std::string(continuation.status().message()));
+    options.continuation = *continuation;
+  }
+  options.blend_steps = absl::GetFlag(FLAGS_blend_steps);
+  options.soft_overlap_steps = absl::GetFlag(FLAGS_soft_overlap_steps);
+  options.safety = *std::move(safety);
+  options.extra_latency_ms = absl::GetFlag(FLAGS_extra_latency_ms);
+
+  absl::StatusOr<sim::FleetReport> report = sim::RunFleet(options);
+  if (!report.ok()) return Fail(absl::StrCat("fleet: ", report.status().message()));
+  for (const sim::RobotReport& r : report->robots) {
+    for (const sim::EpisodeResult& e : r.episodes) {
+      std::printf("robot %d seed %llu: reward %.1f, %d steps, %zu chunks\n", r.robot,
+                  static_cast<unsigned long long>(e.seed), e.final_reward, e.length,
+                  e.latencies_ms.size());
+    }
+  }
+  std::printf("\n%s", sim::FormatFleetReport(*report).c_str());
+  if (const std::string path = absl::GetFlag(FLAGS_json); !path.empty()) {
+    std::ofstream out(path);
+    out << sim::FleetReportJson(*report).dump(2) << "\n";
+    if (!out) return Fail(absl::StrCat(path, ": cannot write the JSON results"));
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -317,17 +408,25 @@ int main(int argc, char** argv) {
       "  diffclone_sim eval (--expert | --server HOST:PORT) [--episodes 25] [--seed 0]\n"
       "      [--execute_steps 8] [--ask_early_steps 0] [--json OUT] [--video OUT.mp4]\n"
       "  diffclone_sim bridge [--listen 0.0.0.0:50061] [--episodes 3] [--seed 0] [--realtime]\n"
-      "      the simulated Panda as a RobotBridge for diffclone_robot; exits after --episodes");
+      "      the simulated Panda as a RobotBridge for diffclone_robot; exits after --episodes\n"
+      "  diffclone_sim fleet --server HOST:PORT [--robots 2] [--episodes 25] [--seed 0]\n"
+      "      [--lockstep] [--continuation auto|none|blend|inpaint] [--motion_limits "
+      "velocity|franka]\n"
+      "      [--extra_latency_ms 0] [--json OUT]\n"
+      "      N Pandas in one process, each driven as diffclone_robot drives one, 100 Hz on the\n"
+      "      wall clock: rewards, late and held ticks, the safety filter, the commanded motion\n"
+      "      against the Franka limits (docs/simulation.md, \"The fleet harness\")");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    return Fail("give one command, record, eval or bridge (see --help)");
+    return Fail("give one command, record, eval, bridge or fleet (see --help)");
   }
   const std::string command = args[1];
-  if (command != "record" && command != "eval" && command != "bridge") {
-    return Fail(absl::StrCat("unknown command '", command, "': record, eval or bridge"));
+  if (command != "record" && command != "eval" && command != "bridge" && command != "fleet") {
+    return Fail(absl::StrCat("unknown command '", command, "': record, eval, bridge or fleet"));
   }
   if (absl::GetFlag(FLAGS_episodes) < 1) return Fail("--episodes must be >= 1");
   if (command == "bridge") return Bridge();
+  if (command == "fleet") return Fleet();
   auto env = sim::PourEnv::Create(
       {.scene = absl::GetFlag(FLAGS_scene), .horizon = absl::GetFlag(FLAGS_horizon)});
   if (!env.ok()) return Fail(std::string(env.status().message()));

@@ -6,17 +6,13 @@
 #include "absl/strings/str_format.h"
 
 namespace diffclone::sim {
-namespace {
 
-// The nearest-rank percentile: a value that was measured, not an interpolation.
 double Percentile(std::vector<double> values, double p) {
   if (values.empty()) return 0;
   std::sort(values.begin(), values.end());
   const size_t rank = static_cast<size_t>(std::ceil(p / 100 * values.size()));
   return values[std::clamp<size_t>(rank, 1, values.size()) - 1];
 }
-
-}  // namespace
 
 EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
   EvalSummary s;

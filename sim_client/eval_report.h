@@ -27,6 +27,10 @@ struct EvalSummary {
 
 EvalSummary Summarize(const std::vector<EpisodeResult>& results);
 
+// The nearest-rank percentile `p` (0-100) of `values`: a value that was measured, not an
+// interpolation; 0 for none.
+double Percentile(std::vector<double> values, double p);
+
 // A Markdown table with one row, labelled `policy`.
 std::string FormatTable(const std::string& policy, const EvalSummary& summary);
 

@@ -31,10 +31,13 @@ absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
         "ask_early_steps ", options.ask_early_steps, " must be below execute_steps (",
         execute_steps, ") and leave execute_steps rows of the horizon (", horizon, ") after it"));
   }
-  DC_ASSIGN_OR_RETURN(client::ChunkExecutor executor,
-                      client::ChunkExecutor::Create({.execute_steps = execute_steps,
-                                                     .ask_ahead_steps = options.ask_early_steps,
-                                                     .blend_steps = options.blend_steps}));
+  DC_ASSIGN_OR_RETURN(
+      client::ChunkExecutor executor,
+      client::ChunkExecutor::Create({.execute_steps = execute_steps,
+                                     .ask_ahead_steps = options.ask_early_steps,
+                                     .continuation = options.continuation,
+                                     .blend_steps = options.blend_steps,
+                                     .soft_overlap_steps = options.soft_overlap_steps}));
   auto driver = std::unique_ptr<ServerDriver>(new ServerDriver(std::move(executor)));
   driver->client_ = client;
   driver->renderer_ = renderer;
@@ -56,6 +59,9 @@ absl::Status ServerDriver::Ask(PourEnv& env) {
   client::Observation request;
   request.joint_positions = observation.joint_positions;
   request.image = client::RgbImageView{frame.width, frame.height, frame.rgb};
+  const client::ChunkExecutor::Prefix prefix = executor_.PrefixFor(env.steps());
+  request.prefix_actions = prefix.actions;
+  request.soft_overlap_steps = prefix.soft_rows;
   executor_.Submit(env.steps(), client_->ActAsync(request));  // Copies the image.
   return absl::OkStatus();
 }

@@ -21,7 +21,11 @@ namespace diffclone::sim {
 struct ServerDriverOptions {
   int execute_steps = 0;    // Rows executed per chunk; 0: the model's own (ModelInfo).
   int ask_early_steps = 0;  // 0: ask when the chunk is used up.
-  int blend_steps = 0;      // Ticks over which a new chunk takes over (ChunkExecutor).
+  // How a new chunk takes over (ChunkExecutor): kInpaint sends the rows executed while the
+  // call is out (with ask_early_steps > 0) and the soft_overlap_steps after them.
+  client::Continuation continuation = client::Continuation::kNone;
+  int blend_steps = 4;  // kBlend.
+  int soft_overlap_steps = -1;
   std::string camera = "newerview";
 };
 

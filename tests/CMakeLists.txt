@@ -38,6 +38,7 @@ set(DIFFCLONE_TEST_LIBS_preprocess_test JPEG::JPEG)
 set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
 set(DIFFCLONE_TEST_LIBS_pour_env_test diffclone_sim_core)
 set(DIFFCLONE_TEST_LIBS_sim_eval_test diffclone_sim_tools diffclone_test_harness)
+set(DIFFCLONE_TEST_LIBS_fleet_test diffclone_sim_fleet diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_server_test diffclone_loadgen_core PkgConfig::HTTPLIB diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_baselines_server_test diffclone_test_harness)
 set(DIFFCLONE_TEST_LIBS_policy_client_test diffclone_client_lib diffclone_test_harness)
@@ -56,7 +57,7 @@ set(DIFFCLONE_TEST_LIBS_robot_test diffclone_robot_core diffclone_sim_bridge dif
 # the label `full`, read fixtures_full where listed here, and are left out of sanitizer builds;
 # every other case reads fixtures_tiny where listed. A case that reads none starts at once.
 set(DIFFCLONE_TESTS_READING_TINY auth_test baselines_server_test baselines_test discovery_test
-    hostile_input_test
+    fleet_test hostile_input_test
     policy_client_test policy_test preprocess_test resnet_test robot_test scheduler_test
     server_test sim_eval_test tls_test unet_test weights_file_test)
 set(DIFFCLONE_TESTS_READING_FULL policy_test resnet_test unet_test)
@@ -106,6 +107,7 @@ add_dependencies(server_test diffclone_infer diffclone_server)
 add_dependencies(auth_test diffclone_server)
 add_dependencies(tls_test diffclone_loadgen)
 add_dependencies(sim_eval_test diffclone_sim)
+add_dependencies(fleet_test diffclone_sim)
 add_dependencies(robot_test diffclone_robot diffclone_sim)
 
 # The training pipeline end to end, small: record, train, export, serve, evaluate.
@@ -154,3 +156,4 @@ if(CMAKE_BUILD_TYPE STREQUAL "Release" AND NOT DIFFCLONE_SANITIZE)
                    ${PROJECT_SOURCE_DIR} ${CMAKE_BINARY_DIR})
   set_tests_properties(image_test PROPERTIES LABELS "deploy" TIMEOUT 600)
 endif()
+

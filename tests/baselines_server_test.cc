@@ -119,6 +119,7 @@ TEST_F(BaselineServerTest, ModelInfoReportsEachKind) {
   EXPECT_EQ(diffusion.default_scheduler(), v1::SCHEDULER_DDPM);
   EXPECT_EQ(diffusion.num_train_timesteps(), 100u);
   EXPECT_GT(diffusion.unet_parameters(), 0u);
+  EXPECT_TRUE(diffusion.supports_prefix_actions());
 
   const v1::ModelInfo bc = Info("pour_bc");
   EXPECT_EQ(bc.policy_kind(), "bc_mlp");
@@ -230,6 +231,15 @@ TEST_F(BaselineServerTest, SamplingFieldsAreIgnoredAndNoiseIsRefused) {
               std::string::npos)
         << refused.status.error_message();
     EXPECT_NE(refused.status.error_message().find("deterministic"), std::string::npos);
+
+    // Nor can it continue a prefix (ModelInfo says so).
+    EXPECT_FALSE(Info(model).supports_prefix_actions());
+    ActRequest prefixed = EmbeddingRequest(model, 1);
+    for (int i = 0; i < 3 * 7; ++i) prefixed.add_prefix_actions(0.1f);
+    ActResult no_prefix = CallAct(*stub_, prefixed);
+    EXPECT_EQ(no_prefix.status.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+    EXPECT_NE(no_prefix.status.error_message().find("prefix_actions: a "), std::string::npos)
+        << no_prefix.status.error_message();
 
     // The observation is still checked as for any model.
     ActRequest short_joints = EmbeddingRequest(model, 0);

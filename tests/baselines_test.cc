@@ -191,7 +191,7 @@ TEST(BaselinePolicy, SamplingOptionsAndNoiseAreIgnored) {
   const std::vector<float> base = RunPolicy(policy, obs.f32);
   EXPECT_TRUE(policy.ValidateOptions({SchedulerKind::kDdim, 100000, 7.0}).ok());
   EXPECT_EQ(RunPolicy(policy, obs.f32, {SchedulerKind::kDdim, 100000, 7.0}), base);
-  std::vector<SampleNoise> noise(3);
+  std::vector<SampleInputs> noise(3);
   noise[0].seed = 99;
   std::vector<float> actions(base.size());
   ASSERT_TRUE(policy.Denoise(obs.f32.data(), 3, {}, noise, actions.data()).ok());

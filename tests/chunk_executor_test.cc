@@ -149,7 +149,10 @@ TEST(ChunkExecutor, ReportsAFailedCallAndAsksAgain) {
 }
 
 TEST(ChunkExecutor, BlendsLinearlyFromTheOldChunkToTheNew) {
-  ChunkExecutor e = Make({.execute_steps = 8, .ask_ahead_steps = 0, .blend_steps = 3});
+  ChunkExecutor e = Make({.execute_steps = 8,
+                          .ask_ahead_steps = 0,
+                          .continuation = Continuation::kBlend,
+                          .blend_steps = 3});
   Call c0, c1;
   e.Submit(0, c0.Future());
   c0.promise.set_value(MakeChunk(0));
@@ -189,8 +192,63 @@ TEST(ChunkExecutor, RefusesOptionsThatMakeNoSense) {
               HasSubstr("ask_ahead_steps"));
   EXPECT_THAT(ChunkExecutor::Create({.ask_ahead_steps = -1}).status().message(),
               HasSubstr("tick_period"));
-  EXPECT_THAT(ChunkExecutor::Create({.blend_steps = -1}).status().message(),
+  EXPECT_THAT(ChunkExecutor::Create({.continuation = Continuation::kBlend, .blend_steps = 0})
+                  .status()
+                  .message(),
               HasSubstr("blend_steps"));
+  EXPECT_THAT(ChunkExecutor::Create({.soft_overlap_steps = -2}).status().message(),
+              HasSubstr("soft_overlap_steps"));
+}
+
+// Inpainting: the request carries the current chunk's rows that run while the call is out
+// (the planned rows left at the tick of the observation), then the soft guide.
+TEST(ChunkExecutor, PrefixIsTheCurrentChunksRowsThatRunDuringTheCall) {
+  ChunkExecutor e = Make({.execute_steps = 8,
+                          .ask_ahead_steps = 3,
+                          .continuation = Continuation::kInpaint,
+                          .soft_overlap_steps = 2});
+  EXPECT_EQ(e.PrefixFor(0).rows, 0);  // No chunk yet: nothing to continue.
+  Call c0;
+  e.Submit(0, c0.Future());
+  c0.promise.set_value(MakeChunk(100));
+  for (int tick = 0; tick < 5; ++tick) (void)e.Tick(tick);
+  ASSERT_TRUE(e.WantsObservation(5));
+  const ChunkExecutor::Prefix p = e.PrefixFor(5);
+  // Rows 5, 6, 7 run before the switch at tick 8; rows 8 and 9 guide.
+  EXPECT_EQ(p.rows, 5);
+  EXPECT_EQ(p.soft_rows, 2);
+  ASSERT_EQ(p.actions.size(), size_t{5 * kDim});
+  for (int r = 0; r < 5; ++r) {
+    EXPECT_EQ(p.actions[r * kDim], 105 + r);
+    EXPECT_EQ(p.actions[r * kDim + 1], -(105 + r));
+  }
+  // All the chunk has left (-1), and none without inpainting.
+  ChunkExecutor all = Make({.execute_steps = 8,
+                            .ask_ahead_steps = 3,
+                            .continuation = Continuation::kInpaint,
+                            .soft_overlap_steps = -1});
+  Call c1;
+  all.Submit(0, c1.Future());
+  c1.promise.set_value(MakeChunk(0));
+  (void)all.Tick(0);
+  EXPECT_EQ(all.PrefixFor(5).rows, kHorizon - 5);
+  EXPECT_EQ(all.PrefixFor(5).soft_rows, kHorizon - 8);
+  ChunkExecutor none = Make({.execute_steps = 8, .ask_ahead_steps = 3});
+  Call c2;
+  none.Submit(0, c2.Future());
+  c2.promise.set_value(MakeChunk(0));
+  (void)none.Tick(0);
+  EXPECT_EQ(none.PrefixFor(5).rows, 0);
+}
+
+TEST(ChunkExecutor, ContinuationFlagsResolveAgainstTheModel) {
+  EXPECT_EQ(*ResolveContinuation("auto", true), Continuation::kInpaint);
+  EXPECT_EQ(*ResolveContinuation("auto", false), Continuation::kNone);
+  EXPECT_EQ(*ResolveContinuation("blend", false), Continuation::kBlend);
+  EXPECT_THAT(ResolveContinuation("inpaint", false, "--continuation").status().message(),
+              HasSubstr("--continuation: inpaint"));
+  EXPECT_THAT(ResolveContinuation("smooth", true, "--continuation").status().message(),
+              HasSubstr("'smooth' is not auto, none, blend or inpaint"));
 }
 
 }  // namespace

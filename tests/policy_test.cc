@@ -47,7 +47,7 @@ void ExpectSamplerParity(const std::string& size, const std::string& file, doubl
                                  0.0};
     const NpyArray& x_t = ddim ? ref.ddim_noise : ref.ddpm_noise;
     const NpyArray& expected = ddim ? ref.ddim_actions : ref.ddpm_actions;
-    std::vector<SampleNoise> noise(batch);
+    std::vector<SampleInputs> noise(batch);
     std::vector<std::vector<float>> rows(batch);
     for (int b = 0; b < batch; ++b) {
       noise[b].initial_noise = std::span<const float>(x_t.f32).subspan(b * n, n);
@@ -100,7 +100,7 @@ TEST(PolicyParity, NarrowSpatialSoftmaxModelEndToEnd) {
   const NpyArray expected = testing::LoadNpy(dir + "/ref/spatial_ddim_actions.npy");
   ASSERT_EQ(obs.shape, (Shape{2, policy.observation_size()}));
   const int n = policy.chunk_size();
-  std::vector<SampleNoise> noise(2);
+  std::vector<SampleInputs> noise(2);
   for (int b = 0; b < 2; ++b)
     noise[b].initial_noise = std::span<const float>(x_t.f32).subspan(b * n, n);
   const DenoiseOptions ddim{SchedulerKind::kDdim, 10, 0.0};
@@ -174,7 +174,7 @@ TEST(Policy, SeedsAreDeterministicAndDistinct) {
   const int n = (*policy)->chunk_size();
   auto run = [&](uint64_t seed, SchedulerKind kind) {
     std::vector<float> a(n);
-    SampleNoise noise{seed, {}, {}};
+    SampleInputs noise{seed, {}, {}, {}};
     EXPECT_TRUE((*policy)->Denoise(obs.f32.data(), 1, {kind, 10, 0.0}, {&noise, 1}, a.data()).ok());
     return a;
   };
@@ -185,7 +185,7 @@ TEST(Policy, SeedsAreDeterministicAndDistinct) {
   // A batch gives each sample what it would get alone.
   std::vector<float> two_obs(obs.f32.begin(), obs.f32.begin() + 2 * (*policy)->observation_size());
   std::vector<float> batched(2 * n);
-  SampleNoise noise[2] = {{5, {}, {}}, {6, {}, {}}};
+  SampleInputs noise[2] = {{5, {}, {}, {}}, {6, {}, {}, {}}};
   ASSERT_TRUE(
       (*policy)
           ->Denoise(two_obs.data(), 2, {SchedulerKind::kDdpm, 10, 0.0}, noise, batched.data())
@@ -199,12 +199,105 @@ TEST(Policy, SeedsAreDeterministicAndDistinct) {
   EXPECT_LE(testing::MaxRelativeError(std::span<const float>(batched).subspan(n), alone), 1e-5);
 }
 
+// Inpainting (ActionPrefix): the chunk begins with the prefix, for DDPM and DDIM, alone and in
+// a batch with a sample without one, deterministically for a seed.
+TEST(Policy, SamplesBeginWithTheirPrefix) {
+  absl::StatusOr<std::unique_ptr<Policy>> policy =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  const NpyArray obs = testing::LoadNpy(testing::FixtureDir("tiny") + "/ref/policy_obs.npy");
+  const int n = (*policy)->chunk_size(), dim = (*policy)->config().layout.action_dim;
+  const int obs_size = (*policy)->observation_size();
+  std::vector<float> two_obs(obs.f32.begin(), obs.f32.begin() + 2 * obs_size);
+  for (SchedulerKind kind : {SchedulerKind::kDdim, SchedulerKind::kDdpm}) {
+    SCOPED_TRACE(kind == SchedulerKind::kDdim ? "DDIM" : "DDPM");
+    const DenoiseOptions options{kind, 10, 0.0};
+    // The prefix: another seed's chunk's first 5 rows, so it is a plausible motion that this
+    // seed would not sample by itself.
+    std::vector<float> other(n);
+    SampleInputs other_noise{99, {}, {}, {}};
+    ASSERT_TRUE(
+        (*policy)->Denoise(two_obs.data(), 1, options, {&other_noise, 1}, other.data()).ok());
+    constexpr int kRows = 5;
+    const std::vector<float> prefix(other.begin(), other.begin() + kRows * dim);
+
+    std::vector<float> free(n), inpainted(n), again(n);
+    SampleInputs plain{7, {}, {}, {}}, with{7, {}, {}, {prefix, 0}};
+    ASSERT_TRUE((*policy)->Denoise(two_obs.data(), 1, options, {&plain, 1}, free.data()).ok());
+    ASSERT_TRUE((*policy)->Denoise(two_obs.data(), 1, options, {&with, 1}, inpainted.data()).ok());
+    ASSERT_TRUE((*policy)->Denoise(two_obs.data(), 1, options, {&with, 1}, again.data()).ok());
+    EXPECT_EQ(inpainted, again);
+    for (int i = 0; i < kRows * dim; ++i) {
+      EXPECT_NEAR(inpainted[i], prefix[i], 1e-5 * (1 + std::abs(prefix[i]))) << i;
+    }
+    // The free sample does not begin there, and the inpainted one differs after it too.
+    EXPECT_GT(testing::MaxRelativeError(std::span<const float>(free).first(kRows * dim), prefix),
+              1e-3);
+    EXPECT_NE(std::vector<float>(free.begin() + kRows * dim, free.end()),
+              std::vector<float>(inpainted.begin() + kRows * dim, inpainted.end()));
+
+    // In a batch, next to a sample without a prefix: each gets what it gets alone.
+    std::vector<float> batched(2 * n);
+    SampleInputs pair[2] = {{7, {}, {}, {prefix, 0}}, {8, {}, {}, {}}};
+    ASSERT_TRUE((*policy)->Denoise(two_obs.data(), 2, options, pair, batched.data()).ok());
+    std::vector<float> second(n);
+    ASSERT_TRUE((*policy)
+                    ->Denoise(two_obs.data() + obs_size, 1, options, {&pair[1], 1}, second.data())
+                    .ok());
+    EXPECT_LE(testing::MaxRelativeError(std::span<const float>(batched).first(n), inpainted), 1e-5);
+    EXPECT_LE(testing::MaxRelativeError(std::span<const float>(batched).subspan(n), second), 1e-5);
+
+    // Soft rows: the 2 rows after 3 hard ones are pulled toward the prefix, not onto it.
+    std::vector<float> soft(n);
+    SampleInputs soft_noise{7, {}, {}, {prefix, 2}};
+    ASSERT_TRUE((*policy)->Denoise(two_obs.data(), 1, options, {&soft_noise, 1}, soft.data()).ok());
+    for (int i = 0; i < 3 * dim; ++i)
+      EXPECT_NEAR(soft[i], prefix[i], 1e-5 * (1 + std::abs(prefix[i])));
+    double soft_gap = 0, free_gap = 0;
+    for (int i = 3 * dim; i < kRows * dim; ++i) {
+      soft_gap += std::abs(soft[i] - prefix[i]);
+      free_gap += std::abs(free[i] - prefix[i]);
+    }
+    EXPECT_GT(soft_gap, 1e-6);
+    EXPECT_LT(soft_gap, free_gap);
+  }
+}
+
+TEST(Policy, BadPrefixesAreErrorsNamingTheField) {
+  absl::StatusOr<std::unique_ptr<Policy>> policy =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(policy.ok()) << policy.status();
+  const int dim = (*policy)->config().layout.action_dim;
+  const int horizon = (*policy)->config().layout.horizon;
+  std::vector<float> rows(3 * dim, 0.1f), ragged(3 * dim + 1, 0.1f),
+      too_long((horizon + 1) * dim, 0.1f);
+  EXPECT_TRUE((*policy)->CheckPrefix({rows, 0}).ok());
+  EXPECT_TRUE((*policy)->CheckPrefix({}).ok());
+  EXPECT_THAT((*policy)->CheckPrefix({ragged, 0}).message(),
+              HasSubstr("prefix_actions: 22 values are not whole rows of action_dim 7"));
+  EXPECT_THAT((*policy)->CheckPrefix({too_long, 0}).message(), HasSubstr("prefix_actions"));
+  EXPECT_THAT((*policy)->CheckPrefix({rows, 4}).message(),
+              HasSubstr("soft_overlap_steps: 4 is not in [0, 3]"));
+  EXPECT_THAT((*policy)->CheckPrefix({{}, 2}).message(),
+              HasSubstr("soft_overlap_steps: 2 without prefix_actions"));
+  rows[dim + 2] = std::nanf("");
+  EXPECT_THAT((*policy)->CheckPrefix({rows, 0}).message(),
+              HasSubstr("prefix_actions[1, 2] is not finite"));
+  // Denoise checks it too.
+  std::vector<float> obs((*policy)->observation_size(), 0.f), a((*policy)->chunk_size());
+  SampleInputs bad{0, {}, {}, {ragged, 0}};
+  EXPECT_THAT((*policy)
+                  ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&bad, 1}, a.data())
+                  .message(),
+              HasSubstr("prefix_actions"));
+}
+
 TEST(Policy, BadRequestsAreErrors) {
   absl::StatusOr<std::unique_ptr<Policy>> policy =
       Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
   ASSERT_TRUE(policy.ok()) << policy.status();
   std::vector<float> obs((*policy)->observation_size(), 0.f), a((*policy)->chunk_size());
-  SampleNoise noise{};
+  SampleInputs noise{};
   EXPECT_THAT((*policy)
                   ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 0, 0.0}, {&noise, 1}, a.data())
                   .message(),
@@ -222,7 +315,7 @@ TEST(Policy, BadRequestsAreErrors) {
                   .message(),
               HasSubstr("eta"));
   std::vector<float> short_noise(5);
-  SampleNoise bad{0, short_noise, {}};
+  SampleInputs bad{0, short_noise, {}, {}};
   EXPECT_THAT((*policy)
                   ->Denoise(obs.data(), 1, {SchedulerKind::kDdim, 10, 0.0}, {&bad, 1}, a.data())
                   .message(),

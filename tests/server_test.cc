@@ -273,6 +273,47 @@ TEST_F(ServerTest, InitialNoiseIsUsed) {
   }
 }
 
+// Continuing the motion: a request's prefix is the start of its chunk, inside a batch next to
+// requests without one, and the same seed gives the same chunk alone and batched.
+TEST_F(ServerTest, PrefixActionsBeginTheChunkInsideABatch) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/200000);
+  constexpr int kRows = 4, kDim = 7;
+  std::vector<float> prefix;
+  for (int i = 0; i < kRows * kDim; ++i) prefix.push_back(0.3f * std::sin(0.5f * i));
+  auto prefixed = [&](uint64_t seed) {
+    ActRequest r = EmbeddingRequest(seed);
+    for (float v : prefix) r.add_prefix_actions(v);
+    return r;
+  };
+  for (v1::Scheduler scheduler : {v1::SCHEDULER_DDIM, v1::SCHEDULER_DDPM}) {
+    SCOPED_TRACE(v1::Scheduler_Name(scheduler));
+    ActRequest with = prefixed(11), without = EmbeddingRequest(12);
+    with.set_scheduler(scheduler);
+    without.set_scheduler(scheduler);
+    ActResult batched_with, batched_without;
+    std::thread other([&] { batched_without = CallAct(*stub_, without); });
+    batched_with = CallAct(*stub_, with);
+    other.join();
+    ASSERT_TRUE(batched_with.status.ok()) << batched_with.status.error_message();
+    ASSERT_TRUE(batched_without.status.ok()) << batched_without.status.error_message();
+    const ActResponse& r = batched_with.responses.at(0);
+    EXPECT_EQ(r.batch_size(), 2u);  // Both in one U-Net pass (the 200 ms window).
+    for (int i = 0; i < kRows * kDim; ++i) {
+      EXPECT_NEAR(r.actions(i), prefix[i], 1e-5) << i;
+    }
+    ActResult alone = CallAct(*stub_, with);
+    ASSERT_TRUE(alone.status.ok());
+    EXPECT_EQ(alone.responses.at(0).batch_size(), 1u);
+    for (int i = 0; i < kChunk; ++i) {
+      EXPECT_NEAR(alone.responses[0].actions(i), r.actions(i), 1e-5) << i;
+    }
+  }
+  v1::ModelInfo info;
+  grpc::ClientContext context;
+  ASSERT_TRUE(stub_->GetModelInfo(&context, v1::GetModelInfoRequest(), &info).ok());
+  EXPECT_TRUE(info.supports_prefix_actions());
+}
+
 TEST_F(ServerTest, ControlAnswersEachAskingRequestInOrder) {
   StartTiny();
   grpc::ClientContext context;
@@ -435,6 +476,28 @@ TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
        grpc::INVALID_ARGUMENT, "scheduler: unknown value 7"},
       {"wrong noise size", [](ActRequest* r) { r->add_initial_noise(0.5f); },
        grpc::INVALID_ARGUMENT, "initial_noise: got 1 values, expected 112"},
+      {"prefix not whole rows",
+       [](ActRequest* r) {
+         for (int i = 0; i < 10; ++i) r->add_prefix_actions(0.1f);
+       },
+       grpc::INVALID_ARGUMENT, "prefix_actions: 10 values are not whole rows of action_dim 7"},
+      {"prefix longer than the horizon",
+       [](ActRequest* r) {
+         for (int i = 0; i < 17 * 7; ++i) r->add_prefix_actions(0.1f);
+       },
+       grpc::INVALID_ARGUMENT, "at most the horizon's 16 rows"},
+      {"NaN in the prefix",
+       [](ActRequest* r) {
+         for (int i = 0; i < 2 * 7; ++i) r->add_prefix_actions(0.1f);
+         r->set_prefix_actions(9, std::numeric_limits<float>::quiet_NaN());
+       },
+       grpc::INVALID_ARGUMENT, "prefix_actions[1, 2] is not finite"},
+      {"soft rows beyond the prefix",
+       [](ActRequest* r) {
+         for (int i = 0; i < 2 * 7; ++i) r->add_prefix_actions(0.1f);
+         r->set_soft_overlap_steps(3);
+       },
+       grpc::INVALID_ARGUMENT, "soft_overlap_steps: 3 is not in [0, 2]"},
   };
   for (const BadCase& c : cases) {
     ActRequest request = ImageRequest(1);

@@ -8,7 +8,13 @@ target_link_libraries(diffclone_robot_core PUBLIC diffclone_client_lib diffclone
                       absl::strings absl::str_format absl::time
                       PRIVATE diffclone_common Threads::Threads)
 
+# The safety filter's flags, shared with diffclone_sim's fleet harness.
+add_library(diffclone_robot_safety_flags STATIC safety_flags.cc)
+target_link_libraries(diffclone_robot_safety_flags PUBLIC diffclone_robot_core absl::flags
+                      absl::statusor absl::strings)
+
 add_executable(diffclone_robot diffclone_robot.cc)
-target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_client_connection_flags
+target_link_libraries(diffclone_robot PRIVATE diffclone_robot_core diffclone_robot_safety_flags
+                      diffclone_client_connection_flags
                       diffclone_common absl::flags absl::flags_parse
                       absl::flags_usage)

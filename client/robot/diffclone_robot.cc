@@ -16,7 +16,6 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
-#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/time/time.h"
@@ -26,6 +25,7 @@
 #include "client/robot/bridge_client.h"
 #include "client/robot/replay.h"
 #include "client/robot/robot_loop.h"
+#include "client/robot/safety_flags.h"
 #include "client/robot/session_log.h"
 #include "common/status_macros.h"
 
@@ -67,24 +67,18 @@ ABSL_FLAG(int, execute_steps, 0, "run: rows of each chunk run before switching (
 ABSL_FLAG(int, ask_ahead, -1,
           "run: ticks before a chunk's execute_steps run out at which the next call goes out; "
           "-1: from the measured latency.");
-ABSL_FLAG(int, blend_steps, 0, "run: ticks over which a new chunk takes over from the old one.");
-ABSL_FLAG(std::string, motion_limits, "velocity",
-          "run: what the safety filter limits. velocity: each joint's speed per tick, holding a "
-          "target dead; franka: velocity, acceleration and jerk, as a Franka Panda's controller "
-          "checks them, braking to hold (docs/hardware.md, \"Safety\").");
-ABSL_FLAG(double, max_joint_speed, 2.0,
-          "run: rad/s no joint's target may exceed, on top of --max_joint_velocity and the "
-          "bridge's velocity limits; 0: no such cap.");
-ABSL_FLAG(std::vector<std::string>, max_joint_velocity, {},
-          "run: rad/s per joint, comma-separated (default: the bridge's limits; with "
-          "--motion_limits franka, the Franka Panda's, 2.175 for joints 1-4 and 2.61 for 5-7).");
-ABSL_FLAG(std::vector<std::string>, max_joint_acceleration, {},
-          "run: with --motion_limits franka, rad/s^2 per joint, comma-separated (default: the "
-          "Franka Panda's, 15,7.5,10,12.5,15,20,20).");
-ABSL_FLAG(std::vector<std::string>, max_joint_jerk, {},
-          "run: with --motion_limits franka, rad/s^3 per joint, comma-separated (default: the "
-          "Franka Panda's, 7500,3750,5000,6250,7500,10000,10000).");
-ABSL_FLAG(double, position_margin, 0.01, "run: rad kept clear of every joint limit.");
+ABSL_FLAG(std::string, continuation, "auto",
+          "run: how a new chunk takes over from the one under way. inpaint: the request carries "
+          "the rows executed while it is computed and the chunk continues them; blend: a "
+          "linear blend over --blend_steps ticks; none: at once; auto: inpaint where the model "
+          "supports it, else none (docs/api.md, \"Continuing the motion\").");
+ABSL_FLAG(int, blend_steps, 4, "run: --continuation blend: ticks of the blend.");
+ABSL_FLAG(int, soft_overlap_steps, -1,
+          "run: --continuation inpaint: rows of the current chunk past those executed during "
+          "the call sent as a soft guide; -1: all it has left, which measured smoothest "
+          "(docs/results.md).");
+// The safety filter's flags (--motion_limits, --max_joint_speed, --max_joint_velocity,
+// --max_joint_acceleration, --max_joint_jerk, --position_margin): client/robot/safety_flags.h.
 ABSL_FLAG(bool, dry_run, false, "run: compute and record targets but send none to the bridge.");
 ABSL_FLAG(absl::Duration, duration, absl::InfiniteDuration(),
           "run: end each session after this long (default: when the bridge ends it).");
@@ -220,34 +214,15 @@ int Run() {
   options.rate_hz = absl::GetFlag(FLAGS_rate_hz);
   options.executor.execute_steps = absl::GetFlag(FLAGS_execute_steps);
   options.executor.ask_ahead_steps = absl::GetFlag(FLAGS_ask_ahead);
+  absl::StatusOr<client::Continuation> continuation = client::ResolveContinuation(
+      absl::GetFlag(FLAGS_continuation), info->supports_prefix_actions(), "--continuation");
+  if (!continuation.ok()) return Fail(std::string(continuation.status().message()));
+  options.executor.continuation = *continuation;
   options.executor.blend_steps = absl::GetFlag(FLAGS_blend_steps);
-  options.safety.max_joint_speed = absl::GetFlag(FLAGS_max_joint_speed);
-  if (const std::string limits = absl::GetFlag(FLAGS_motion_limits); limits == "franka") {
-    options.safety.limit_acceleration = true;
-  } else if (limits != "velocity") {
-    return Fail(absl::StrCat("--motion_limits: '", limits, "' is not velocity or franka"));
-  }
-  struct PerJointFlag {
-    const char* name;
-    std::vector<std::string> values;
-    std::vector<double>* out;
-  };
-  for (const PerJointFlag& flag :
-       {PerJointFlag{"max_joint_velocity", absl::GetFlag(FLAGS_max_joint_velocity),
-                     &options.safety.max_velocity},
-        PerJointFlag{"max_joint_acceleration", absl::GetFlag(FLAGS_max_joint_acceleration),
-                     &options.safety.max_acceleration},
-        PerJointFlag{"max_joint_jerk", absl::GetFlag(FLAGS_max_joint_jerk),
-                     &options.safety.max_jerk}}) {
-    for (const std::string& text : flag.values) {
-      double value;
-      if (!absl::SimpleAtod(text, &value)) {
-        return Fail(absl::StrCat("--", flag.name, ": '", text, "' is not a number"));
-      }
-      flag.out->push_back(value);
-    }
-  }
-  options.safety.position_margin = absl::GetFlag(FLAGS_position_margin);
+  options.executor.soft_overlap_steps = absl::GetFlag(FLAGS_soft_overlap_steps);
+  absl::StatusOr<robot::SafetyOptions> safety = robot::SafetyOptionsFromFlags();
+  if (!safety.ok()) return Fail(std::string(safety.status().message()));
+  options.safety = *std::move(safety);
   options.dry_run = absl::GetFlag(FLAGS_dry_run);
   options.duration = absl::GetFlag(FLAGS_duration);
   options.hold_after = absl::GetFlag(FLAGS_hold_after);

@@ -262,6 +262,9 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
       } else {
         std::vector<double> q(state->joint_positions().begin(), state->joint_positions().end());
         client::Observation observation{.joint_positions = q};
+        const client::ChunkExecutor::Prefix prefix = executor_.PrefixFor(tick);
+        observation.prefix_actions = prefix.actions;
+        observation.soft_overlap_steps = prefix.soft_rows;
         if (options_.jpeg_quality == 0) {
           observation.image = client::RgbImageView{raw.width, raw.height, raw.rgb};
         } else {

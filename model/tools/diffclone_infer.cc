@@ -170,7 +170,7 @@ int main(int argc, char** argv) {
     if (!v.ok()) return Fail(std::string(v.status().message()));
     step_noise = *std::move(v);
   }
-  const diffclone::SampleNoise noise{absl::GetFlag(FLAGS_seed), initial_noise, step_noise};
+  const diffclone::SampleInputs noise{absl::GetFlag(FLAGS_seed), initial_noise, step_noise, {}};
   std::vector<float> actions(policy.chunk_size());
   const Clock::time_point t0 = Clock::now();
   if (absl::Status s = policy.Denoise(observation.data(), 1, options, {&noise, 1}, actions.data());
