@@ -371,10 +371,11 @@ TEST(SafetyFilter, HoldBrakesAndStays) {
   ExpectWithinFrankaLimits(Peaks(sent, 0.01));
 }
 
-// --motion_limits velocity (the default): each joint's speed per tick only, and a hold that
-// stops the target dead.
+// --motion_limits velocity: each joint's speed per tick only, and a hold that stops the target
+// dead.
 TEST(SafetyFilter, VelocityLimitsAloneCapEachTick) {
   SafetyOptions options;
+  options.limit_acceleration = false;
   options.position_margin = 0.1;
   options.max_joint_speed = 1.0;
   options.rate_hz = 10;

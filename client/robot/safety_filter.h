@@ -38,12 +38,12 @@ struct JointLimits {
 
 struct SafetyOptions {
   double position_margin = 0.01;  // rad kept clear of each position limit.
-  // true: velocity, acceleration and jerk limits, and a hold that brakes (the Franka profile
-  // below). false: the velocity limit alone, per tick, and a hold that stops the target dead:
-  // what diffclone_robot did before, and still does by default (--motion_limits), because
-  // today's policy at this machine's latency does not pour under the Franka profile
-  // (docs/hardware.md, "Safety").
-  bool limit_acceleration = false;
+  // true (the default, --motion_limits franka): velocity, acceleration and jerk limits, and a
+  // hold that brakes (the Franka profile below): what a Franka's controller would accept.
+  // false (--motion_limits velocity): the velocity limit alone, per tick, and a hold that stops
+  // the target dead, as diffclone_robot did before chunks continued the motion (docs/hardware.md,
+  // "Safety"); its commanded accelerations reach hundreds of rad/s^2.
+  bool limit_acceleration = true;
   // rad/s for every joint, on top of the per-joint limits; 0: none.
   double max_joint_speed = 2.0;
   // Per joint; empty: the Franka Panda's (for a 7-joint arm; any other arm must name its own),

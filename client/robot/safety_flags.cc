@@ -4,10 +4,10 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 
-ABSL_FLAG(std::string, motion_limits, "velocity",
-          "What the safety filter limits. velocity: each joint's speed per tick, holding a "
-          "target dead; franka: velocity, acceleration and jerk, as a Franka Panda's controller "
-          "checks them, braking to hold (docs/hardware.md, \"Safety\").");
+ABSL_FLAG(std::string, motion_limits, "franka",
+          "What the safety filter limits. franka: velocity, acceleration and jerk, as a Franka "
+          "Panda's controller checks them, braking to hold; velocity: each joint's speed per "
+          "tick only, holding a target dead (docs/hardware.md, \"Safety\").");
 ABSL_FLAG(double, max_joint_speed, 2.0,
           "rad/s no joint's target may exceed, on top of --max_joint_velocity and the robot's "
           "velocity limits; 0: no such cap.");
