@@ -12,6 +12,7 @@ packages=(
   prometheus-cpp-dev libcpp-httplib-dev
   libmujoco-dev libqhull-dev libegl-dev libegl-mesa0 libosmesa6-dev libgl1-mesa-dri
   python3-torch python3-torchvision python3-pil python3-numpy python3-yaml python3-matplotlib
+  python3-grpcio python3-protobuf python3-setuptools python3-wheel python3-venv
   libopenblas0-pthread
 )
 

@@ -157,3 +157,20 @@ if(CMAKE_BUILD_TYPE STREQUAL "Release" AND NOT DIFFCLONE_SANITIZE)
   set_tests_properties(image_test PROPERTIES LABELS "deploy" TIMEOUT 600)
 endif()
 
+# The Python client (client/python, package diffclone_client; docs/api.md "Python client"): the
+# package staged into the build folder with its stubs generated from proto/ (gen_stubs.py), then
+# its tests against this build's diffclone_server, diffclone_infer and diffclone_sim on
+# loopback (client/python/tests; unit needs no server, install runs pip offline into a venv).
+add_test(NAME python_client_stage
+         COMMAND ${DIFFCLONE_PYTHON} ${PROJECT_SOURCE_DIR}/client/python/gen_stubs.py
+                 --stage ${CMAKE_BINARY_DIR}/python)
+set_tests_properties(python_client_stage PROPERTIES FIXTURES_SETUP python_client
+                     LABELS "python;python_client" TIMEOUT 60)
+foreach(suite unit client executor example install)
+  add_test(NAME python_client_${suite}
+           COMMAND ${DIFFCLONE_PYTHON} -m unittest -v test_${suite}
+           WORKING_DIRECTORY ${PROJECT_SOURCE_DIR}/client/python/tests)
+  set_tests_properties(python_client_${suite} PROPERTIES
+    LABELS "python;python_client" TIMEOUT 300 FIXTURES_REQUIRED "python_client;fixtures_tiny"
+    ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;DIFFCLONE_BUILD_DIR=${CMAKE_BINARY_DIR};DIFFCLONE_TESTDATA=${DIFFCLONE_TESTDATA};DIFFCLONE_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
+endforeach()
