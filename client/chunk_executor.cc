@@ -12,6 +12,7 @@ namespace {
 
 constexpr int kLatencyWindow = 8;    // Calls the adaptive ask-ahead looks back over.
 constexpr int kInitialAskAhead = 2;  // Before any latency is known.
+constexpr double kRateSlew = 0.05;   // Most the play rate changes per tick (min_rate).
 
 bool Ready(const std::future<absl::StatusOr<ActionChunk>>& call, absl::Duration wait) {
   if (wait == absl::InfiniteDuration()) {
@@ -92,6 +93,15 @@ absl::StatusOr<ChunkExecutor> ChunkExecutor::Create(const ChunkExecutorOptions& 
     return absl::InvalidArgumentError(absl::StrCat(
         "blend_steps: ", options.blend_steps, " must be at least 1 to blend (continuation blend)"));
   }
+  if (!(options.min_rate > 0) || options.min_rate > 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_rate: ", options.min_rate, " is not in (0, 1]"));
+  }
+  if (options.min_rate < 1 && options.ask_ahead_steps != -1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_rate: ", options.min_rate,
+                     " slows the chunks for the measured latency, which needs ask_ahead_steps -1"));
+  }
   if (options.soft_overlap_steps < -1) {
     return absl::InvalidArgumentError(absl::StrCat(
         "soft_overlap_steps: ", options.soft_overlap_steps, " is neither -1 (all rows) nor >= 0"));
@@ -99,10 +109,15 @@ absl::StatusOr<ChunkExecutor> ChunkExecutor::Create(const ChunkExecutorOptions& 
   return ChunkExecutor(options);
 }
 
-std::vector<double> ChunkExecutor::Chunk::Row(int64_t tick) const {
-  const int64_t row = std::clamp<int64_t>(tick - tick0, 0, horizon - 1);
+std::vector<double> ChunkExecutor::Chunk::At(double position) const {
+  const double p = std::clamp(position, 0.0, double(horizon - 1));
+  const int row = static_cast<int>(std::floor(p));
+  const double f = p - row;
   std::vector<double> q(action_dim);
-  for (int j = 0; j < action_dim; ++j) q[j] = actions[row * action_dim + j];
+  for (int j = 0; j < action_dim; ++j) {
+    q[j] = actions[row * action_dim + j];
+    if (f > 0 && row + 1 < horizon) q[j] += f * (actions[(row + 1) * action_dim + j] - q[j]);
+  }
   return q;
 }
 
@@ -113,61 +128,85 @@ void ChunkExecutor::Reset() {
   previous_.reset();
   next_chunk_id_ = 0;
   latencies_ms_.clear();
+  clock_ = 0;
+  rate_ = 1;
+  clock_tick_ = 0;
+  last_horizon_ = last_execute_ = 0;
 }
 
-int ChunkExecutor::ask_ahead_steps() const {
-  int ahead = options_.ask_ahead_steps;
+double ChunkExecutor::WantedRate() const {
+  // The last chunk received says how many rows the ask-ahead may have: with a latency longer
+  // than the horizon no chunk becomes current at rate 1, and the rate must fall all the same.
+  if (options_.min_rate >= 1 || options_.ask_ahead_steps != -1 || latencies_ms_.empty() ||
+      last_horizon_ == 0) {
+    return 1;
+  }
+  // The ticks the slowest recent call took, plus the tick that picks the answer up, against
+  // the most the ask-ahead may be (AskAheadRows): at rate r the call covers r * ticks rows.
+  const double worst = *std::max_element(latencies_ms_.begin(), latencies_ms_.end());
+  const double ticks = std::ceil(worst / absl::ToDoubleMilliseconds(options_.tick_period)) + 1;
+  const int cap = std::min(last_horizon_ - last_execute_, last_execute_ - 1);
+  if (cap <= 0 || ticks <= cap) return 1;
+  return std::max(options_.min_rate, cap / ticks);
+}
+
+double ChunkExecutor::AskAheadRows() const {
+  double ahead = options_.ask_ahead_steps;
   if (ahead == -1) {
     ahead = kInitialAskAhead;
     if (!latencies_ms_.empty()) {
-      // The slowest recent call, plus the tick in which the answer is picked up.
+      // The slowest recent call, plus the tick in which the answer is picked up, in rows.
       const double worst = *std::max_element(latencies_ms_.begin(), latencies_ms_.end());
-      ahead = static_cast<int>(std::ceil(worst / absl::ToDoubleMilliseconds(options_.tick_period)));
-      ahead += 1;
+      ahead = rate_ * (std::ceil(worst / absl::ToDoubleMilliseconds(options_.tick_period)) + 1);
     }
   }
   if (current_.has_value()) {
     // The next chunk enters at about row `ahead` and needs its execute_steps after it, and
     // asking before the current chunk has started is pointless.
-    ahead = std::min({ahead, current_->horizon - current_->execute, current_->execute - 1});
+    ahead = std::min<double>(
+        {ahead, double(current_->horizon - current_->execute), double(current_->execute - 1)});
   }
-  return std::max(ahead, 0);
+  return std::max(ahead, 0.0);
 }
 
-bool ChunkExecutor::PlannedRowsLeft(int64_t tick) const {
-  return current_.has_value() && tick - current_->tick0 < current_->execute_end;
+int ChunkExecutor::ask_ahead_steps() const {
+  return static_cast<int>(std::ceil(AskAheadRows() - 1e-9));
+}
+
+bool ChunkExecutor::PlannedRowsLeft(double clock) const {
+  return current_.has_value() && current_->Position(clock) < current_->execute_end;
 }
 
 ChunkExecutor::Prefix ChunkExecutor::PrefixFor(int64_t tick) const {
   Prefix prefix;
-  if (options_.continuation != Continuation::kInpaint || !current_.has_value() ||
-      !current_->has_row(tick)) {
-    return prefix;
-  }
-  const int from = static_cast<int>(tick - current_->tick0);
-  const int planned = std::max(current_->execute_end - from, 0);
-  const int left = current_->horizon - from;
+  if (options_.continuation != Continuation::kInpaint || !current_.has_value()) return prefix;
+  const double from = current_->Position(ClockAt(tick));
+  if (!current_->has(from)) return prefix;
+  // The new chunk's row r is for chunk time now + r: the current chunk at from + r. Those
+  // before its planned end are executed before the new chunk can take over.
+  const int planned = std::max(static_cast<int>(std::ceil(current_->execute_end - from - 1e-9)), 0);
+  const int left = static_cast<int>(std::ceil(current_->horizon - from - 1e-9));
   const int soft = options_.soft_overlap_steps == -1
                        ? left - planned
                        : std::min(options_.soft_overlap_steps, left - planned);
-  const int rows = planned + soft;
-  const int dim = current_->action_dim;
-  prefix.actions.assign(current_->actions.begin() + int64_t{from} * dim,
-                        current_->actions.begin() + int64_t{from + rows} * dim);
-  prefix.rows = rows;
-  prefix.soft_rows = soft;
+  prefix.rows = planned + std::max(soft, 0);
+  prefix.soft_rows = std::max(soft, 0);
+  prefix.actions.reserve(size_t(prefix.rows) * current_->action_dim);
+  for (int r = 0; r < prefix.rows; ++r) {
+    for (double q : current_->At(from + r)) prefix.actions.push_back(static_cast<float>(q));
+  }
   return prefix;
 }
 
 bool ChunkExecutor::WantsObservation(int64_t tick) const {
   if (pending_.valid() || next_.has_value()) return false;
   if (!current_.has_value()) return true;
-  return current_->execute_end - (tick - current_->tick0) <= ask_ahead_steps();
+  return current_->execute_end - current_->Position(ClockAt(tick)) <= AskAheadRows() + 1e-9;
 }
 
 void ChunkExecutor::Submit(int64_t tick, std::future<absl::StatusOr<ActionChunk>> call) {
   pending_ = std::move(call);
-  pending_tick_ = tick;
+  pending_clock_ = ClockAt(tick);
   pending_since_ = absl::Now();
 }
 
@@ -180,23 +219,25 @@ bool ChunkExecutor::Receive(absl::StatusOr<ActionChunk> result, absl::Status* st
   if (latencies_ms_.size() > kLatencyWindow) latencies_ms_.pop_front();
   Chunk chunk;
   chunk.id = next_chunk_id_++;
-  chunk.tick0 = pending_tick_;
+  chunk.clock0 = pending_clock_;
   chunk.horizon = result->horizon;
   chunk.action_dim = result->action_dim;
   chunk.execute = options_.execute_steps > 0 ? options_.execute_steps : result->execute_steps;
   chunk.actions = std::move(result->actions);
+  last_horizon_ = chunk.horizon;
+  last_execute_ = chunk.execute;
   next_ = std::move(chunk);
   *status = absl::OkStatus();
   return true;
 }
 
-void ChunkExecutor::SwitchToNext(int64_t tick) {
+void ChunkExecutor::SwitchToNext(double clock, int64_t tick) {
   Chunk chunk = *std::move(next_);
   next_.reset();
-  if (!chunk.has_row(tick)) return;  // So late that its whole horizon is in the past.
+  const double entry = chunk.Position(clock);
+  if (!chunk.has(entry)) return;  // So late that its whole horizon is in the past.
   // Its planned rows start at the row for this tick (the ones before were for ticks gone by).
-  const int entry = static_cast<int>(tick - chunk.tick0);
-  chunk.execute_end = std::min(chunk.horizon, entry + chunk.execute);
+  chunk.execute_end = std::min<double>(chunk.horizon, entry + chunk.execute);
   if (options_.continuation == Continuation::kBlend && current_.has_value()) {
     previous_ = std::move(current_);
     blend_start_ = tick;
@@ -205,6 +246,8 @@ void ChunkExecutor::SwitchToNext(int64_t tick) {
 }
 
 absl::StatusOr<TickTarget> ChunkExecutor::Tick(int64_t tick, absl::Duration wait) {
+  clock_ = ClockAt(tick);
+  clock_tick_ = tick;
   TickTarget out;
   auto collect = [&](absl::Duration how_long) {
     if (!pending_.valid() || !Ready(pending_, how_long)) return;
@@ -214,24 +257,29 @@ absl::StatusOr<TickTarget> ChunkExecutor::Tick(int64_t tick, absl::Duration wait
     Receive(std::move(result), &out.call_status);
   };
   collect(absl::ZeroDuration());
-  if (!PlannedRowsLeft(tick)) {
+  if (!PlannedRowsLeft(clock_)) {
     if (!next_.has_value() && wait > absl::ZeroDuration()) {
       collect(wait);
       if (!out.call_status.ok()) return out.call_status;
     }
-    if (next_.has_value()) SwitchToNext(tick);
+    if (next_.has_value()) SwitchToNext(clock_, tick);
   }
-  if (!current_.has_value() || !current_->has_row(tick)) return out;  // Hold.
+  // The ticks after this one play at the rate the latency calls for, changed gradually (by
+  // kRateSlew per tick) so that the speed of the arm does not jump.
+  const double wanted = WantedRate();
+  rate_ += std::clamp(wanted - rate_, -kRateSlew, kRateSlew);
+  if (!current_.has_value() || !current_->has(current_->Position(clock_))) return out;  // Hold.
 
+  const double position = current_->Position(clock_);
   out.chunk = current_->id;
-  out.row = static_cast<int>(tick - current_->tick0);
-  out.source = out.row < current_->execute_end ? TargetSource::kChunk : TargetSource::kOverrun;
-  std::vector<double> q = current_->Row(tick);
+  out.row = static_cast<int>(std::floor(position));
+  out.source = position < current_->execute_end ? TargetSource::kChunk : TargetSource::kOverrun;
+  std::vector<double> q = current_->At(position);
   if (previous_.has_value()) {
     const int64_t into = tick - blend_start_;
     if (into >= 0 && into < options_.blend_steps) {
       // The old chunk's row for this tick (its last one if its horizon has run out).
-      const std::vector<double> old = previous_->Row(tick);
+      const std::vector<double> old = previous_->At(previous_->Position(clock_));
       const double w = static_cast<double>(into + 1) / (options_.blend_steps + 1);
       for (size_t j = 0; j < q.size() && j < old.size(); ++j) q[j] = (1 - w) * old[j] + w * q[j];
       out.source = TargetSource::kBlend;

@@ -10,7 +10,10 @@
 //   - with a wait (the simulation, whose time stands still during the call) Tick blocks;
 //   - without (a real robot) the executor keeps following the current chunk past
 //     execute_steps, its own prediction for those ticks, and when the chunk's horizon is used
-//     up it has no target: the caller holds the last one.
+//     up it has no target: the caller holds the last one;
+//   - with min_rate < 1, before that happens: when the measured latency is longer than a
+//     chunk can hide, the executor plays the rows slower (interpolated, on a chunk clock that
+//     advances by rate() per tick), so the next chunk comes before this one runs out.
 // A new chunk is an independent sample and need not start where the old one is: how it takes
 // over is the continuation (--continuation):
 //   - kNone: it takes over at once;
@@ -63,6 +66,13 @@ struct ChunkExecutorOptions {
   int soft_overlap_steps = -1;
   // The control period, for ask_ahead_steps = -1.
   absl::Duration tick_period = absl::ZeroDuration();
+  // The slowest the executor may play a chunk, in rows per tick, when the latency is longer
+  // than a chunk can hide (the adaptive ask-ahead wants more ticks than its cap, below). 1:
+  // never slower; a late chunk then overruns and the arm holds. Below 1 (with ask_ahead_steps
+  // -1) it slows down, rows interpolated, so that the next chunk arrives before this one's
+  // rows run out, and speeds up again when the latency falls: the policy sees positions only,
+  // so a slower arm is still on its plan, and fewer chunks per second ease a loaded server.
+  double min_rate = 1.0;
 };
 
 // Where a tick's target came from.
@@ -118,33 +128,47 @@ class ChunkExecutor {
   Prefix PrefixFor(int64_t tick) const;
 
   bool call_in_flight() const { return pending_.valid(); }
-  int ask_ahead_steps() const;  // The one in use now.
+  int ask_ahead_steps() const;           // The one in use now, in rows (rounded up).
+  double rate() const { return rate_; }  // Rows played per tick now (min_rate).
   int64_t chunks_received() const { return next_chunk_id_; }
   const ChunkExecutorOptions& options() const { return options_; }
 
  private:
+  // Chunks are played on the chunk clock: it advances by rate() per tick, so at rate 1 it is
+  // the tick itself. A chunk's row r is for chunk time clock0 + r; between rows the target
+  // is interpolated.
   struct Chunk {
     int64_t id = -1;
-    int64_t tick0 = 0;  // The tick of its observation: row r is for tick0 + r.
+    double clock0 = 0;  // The chunk time of its observation.
     int horizon = 0, action_dim = 0;
-    int execute = 0;      // Rows it runs for (the option, or its own execute_steps).
-    int execute_end = 0;  // Rows below this are its planned ones: entry + execute, capped.
+    int execute = 0;         // Rows it runs for (the option, or its own execute_steps).
+    double execute_end = 0;  // Positions below this are its planned ones: entry + execute,
+                             // capped at the horizon.
     std::vector<float> actions;
-    bool has_row(int64_t tick) const { return tick >= tick0 && tick - tick0 < horizon; }
-    std::vector<double> Row(int64_t tick) const;
+    double Position(double clock) const { return clock - clock0; }
+    bool has(double position) const { return position >= 0 && position < horizon; }
+    std::vector<double> At(double position) const;  // Interpolated; clamped to the rows.
   };
 
   explicit ChunkExecutor(const ChunkExecutorOptions& options) : options_(options) {}
   // Takes a finished call's chunk as the next one; false (with `status`) when it failed.
   bool Receive(absl::StatusOr<ActionChunk> result, absl::Status* status);
-  bool PlannedRowsLeft(int64_t tick) const;  // The current chunk's execute_steps not used up.
-  void SwitchToNext(int64_t tick);
+  // The current chunk's execute_steps not used up at chunk time `clock`.
+  bool PlannedRowsLeft(double clock) const;
+  void SwitchToNext(double clock, int64_t tick);
+  double ClockAt(int64_t tick) const { return clock_ + rate_ * double(tick - clock_tick_); }
+  double AskAheadRows() const;  // In chunk rows; ask_ahead_steps() rounds it up.
+  // The rate the measured latency calls for (min_rate); 1 when it can be hidden.
+  double WantedRate() const;
 
   ChunkExecutorOptions options_;
   std::optional<Chunk> current_, next_, previous_;  // previous_: blending away from it.
   int64_t blend_start_ = 0;
   std::future<absl::StatusOr<ActionChunk>> pending_;
-  int64_t pending_tick_ = 0;
+  double pending_clock_ = 0;     // The chunk time of the observation in flight.
+  double clock_ = 0, rate_ = 1;  // The chunk time at tick clock_tick_, and the rate since.
+  int64_t clock_tick_ = 0;
+  int last_horizon_ = 0, last_execute_ = 0;  // Of the last chunk received (WantedRate).
   absl::Time pending_since_;
   int64_t next_chunk_id_ = 0;
   std::deque<double> latencies_ms_;  // The last calls', for the adaptive ask-ahead.

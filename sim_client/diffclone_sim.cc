@@ -91,6 +91,10 @@ ABSL_FLAG(int, robots, 2, "fleet: simulated Pandas, each on its own thread and C
 ABSL_FLAG(bool, lockstep, false,
           "fleet: simulated time stands still during calls (eval's semantics: reproducible, the "
           "zero-latency reference); default: real time, 100 Hz on the wall clock.");
+ABSL_FLAG(double, min_rate, 0.25,
+          "fleet: the slowest a robot may play a chunk (rows per tick) when the latency is "
+          "longer than a chunk can hide, as diffclone_robot; 1: never slower (a late chunk "
+          "overruns, then the arm holds).");
 ABSL_FLAG(double, extra_latency_ms, 0,
           "fleet: every chunk reaches the robot this many ms after the server's answer (a "
           "slower server or network).");
@@ -380,6 +384,7 @@ int Fleet() {
   options.soft_overlap_steps = absl::GetFlag(FLAGS_soft_overlap_steps);
   options.safety = *std::move(safety);
   options.extra_latency_ms = absl::GetFlag(FLAGS_extra_latency_ms);
+  options.min_rate = absl::GetFlag(FLAGS_min_rate);
 
   absl::StatusOr<sim::FleetReport> report = sim::RunFleet(options);
   if (!report.ok()) return Fail(absl::StrCat("fleet: ", report.status().message()));

@@ -155,7 +155,8 @@ absl::StatusOr<std::unique_ptr<FleetRobot>> FleetRobot::Create(const FleetOption
       .continuation = *options.continuation,
       .blend_steps = options.blend_steps,
       .soft_overlap_steps = options.soft_overlap_steps,
-      .tick_period = period};
+      .tick_period = period,
+      .min_rate = options.lockstep ? 1.0 : options.min_rate};
   DC_ASSIGN_OR_RETURN(client::ChunkExecutor executor,
                       client::ChunkExecutor::Create(executor_options));
   auto made = std::unique_ptr<FleetRobot>(
@@ -277,6 +278,7 @@ absl::Status FleetRobot::RunEpisode(int episode, const std::atomic<bool>& stop,
     report->filter_rejected_ticks += safe.rejected;
     commanded = safe.target;
     report->motion.Add(commanded);
+    report->rate_sum += executor_.rate();
     DC_RETURN_IF_ERROR(step(commanded));
     last_proposed = next.target;
     last_chunk = next.chunk;
@@ -343,6 +345,9 @@ FleetFigures ComputeFigures(std::span<const RobotReport> robots) {
   f.act_latency_p99_ms = Percentile(latencies, 99);
   const int64_t simulated = f.ticks + f.missed_ticks;
   f.cpu_ms_per_tick = simulated > 0 ? 1000 * cpu / static_cast<double>(simulated) : 0;
+  double rate_sum = 0;
+  for (const RobotReport& r : robots) rate_sum += r.rate_sum;
+  f.mean_rate = f.ticks > 0 ? rate_sum / static_cast<double>(f.ticks) : 1;
   return f;
 }
 
@@ -512,6 +517,7 @@ nlohmann::json FiguresJson(const FleetFigures& f) {
       {"call_failures", f.call_failures},
       {"act_latency_ms", {{"p50", f.act_latency_p50_ms}, {"p99", f.act_latency_p99_ms}}},
       {"cpu_ms_per_tick", f.cpu_ms_per_tick},
+      {"mean_rate", f.mean_rate},
   };
 }
 
@@ -534,6 +540,7 @@ nlohmann::json FleetReportJson(const FleetReport& report) {
       client::ContinuationName(o.continuation.value_or(client::Continuation::kNone));
   json["blend_steps"] = o.blend_steps;
   json["soft_overlap_steps"] = o.soft_overlap_steps;
+  json["min_rate"] = o.min_rate;
   json["lockstep"] = o.lockstep;
   json["motion_limits"] = robot::MotionLimitsName(o.safety.limit_acceleration);
   json["max_joint_speed"] = o.safety.max_joint_speed;

@@ -81,6 +81,9 @@ struct FleetOptions {
   // Every chunk reaches the executor this much later than the server's answer, and its
   // latency_ms says so: a slower server or network, on the client side.
   double extra_latency_ms = 0;
+  // The slowest the robots may play a chunk when the latency is longer than it can hide
+  // (ChunkExecutorOptions::min_rate); 1: never slower. Real time only.
+  double min_rate = 1.0;
 
   bool keep_targets = false;  // Keep every commanded target (RobotReport::targets), for tests.
 };
@@ -121,6 +124,7 @@ struct RobotReport {
   // after a hold, or an episode's first, have no previous target and count in neither.
   std::vector<double> switch_steps{}, within_steps{};
   double cpu_seconds = 0;  // The robot thread's CPU time (CLOCK_THREAD_CPUTIME_ID).
+  double rate_sum = 0;     // The executor's play rate summed over the ticks (min_rate).
   // keep_targets: the target the arm was given on every simulated tick, missed ones included,
   // episode after episode.
   std::vector<std::vector<double>> targets{};
@@ -140,6 +144,7 @@ struct FleetFigures {
   int64_t chunks = 0, call_failures = 0;
   double act_latency_p50_ms = 0, act_latency_p99_ms = 0;
   double cpu_ms_per_tick = 0;  // Harness CPU time per simulated tick.
+  double mean_rate = 1;        // Rows played per tick, on average: below 1, slowed down.
 };
 FleetFigures ComputeFigures(std::span<const RobotReport> robots);
 

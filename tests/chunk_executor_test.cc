@@ -2,6 +2,7 @@
 // that "late" and "on time" are exact rather than timing-dependent.
 #include "client/chunk_executor.h"
 
+#include <cmath>
 #include <future>
 
 #include <gmock/gmock.h>
@@ -239,6 +240,55 @@ TEST(ChunkExecutor, PrefixIsTheCurrentChunksRowsThatRunDuringTheCall) {
   c2.promise.set_value(MakeChunk(0));
   (void)none.Tick(0);
   EXPECT_EQ(none.PrefixFor(5).rows, 0);
+}
+
+// A latency longer than a chunk can hide: with min_rate the executor plays the rows slower,
+// interpolated, instead of running out and holding.
+TEST(ChunkExecutor, PlaysSlowerWhenTheLatencyIsLongerThanAChunkCanHide) {
+  ChunkExecutor e = Make({.execute_steps = 8,
+                          .ask_ahead_steps = -1,
+                          .tick_period = absl::Milliseconds(10),
+                          .min_rate = 0.25});
+  Call c0;
+  e.Submit(0, c0.Future());
+  c0.promise.set_value(MakeChunk(0, /*latency_ms=*/120));
+  absl::StatusOr<TickTarget> t = e.Tick(0);
+  EXPECT_EQ(First(*t), 0);
+  // 120 ms is 12 ticks, 13 with the pick-up; the ask-ahead may be 7 rows at most (8 of 16 rows
+  // executed): 7/13 rows per tick, reached by 0.05 a tick.
+  double position = 0, rate = 1;
+  for (int tick = 1; tick <= 12; ++tick) {
+    rate = std::max(7.0 / 13, rate - 0.05);
+    position += rate;
+    t = e.Tick(tick);
+    ASSERT_TRUE(t->target.has_value()) << tick;
+    EXPECT_NEAR(First(*t), position, 1e-6) << tick;  // Row r holds r: the position itself.
+    EXPECT_NEAR((*t->target)[1], -position, 1e-6);
+  }
+  EXPECT_NEAR(e.rate(), 7.0 / 13, 1e-12);
+  // It asks when 7 rows (13 ticks at this rate) are left of the 8, not 7 ticks.
+  EXPECT_EQ(e.ask_ahead_steps(), 7);
+  EXPECT_TRUE(e.WantsObservation(12));
+  // The prefix is on the chunk's clock: rows from the current position, interpolated.
+  ChunkExecutor inpaint = Make({.execute_steps = 8,
+                                .ask_ahead_steps = -1,
+                                .continuation = Continuation::kInpaint,
+                                .tick_period = absl::Milliseconds(10),
+                                .min_rate = 0.25});
+  Call c1;
+  inpaint.Submit(0, c1.Future());
+  c1.promise.set_value(MakeChunk(0, 120));
+  for (int tick = 0; tick <= 12; ++tick) (void)inpaint.Tick(tick);
+  const ChunkExecutor::Prefix p = inpaint.PrefixFor(13);
+  const double at13 = position + 7.0 / 13;
+  ASSERT_GT(p.rows, 0);
+  EXPECT_EQ(p.rows - p.soft_rows, static_cast<int>(std::ceil(8 - at13)));
+  EXPECT_NEAR(p.actions[0], at13, 1e-5);
+  EXPECT_NEAR(p.actions[kDim], at13 + 1, 1e-5);
+
+  EXPECT_THAT(ChunkExecutor::Create({.ask_ahead_steps = 2, .min_rate = 0.5}).status().message(),
+              HasSubstr("min_rate"));
+  EXPECT_THAT(ChunkExecutor::Create({.min_rate = 0}).status().message(), HasSubstr("min_rate"));
 }
 
 TEST(ChunkExecutor, ContinuationFlagsResolveAgainstTheModel) {

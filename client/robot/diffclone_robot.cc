@@ -72,6 +72,11 @@ ABSL_FLAG(std::string, continuation, "auto",
           "the rows executed while it is computed and the chunk continues them; blend: a "
           "linear blend over --blend_steps ticks; none: at once; auto: inpaint where the model "
           "supports it, else none (docs/api.md, \"Continuing the motion\").");
+ABSL_FLAG(double, min_rate, 0.25,
+          "run: the slowest the robot may play a chunk (rows per tick) when the latency is "
+          "longer than a chunk can hide (with --ask_ahead -1, else 1), so that the arm slows down "
+          "instead of stopping and starting; 1: never slower (a late chunk overruns, then the "
+          "arm holds).");
 ABSL_FLAG(int, blend_steps, 4, "run: --continuation blend: ticks of the blend.");
 ABSL_FLAG(int, soft_overlap_steps, -1,
           "run: --continuation inpaint: rows of the current chunk past those executed during "
@@ -220,6 +225,9 @@ int Run() {
   options.executor.continuation = *continuation;
   options.executor.blend_steps = absl::GetFlag(FLAGS_blend_steps);
   options.executor.soft_overlap_steps = absl::GetFlag(FLAGS_soft_overlap_steps);
+  // Slowing down for the latency needs the latency measured: a fixed --ask_ahead plays at 1.
+  options.executor.min_rate =
+      options.executor.ask_ahead_steps == -1 ? absl::GetFlag(FLAGS_min_rate) : 1.0;
   absl::StatusOr<robot::SafetyOptions> safety = robot::SafetyOptionsFromFlags();
   if (!safety.ok()) return Fail(std::string(safety.status().message()));
   options.safety = *std::move(safety);

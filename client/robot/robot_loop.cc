@@ -293,7 +293,8 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
           log_->Write("chunk", {{"tick", tick},
                                 {"chunk", executor_.chunks_received() - 1},
                                 {"latency_ms", *next.call_latency_ms},
-                                {"ask_ahead", executor_.ask_ahead_steps()}});
+                                {"ask_ahead", executor_.ask_ahead_steps()},
+                                {"rate", executor_.rate()}});
         }
       } else {
         ++summary.call_failures;
