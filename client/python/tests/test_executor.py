@@ -110,11 +110,17 @@ class SlowServerTest(unittest.TestCase):
             self.assertEqual(e.continuation, "inpaint")  # The tiny model supports it.
         with_prefix = [(req, res) for req, res in policy.calls if len(req.prefix_actions)]
         self.assertGreaterEqual(len(with_prefix), 4)
+        self.assertTrue(any(len(req.prefix_actions) > 7 * req.soft_overlap_steps
+                            for req, _ in with_prefix))  # Some with hard rows.
         self.assertEqual([req.seed for req, _ in policy.calls],
                          list(range(70, 70 + len(policy.calls))))
         for request, result in with_prefix:
             prefix = np.asarray(request.prefix_actions, np.float32).reshape(-1, 7)
-            np.testing.assert_allclose(result.actions[:len(prefix)], prefix, rtol=1e-5, atol=1e-5)
+            # The hard rows are the chunk's; the soft ones after them (all the old chunk has
+            # left, by default) only guide it.
+            # (None are hard when the call went out after the planned rows: a late answer.)
+            hard = len(prefix) - request.soft_overlap_steps
+            np.testing.assert_allclose(result.actions[:hard], prefix[:hard], rtol=1e-5, atol=1e-5)
         # So the switch is no step: every target continues the one before it.
         # A chunk that takes over does so at a row the prefix fixed: the same target the old
         # chunk had for that tick (to float rounding), so the switch is no step.
