@@ -416,8 +416,8 @@ int main(int argc, char** argv) {
       "      the simulated Panda as a RobotBridge for diffclone_robot; exits after --episodes\n"
       "  diffclone_sim fleet --server HOST:PORT [--robots 2] [--episodes 25] [--seed 0]\n"
       "      [--lockstep] [--continuation auto|none|blend|inpaint] [--motion_limits "
-      "velocity|franka]\n"
-      "      [--extra_latency_ms 0] [--json OUT]\n"
+      "franka|velocity]\n"
+      "      [--extra_latency_ms 0] [--min_rate 0.25] [--json OUT]\n"
       "      N Pandas in one process, each driven as diffclone_robot drives one, 100 Hz on the\n"
       "      wall clock: rewards, late and held ticks, the safety filter, the commanded motion\n"
       "      against the Franka limits (docs/simulation.md, \"The fleet harness\")");
