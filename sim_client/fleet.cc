@@ -14,6 +14,7 @@
 #include "absl/strings/str_format.h"
 #include "client/robot/safety_flags.h"
 #include "common/status_macros.h"
+#include "sim_client/server_driver.h"
 
 namespace diffclone::sim {
 
@@ -95,16 +96,7 @@ absl::StatusOr<FleetOptions> ResolveFleetOptions(const FleetOptions& options,
     return absl::InvalidArgumentError(
         absl::StrCat("control_hz: ", options.env.control_hz, " is not positive"));
   }
-  const std::string model = info.name();
-  if (info.joint_dim() != kArmJoints || info.action_dim() != kArmJoints) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("model ", model, " takes ", info.joint_dim(), " joint positions and gives ",
-                     info.action_dim(), " targets; the Panda needs 7 and 7"));
-  }
-  if (!info.has_encoder()) {
-    return absl::FailedPreconditionError(
-        absl::StrCat("model ", model, " has no image encoder; the simulation sends images"));
-  }
+  DC_RETURN_IF_ERROR(CheckModelFitsPanda(info));
   FleetOptions resolved = options;
   const int horizon = static_cast<int>(info.horizon());
   if (resolved.execute_steps == 0) resolved.execute_steps = static_cast<int>(info.execute_steps());

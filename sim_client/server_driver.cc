@@ -5,10 +5,8 @@
 
 namespace diffclone::sim {
 
-absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
-    client::PolicyClient* client, OffscreenRenderer* renderer, const ServerDriverOptions& options) {
-  DC_ASSIGN_OR_RETURN(v1::ModelInfo info, client->GetModelInfo());
-  const std::string model = info.name();
+absl::Status CheckModelFitsPanda(const v1::ModelInfo& info) {
+  const std::string& model = info.name();
   if (info.joint_dim() != kArmJoints || info.action_dim() != kArmJoints) {
     return absl::FailedPreconditionError(
         absl::StrCat("model ", model, " takes ", info.joint_dim(), " joint positions and gives ",
@@ -18,6 +16,13 @@ absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
     return absl::FailedPreconditionError(
         absl::StrCat("model ", model, " has no image encoder; the simulation sends images"));
   }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
+    client::PolicyClient* client, OffscreenRenderer* renderer, const ServerDriverOptions& options) {
+  DC_ASSIGN_OR_RETURN(v1::ModelInfo info, client->GetModelInfo());
+  DC_RETURN_IF_ERROR(CheckModelFitsPanda(info));
   const int horizon = info.horizon();
   const int execute_steps =
       options.execute_steps > 0 ? options.execute_steps : info.execute_steps();

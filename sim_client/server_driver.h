@@ -29,6 +29,10 @@ struct ServerDriverOptions {
   std::string camera = "newerview";
 };
 
+// FAILED_PRECONDITION unless the served model fits the simulated Panda: 7 joints in, 7
+// targets out, and an image encoder (the simulation sends camera frames).
+absl::Status CheckModelFitsPanda(const v1::ModelInfo& info);
+
 class ServerDriver : public Driver {
  public:
   // Checks that the served model fits the Panda (7 joints in, 7 targets out, an image
