@@ -6,10 +6,13 @@
 #
 #   bench/fleet_bench.sh [OUT_DIR]                 the grid of docs/results.md, "A fleet in real time"
 #   ROBOTS="1 2 4" SAMPLERS="ddim:10" CONTINUATIONS="none inpaint" bench/fleet_bench.sh
+#   BATCHING="request step" ROBOTS="4 8 12" SAMPLERS=ddpm:50 CONTINUATIONS=inpaint LATENCIES=0 \
+#     bench/fleet_bench.sh     the server's two batching modes, one after the other, in one run
 # Environment: MODEL (models/pour.bin), EPISODES (per robot, 2), SEED (0), ROBOTS ("1 2 4 8"),
 # SAMPLERS ("ddim:10 ddpm:50"), CONTINUATIONS ("none blend inpaint"), LATENCIES (extra ms at
 # N = 1, "0 100 300"), MOTION_LIMITS (velocity), FLEET_FLAGS (more diffclone_sim fleet flags),
-# SERVER_FLAGS, PORT (50181).
+# BATCHING (the server's --batching modes, "step"; several: one server each, the runs named
+# after the mode), SERVER_FLAGS, PORT (50181).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-build/fleet_bench}
@@ -22,21 +25,16 @@ continuations=${CONTINUATIONS:-none blend inpaint}
 latencies=${LATENCIES:-0 100 300}
 limits=${MOTION_LIMITS:-velocity}
 port=${PORT:-50181}
+batchings=${BATCHING:-step}
 mkdir -p "$out"
 sim=build/sim_client/diffclone_sim
-
-# shellcheck disable=SC2086
-build/server/diffclone_server --weights "$model" --host 127.0.0.1 --port "$port" \
-  --metrics_port -1 ${SERVER_FLAGS:-} >"$out/server.log" 2>&1 &
-server=$!
-trap 'kill -TERM "$server" 2>/dev/null; wait "$server" 2>/dev/null || true' EXIT
-until build/client/diffclone_client health --target "127.0.0.1:$port" >/dev/null 2>&1; do
-  kill -0 "$server" || exit 1
-  sleep 0.5
-done
+# shellcheck source=bench/bench_lib.sh
+source bench/bench_lib.sh
+trap bench_stop_server EXIT
+prefix=
 
 run() {  # name, then diffclone_sim fleet arguments
-  local name=$1
+  local name=$prefix$1
   shift
   echo "== $name: diffclone_sim fleet $*" >&2
   # shellcheck disable=SC2086
@@ -45,6 +43,11 @@ run() {  # name, then diffclone_sim fleet arguments
     echo "   failed: see $out/$name.txt" >&2
 }
 
+for batching in $batchings; do
+# shellcheck disable=SC2086
+bench_start_server "$port" --weights "$model" --batching "$batching" ${SERVER_FLAGS:-} \
+  2>"$out/server_$batching.log"
+[[ $batchings == *" "* ]] && prefix="${batching}_"
 for s in $samplers; do
   scheduler=${s%%:*} steps=${s##*:}
   run "lockstep_${scheduler}${steps}" --robots 1 --lockstep --scheduler "$scheduler" \
@@ -64,9 +67,11 @@ for c in $continuations; do
       --steps "${first##*:}" --continuation "$c" --extra_latency_ms "$ms"
   done
 done
+bench_stop_server
+done
 
 echo "CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2), $(nproc) vCPUs; model $model;" \
-  "$episodes episodes per robot from seed $seed; filter: $limits"
+  "$episodes episodes per robot from seed $seed; filter: $limits; batching: $batchings"
 /usr/bin/python3 - "$out" <<'EOF'
 import glob, json, os, sys
 out = sys.argv[1]

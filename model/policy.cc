@@ -39,46 +39,6 @@ absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision 
   return false;
 }
 
-// Keeps one sample consistent with its ActionPrefix: the prefix in the model's space, and
-// the weight each of its values has (1 for the hard rows, decaying over the soft ones).
-class PrefixState {
- public:
-  PrefixState() = default;
-  // `target`: the prefix's values normalized; `seed`: the sample's.
-  PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed)
-      : target_(std::move(target)),
-        weight_(target_.size(), 1.0f),
-        rng_(seed ^ 0xD1B54A32D192ED03ull),  // Not the sample's own stream (SampleInputs).
-        eps_(target_.size()) {
-    // Real-time chunking's soft mask: c = (s - j) / (s + 1) for soft row j of s, weight
-    // c (e^c - 1) / (e - 1): near 1 next to the hard rows, near 0 at the far end.
-    const int soft_rows = soft_values / action_dim;
-    const size_t hard = target_.size() - soft_values;
-    for (int j = 0; j < soft_rows; ++j) {
-      const double c = double(soft_rows - j) / (soft_rows + 1);
-      const float w = static_cast<float>(c * std::expm1(c) / std::expm1(1.0));
-      std::fill_n(weight_.begin() + hard + size_t(j) * action_dim, action_dim, w);
-    }
-  }
-  bool active() const { return !target_.empty(); }
-  // x's first rows at the noise level alpha_bar: the prefix noised to it, sqrt(abar) y +
-  // sqrt(1 - abar) eps, replacing them (hard rows) or blended in by their weight (soft rows).
-  // alpha_bar = 1 (after the last step) gives the prefix itself.
-  void Impose(float alpha_bar, float* x) {
-    const float a = std::sqrt(alpha_bar), b = std::sqrt(1.0f - alpha_bar);
-    if (b > 0) rng_.Fill(eps_.data(), static_cast<int64_t>(eps_.size()));
-    for (size_t i = 0; i < target_.size(); ++i) {
-      const float noised = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
-      x[i] = weight_[i] == 1.0f ? noised : weight_[i] * noised + (1.0f - weight_[i]) * x[i];
-    }
-  }
-
- private:
-  std::vector<float> target_, weight_;
-  GaussianNoise rng_{0};
-  std::vector<float> eps_;
-};
-
 }  // namespace
 
 absl::Status Policy::CheckPrefix(const ActionPrefix& prefix) const {
@@ -304,80 +264,156 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
   }
   for (const SampleInputs& inputs : noise) DC_RETURN_IF_ERROR(CheckPrefix(inputs.prefix));
   if (is_deterministic()) return RunBaseline(observations, batch, actions, parallel);
-  const int n = chunk_size();
-  const int steps = options.num_inference_steps;
+  // The loop, cut at its steps, run whole: the batch starts and ends together.
+  const std::vector<DenoiseOptions> each(batch, options);
+  absl::StatusOr<std::vector<DenoisingSample>> samples =
+      StartSamples(observations, each, noise, parallel);
+  if (!samples.ok()) return samples.status();
+  std::vector<DenoisingSample*> rows(batch);
+  for (int b = 0; b < batch; ++b) rows[b] = &(*samples)[b];
+  for (int i = 0; i < options.num_inference_steps; ++i) DC_RETURN_IF_ERROR(Step(rows, parallel));
   for (int b = 0; b < batch; ++b) {
-    if (!noise[b].initial_noise.empty() && noise[b].initial_noise.size() != size_t(n)) {
+    DC_RETURN_IF_ERROR(FinishSample((*samples)[b], actions + int64_t{b} * chunk_size()));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<DenoisingSample>> Policy::StartSamples(
+    const float* observations, std::span<const DenoiseOptions> options,
+    std::span<const SampleInputs> inputs, const ParallelFor* parallel) const {
+  if (parallel == nullptr) parallel = &parallel_;
+  if (is_deterministic()) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("a ", PolicyKindName(kind()), " policy has no denoising steps to start"));
+  }
+  const int count = static_cast<int>(options.size());
+  if (count < 1 || inputs.size() != options.size()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(count, " samples with ", inputs.size(), " sample inputs"));
+  }
+  const int obs = observation_size();
+  const int n = chunk_size();
+  for (int b = 0; b < count; ++b) {
+    const std::string which = count > 1 ? absl::StrCat("sample ", b, ": ") : "";
+    if (absl::Status s = ValidateOptions(options[b]); !s.ok()) {
+      return absl::InvalidArgumentError(absl::StrCat(which, s.message()));
+    }
+    for (int i = 0; i < obs; ++i) {
+      if (!std::isfinite(observations[int64_t{b} * obs + i])) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("observation ", b, " value ", i, " is not finite"));
+      }
+    }
+    DC_RETURN_IF_ERROR(CheckPrefix(inputs[b].prefix));
+    if (!inputs[b].initial_noise.empty() && inputs[b].initial_noise.size() != size_t(n)) {
       return absl::InvalidArgumentError(absl::StrCat(
-          "initial_noise has ", noise[b].initial_noise.size(), " values, expected ", n,
+          which, "initial_noise has ", inputs[b].initial_noise.size(), " values, expected ", n,
           " (horizon ", config_.layout.horizon, " x action_dim ", config_.layout.action_dim, ")"));
     }
-    if (!noise[b].step_noise.empty() && noise[b].step_noise.size() != size_t(n) * steps) {
-      return absl::InvalidArgumentError(absl::StrCat("step_noise has ", noise[b].step_noise.size(),
-                                                     " values, expected ", int64_t{n} * steps));
+    const int64_t steps = options[b].num_inference_steps;
+    if (!inputs[b].step_noise.empty() && inputs[b].step_noise.size() != size_t(n * steps)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          which, "step_noise has ", inputs[b].step_noise.size(), " values, expected ", n * steps));
     }
   }
-  absl::StatusOr<std::vector<int>> timesteps = scheduler_->Timesteps(steps);
-  if (!timesteps.ok()) return timesteps.status();
+  std::vector<float> cond_input(int64_t{count} * obs);
+  normalizer_->NormalizeObservation(observations, count, cond_input.data());
+  auto cond = std::make_shared<const ConditionalUnet1D::CondCache>(
+      unet_->PrecomputeCond(cond_input.data(), count, parallel));
 
-  std::vector<float> cond_input(int64_t{batch} * obs);
-  normalizer_->NormalizeObservation(observations, batch, cond_input.data());
-  const ConditionalUnet1D::CondCache cond =
-      unet_->PrecomputeCond(cond_input.data(), batch, parallel);
-
-  // x_T: injected, or the first draws of the sample's own generator; later step noise
-  // continues the same sequence.
-  std::vector<float> x(int64_t{batch} * n), eps(x.size()), z(n);
-  std::vector<GaussianNoise> rng;
-  rng.reserve(batch);
-  for (int b = 0; b < batch; ++b) {
-    rng.emplace_back(noise[b].seed);
-    if (noise[b].initial_noise.empty()) {
-      rng[b].Fill(x.data() + int64_t{b} * n, n);
+  std::vector<DenoisingSample> samples(count);
+  for (int b = 0; b < count; ++b) {
+    DenoisingSample& s = samples[b];
+    const SampleInputs& in = inputs[b];
+    s.options_ = options[b];
+    s.seed_ = in.seed;
+    absl::StatusOr<std::vector<int>> timesteps =
+        scheduler_->Timesteps(options[b].num_inference_steps);
+    if (!timesteps.ok()) return timesteps.status();
+    s.timesteps_ = *std::move(timesteps);
+    s.cond_ = cond;
+    s.cond_row_ = b;
+    s.step_noise_ = in.step_noise;
+    // x_T: injected, or the first draws of the sample's own generator; later step noise
+    // continues the same sequence.
+    s.rng_ = GaussianNoise(in.seed);
+    s.x_.resize(n);
+    if (in.initial_noise.empty()) {
+      s.rng_.Fill(s.x_.data(), n);
     } else {
-      std::copy(noise[b].initial_noise.begin(), noise[b].initial_noise.end(),
-                x.begin() + int64_t{b} * n);
+      std::copy(in.initial_noise.begin(), in.initial_noise.end(), s.x_.begin());
+    }
+    // The prefix in the model's space, with its own noise stream; x_T too, at the first
+    // step's level.
+    if (!in.prefix.actions.empty()) {
+      std::vector<float> target(in.prefix.actions.size());
+      normalizer_->NormalizeActions(in.prefix.actions.data(), static_cast<int>(target.size()),
+                                    target.data());
+      s.prefix_ = PrefixState(std::move(target), in.prefix.soft_rows * config_.layout.action_dim,
+                              config_.layout.action_dim, in.seed);
+      s.prefix_.Impose(scheduler_->alphas_cumprod()[s.timesteps_[0]], s.x_.data());
     }
   }
-  // The prefixes in the model's space, and their own noise streams.
-  std::vector<PrefixState> prefixes(batch);
+  return samples;
+}
+
+absl::Status Policy::Step(std::span<DenoisingSample* const> samples,
+                          const ParallelFor* parallel) const {
+  if (parallel == nullptr) parallel = &parallel_;
+  if (is_deterministic()) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("a ", PolicyKindName(kind()), " policy has no denoising steps"));
+  }
+  const int batch = static_cast<int>(samples.size());
+  if (batch < 1) return absl::InvalidArgumentError("Step needs at least one sample");
+  const int n = chunk_size();
+  std::vector<float> x(int64_t{batch} * n), eps(x.size()), z(n);
+  std::vector<int> timesteps(batch);
+  std::vector<const float*> cond_rows(batch);
   for (int b = 0; b < batch; ++b) {
-    const ActionPrefix& p = noise[b].prefix;
-    if (p.actions.empty()) continue;
-    std::vector<float> target(p.actions.size());
-    normalizer_->NormalizeActions(p.actions.data(), static_cast<int>(target.size()), target.data());
-    prefixes[b] = PrefixState(std::move(target), p.soft_rows * config_.layout.action_dim,
-                              config_.layout.action_dim, noise[b].seed);
-    // x_T too, at the first step's level.
-    prefixes[b].Impose(scheduler_->alphas_cumprod()[(*timesteps)[0]], x.data() + int64_t{b} * n);
+    const DenoisingSample& s = *samples[b];
+    if (s.done() || s.cond_ == nullptr) {
+      return absl::InvalidArgumentError(absl::StrCat("sample ", b, " has no step left"));
+    }
+    std::copy(s.x_.begin(), s.x_.end(), x.begin() + int64_t{b} * n);
+    timesteps[b] = s.next_timestep();
+    cond_rows[b] = s.cond_->row(s.cond_row_);
   }
-  const int horizon = config_.layout.horizon;
-  for (int i = 0; i < steps; ++i) {
-    const int t = (*timesteps)[i];
-    unet_->Forward(x.data(), batch, horizon, t, cond, eps.data(), /*ws=*/nullptr, parallel);
-    const bool needs_noise = Scheduler::NeedsNoise(options.kind, t, options.eta);
-    for (int b = 0; b < batch; ++b) {
-      const float* zb = nullptr;
-      if (needs_noise) {
-        if (noise[b].step_noise.empty()) {
-          rng[b].Fill(z.data(), n);
-          zb = z.data();
-        } else {
-          zb = noise[b].step_noise.data() + int64_t{i} * n;
-        }
-      }
-      float* xb = x.data() + int64_t{b} * n;
-      DC_RETURN_IF_ERROR(scheduler_->Step(options.kind, t, steps, eps.data() + int64_t{b} * n, xb,
-                                          zb, options.eta, n, xb));
-      if (prefixes[b].active()) {
-        // x is now at the previous timestep's level; after the last step, at none.
-        const int prev = scheduler_->PrevTimestep(t, steps);
-        prefixes[b].Impose(i + 1 < steps && prev >= 0 ? scheduler_->alphas_cumprod()[prev] : 1.0f,
-                           xb);
+  unet_->ForwardRows(x.data(), batch, config_.layout.horizon, timesteps, cond_rows, eps.data(),
+                     /*ws=*/nullptr, parallel);
+  for (int b = 0; b < batch; ++b) {
+    DenoisingSample& s = *samples[b];
+    const DenoiseOptions& o = s.options_;
+    const int t = timesteps[b], steps = o.num_inference_steps;
+    const float* zb = nullptr;
+    if (Scheduler::NeedsNoise(o.kind, t, o.eta)) {
+      if (s.step_noise_.empty()) {
+        s.rng_.Fill(z.data(), n);
+        zb = z.data();
+      } else {
+        zb = s.step_noise_.data() + int64_t{s.step_} * n;
       }
     }
+    float* xs = s.x_.data();
+    DC_RETURN_IF_ERROR(
+        scheduler_->Step(o.kind, t, steps, eps.data() + int64_t{b} * n, xs, zb, o.eta, n, xs));
+    ++s.step_;
+    if (s.prefix_.active()) {
+      // x is now at the previous timestep's level; after the last step, at none.
+      const int prev = scheduler_->PrevTimestep(t, steps);
+      s.prefix_.Impose(!s.done() && prev >= 0 ? scheduler_->alphas_cumprod()[prev] : 1.0f, xs);
+    }
   }
-  normalizer_->UnnormalizeActions(x.data(), batch, actions);
+  return absl::OkStatus();
+}
+
+absl::Status Policy::FinishSample(const DenoisingSample& sample, float* actions) const {
+  if (!sample.done() || sample.x_.size() != size_t(chunk_size())) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("the sample has ", sample.steps_left(), " of its ",
+                     sample.options_.num_inference_steps, " steps left"));
+  }
+  normalizer_->UnnormalizeActions(sample.x_.data(), 1, actions);
   return absl::OkStatus();
 }
 

@@ -14,12 +14,14 @@
 #include <optional>
 #include <span>
 #include <string>
+#include <vector>
 
 #include "absl/functional/function_ref.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "model/bc_mlp.h"
+#include "model/denoising_sample.h"
 #include "model/model_config.h"
 #include "model/normalizer.h"
 #include "model/parallel.h"
@@ -31,12 +33,6 @@
 #include "model/weights_file.h"
 
 namespace diffclone {
-
-struct DenoiseOptions {
-  SchedulerKind kind = SchedulerKind::kDdpm;
-  int num_inference_steps = 50;  // 0: nothing is sampled (the deterministic kinds).
-  double eta = 0.0;              // DDIM only.
-};
 
 // A request's sampling settings, as a client sends them; unset ones take the model's defaults.
 struct SamplingRequest {
@@ -175,6 +171,21 @@ class Policy {
   absl::Status Denoise(const float* observations, int batch, const DenoiseOptions& options,
                        std::span<const SampleInputs> noise, float* actions,
                        const ParallelFor* parallel = nullptr) const;
+  // The denoising loop cut at its steps, for step-level batching (model/denoising_sample.h).
+  // Starts samples.size() samples: sample i of observation observations[i * observation_size()
+  // ...], with options[i] and inputs[i], checked as Denoise checks them (errors name the
+  // sample). Their cond terms are computed together. Diffusion policies only
+  // (FAILED_PRECONDITION for the deterministic kinds, which have no steps).
+  absl::StatusOr<std::vector<DenoisingSample>> StartSamples(
+      const float* observations, std::span<const DenoiseOptions> options,
+      std::span<const SampleInputs> inputs, const ParallelFor* parallel = nullptr) const;
+  // One step of every sample, in one U-Net pass over them all: each at its own timestep of its
+  // own schedule (DDPM and DDIM, any step count). None may be done (INVALID_ARGUMENT).
+  absl::Status Step(std::span<DenoisingSample* const> samples,
+                    const ParallelFor* parallel = nullptr) const;
+  // A done sample's chunk, chunk_size() floats in the robot's units.
+  absl::Status FinishSample(const DenoisingSample& sample, float* actions) const;
+
   // The Policy's pool as a ParallelFor (num_threads 1 and no pool when PolicyOptions said 1).
   const ParallelFor* parallel() const { return &parallel_; }
 

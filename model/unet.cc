@@ -174,6 +174,7 @@ ConditionalUnet1D::CondCache ConditionalUnet1D::PrecomputeCond(const float* glob
   if (gcd > 0 && global_cond == nullptr) Die("PrecomputeCond: global_cond is null");
   CondCache cache;
   cache.batch_ = batch;
+  cache.embed_size_ = embed_size_;
   cache.data_.resize(size_t(batch) * embed_size_);
   // Mish(obs)^T [gcd, batch]: the GEMMs' right-hand side, so each block's W_o (its last gcd
   // columns, read in place in the stored dtype) is streamed once for the whole batch.
@@ -237,16 +238,17 @@ size_t ConditionalUnet1D::TimestepCacheSize() const {
 // Forward
 
 void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, int t,
-                                 const float* time_terms, const float* cond_terms, float* a,
-                                 float* scratch, float* out, const ParallelFor* parallel) const {
+                                 const float* const* time_rows, const float* const* cond_rows,
+                                 float* a, float* scratch, float* out,
+                                 const ParallelFor* parallel) const {
   const int64_t n = int64_t(batch) * t;
   const int cout = rb.cout;
   rb.conv0.Forward(x, batch, t, scratch, a, /*accumulate=*/false, parallel);
   rb.norm0.Forward(a, batch, t, /*mish=*/true);
   // FiLM: embed = time term + cond term; scale = embed[:cout], bias = embed[cout:].
-  const float* te = time_terms + rb.offset;
   for (int b = 0; b < batch; ++b) {
-    const float* ce = cond_terms + b * embed_size_ + rb.offset;
+    const float* te = time_rows[b] + rb.offset;
+    const float* ce = cond_rows[b] + rb.offset;
     for (int c = 0; c < cout; ++c) {
       Eigen::Map<Eigen::ArrayXf> seg(a + c * n + int64_t(b) * t, t);
       if (config_.cond_predict_scale) {
@@ -268,9 +270,23 @@ void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, 
 void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int timestep,
                                 const CondCache& cond, float* out, Workspace* ws,
                                 const ParallelFor* parallel) const {
-  if (absl::Status s = CheckShape(batch, horizon); !s.ok()) Die(std::string(s.message()));
   if (cond.batch_ != batch) {
     Die(absl::StrCat("CondCache made for batch ", cond.batch_, " used with batch ", batch));
+  }
+  const std::vector<int> timesteps(std::max(batch, 0), timestep);
+  std::vector<const float*> cond_rows(timesteps.size());
+  for (int b = 0; b < batch; ++b) cond_rows[b] = cond.row(b);
+  ForwardRows(sample, batch, horizon, timesteps, cond_rows, out, ws, parallel);
+}
+
+void ConditionalUnet1D::ForwardRows(const float* sample, int batch, int horizon,
+                                    std::span<const int> timesteps,
+                                    std::span<const float* const> cond_rows, float* out,
+                                    Workspace* ws, const ParallelFor* parallel) const {
+  if (absl::Status s = CheckShape(batch, horizon); !s.ok()) Die(std::string(s.message()));
+  if (timesteps.size() != size_t(batch) || cond_rows.size() != size_t(batch)) {
+    Die(absl::StrCat("ForwardRows: batch ", batch, " with ", timesteps.size(), " timesteps and ",
+                     cond_rows.size(), " cond rows"));
   }
   static thread_local Workspace local_ws;
   if (ws == nullptr) ws = &local_ws;
@@ -320,9 +336,20 @@ void ConditionalUnet1D::Forward(const float* sample, int batch, int horizon, int
   float* scratch = a + act;
   auto skip = [&](int l) { return base + skip_off[l]; };
 
-  std::shared_ptr<const std::vector<float>> time_terms = TimeTerms(timestep);
-  const float* te = time_terms->data();
-  const float* ce = cond.data_.data();
+  // Each row's time terms: a gather from the per-timestep cache (the entries are held for the
+  // pass; rows at the same timestep share one).
+  std::vector<std::shared_ptr<const std::vector<float>>> held;
+  std::vector<const float*> time_rows(batch);
+  for (int b = 0; b < batch; ++b) {
+    if (b > 0 && timesteps[b] == timesteps[b - 1]) {
+      time_rows[b] = time_rows[b - 1];
+      continue;
+    }
+    held.push_back(TimeTerms(timesteps[b]));
+    time_rows[b] = held.back()->data();
+  }
+  const float* const* te = time_rows.data();
+  const float* const* ce = cond_rows.data();
 
   MatrixMapRM(x_io, in_dim, bt(0)) = ConstMatrixMapRM(sample, bt(0), in_dim).transpose();
 

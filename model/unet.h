@@ -19,6 +19,7 @@
 #include <cstdint>
 #include <memory>
 #include <mutex>
+#include <span>
 #include <unordered_map>
 #include <vector>
 
@@ -39,10 +40,13 @@ class ConditionalUnet1D {
    public:
     CondCache() = default;
     int batch() const { return batch_; }
+    // Batch item b's terms (embed_size floats), for ForwardRows.
+    const float* row(int b) const { return data_.data() + int64_t(b) * embed_size_; }
 
    private:
     friend class ConditionalUnet1D;
     int batch_ = 0;
+    int64_t embed_size_ = 0;
     std::vector<float> data_;  // [batch, embed_size]: block i at columns [offset_i, +channels_i).
   };
 
@@ -78,6 +82,14 @@ class ConditionalUnet1D {
   // Workspace is used. Preconditions (CheckShape, cond.batch() == batch) abort when violated.
   void Forward(const float* sample, int batch, int horizon, int timestep, const CondCache& cond,
                float* out, Workspace* ws = nullptr, const ParallelFor* parallel = nullptr) const;
+  // The same pass over rows that need not share anything but the horizon: row b is at
+  // timesteps[b] and conditioned by cond_rows[b] (a CondCache::row of any cache of this model).
+  // What step-level batching runs: rows of different requests, each at its own denoising step.
+  // A row's output does not depend on what the other rows are beyond the kernels' choice by
+  // batch width (model/gemm.h: the portable path gives every row the same bits at any batch).
+  void ForwardRows(const float* sample, int batch, int horizon, std::span<const int> timesteps,
+                   std::span<const float* const> cond_rows, float* out, Workspace* ws = nullptr,
+                   const ParallelFor* parallel = nullptr) const;
   // Convenience: PrecomputeCond + Forward.
   void Forward(const float* sample, int batch, int horizon, int timestep, const float* global_cond,
                float* out) const;
@@ -119,8 +131,9 @@ class ConditionalUnet1D {
   std::shared_ptr<const std::vector<float>> TimeTerms(int timestep) const;
   std::vector<float> ComputeTimeTerms(int timestep) const;
 
-  void RunBlock(const ResBlock& rb, const float* x, int batch, int t, const float* time_terms,
-                const float* cond_terms, float* a, float* scratch, float* out,
+  // time_rows[b], cond_rows[b]: row b's W_t Mish(temb) and cond terms ([embed_size] each).
+  void RunBlock(const ResBlock& rb, const float* x, int batch, int t, const float* const* time_rows,
+                const float* const* cond_rows, float* a, float* scratch, float* out,
                 const ParallelFor* parallel) const;
 
   UnetConfig config_;

@@ -18,7 +18,12 @@ if [[ ${1:-} == --sanitize ]]; then
   BUILD_DIR=build-asan scripts/build.sh -DCMAKE_BUILD_TYPE=RelWithDebInfo -DDIFFCLONE_SANITIZE=ON \
     -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" -DDIFFCLONE_BUILD_BENCH=OFF \
     -DDIFFCLONE_TESTDATA_DIR="$PWD/build/testdata"
-  export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 UBSAN_OPTIONS=print_stacktrace=1
+  # intercept_tls_get_addr=0: GCC 12's runtime takes a dynamic TLS block that happens to begin
+  # 16 bytes into a page for a pre-2.25 glibc header and reads the words before it; when that
+  # happens in a process that dlopened Mesa (the simulation's renderer), LeakSanitizer's tracer
+  # segfaults at exit ("Tracer caught signal 11", a failure with no leak; fixed after GCC 13).
+  export ASAN_OPTIONS=detect_leaks=1:abort_on_error=1:intercept_tls_get_addr=0
+  export UBSAN_OPTIONS=print_stacktrace=1
   export LSAN_OPTIONS=suppressions=$PWD/tests/lsan.supp
   ctest --test-dir build-asan --output-on-failure -j "$jobs" -LE 'full|slow|python|proto'
 else

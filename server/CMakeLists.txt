@@ -15,7 +15,7 @@ target_link_libraries(diffclone_metrics PUBLIC absl::status absl::statusor absl:
 find_package(OpenSSL REQUIRED COMPONENTS Crypto)
 add_library(diffclone_server_core STATIC
   auth.cc batcher.cc model_registry.cc policy_server.cc policy_service.cc proto_conversions.cc
-  tls_credentials.cc wire_messages.cc)
+  step_batching.cc step_planner.cc tls_credentials.cc wire_messages.cc)
 target_include_directories(diffclone_server_core PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(diffclone_server_core
   PUBLIC diffclone_model diffclone_proto diffclone_metrics gRPC::grpc++ absl::time

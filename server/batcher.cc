@@ -17,25 +17,6 @@ namespace {
 // batcher will ever use, and the encoder runs no faster per image beyond ~16.
 constexpr int kMaxEncodeBatch = 16;
 
-double MsBetween(Clock::time_point a, Clock::time_point b) {
-  return std::chrono::duration<double, std::milli>(b - a).count();
-}
-
-// OK, or INTERNAL naming the first value of the chunk (row by row, action_dim per row) that is
-// not finite. A model whose weights are all finite (checked at load) can still overflow.
-absl::Status CheckFinite(std::span<const float> chunk, int action_dim, const std::string& model,
-                         uint64_t seed) {
-  for (size_t k = 0; k < chunk.size(); ++k) {
-    if (!std::isfinite(chunk[k])) {
-      return absl::InternalError(absl::StrCat(
-          "model '", model, "' computed a non-finite action (", chunk[k], " at step ",
-          k / action_dim, ", joint ", k % action_dim, ", seed ", seed,
-          "): the chunk was not sent; the model's weights or this observation make it overflow"));
-    }
-  }
-  return absl::OkStatus();
-}
-
 bool SameSettings(const DenoiseOptions& a, const DenoiseOptions& b) {
   return a.kind == b.kind && a.num_inference_steps == b.num_inference_steps &&
          (a.kind == SchedulerKind::kDdpm || a.eta == b.eta);
@@ -43,14 +24,33 @@ bool SameSettings(const DenoiseOptions& a, const DenoiseOptions& b) {
 
 }  // namespace
 
+absl::StatusOr<BatchingMode> ParseBatchingMode(absl::string_view name) {
+  if (name == "step") return BatchingMode::kStep;
+  if (name == "request") return BatchingMode::kRequest;
+  return absl::InvalidArgumentError(
+      absl::StrCat("batching: '", name, "' is not one of step, request"));
+}
+
+const char* BatchingModeName(BatchingMode mode) {
+  return mode == BatchingMode::kStep ? "step" : "request";
+}
+
 ModelBatcher::ModelBatcher(const Policy* policy, std::string model_name,
                            const BatcherOptions& options, ServerMetrics* metrics)
     : policy_(policy),
       model_name_(std::move(model_name)),
       options_(options),
+      batching_(policy->is_deterministic() ? BatchingMode::kRequest : options.batching),
       metrics_(metrics),
-      model_metrics_(metrics->ForModel(model_name_)) {
-  executor_ = std::thread([this] { ExecutorLoop(); });
+      model_metrics_(metrics->ForModel(model_name_)),
+      planner_(options.max_batch_size) {
+  executor_ = std::thread([this] {
+    if (batching_ == BatchingMode::kStep) {
+      StepLoop();
+    } else {
+      RequestLoop();
+    }
+  });
 }
 
 ModelBatcher::~ModelBatcher() { Stop(); }
@@ -67,7 +67,13 @@ absl::Status ModelBatcher::Submit(std::shared_ptr<InferenceRequest> request) {
           absl::StrCat("model '", model_name_, "': the queue is full (", options_.max_queue,
                        " requests waiting, --max_queue); retry later"));
     }
-    queue_.push_back(std::move(request));
+    DC_RETURN_IF_ERROR(RefuseIfLate(*request));
+    // Behind every request of its priority or a higher one: strict order between levels,
+    // first come first served within one.
+    auto at = std::find_if(queue_.begin(), queue_.end(), [&](const auto& queued) {
+      return queued->priority < request->priority;
+    });
+    queue_.insert(at, std::move(request));
     UpdateQueueGauge();
   }
   cv_.notify_one();
@@ -129,8 +135,10 @@ absl::Status ModelBatcher::Warmup() {
     }
   }
   // One whole default loop at batch 1, and one step at the largest batch for its buffers.
+  // (Two steps at the largest batch, so that step mode's planner sees one pass past the
+  // first touch of its buffers.)
   for (const auto& [batch, steps] : {std::pair{1, policy_->default_options().num_inference_steps},
-                                     std::pair{options_.max_batch_size, 1}}) {
+                                     std::pair{options_.max_batch_size, 2}}) {
     DenoiseOptions options = policy_->default_options();
     options.num_inference_steps = steps;
     // Rows that differ, or a baseline would compute one of them only.
@@ -139,10 +147,25 @@ absl::Status ModelBatcher::Warmup() {
     for (size_t i = 0; i < observations.size(); ++i) observations[i] = 1e-3f * float(i / obs_size);
     std::vector<float> actions(size_t(batch) * policy_->chunk_size());
     std::vector<SampleInputs> noise(batch);
+    const Clock::time_point t0 = Clock::now();
     if (absl::Status s =
             policy_->Denoise(observations.data(), batch, options, noise, actions.data());
         !s.ok()) {
       return s;
+    }
+    if (steps > 0) planner_.ObservePass(batch, MsBetween(t0, Clock::now()) / steps);
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ModelBatcher::CheckFinite(std::span<const float> chunk, int action_dim,
+                                       const std::string& model, uint64_t seed) {
+  for (size_t k = 0; k < chunk.size(); ++k) {
+    if (!std::isfinite(chunk[k])) {
+      return absl::InternalError(absl::StrCat(
+          "model '", model, "' computed a non-finite action (", chunk[k], " at step ",
+          k / action_dim, ", joint ", k % action_dim, ", seed ", seed,
+          "): the chunk was not sent; the model's weights or this observation make it overflow"));
     }
   }
   return absl::OkStatus();
@@ -155,13 +178,13 @@ void ModelBatcher::Fail(const std::vector<Failure>& failures) {
   }
 }
 
-void ModelBatcher::ExecutorLoop() {
+void ModelBatcher::RequestLoop() {
   while (true) {
     std::vector<Failure> failures;
     std::vector<Row> rows;
     {
       std::unique_lock<std::mutex> lock(mu_);
-      rows = TakeBatch(lock, &failures);
+      rows = TakeRows(lock, &failures, options_.max_batch_size, /*wait=*/true);
       if (rows.empty() && failures.empty() && stopping_) return;
     }
     Fail(failures);
@@ -169,23 +192,35 @@ void ModelBatcher::ExecutorLoop() {
   }
 }
 
-std::vector<ModelBatcher::Row> ModelBatcher::TakeBatch(std::unique_lock<std::mutex>& lock,
-                                                       std::vector<Failure>* failures) {
+std::vector<ModelBatcher::Row> ModelBatcher::TakeRows(std::unique_lock<std::mutex>& lock,
+                                                      std::vector<Failure>* failures, int space,
+                                                      bool wait) {
+  // Request mode batches by settings; step mode's rows share passes whatever theirs are.
+  const bool by_settings = batching_ == BatchingMode::kRequest;
+  auto fits = [&](const InferenceRequest& r, const DenoiseOptions& settings) {
+    return !by_settings || SameSettings(r.options, settings);
+  };
   while (true) {
-    cv_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
+    if (wait) cv_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
     if (stopping_) return {};
     // Expired requests leave before any compute is spent on them.
     const Clock::time_point now = Clock::now();
     Clock::time_point earliest_deadline = Clock::time_point::max();
     for (auto it = queue_.begin(); it != queue_.end();) {
-      earliest_deadline = std::min(earliest_deadline, (*it)->deadline);
-      if ((*it)->cancelled.load()) {  // The rest of a request that failed in a batch.
+      InferenceRequest& r = **it;
+      earliest_deadline = std::min({earliest_deadline, r.deadline, r.start_by});
+      if (r.cancelled.load()) {  // The rest of a request that failed in a batch.
         it = queue_.erase(it);
-      } else if ((*it)->deadline <= now) {
-        (*it)->cancelled = true;
-        failures->push_back({std::move(*it), absl::DeadlineExceededError(
-                                                 "the deadline passed while the request was "
-                                                 "queued; no compute was spent on it")});
+      } else if (r.deadline <= now || (r.start_by <= now && r.next_sample == 0)) {
+        r.cancelled = true;
+        failures->push_back(
+            {std::move(*it),
+             absl::DeadlineExceededError(
+                 r.deadline <= now
+                     ? "the deadline passed while the request was queued; no compute was "
+                       "spent on it"
+                     : "queue_timeout_ms passed while the request was queued; no compute was "
+                       "spent on it")});
         it = queue_.erase(it);
       } else {
         ++it;
@@ -193,26 +228,28 @@ std::vector<ModelBatcher::Row> ModelBatcher::TakeBatch(std::unique_lock<std::mut
     }
     UpdateQueueGauge();
     if (queue_.empty()) {
-      if (!failures->empty()) return {};
+      if (!wait || !failures->empty()) return {};
       continue;
     }
-    // The oldest request sets the settings; it waits at most max_queue_delay for company.
+    if (!wait) break;
+    // The head (the oldest of the highest priority) sets the settings; it waits at most
+    // max_queue_delay for company.
     const InferenceRequest& head = *queue_.front();
     int available = 0;
     for (const auto& r : queue_) {
-      if (SameSettings(r->options, head.options)) available += r->num_samples - r->next_sample;
+      if (fits(*r, head.options)) available += r->num_samples - r->next_sample;
     }
     const Clock::time_point close = head.arrival + options_.max_queue_delay;
-    if (available >= options_.max_batch_size || now >= close) break;
+    if (available >= space || now >= close) break;
     // Wake for the batch to close, or for a queued request's deadline (to fail it on time).
     cv_.wait_until(lock, std::min(close, earliest_deadline));
   }
-  const DenoiseOptions settings = queue_.front()->options;
   std::vector<Row> rows;
-  int space = options_.max_batch_size;
+  if (space <= 0) return rows;
+  const DenoiseOptions settings = queue_.front()->options;
   for (auto it = queue_.begin(); it != queue_.end() && space > 0;) {
     InferenceRequest& r = **it;
-    if (!SameSettings(r.options, settings)) {
+    if (!fits(r, settings)) {
       ++it;
       continue;
     }
@@ -353,11 +390,13 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
     }
   }
   std::vector<float> actions(size_t(batch) * chunk);
+  planner_.ObserveRunning(batch, batch * rows.front().request->options.num_inference_steps);
   const Clock::time_point t0 = Clock::now();
   // bc_mlp and vinn compute a request's samples (equal consecutive rows) once.
   const absl::Status status = policy_->Denoise(
       observations.data(), batch, rows.front().request->options, noise, actions.data());
   const Clock::time_point done = Clock::now();
+  planner_.ObserveRunning(0, 0);
   const double denoise_ms = MsBetween(t0, done);
   model_metrics_.denoise_seconds->Observe(denoise_ms / 1e3);
   model_metrics_.batch_size->Observe(batch);
@@ -392,6 +431,7 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
     SampleResult result;
     result.sample_index = rows[i].sample;
     result.seed = noise[i].seed;
+    result.options = r.options;
     result.actions = chunk_actions;
     result.batch_size = batch;
     result.queue_ms = MsBetween(r.arrival, start);
@@ -400,6 +440,7 @@ void ModelBatcher::RunBatch(std::vector<Row> rows) {
     result.denoise_ms = denoise_ms;
     result.total_ms = MsBetween(r.arrival, Clock::now());
     model_metrics_.request_seconds->Observe(result.total_ms / 1e3);
+    model_metrics_.inference_steps->Observe(r.options.num_inference_steps);
     r.NotifySample(result);
   }
 }

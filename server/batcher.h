@@ -1,8 +1,16 @@
 // Dynamic batching for one model, after Triton's dynamic batcher and TF Serving's batch
-// scheduler: requests queue; one executor thread takes the oldest, gathers queued requests
-// with the same denoising settings until max_batch_size samples or until the oldest has waited
-// max_queue_delay, then runs the decoder, the encoder and every denoising step on the whole
-// batch at once. A request's samples may be split over consecutive batches.
+// scheduler, in one of two modes (docs/architecture.md, "Batching"):
+//  - step (the default): iteration-level batching, after Orca and vLLM. The executor keeps a
+//    running set of rows (samples), each at its own denoising step of its own schedule. Before
+//    every U-Net pass, rows that finished leave and are answered at once, and queued requests
+//    join (after their encoder pass, itself batched), so a request never waits for another's
+//    whole loop, and DDPM and DDIM rows of any step count share passes.
+//  - request: the executor takes the oldest request, gathers queued requests with the same
+//    denoising settings until max_batch_size samples or until the oldest has waited
+//    max_queue_delay, then runs the decoder, the encoder and every denoising step on the whole
+//    batch at once. The deterministic baselines (no steps) always batch so.
+// In both, the queue is ordered by priority (strict between levels, first come first served
+// within one), and a request's samples may be split over consecutive batches.
 #ifndef DIFFCLONE_SERVER_BATCHER_H_
 #define DIFFCLONE_SERVER_BATCHER_H_
 
@@ -10,20 +18,30 @@
 #include <deque>
 #include <memory>
 #include <mutex>
+#include <span>
 #include <string>
 #include <thread>
 #include <vector>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 #include "common/image_limits.h"
 #include "model/policy.h"
 #include "server/inference_request.h"
 #include "server/server_metrics.h"
+#include "server/step_planner.h"
 
 namespace diffclone::server {
 
+enum class BatchingMode { kStep, kRequest };
+// "step" | "request"; INVALID_ARGUMENT otherwise.
+absl::StatusOr<BatchingMode> ParseBatchingMode(absl::string_view name);
+const char* BatchingModeName(BatchingMode mode);
+
 struct BatcherOptions {
-  int max_batch_size = 16;  // Samples (rows) per batch.
+  BatchingMode batching = BatchingMode::kStep;
+  int max_batch_size = 16;  // Samples (rows) per batch; step mode: rows per U-Net pass.
   std::chrono::microseconds max_queue_delay{2000};
   int max_queue = 256;                                // Requests waiting; more are refused at once.
   int64_t max_image_pixels = kDefaultMaxImagePixels;  // RequestLimits' (the server copies it).
@@ -53,8 +71,12 @@ class ModelBatcher {
   void Stop();
 
   int queue_depth() const;
+  // Rows being denoised now: step mode's running set, request mode's running batch.
+  int running_rows() const { return planner_.running_rows(); }
   const std::string& model_name() const { return model_name_; }
   const BatcherOptions& options() const { return options_; }
+  // The mode it runs: options().batching, except kRequest for a model without steps.
+  BatchingMode batching() const { return batching_; }
 
  private:
   struct Row {
@@ -65,23 +87,54 @@ class ModelBatcher {
     std::shared_ptr<InferenceRequest> request;
     absl::Status status;
   };
+  // Step mode: a row of the running set.
+  struct RunningRow {
+    std::shared_ptr<InferenceRequest> request;
+    int sample = 0;
+    DenoisingSample state;
+    double queue_ms = 0;              // Arrival to leaving the queue.
+    Clock::time_point denoise_start;  // After its encoder pass.
+    int max_rows = 0;                 // The most rows of any of its passes.
+  };
 
-  void ExecutorLoop();
-  // Under mu_: takes the next batch's rows off the queue (expired and cancelled requests go to
-  // `failures`). Empty when stopping.
-  std::vector<Row> TakeBatch(std::unique_lock<std::mutex>& lock, std::vector<Failure>* failures);
+  // Request mode.
+  void RequestLoop();
   void RunBatch(std::vector<Row> rows);
+  // Step mode (server/step_batching.cc).
+  void StepLoop();
+  // Prepares `rows` (just taken off the queue) and starts their samples in `running`.
+  void Admit(std::vector<Row> rows, std::vector<RunningRow>* running);
+  // Drops the rows of abandoned and late requests, runs one U-Net pass over the rest, and
+  // answers the rows that finished.
+  void RunPass(std::vector<RunningRow>* running);
+
+  // Step mode, under mu_, as `request` arrives: DEADLINE_EXCEEDED when the planner expects it
+  // to be late even at its min_inference_steps; OK otherwise (and in request mode).
+  absl::Status RefuseIfLate(const InferenceRequest& request) const;
+
+  // Under mu_: takes up to `space` rows off the queue, in its order, after failing expired
+  // requests into `failures` (cancelled ones just leave). With `wait`, first waits for a
+  // request, then for the head's max_queue_delay or `space` rows to gather (in request mode,
+  // of the head's settings, and only those are taken). Empty when stopping.
+  std::vector<Row> TakeRows(std::unique_lock<std::mutex>& lock, std::vector<Failure>* failures,
+                            int space, bool wait);
   // Decodes and encodes the requests of `rows` not prepared yet; failed ones go to `failures`.
   void Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures, double* encode_ms);
   // Marks each request abandoned and tells its sink.
   static void Fail(const std::vector<Failure>& failures);
+  // OK, or INTERNAL naming the first value of the chunk (row by row, action_dim per row) that
+  // is not finite. A model whose weights are all finite (checked at load) can still overflow.
+  static absl::Status CheckFinite(std::span<const float> chunk, int action_dim,
+                                  const std::string& model, uint64_t seed);
   void UpdateQueueGauge();
 
   const Policy* policy_;
   const std::string model_name_;
   const BatcherOptions options_;
+  const BatchingMode batching_;
   ServerMetrics* metrics_;
   ServerMetrics::ModelMetrics model_metrics_;
+  StepPlanner planner_;  // Step mode's estimates (deadlines).
 
   mutable std::mutex mu_;
   std::condition_variable cv_;

@@ -26,9 +26,18 @@ ABSL_FLAG(std::string, host, "0.0.0.0", "Address to listen on (gRPC and metrics)
 ABSL_FLAG(int, port, 50051, "gRPC port (0: any free port, printed at start).");
 ABSL_FLAG(int, metrics_port, 9090,
           "Port of the Prometheus endpoint http://HOST:PORT/metrics (0: any free port; -1: off).");
-ABSL_FLAG(int, max_batch_size, 16, "Samples per batch, across requests (>= 1).");
+ABSL_FLAG(std::string, batching, "step",
+          "How requests share the model: step (rows join and leave the running batch between "
+          "denoising steps, so no request waits for another's whole loop; deadlines can "
+          "shorten schedules) or request (a batch of requests with the same settings runs its "
+          "whole loop together). The bc_mlp and vinn baselines have no steps and always batch "
+          "by request.");
+ABSL_FLAG(int, max_batch_size, 16,
+          "Samples per batch, across requests (>= 1); with --batching step, rows per U-Net "
+          "pass.");
 ABSL_FLAG(int, max_queue_delay_us, 2000,
-          "How long the oldest queued request may wait for others to share its batch (us). "
+          "How long the oldest queued request may wait for others to share its batch (us; "
+          "with --batching step, only when nothing is running). "
           "Long enough for just-answered robots to send their next observation and join, so "
           "batches do not split into groups out of phase; 0: start as soon as the model is "
           "free (lowest latency for a lone client).");
@@ -157,6 +166,13 @@ int main(int argc, char** argv) {
   options.metrics_port = absl::GetFlag(FLAGS_metrics_port);
   options.threads = absl::GetFlag(FLAGS_threads);
   options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
+  if (absl::StatusOr<diffclone::server::BatchingMode> mode =
+          diffclone::server::ParseBatchingMode(absl::GetFlag(FLAGS_batching));
+      mode.ok()) {
+    options.batcher.batching = *mode;
+  } else {
+    return Fail("--batching must be step or request");
+  }
   options.batcher.max_batch_size = absl::GetFlag(FLAGS_max_batch_size);
   options.batcher.max_queue_delay =
       std::chrono::microseconds(absl::GetFlag(FLAGS_max_queue_delay_us));

@@ -19,12 +19,17 @@ namespace diffclone::server {
 
 using Clock = std::chrono::steady_clock;
 
+inline double MsBetween(Clock::time_point a, Clock::time_point b) {
+  return std::chrono::duration<double, std::milli>(b - a).count();
+}
+
 // One sample's chunk and how it was computed.
 struct SampleResult {
   int sample_index = 0;
   uint64_t seed = 0;
+  DenoiseOptions options;          // What it was computed with (a deadline may shorten it).
   std::span<const float> actions;  // horizon * action_dim; valid during the call only.
-  int batch_size = 0;              // Rows in the batch that computed it.
+  int batch_size = 0;  // Rows in the batch that computed it (step mode: its largest pass).
   double queue_ms = 0, decode_ms = 0, encode_ms = 0, denoise_ms = 0, total_ms = 0;
 };
 
@@ -53,8 +58,15 @@ struct InferenceRequest {
   std::vector<float> prefix_actions;
   int prefix_soft_rows = 0;
 
+  // Deadlines and priorities (ActRequest's fields of these names; docs/api.md).
+  int min_inference_steps = 0;  // 0: options.num_inference_steps, never shortened.
+  int priority = 0;             // Higher first.
+
   Clock::time_point arrival = Clock::now();
+  // The earlier of the call's deadline and arrival + latency_budget_ms.
   Clock::time_point deadline = Clock::time_point::max();
+  // arrival + queue_timeout_ms: the latest it may leave the queue.
+  Clock::time_point start_by = Clock::time_point::max();
   // Weak: the call owns its request, and a call that gRPC has finished is gone; results
   // for it are dropped.
   std::weak_ptr<ResultSink> sink;
@@ -70,7 +82,11 @@ struct InferenceRequest {
   std::atomic<bool> cancelled{false};
 
   // The batcher's own state (its thread only, or under its mutex while queued).
-  int next_sample = 0;             // Samples handed to batches so far.
+  int next_sample = 0;  // Samples handed to batches so far.
+  // Step mode: what its samples run (options, or a shorter schedule that meets the deadline),
+  // chosen when its first sample joins the running set.
+  bool planned = false;
+  DenoiseOptions run_options;
   bool prepared = false;           // observation is built (the image decoded and encoded).
   std::vector<float> observation;  // joints, then the embedding: the model's input.
   double decode_ms = 0, encode_ms = 0;

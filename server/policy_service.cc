@@ -166,7 +166,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<grpc::ByteBuffer
         ParseActRequest(request, *model_, service_->limits());
     if (!parsed.ok()) return EndAfterWrite(ToGrpc(parsed.status()));
     request_ = *std::move(parsed);
-    request_->deadline = DeadlineOf(context_);
+    request_->deadline = std::min(request_->deadline, DeadlineOf(context_));
     request_->sink = shared_from_this();
     timestamp_ns_ = request.observation().timestamp_ns();
     if (absl::Status s = model_->batcher->Submit(request_); !s.ok()) EndAfterWrite(ToGrpc(s));
@@ -174,7 +174,7 @@ class ActCall final : public ChunkCall<grpc::ServerWriteReactor<grpc::ByteBuffer
 
   void OnSample(const SampleResult& result) override {
     ActResponse response;
-    FillActResponse(*model_, *request_, result, timestamp_ns_, 0, &response);
+    FillActResponse(*model_, result, timestamp_ns_, 0, &response);
     const grpc::ByteBuffer* next;
     bool write_and_finish = false;
     {
@@ -310,7 +310,7 @@ class ControlCall final
         ParseActRequest(request_message_, **model, service_->limits());
     if (!parsed.ok()) return fail(parsed.status());
     std::shared_ptr<InferenceRequest> request = *std::move(parsed);
-    request->deadline = DeadlineOf(context_);
+    request->deadline = std::min(request->deadline, DeadlineOf(context_));
     request->sink = shared_from_this();
     {
       std::lock_guard<std::mutex> lock(mu_);
@@ -330,7 +330,7 @@ class ControlCall final
     {
       std::lock_guard<std::mutex> lock(mu_);
       if (finished_ || request_ == nullptr) return;
-      FillActResponse(*model_, *request_, result, timestamp_ns_, request_index_, &response);
+      FillActResponse(*model_, result, timestamp_ns_, request_index_, &response);
       ++delivered_;
       next = writes_.Push(response);
     }

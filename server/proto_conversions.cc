@@ -198,12 +198,32 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(const ActReque
     out->prefix_soft_rows = static_cast<int>(request.soft_overlap_steps());
     DC_RETURN_IF_ERROR(policy.CheckPrefix({out->prefix_actions, out->prefix_soft_rows}));
   }
+  // Deadlines and priorities. The deterministic kinds have no steps to shorten: they ignore
+  // min_inference_steps, as they ignore num_inference_steps.
+  if (request.min_inference_steps() > 0 && !policy.is_deterministic()) {
+    if (request.min_inference_steps() > uint32_t(out->options.num_inference_steps)) {
+      return Invalid("min_inference_steps: ", request.min_inference_steps(),
+                     " is over the request's ", out->options.num_inference_steps,
+                     " steps (num_inference_steps, or the model's default)");
+    }
+    out->min_inference_steps = static_cast<int>(request.min_inference_steps());
+  }
+  if (request.priority() > kMaxPriority) {
+    return Invalid("priority: ", request.priority(), " is outside [0, ", kMaxPriority, "]");
+  }
+  out->priority = static_cast<int>(request.priority());
+  if (request.latency_budget_ms() > 0) {
+    out->deadline = std::min(out->deadline,
+                             out->arrival + std::chrono::milliseconds(request.latency_budget_ms()));
+  }
+  if (request.queue_timeout_ms() > 0) {
+    out->start_by = out->arrival + std::chrono::milliseconds(request.queue_timeout_ms());
+  }
   return out;
 }
 
-void FillActResponse(const ServedModel& model, const InferenceRequest& request,
-                     const SampleResult& result, int64_t timestamp_ns, uint64_t request_index,
-                     ActResponse* out) {
+void FillActResponse(const ServedModel& model, const SampleResult& result, int64_t timestamp_ns,
+                     uint64_t request_index, ActResponse* out) {
   const ModelConfig& config = model.policy->config();
   out->mutable_actions()->Assign(result.actions.begin(), result.actions.end());
   out->set_horizon(config.layout.horizon);
@@ -213,8 +233,8 @@ void FillActResponse(const ServedModel& model, const InferenceRequest& request,
   out->set_model_version(config.version);
   out->set_sample_index(result.sample_index);
   out->set_seed(result.seed);
-  out->set_scheduler(SchedulerToProto(request.options));
-  out->set_num_inference_steps(request.options.num_inference_steps);
+  out->set_scheduler(SchedulerToProto(result.options));
+  out->set_num_inference_steps(result.options.num_inference_steps);
   out->set_batch_size(result.batch_size);
   diffclone::v1::Timings* t = out->mutable_timings();
   t->set_queue_ms(result.queue_ms);
@@ -261,6 +281,7 @@ diffclone::v1::ModelInfo ModelInfoProto(const ServedModel& m) {
   info.set_max_batch_size(m.max_batch_size);
   info.set_encoder_precision(policy.encoder_precision());
   info.set_supports_prefix_actions(policy.supports_prefix());
+  info.set_batching(BatchingModeName(m.batcher->batching()));
   return info;
 }
 

@@ -26,9 +26,8 @@ absl::StatusOr<std::shared_ptr<InferenceRequest>> ParseActRequest(
 
 // One sample's chunk of `request` as the response that carries it. `timestamp_ns` echoes the
 // observation's; `request_index` counts a Control stream's requests (0 for Act).
-void FillActResponse(const ServedModel& model, const InferenceRequest& request,
-                     const SampleResult& result, int64_t timestamp_ns, uint64_t request_index,
-                     diffclone::v1::ActResponse* out);
+void FillActResponse(const ServedModel& model, const SampleResult& result, int64_t timestamp_ns,
+                     uint64_t request_index, diffclone::v1::ActResponse* out);
 
 // What GetModelInfo and ListModels answer for `model`.
 diffclone::v1::ModelInfo ModelInfoProto(const ServedModel& model);

@@ -8,6 +8,9 @@
 
 namespace diffclone::server {
 
+// ActRequest.priority's highest level (0 is the lowest and the default).
+inline constexpr uint32_t kMaxPriority = 9;
+
 // Each has a diffclone_server flag of the same name.
 struct RequestLimits {
   int max_samples = 64;                               // num_samples per request.

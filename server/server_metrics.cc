@@ -26,6 +26,12 @@ const Histogram::BucketBoundaries& BatchBuckets() {
   return kBounds;
 }
 
+// Denoising steps: DDIM's usual counts up to DDPM's 100 (a model's num_train_timesteps).
+const Histogram::BucketBoundaries& StepBuckets() {
+  static const Histogram::BucketBoundaries kBounds = {1, 2, 4, 6, 8, 10, 16, 25, 50, 100};
+  return kBounds;
+}
+
 Family<Counter>& AddCounter(Registry& registry, const char* name, const char* help) {
   return prometheus::BuildCounter().Name(name).Help(help).Register(registry);
 }
@@ -48,11 +54,22 @@ ServerMetrics::ServerMetrics()
                                    "Image decoding, resizing and cropping per request.")),
       encode_seconds_(
           AddHistogram(*registry_, "diffclone_encode_seconds", "The image encoder per batch.")),
-      denoise_seconds_(
-          AddHistogram(*registry_, "diffclone_denoise_seconds", "The denoising loop per batch.")),
+      denoise_seconds_(AddHistogram(
+          *registry_, "diffclone_denoise_seconds",
+          "The denoising loop per batch (step batching: per request, its own steps).")),
       request_seconds_(AddHistogram(*registry_, "diffclone_request_seconds",
                                     "From a request's arrival to each of its action chunks.")),
-      batch_size_(AddHistogram(*registry_, "diffclone_batch_size", "Samples per executed batch.")),
+      batch_size_(AddHistogram(*registry_, "diffclone_batch_size",
+                               "Samples per executed batch (step batching: rows per U-Net pass).")),
+      pass_seconds_(AddHistogram(*registry_, "diffclone_unet_pass_seconds",
+                                 "Step batching: one U-Net pass over the running rows.")),
+      inference_steps_(AddHistogram(*registry_, "diffclone_inference_steps",
+                                    "Denoising steps each chunk was computed with.")),
+      shortened_(AddCounter(*registry_, "diffclone_shortened_requests_total",
+                            "Requests given a shorter schedule to meet their deadline.")),
+      deadline_refusals_(
+          AddCounter(*registry_, "diffclone_deadline_refusals_total",
+                     "Requests refused before compute: late even at min_inference_steps.")),
       queue_depth_(AddGauge(*registry_, "diffclone_queue_depth", "Requests waiting for a batch.")),
       samples_(AddCounter(*registry_, "diffclone_samples_total", "Action chunks computed.")),
       nonfinite_chunks_(AddCounter(*registry_, "diffclone_nonfinite_chunks_total",
@@ -72,6 +89,10 @@ ServerMetrics::ModelMetrics ServerMetrics::ForModel(const std::string& model) {
       .denoise_seconds = &denoise_seconds_.Add(labels, LatencyBuckets()),
       .request_seconds = &request_seconds_.Add(labels, LatencyBuckets()),
       .batch_size = &batch_size_.Add(labels, BatchBuckets()),
+      .pass_seconds = &pass_seconds_.Add(labels, LatencyBuckets()),
+      .inference_steps = &inference_steps_.Add(labels, StepBuckets()),
+      .shortened = &shortened_.Add(labels),
+      .deadline_refusals = &deadline_refusals_.Add(labels),
       .queue_depth = &queue_depth_.Add(labels),
       .samples = &samples_.Add(labels),
       .nonfinite_chunks = &nonfinite_chunks_.Add(labels),

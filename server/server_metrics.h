@@ -29,7 +29,15 @@ class ServerMetrics {
     prometheus::Histogram* encode_seconds;
     prometheus::Histogram* denoise_seconds;
     prometheus::Histogram* request_seconds;  // Arrival to each chunk.
-    prometheus::Histogram* batch_size;
+    prometheus::Histogram* batch_size;       // Request mode: per batch; step mode: per U-Net pass.
+    // Step mode: one U-Net pass (and its scheduler steps) over the running set.
+    prometheus::Histogram* pass_seconds;
+    // The denoising steps each chunk was computed with (a deadline may shorten them).
+    prometheus::Histogram* inference_steps;
+    // Requests given fewer steps than they asked for to meet their deadline, and requests
+    // refused at once because not even their min_inference_steps would.
+    prometheus::Counter* shortened;
+    prometheus::Counter* deadline_refusals;
     prometheus::Gauge* queue_depth;
     prometheus::Counter* samples;
     // Chunks the model computed with a NaN or an infinity, which no client was sent: each
@@ -60,6 +68,10 @@ class ServerMetrics {
   prometheus::Family<prometheus::Histogram>& denoise_seconds_;
   prometheus::Family<prometheus::Histogram>& request_seconds_;
   prometheus::Family<prometheus::Histogram>& batch_size_;
+  prometheus::Family<prometheus::Histogram>& pass_seconds_;
+  prometheus::Family<prometheus::Histogram>& inference_steps_;
+  prometheus::Family<prometheus::Counter>& shortened_;
+  prometheus::Family<prometheus::Counter>& deadline_refusals_;
   prometheus::Family<prometheus::Gauge>& queue_depth_;
   prometheus::Family<prometheus::Counter>& samples_;
   prometheus::Family<prometheus::Counter>& nonfinite_chunks_;

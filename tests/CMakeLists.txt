@@ -33,6 +33,7 @@ target_compile_definitions(diffclone_test_harness PRIVATE
 
 # Libraries beyond the model core, per test (the rest link diffclone_model only).
 set(DIFFCLONE_TEST_LIBS_metrics_test diffclone_metrics)
+set(DIFFCLONE_TEST_LIBS_step_planner_test diffclone_server_core)
 # preprocess_test writes a many-scan progressive JPEG with libjpeg itself.
 set(DIFFCLONE_TEST_LIBS_preprocess_test JPEG::JPEG)
 set(DIFFCLONE_TEST_LIBS_loadgen_stats_test diffclone_loadgen_core)
@@ -93,13 +94,13 @@ foreach(src ${DIFFCLONE_TEST_SOURCES})
   endif()
   # Three disjoint gtest filters: the *Full suites, the slow cases, the rest.
   gtest_discover_tests(${name} TEST_FILTER "*Full.*" TEST_LIST ${name}_full_cases
-                       DISCOVERY_MODE PRE_TEST PROPERTIES ${full_properties})
+                       NO_PRETTY_VALUES DISCOVERY_MODE PRE_TEST PROPERTIES ${full_properties})
   if(slow_filter)  # (An empty positive filter would be gtest's "*".)
     gtest_discover_tests(${name} TEST_FILTER "${slow_filter}-*Full.*" TEST_LIST ${name}_slow_cases
-                         DISCOVERY_MODE PRE_TEST PROPERTIES LABELS slow ${small_properties})
+                         NO_PRETTY_VALUES DISCOVERY_MODE PRE_TEST PROPERTIES LABELS slow ${small_properties})
   endif()
   gtest_discover_tests(${name} TEST_FILTER "-*Full.*:${slow_filter}" TEST_LIST ${name}_cases
-                       DISCOVERY_MODE PRE_TEST PROPERTIES ${small_properties})
+                       NO_PRETTY_VALUES DISCOVERY_MODE PRE_TEST PROPERTIES ${small_properties})
 endforeach()
 
 # Tests that run the programs themselves.
@@ -174,3 +175,9 @@ foreach(suite unit client executor example install)
     LABELS "python;python_client" TIMEOUT 300 FIXTURES_REQUIRED "python_client;fixtures_tiny"
     ENVIRONMENT "PYTHONPATH=${CMAKE_BINARY_DIR}/python;DIFFCLONE_BUILD_DIR=${CMAKE_BINARY_DIR};DIFFCLONE_TESTDATA=${DIFFCLONE_TESTDATA};DIFFCLONE_SOURCE_DIR=${PROJECT_SOURCE_DIR}")
 endforeach()
+
+# Step-level batching's sameness on the portable kernels too (tests/policy_test.cc).
+add_test(NAME StepBatching.PortableKernelsGiveTheSameChunks
+         COMMAND policy_test --gtest_filter=StepBatching.*)
+set_tests_properties(StepBatching.PortableKernelsGiveTheSameChunks PROPERTIES
+                     ENVIRONMENT "DIFFCLONE_GEMM=portable" FIXTURES_REQUIRED fixtures_tiny)

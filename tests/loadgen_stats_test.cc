@@ -1,28 +1,40 @@
-// diffclone_loadgen's core without a server: ghz's statistics (nearest-rank percentiles,
-// histogram, averages, rps, skipFirst), the ghz JSON and text reports, the --rps schedule,
-// request building, option and command-line checks. Runs against a real server are in the
-// server's end-to-end test.
+// diffclone_loadgen's core without the policy server: ghz's statistics (nearest-rank
+// percentiles, histogram, averages, rps, skipFirst), the steps histogram and the latency
+// budget, the ghz JSON and text reports, the --rps schedule and the open loop's Poisson
+// arrivals, request building, option and command-line checks, and the open-loop runner against
+// an in-process fake Policy service with a fixed delay. Runs against the real server are in
+// the server's end-to-end test.
 #include <algorithm>
+#include <atomic>
 #include <chrono>
+#include <cmath>
+#include <memory>
 #include <set>
 #include <sstream>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include <gmock/gmock.h>
 #include <grpcpp/create_channel.h>
+#include <grpcpp/security/server_credentials.h>
+#include <grpcpp/server.h>
+#include <grpcpp/server_builder.h>
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
 #include "absl/flags/flag.h"
+#include "absl/strings/str_cat.h"
 #include "absl/time/clock.h"
 #include "absl/time/time.h"
+#include "client/loadgen/arrivals.h"
 #include "client/loadgen/flag_check.h"
 #include "client/loadgen/ghz_report.h"
 #include "client/loadgen/load_runner.h"
 #include "client/loadgen/load_stats.h"
 #include "client/loadgen/pacer.h"
 #include "client/loadgen/request_builder.h"
+#include "diffclone/v1/policy.grpc.pb.h"
 
 ABSL_FLAG(int, lgtest_count, 1, "Test flag: an int.");
 ABSL_FLAG(bool, lgtest_switch, false, "Test flag: a bool.");
@@ -267,10 +279,12 @@ TEST(GhzJsonTest, ExactlyGhzFieldNamesPlusTheServerFields) {
   const nlohmann::ordered_json j = ToGhzJson(SampleReport(), SampleRunInfo());
   std::vector<std::string> keys;
   for (const auto& [key, value] : j.items()) keys.push_back(key);
-  EXPECT_THAT(keys, ElementsAre("date", "endReason", "options", "count", "total", "average",
-                                "fastest", "slowest", "rps", "errorDistribution",
-                                "statusCodeDistribution", "latencyDistribution", "histogram",
-                                "details", "batchSizeDistribution", "serverTimingsMs"));
+  EXPECT_THAT(keys,
+              ElementsAre("date", "endReason", "options", "count", "total", "average", "fastest",
+                          "slowest", "rps", "errorDistribution", "statusCodeDistribution",
+                          "latencyDistribution", "histogram", "details", "batchSizeDistribution",
+                          "inferenceStepsDistribution", "serverTimingsMs"));
+  EXPECT_FALSE(j.contains("withinBudget"));  // Only with a budget.
   for (const char* key : {"latencyDistribution", "histogram"}) {
     for (const auto& entry : j[key]) {
       std::set<std::string> names;
@@ -339,6 +353,8 @@ TEST(GhzJsonTest, NothingSucceededGivesNullLikeGhz) {
   EXPECT_TRUE(j["latencyDistribution"].is_null());
   EXPECT_TRUE(j["batchSizeDistribution"].is_object());
   EXPECT_TRUE(j["batchSizeDistribution"].empty());
+  EXPECT_TRUE(j["inferenceStepsDistribution"].is_object());
+  EXPECT_TRUE(j["inferenceStepsDistribution"].empty());
 }
 
 TEST(GhzJsonTest, StreamedTextEqualsTheJsonValue) {
@@ -397,6 +413,140 @@ TEST(PacerTest, CallKStartsAtKOverRps) {
               1e-6);
 }
 
+// --- Open-loop arrivals ---
+
+std::vector<int64_t> Draw(PoissonArrivals& arrivals, int n) {
+  std::vector<int64_t> times;
+  for (int i = 0; i < n; ++i) times.push_back(arrivals.Next());
+  return times;
+}
+
+TEST(PoissonArrivalsTest, SeededAndOneScheduleAStream) {
+  PoissonArrivals a(20.0, 7, 0), b(20.0, 7, 0), other_stream(20.0, 7, 1), other_seed(20.0, 8, 0);
+  const std::vector<int64_t> first = Draw(a, 1000);
+  EXPECT_EQ(first, Draw(b, 1000));
+  EXPECT_NE(first, Draw(other_stream, 1000));
+  EXPECT_NE(first, Draw(other_seed, 1000));
+  EXPECT_GT(first[0], 0);  // The first arrival is one gap in, not at the start.
+}
+
+TEST(PoissonArrivalsTest, ExponentialGapsOfMeanOneOverRate) {
+  constexpr double kRate = 40.0;  // Mean gap 25 ms.
+  constexpr int kDraws = 200000;
+  PoissonArrivals arrivals(kRate, 1, 3);
+  const std::vector<int64_t> t = Draw(arrivals, kDraws);
+  double sum = 0, sum_sq = 0;
+  int below_mean = 0;
+  int64_t previous = 0;
+  for (int64_t x : t) {
+    ASSERT_GT(x, previous);  // Strictly increasing.
+    const double gap = static_cast<double>(x - previous);
+    sum += gap;
+    sum_sq += gap * gap;
+    below_mean += gap < 1e9 / kRate;
+    previous = x;
+  }
+  const double mean = sum / kDraws;
+  // The mean of 200000 exponential gaps has a standard error of 0.22%: 1% is 4.5 of them.
+  EXPECT_NEAR(mean, 1e9 / kRate, 0.01 * 1e9 / kRate);
+  EXPECT_NEAR(static_cast<double>(t.back()) / kDraws, 1e9 / kRate, 0.01 * 1e9 / kRate);
+  // Exponential, not constant or uniform: the standard deviation equals the mean, and
+  // P(gap < mean) = 1 - 1/e.
+  const double sd = std::sqrt(sum_sq / kDraws - mean * mean);
+  EXPECT_NEAR(sd / mean, 1.0, 0.02);
+  EXPECT_NEAR(static_cast<double>(below_mean) / kDraws, 1 - std::exp(-1.0), 0.005);
+}
+
+TEST(PoissonArrivalsTest, StrictlyIncreasingEvenBelowANanosecond) {
+  PoissonArrivals arrivals(1e10, 5, 0);  // Mean gap 0.1 ns.
+  const std::vector<int64_t> t = Draw(arrivals, 1000);
+  for (size_t i = 1; i < t.size(); ++i) ASSERT_GT(t[i], t[i - 1]) << i;
+}
+
+// --- Inference steps and the latency budget ---
+
+ServerSample Steps(uint32_t steps) {
+  ServerSample s;
+  s.batch_size = 2;
+  s.num_inference_steps = steps;
+  return s;
+}
+
+// Worker 0: OK at 100 ms (10 steps), OK at exactly 250 ms (6 steps, two samples), OK at
+// 300 ms (4 steps); worker 1: refused (DeadlineExceeded), OK at 50 ms (10 steps).
+std::vector<CallLog> BudgetLogs() {
+  std::vector<CallLog> logs(2);
+  logs[0].AddSample(Steps(10));
+  logs[0].EndCall(1'000'000, 100'000'000, grpc::StatusCode::OK);
+  logs[0].AddCall({Steps(6), Steps(6)}, 2'000'000, 250'000'000, grpc::StatusCode::OK);
+  logs[0].AddSample(Steps(4));
+  logs[0].EndCall(3'000'000, 300'000'000, grpc::StatusCode::OK);
+  logs[1].EndCall(1'500'000, 2'000'000, grpc::StatusCode::DEADLINE_EXCEEDED,
+                  "late even at min_inference_steps");
+  logs[1].AddSample(Steps(10));
+  logs[1].EndCall(2'500'000, 50'000'000, grpc::StatusCode::OK);
+  return logs;
+}
+
+TEST(InferenceStepsTest, ResponsesByTheStepsTheServerUsed) {
+  const LoadReport r = Summarize(BudgetLogs(), 1'000'000'000, 0);
+  EXPECT_EQ(r.inference_steps_distribution,
+            (std::map<uint32_t, uint64_t>{{4, 1}, {6, 2}, {10, 2}}));
+  EXPECT_FALSE(r.budget.has_value());
+  const nlohmann::ordered_json j = ToGhzJson(r, SampleRunInfo());
+  EXPECT_EQ(j["inferenceStepsDistribution"],
+            nlohmann::ordered_json({{"4", 1}, {"6", 2}, {"10", 2}}));
+  const std::string text = FormatGhzSummary(r);
+  EXPECT_THAT(text, HasSubstr("Inference steps distribution"));
+  // Most steps first.
+  EXPECT_THAT(text,
+              HasSubstr("  [10]   2 responses\n  [6]    2 responses\n  [4]    1 responses\n"));
+  EXPECT_THAT(text, ::testing::Not(HasSubstr("Latency budget")));
+  // --skipFirst drops the skipped calls' steps too (the first completion: 10 steps).
+  EXPECT_EQ(Summarize(BudgetLogs(), 1'000'000'000, 1).inference_steps_distribution,
+            (std::map<uint32_t, uint64_t>{{4, 1}, {6, 2}, {10, 1}}));
+}
+
+TEST(WithinBudgetTest, FractionOfAllCallsAnsweredOkInTime) {
+  const LoadReport r = Summarize(BudgetLogs(), 1'000'000'000, 0, 250'000'000);
+  ASSERT_TRUE(r.budget.has_value());
+  EXPECT_EQ(r.budget->budget_ns, 250'000'000);
+  EXPECT_EQ(r.budget->calls, 5u);
+  EXPECT_EQ(r.budget->within, 3u);  // 100, 250 (at the budget counts) and 50 ms.
+  EXPECT_EQ(r.budget->late, 1u);    // 300 ms
+  EXPECT_EQ(r.budget->failed, 1u);  // the refusal, which stays in the status codes
+  EXPECT_DOUBLE_EQ(r.budget->fraction, 0.6);
+  EXPECT_EQ(r.status_code_distribution.at("DeadlineExceeded"), 1u);
+
+  const nlohmann::ordered_json j = ToGhzJson(r, SampleRunInfo());
+  ASSERT_TRUE(j.contains("withinBudget"));
+  EXPECT_EQ(j.items().begin().key(), "date");
+  EXPECT_EQ((--j.end()).key(), "withinBudget");
+  const nlohmann::ordered_json& b = j["withinBudget"];
+  EXPECT_DOUBLE_EQ(b["budgetMs"].get<double>(), 250.0);
+  EXPECT_DOUBLE_EQ(b["fraction"].get<double>(), 0.6);
+  EXPECT_EQ(b["within"], 3);
+  EXPECT_EQ(b["late"], 1);
+  EXPECT_EQ(b["failed"], 1);
+  EXPECT_EQ(b["calls"], 5);
+  for (bool pretty : {false, true}) {  // The streamed JSON carries it like the rest.
+    std::ostringstream streamed;
+    WriteGhzJson(r, SampleRunInfo(), pretty, streamed);
+    EXPECT_EQ(nlohmann::ordered_json::parse(streamed.str()), j) << streamed.str();
+  }
+  const std::string text = FormatGhzSummary(r);
+  EXPECT_THAT(text, HasSubstr("Latency budget 250.00 ms:\n  within:  3 of 5 calls (60.00 %)\n"));
+
+  // --skipFirst: the first completion (100 ms, within) is gone from both sides.
+  const LoadReport skipped = Summarize(BudgetLogs(), 1'000'000'000, 1, 250'000'000);
+  EXPECT_EQ(skipped.budget->calls, 4u);
+  EXPECT_EQ(skipped.budget->within, 2u);
+  EXPECT_DOUBLE_EQ(skipped.budget->fraction, 0.5);
+  // Nothing within, and no calls at all.
+  EXPECT_DOUBLE_EQ(Summarize(BudgetLogs(), 1'000'000'000, 0, 1).budget->fraction, 0.0);
+  EXPECT_DOUBLE_EQ(Summarize(std::vector<CallLog>(1), 0, 0, 1).budget->fraction, 0.0);
+}
+
 // --- Options, calls, requests ---
 
 TEST(CallKindTest, ShortAndGhzNames) {
@@ -430,6 +580,29 @@ TEST(LoadOptionsTest, Validation) {
   EXPECT_TRUE(ValidateLoadOptions(o).ok());
 }
 
+TEST(LoadOptionsTest, OpenLoopNeedsActAPerClientRateAndRoomInFlight) {
+  LoadOptions o;
+  o.arrival = Arrival::kPoisson;
+  EXPECT_THAT(ValidateLoadOptions(o).message(), HasSubstr("rps"));  // No rate.
+  o.rps = 2.5;
+  EXPECT_TRUE(ValidateLoadOptions(o).ok());
+  o.call = CallKind::kControl;
+  EXPECT_THAT(ValidateLoadOptions(o).message(), HasSubstr("Act calls only"));
+  o.call = CallKind::kAct;
+  o.max_in_flight = 0;
+  EXPECT_THAT(ValidateLoadOptions(o).message(), HasSubstr("max_in_flight"));
+  EXPECT_EQ(LoadOptions().max_in_flight, 64);
+  EXPECT_EQ(LoadOptions().arrival, Arrival::kClosed);
+}
+
+TEST(ArrivalTest, Names) {
+  EXPECT_EQ(*ParseArrival("closed"), Arrival::kClosed);
+  EXPECT_EQ(*ParseArrival("poisson"), Arrival::kPoisson);
+  EXPECT_THAT(ParseArrival("open").status().message(), HasSubstr("--arrival"));
+  EXPECT_EQ(ArrivalName(Arrival::kPoisson), "poisson");
+  EXPECT_EQ(ArrivalName(Arrival::kClosed), "closed");
+}
+
 TEST(RunLoadTest, UnreachableServerIsUnavailable) {
   LoadOptions o;
   o.connect_timeout = absl::Milliseconds(300);
@@ -445,6 +618,164 @@ TEST(RunLoadTest, UnreachableServerIsUnavailable) {
   EXPECT_EQ(
       RunLoad(LoadOptions(), absl::Span<const std::shared_ptr<grpc::Channel>>()).status().code(),
       absl::StatusCode::kInvalidArgument);
+}
+
+// --- The open loop against a fake Policy service ---
+
+// Answers every Act after a fixed delay, with one chunk per sample reporting batch 1 and, as
+// its steps, the request's min_inference_steps when set (else its steps): what a server that
+// shortened every schedule to the minimum would say.
+class SlowPolicy final : public v1::Policy::Service {
+ public:
+  explicit SlowPolicy(absl::Duration delay) : delay_(delay) {}
+
+  grpc::Status Act(grpc::ServerContext*, const v1::ActRequest* request,
+                   grpc::ServerWriter<v1::ActResponse>* writer) override {
+    const int now = ++in_flight_;
+    for (int peak = peak_.load(); now > peak && !peak_.compare_exchange_weak(peak, now);) {
+    }
+    absl::SleepFor(delay_);
+    --in_flight_;
+    for (uint32_t i = 0; i < std::max(1u, request->num_samples()); ++i) {
+      v1::ActResponse response;
+      response.set_batch_size(1);
+      response.set_num_inference_steps(request->min_inference_steps() > 0
+                                           ? request->min_inference_steps()
+                                           : request->num_inference_steps());
+      writer->Write(response);
+    }
+    return grpc::Status::OK;
+  }
+
+  int peak() const { return peak_.load(); }
+
+ private:
+  const absl::Duration delay_;
+  std::atomic<int> in_flight_{0};
+  std::atomic<int> peak_{0};
+};
+
+class OpenLoopTest : public ::testing::Test {
+ protected:
+  void Start(absl::Duration delay) {
+    service_ = std::make_unique<SlowPolicy>(delay);
+    grpc::ServerBuilder builder;
+    int port = 0;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    builder.RegisterService(service_.get());
+    server_ = builder.BuildAndStart();
+    ASSERT_NE(server_, nullptr);
+    channel_ =
+        grpc::CreateChannel(absl::StrCat("127.0.0.1:", port), grpc::InsecureChannelCredentials());
+  }
+  void TearDown() override {
+    if (server_) server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
+  }
+
+  static LoadOptions Options() {
+    LoadOptions o;
+    o.arrival = Arrival::kPoisson;
+    o.request.set_num_inference_steps(10);
+    return o;
+  }
+
+  std::unique_ptr<SlowPolicy> service_;
+  std::unique_ptr<grpc::Server> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+};
+
+TEST_F(OpenLoopTest, SendsOnScheduleWhileEarlierCallsAreOutstanding) {
+  Start(absl::Milliseconds(300));
+  LoadOptions o = Options();
+  o.concurrency = 2;
+  o.rps = 40;  // Per client: 80 calls per second offered in all.
+  o.total = 24;
+  o.request.set_min_inference_steps(4);
+  o.request.set_latency_budget_ms(5000);
+  absl::StatusOr<LoadResult> result = RunLoad(o, channel_);
+  ASSERT_TRUE(result.ok()) << result.status();
+  const LoadReport& r = result->report;
+  EXPECT_EQ(r.count, 24u);
+  EXPECT_EQ(r.status_code_distribution, (std::map<std::string, uint64_t>{{"OK", 24}}));
+  // Back to back, 12 calls of 300 ms per client would take 3.6 s; sent on their own clock
+  // they overlap (the schedule's 12 calls at 40/s take about 0.3 s).
+  EXPECT_LT(r.total_ns, 2'500'000'000);
+  EXPECT_GT(service_->peak(), 2);
+  EXPECT_GE(r.fastest_ns, 300'000'000);  // Timed from the scheduled send: never under the delay.
+  // The request's fields reached the server; every response reported its steps.
+  EXPECT_EQ(r.inference_steps_distribution, (std::map<uint32_t, uint64_t>{{4, 24}}));
+  ASSERT_TRUE(r.budget.has_value());
+  EXPECT_EQ(r.budget->within, 24u);
+  EXPECT_EQ(result->end_reason, EndReason::kNormal);
+}
+
+TEST_F(OpenLoopTest, CallsBeyondMaxInFlightAreDroppedAndNamed) {
+  Start(absl::Milliseconds(500));
+  LoadOptions o = Options();
+  o.concurrency = 1;
+  o.rps = 200;  // 20 calls due within about 0.1 s, 2 allowed out at a time.
+  o.total = 20;
+  o.max_in_flight = 2;
+  o.request.set_latency_budget_ms(100);  // Never met with a 500 ms server.
+  absl::StatusOr<LoadResult> result = RunLoad(o, channel_);
+  ASSERT_TRUE(result.ok()) << result.status();
+  const LoadReport& r = result->report;
+  EXPECT_EQ(r.count, 20u);
+  const uint64_t ok =
+      r.status_code_distribution.count("OK") ? r.status_code_distribution.at("OK") : 0;
+  EXPECT_GE(ok, 2u);
+  EXPECT_LE(ok, 4u);
+  EXPECT_EQ(r.status_code_distribution.at("ResourceExhausted"), 20u - ok);
+  ASSERT_EQ(r.error_distribution.size(), 1u);
+  EXPECT_THAT(r.error_distribution.begin()->first, HasSubstr("--max_in_flight"));
+  EXPECT_LE(service_->peak(), 2);
+  EXPECT_EQ(r.budget->within, 0u);
+  EXPECT_EQ(r.budget->late, ok);
+  EXPECT_DOUBLE_EQ(r.budget->fraction, 0.0);
+}
+
+TEST_F(OpenLoopTest, DurationBoundsTheSchedulesAndTimeoutsRunFromTheScheduledTime) {
+  Start(absl::Milliseconds(400));
+  LoadOptions o = Options();
+  o.concurrency = 3;
+  o.rps = 10;
+  o.duration = absl::Milliseconds(600);
+  o.timeout = absl::Milliseconds(100);
+  const absl::Time before = absl::Now();
+  absl::StatusOr<LoadResult> result = RunLoad(o, channel_);
+  ASSERT_TRUE(result.ok()) << result.status();
+  const LoadReport& r = result->report;
+  // 3 clients at 10/s for 0.6 s: 18 calls expected, Poisson-spread; none sent after -z.
+  EXPECT_GT(r.count, 3u);
+  EXPECT_LT(r.count, 50u);
+  EXPECT_EQ(r.status_code_distribution,
+            (std::map<std::string, uint64_t>{{"DeadlineExceeded", r.count}}));
+  EXPECT_LT(absl::Now() - before, absl::Seconds(5));
+  EXPECT_EQ(result->end_reason, EndReason::kTimeout);
+}
+
+TEST_F(OpenLoopTest, CancelStopsTheScheduleAndWaitsForCallsInFlight) {
+  Start(absl::Milliseconds(300));
+  LoadOptions o = Options();
+  o.concurrency = 2;
+  o.rps = 20;
+  o.total = 100000;  // Hours at this rate: only the cancel ends the run.
+  std::atomic<bool> cancel{false};
+  o.cancel = &cancel;
+  std::thread canceller([&] {
+    absl::SleepFor(absl::Milliseconds(400));
+    cancel.store(true);
+  });
+  const absl::Time before = absl::Now();
+  absl::StatusOr<LoadResult> result = RunLoad(o, channel_);
+  canceller.join();
+  ASSERT_TRUE(result.ok()) << result.status();
+  EXPECT_LT(absl::Now() - before, absl::Seconds(3));
+  EXPECT_EQ(result->end_reason, EndReason::kCancel);
+  // The calls sent before the cancel were all answered.
+  EXPECT_GT(result->report.count, 0u);
+  EXPECT_EQ(result->report.status_code_distribution,
+            (std::map<std::string, uint64_t>{{"OK", result->report.count}}));
 }
 
 TEST(MakeChannelsTest, OneChannelPerConnection) {
@@ -502,6 +833,44 @@ TEST(BuildActRequestTest, ImagesAndJoints) {
   spec.image = "GIF89a";
   EXPECT_THAT(BuildActRequest(spec, Model(2, 512, true)).status().message(),
               HasSubstr("JPEG or PNG"));
+}
+
+TEST(BuildActRequestTest, DeadlineAndPriorityFields) {
+  RequestSpec spec;
+  spec.num_inference_steps = 10;
+  spec.min_inference_steps = 4;
+  spec.latency_budget_ms = 250;
+  spec.priority = 9;
+  spec.queue_timeout_ms = 40;
+  absl::StatusOr<v1::ActRequest> r = BuildActRequest(spec, Model(7, 512, true));
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(r->min_inference_steps(), 4u);
+  EXPECT_EQ(r->latency_budget_ms(), 250u);
+  EXPECT_EQ(r->priority(), 9u);
+  EXPECT_EQ(r->queue_timeout_ms(), 40u);
+  // Unset, they stay at 0 (left to the server).
+  r = BuildActRequest(RequestSpec(), Model(7, 512, true));
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(
+      r->min_inference_steps() + r->latency_budget_ms() + r->priority() + r->queue_timeout_ms(),
+      0u);
+
+  spec.priority = 10;
+  EXPECT_THAT(BuildActRequest(spec, Model(7, 512, true)).status().message(),
+              HasSubstr("--priority: 10 is not between 0 and 9"));
+  spec.priority = 0;
+  spec.min_inference_steps = 11;
+  EXPECT_THAT(BuildActRequest(spec, Model(7, 512, true)).status().message(),
+              HasSubstr("--min_steps: 11 is more than the request's 10 denoising steps (--steps)"));
+  // Without --steps, against the model's default; a model without steps (the baselines) has
+  // nothing to check against.
+  spec.num_inference_steps = 0;
+  v1::ModelInfo model = Model(7, 512, true);
+  model.set_default_num_inference_steps(8);
+  EXPECT_THAT(BuildActRequest(spec, model).status().message(), HasSubstr("pour's default"));
+  model.set_default_num_inference_steps(16);
+  EXPECT_TRUE(BuildActRequest(spec, model).ok());
+  EXPECT_TRUE(BuildActRequest(spec, Model(7, 512, true)).ok());
 }
 
 TEST(RequestParsingTest, JointsSchedulerAndImageSniffing) {

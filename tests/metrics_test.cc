@@ -114,7 +114,7 @@ TEST(ServerMetricsTest, DocsNameEveryMetric) {
     documented.insert(name);
     EXPECT_THAT(text, HasSubstr(absl::StrCat("# TYPE ", name, " ", type, "\n")));
   }
-  EXPECT_EQ(documented.size(), 13u);
+  EXPECT_EQ(documented.size(), 17u);
   const std::regex type_line(R"(# TYPE (diffclone_[a-z_]+) )");
   for (auto it = std::sregex_iterator(text.begin(), text.end(), type_line);
        it != std::sregex_iterator(); ++it) {

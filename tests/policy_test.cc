@@ -10,6 +10,8 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "absl/strings/str_cat.h"
+#include "model/gemm.h"
 #include "tests/harness.h"
 
 namespace diffclone {
@@ -480,6 +482,119 @@ TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
   EXPECT_NE(status, 0);
   std::filesystem::remove(tmp + "_e.npy");
   std::filesystem::remove(tmp + "_n.npy");
+}
+
+// Step-level batching (model/denoising_sample.h): a sample's chunk is the same whether it ran
+// alone, joined a running set at any step, or shared U-Net passes with rows of other schedulers
+// and step counts, to float rounding: both kernel paths choose their inner kernel by the batch's
+// width (model/gemm.h; the portable one by kSmallGemmColumns), so a row's sums are not
+// ordered alike at every width. Measured on the tiny model: at most 1.0e-6 of the chunk's scale
+// (AVX-512) and 9.1e-7 (portable: ctest runs this suite again with DIFFCLONE_GEMM=portable).
+TEST(StepBatching, ASampleGetsTheSameChunkHoweverItWasBatched) {
+  absl::StatusOr<std::unique_ptr<Policy>> loaded =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(loaded.ok()) << loaded.status();
+  const Policy& policy = **loaded;
+  const NpyArray obs = testing::LoadNpy(testing::FixtureDir("tiny") + "/ref/policy_obs.npy");
+  const int n = policy.chunk_size(), dim = policy.config().layout.action_dim;
+  const int obs_size = policy.observation_size();
+  ASSERT_GE(obs.f32.size(), size_t(2 * obs_size));
+  const float* first = obs.f32.data();
+  const float* second = obs.f32.data() + obs_size;
+  // The largest difference from the sample alone, as a fraction of the chunk's scale: of the
+  // DDIM-10 sample followed, and of the rows it met (DDPM's 100 steps add up more rounding).
+  double worst_target = 0, worst_other = 0;
+  auto expect_same = [](std::span<const float> actual, std::span<const float> expected,
+                        double bound, double* worst) {
+    const double e = testing::MaxRelativeError(actual, expected);
+    *worst = std::max(*worst, e);
+    EXPECT_LE(e, bound);
+  };
+  // The sample followed: DDIM-10 with an inpainting prefix (3 hard rows, 2 soft).
+  std::vector<float> prefix;
+  for (int i = 0; i < 5 * dim; ++i) prefix.push_back(0.2f * std::sin(0.3f * i));
+  const DenoiseOptions target_options{SchedulerKind::kDdim, 10, 0.0};
+  const SampleInputs target_inputs{7, {}, {}, {prefix, 2}};
+  std::vector<float> alone(n);
+  ASSERT_TRUE(policy.Denoise(first, 1, target_options, {&target_inputs, 1}, alone.data()).ok());
+  // The rows it meets: a long DDPM loop and a short DDIM one with eta, on another observation.
+  const int train_steps = policy.num_train_timesteps();
+  const std::vector<DenoiseOptions> other_options = {{SchedulerKind::kDdpm, train_steps, 0.0},
+                                                     {SchedulerKind::kDdim, 4, 0.5}};
+  const std::vector<SampleInputs> other_inputs = {{11, {}, {}, {}}, {12, {}, {}, {}}};
+  std::vector<std::vector<float>> others_alone(2, std::vector<float>(n));
+  for (int k = 0; k < 2; ++k) {
+    ASSERT_TRUE(
+        policy.Denoise(second, 1, other_options[k], {&other_inputs[k], 1}, others_alone[k].data())
+            .ok());
+  }
+  const std::vector<float> two_seconds(obs.f32.begin() + obs_size, obs.f32.begin() + 2 * obs_size);
+  std::vector<float> both(two_seconds);
+  both.insert(both.end(), two_seconds.begin(), two_seconds.end());
+  for (int join_at : {0, 1, 3, 6}) {
+    SCOPED_TRACE(absl::StrCat("joins after ", join_at, " passes"));
+    absl::StatusOr<std::vector<DenoisingSample>> others =
+        policy.StartSamples(both.data(), other_options, other_inputs);
+    ASSERT_TRUE(others.ok()) << others.status();
+    std::vector<DenoisingSample*> running = {&(*others)[0], &(*others)[1]};
+    std::vector<std::vector<float>> finished(2);
+    auto pass = [&] {
+      ASSERT_TRUE(policy.Step(running).ok());
+      for (auto it = running.begin(); it != running.end();) {
+        if (!(*it)->done()) {
+          ++it;
+          continue;
+        }
+        for (int k = 0; k < 2; ++k) {
+          if (*it == &(*others)[k]) {
+            finished[k].resize(n);
+            ASSERT_TRUE(policy.FinishSample(**it, finished[k].data()).ok());
+          }
+        }
+        it = running.erase(it);
+      }
+    };
+    for (int i = 0; i < join_at; ++i) pass();
+    absl::StatusOr<std::vector<DenoisingSample>> target =
+        policy.StartSamples(first, {&target_options, 1}, {&target_inputs, 1});
+    ASSERT_TRUE(target.ok()) << target.status();
+    running.insert(running.begin() + running.size() / 2, &(*target)[0]);
+    while (!(*target)[0].done()) pass();
+    std::vector<float> joined(n);
+    ASSERT_TRUE(policy.FinishSample((*target)[0], joined.data()).ok());
+    expect_same(joined, alone, 1e-5, &worst_target);
+    while (!running.empty()) pass();
+    for (int k = 0; k < 2; ++k) expect_same(finished[k], others_alone[k], 1e-5, &worst_other);
+  }
+  std::printf("largest difference from alone (%s kernels): %.3g (DDIM-10), %.3g (others)\n",
+              GemmUsesAvx512() ? "AVX-512" : "portable", worst_target, worst_other);
+}
+
+TEST(StepBatching, MisuseIsAnError) {
+  absl::StatusOr<std::unique_ptr<Policy>> loaded =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(loaded.ok()) << loaded.status();
+  const Policy& policy = **loaded;
+  const std::vector<float> obs(policy.observation_size(), 0.1f);
+  const DenoiseOptions options{SchedulerKind::kDdim, 2, 0.0};
+  const SampleInputs inputs{1, {}, {}, {}};
+  absl::StatusOr<std::vector<DenoisingSample>> s =
+      policy.StartSamples(obs.data(), {&options, 1}, {&inputs, 1});
+  ASSERT_TRUE(s.ok());
+  std::vector<float> chunk(policy.chunk_size());
+  EXPECT_EQ(policy.FinishSample((*s)[0], chunk.data()).code(),
+            absl::StatusCode::kFailedPrecondition);
+  DenoisingSample* row = &(*s)[0];
+  ASSERT_TRUE(policy.Step({&row, 1}).ok());
+  ASSERT_TRUE(policy.Step({&row, 1}).ok());
+  EXPECT_TRUE(row->done());
+  EXPECT_EQ(policy.Step({&row, 1}).code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_TRUE(policy.FinishSample(*row, chunk.data()).ok());
+  const DenoiseOptions bad{SchedulerKind::kDdim, 0, 0.0};
+  absl::StatusOr<std::vector<DenoisingSample>> refused =
+      policy.StartSamples(obs.data(), {&bad, 1}, {&inputs, 1});
+  EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(refused.status().message(), ::testing::HasSubstr("num_inference_steps"));
 }
 
 }  // namespace

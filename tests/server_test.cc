@@ -11,6 +11,7 @@
 #include <limits>
 #include <thread>
 
+#include <gmock/gmock.h>
 #include <google/protobuf/util/json_util.h>
 #include <grpcpp/grpcpp.h>
 #include <gtest/gtest.h>
@@ -27,6 +28,10 @@
 #include <httplib.h>
 
 namespace diffclone::server {
+
+// Test names end in the mode, not its bytes.
+void PrintTo(BatchingMode mode, std::ostream* out) { *out << BatchingModeName(mode); }
+
 namespace {
 
 using diffclone::testing::ReadFile;
@@ -84,11 +89,13 @@ ActResult CallAct(v1::Policy::Stub& stub, const ActRequest& request,
   return result;
 }
 
-class ServerTest : public ::testing::Test {
+// Every case runs in both batching modes (docs/architecture.md, "Batching").
+class ServerTest : public ::testing::TestWithParam<BatchingMode> {
  protected:
   void StartServer(ServerOptions options) {
     options.port = 0;
     options.host = "127.0.0.1";
+    options.batcher.batching = GetParam();
     if (options.metrics_port != -1) options.metrics_port = 0;
     server_ = diffclone::testing::StartTestServer(options);
     ASSERT_NE(server_, nullptr);
@@ -124,7 +131,10 @@ class ServerTest : public ::testing::Test {
   std::unique_ptr<v1::Policy::Stub> stub_;
 };
 
-TEST_F(ServerTest, ModelInfoDescribesTheModel) {
+// What only step batching does (deadlines shorten its schedules).
+class StepServerTest : public ServerTest {};
+
+TEST_P(ServerTest, ModelInfoDescribesTheModel) {
   StartTiny();
   grpc::ClientContext context;
   v1::GetModelInfoRequest request;
@@ -146,6 +156,7 @@ TEST_F(ServerTest, ModelInfoDescribesTheModel) {
   EXPECT_GT(info.unet_parameters(), 0u);
   EXPECT_EQ(info.max_batch_size(), 8u);
   EXPECT_EQ(info.encoder_precision(), "f32");  // An f32 file: the parity mode.
+  EXPECT_EQ(info.batching(), BatchingModeName(GetParam()));
 
   grpc::ClientContext list_context;
   v1::ListModelsResponse list;
@@ -154,7 +165,7 @@ TEST_F(ServerTest, ModelInfoDescribesTheModel) {
   EXPECT_EQ(list.models(0).name(), "pour");
 }
 
-TEST_F(ServerTest, HealthIsServingAfterStart) {
+TEST_P(ServerTest, HealthIsServingAfterStart) {
   StartTiny();
   auto health = grpc::health::v1::Health::NewStub(channel_);
   for (const std::string service : {"", "diffclone.v1.Policy"}) {
@@ -170,7 +181,7 @@ TEST_F(ServerTest, HealthIsServingAfterStart) {
 
 // Server reflection answers list_services with our service and health, as grpcurl and ghz
 // ask it (tests/reflection_call.h).
-TEST_F(ServerTest, ReflectionListsTheServices) {
+TEST_P(ServerTest, ReflectionListsTheServices) {
   StartTiny();
   grpc::ClientContext context;
   context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
@@ -182,7 +193,7 @@ TEST_F(ServerTest, ReflectionListsTheServices) {
 }
 
 // The server's chunk for an image and a seed is the CLI's: same decoder, encoder and noise.
-TEST_F(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
+TEST_P(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
   StartTiny();
   ActRequest request = ImageRequest(11);
   request.mutable_observation()->set_timestamp_ns(123456789);
@@ -221,7 +232,7 @@ TEST_F(ServerTest, ActWithSeedEqualsDiffcloneInfer) {
   EXPECT_LE(diffclone::testing::MaxRelativeError(actual, expected), 1e-5);
 }
 
-TEST_F(ServerTest, ActStreamsEverySampleWithItsSeed) {
+TEST_P(ServerTest, ActStreamsEverySampleWithItsSeed) {
   StartTiny();
   ActRequest request = EmbeddingRequest(100);
   request.set_num_samples(3);
@@ -243,7 +254,7 @@ TEST_F(ServerTest, ActStreamsEverySampleWithItsSeed) {
   EXPECT_LE(diffclone::testing::MaxRelativeError(a, b), 1e-5);
 }
 
-TEST_F(ServerTest, UnsetSeedIsDrawnAndReported) {
+TEST_P(ServerTest, UnsetSeedIsDrawnAndReported) {
   StartTiny();
   ActRequest request = EmbeddingRequest(0);
   request.clear_seed();
@@ -257,7 +268,7 @@ TEST_F(ServerTest, UnsetSeedIsDrawnAndReported) {
   EXPECT_EQ(again.responses[0].actions(5), first.responses[0].actions(5));
 }
 
-TEST_F(ServerTest, InitialNoiseIsUsed) {
+TEST_P(ServerTest, InitialNoiseIsUsed) {
   StartTiny();
   ActRequest a = EmbeddingRequest(1), b = EmbeddingRequest(2);
   for (int i = 0; i < kChunk; ++i) {
@@ -275,7 +286,7 @@ TEST_F(ServerTest, InitialNoiseIsUsed) {
 
 // Continuing the motion: a request's prefix is the start of its chunk, inside a batch next to
 // requests without one, and the same seed gives the same chunk alone and batched.
-TEST_F(ServerTest, PrefixActionsBeginTheChunkInsideABatch) {
+TEST_P(ServerTest, PrefixActionsBeginTheChunkInsideABatch) {
   StartTiny(/*max_batch_size=*/8, /*delay_us=*/200000);
   constexpr int kRows = 4, kDim = 7;
   std::vector<float> prefix;
@@ -314,7 +325,7 @@ TEST_F(ServerTest, PrefixActionsBeginTheChunkInsideABatch) {
   EXPECT_TRUE(info.supports_prefix_actions());
 }
 
-TEST_F(ServerTest, ControlAnswersEachAskingRequestInOrder) {
+TEST_P(ServerTest, ControlAnswersEachAskingRequestInOrder) {
   StartTiny();
   grpc::ClientContext context;
   auto stream = stub_->Control(&context);
@@ -346,7 +357,7 @@ TEST_F(ServerTest, ControlAnswersEachAskingRequestInOrder) {
   for (const ActResponse& r : responses) EXPECT_EQ(r.actions_size(), kChunk);
 }
 
-TEST_F(ServerTest, ControlEndsWithTheFieldOfABadRequest) {
+TEST_P(ServerTest, ControlEndsWithTheFieldOfABadRequest) {
   StartTiny();
   grpc::ClientContext context;
   auto stream = stub_->Control(&context);
@@ -365,7 +376,7 @@ TEST_F(ServerTest, ControlEndsWithTheFieldOfABadRequest) {
 }
 
 // 32 robots at once: every call succeeds and the batcher puts several in one batch.
-TEST_F(ServerTest, ConcurrentClientsAreBatched) {
+TEST_P(ServerTest, ConcurrentClientsAreBatched) {
   StartTiny(/*max_batch_size=*/8, /*delay_us=*/5000);
   constexpr int kClients = 32, kCallsEach = 3;
   std::atomic<int> failures{0}, max_batch{0};
@@ -410,7 +421,7 @@ struct BadCase {
   std::string field;  // The error message must contain this.
 };
 
-TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
+TEST_P(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
   StartTiny();
   const std::vector<BadCase> cases = {
       {"too few joints",
@@ -516,7 +527,7 @@ TEST_F(ServerTest, BadInputGetsAClearErrorAndTheServerKeepsServing) {
 
 // A JPEG whose header is fine but whose data is not fails alone, in the batcher; the request
 // batched with it gets its chunk.
-TEST_F(ServerTest, CorruptImageFailsOnlyItsOwnRequest) {
+TEST_P(ServerTest, CorruptImageFailsOnlyItsOwnRequest) {
   StartTiny(/*max_batch_size=*/8, /*delay_us=*/200000);
   std::string corrupt = ReadFile(Photo("rocket.jpg"));
   ASSERT_GT(corrupt.size(), 2000u);
@@ -541,7 +552,7 @@ TEST_F(ServerTest, CorruptImageFailsOnlyItsOwnRequest) {
   EXPECT_TRUE(CallAct(*stub_, ImageRequest(3)).status.ok());
 }
 
-TEST_F(ServerTest, OversizedMessageIsResourceExhausted) {
+TEST_P(ServerTest, OversizedMessageIsResourceExhausted) {
   ServerOptions options;
   options.weights = {TinyModel()};
   options.max_message_bytes = 1 << 20;
@@ -554,7 +565,7 @@ TEST_F(ServerTest, OversizedMessageIsResourceExhausted) {
 }
 
 // A request whose deadline passes while it waits for company leaves before any compute.
-TEST_F(ServerTest, ExpiredRequestIsDroppedBeforeCompute) {
+TEST_P(ServerTest, ExpiredRequestIsDroppedBeforeCompute) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/3000000);
   ActResult result = CallAct(*stub_, EmbeddingRequest(1), std::chrono::milliseconds(300));
   EXPECT_EQ(result.status.error_code(), grpc::DEADLINE_EXCEEDED);
@@ -564,7 +575,7 @@ TEST_F(ServerTest, ExpiredRequestIsDroppedBeforeCompute) {
   EXPECT_EQ(Metric("diffclone_denoise_seconds_count{model=\"pour\"}"), 0);
 }
 
-TEST_F(ServerTest, FullQueueRefusesAtOnce) {
+TEST_P(ServerTest, FullQueueRefusesAtOnce) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/2000000, /*max_queue=*/2);
   ActResult a, b;
   std::thread ta([&] { a = CallAct(*stub_, EmbeddingRequest(1)); });
@@ -583,7 +594,7 @@ TEST_F(ServerTest, FullQueueRefusesAtOnce) {
   EXPECT_EQ(a.responses[0].batch_size(), 2u);
 }
 
-TEST_F(ServerTest, CancelledCallFreesItsQueueSlot) {
+TEST_P(ServerTest, CancelledCallFreesItsQueueSlot) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/1000000, /*max_queue=*/1);
   grpc::ClientContext context;
   ActResult cancelled;
@@ -600,7 +611,7 @@ TEST_F(ServerTest, CancelledCallFreesItsQueueSlot) {
   EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), 1);
 }
 
-TEST_F(ServerTest, DrainFinishesQueuedCallsThenRefuses) {
+TEST_P(ServerTest, DrainFinishesQueuedCallsThenRefuses) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/1000000);
   ActResult queued;
   std::thread t([&] { queued = CallAct(*stub_, EmbeddingRequest(1)); });
@@ -612,7 +623,7 @@ TEST_F(ServerTest, DrainFinishesQueuedCallsThenRefuses) {
   EXPECT_FALSE(after.status.ok());
 }
 
-TEST_F(ServerTest, DrainEndsControlStreamsAfterTheirRequest) {
+TEST_P(ServerTest, DrainEndsControlStreamsAfterTheirRequest) {
   StartTiny();
   grpc::ClientContext context;
   auto stream = stub_->Control(&context);
@@ -628,7 +639,7 @@ TEST_F(ServerTest, DrainEndsControlStreamsAfterTheirRequest) {
 
 // diffclone_loadgen's engine against the real server: Act and Control, every call OK,
 // batching visible in what the server reports.
-TEST_F(ServerTest, LoadGeneratorRunsActAndControl) {
+TEST_P(ServerTest, LoadGeneratorRunsActAndControl) {
   StartTiny(/*max_batch_size=*/8, /*delay_us=*/2000);
   for (loadgen::CallKind kind : {loadgen::CallKind::kAct, loadgen::CallKind::kControl}) {
     loadgen::LoadOptions options;
@@ -657,7 +668,7 @@ TEST_F(ServerTest, LoadGeneratorRunsActAndControl) {
 }
 
 // deploy/ghz's request files are requests this server accepts, as ghz would send them.
-TEST_F(ServerTest, GhzRecipeRequestsAreServed) {
+TEST_P(ServerTest, GhzRecipeRequestsAreServed) {
   StartTiny();
   const std::string ghz_dir = std::string(DIFFCLONE_SOURCE_DIR) + "/deploy/ghz";
   std::vector<std::pair<std::string, ActRequest>> requests;
@@ -688,7 +699,7 @@ TEST_F(ServerTest, GhzRecipeRequestsAreServed) {
   }
 }
 
-TEST_F(ServerTest, ServesTwoModelsSideBySide) {
+TEST_P(ServerTest, ServesTwoModelsSideBySide) {
   ServerOptions options;
   options.weights = {TinyModel(), TinyModel("model_scoop.bin")};
   StartServer(options);
@@ -709,6 +720,219 @@ TEST_F(ServerTest, ServesTwoModelsSideBySide) {
   EXPECT_EQ(missing.status.error_code(), grpc::NOT_FOUND);
   EXPECT_NE(missing.status.error_message().find("loaded: pour, scoop"), std::string::npos);
 }
+
+// A long DDPM-100 batch is running when a short DDIM request arrives. Step batching lets it
+// join at the next U-Net pass and answers it while the long rows go on; request batching
+// makes it wait for the whole long batch (its settings differ) and then for its own.
+TEST_P(ServerTest, AShortRequestOvertakesALongBatchOnlyWithStepBatching) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/0);
+  ActRequest long_request = EmbeddingRequest(1);
+  long_request.set_scheduler(v1::SCHEDULER_DDPM);
+  long_request.set_num_inference_steps(100);
+  long_request.set_num_samples(32);
+  ActRequest short_request = EmbeddingRequest(2);  // DDIM-4.
+  using Steady = std::chrono::steady_clock;
+  ActResult long_result, short_result;
+  Steady::time_point long_done, short_done;
+  std::thread long_call([&] {
+    long_result = CallAct(*stub_, long_request);
+    long_done = Steady::now();
+  });
+  ASSERT_TRUE(WaitFor([&] { return Batcher().running_rows() == 32; }));
+  short_result = CallAct(*stub_, short_request);
+  short_done = Steady::now();
+  long_call.join();
+  ASSERT_TRUE(long_result.status.ok()) << long_result.status.error_message();
+  ASSERT_TRUE(short_result.status.ok()) << short_result.status.error_message();
+  ASSERT_EQ(long_result.responses.size(), 32u);
+  const ActResponse& short_response = short_result.responses.at(0);
+  EXPECT_EQ(short_response.num_inference_steps(), 4u);
+  // It arrived at the start of the long loop: step batching answers it in a few passes,
+  // request batching after what is left of that loop.
+  const double long_loop_ms = long_result.responses[0].timings().denoise_ms();
+  if (GetParam() == BatchingMode::kStep) {
+    EXPECT_LT(short_done, long_done);
+    EXPECT_EQ(short_response.batch_size(), 33u);  // It shared passes with the long rows.
+    EXPECT_LT(short_response.timings().total_ms(), long_loop_ms / 2);
+  } else {
+    EXPECT_EQ(short_response.batch_size(), 1u);
+    EXPECT_GT(short_response.timings().queue_ms(), long_loop_ms / 2);
+  }
+}
+
+// Priority: with the running set full, queued requests join in priority order, first come
+// first served within one.
+TEST_P(ServerTest, AHighPriorityRequestIsServedBeforeEarlierLowOnes) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/0);
+  ActRequest blocker = EmbeddingRequest(1);
+  blocker.set_scheduler(v1::SCHEDULER_DDPM);
+  blocker.set_num_inference_steps(100);
+  blocker.set_num_samples(8);  // The whole running set (or batch), for 100 passes.
+  std::thread blocking([&] { EXPECT_TRUE(CallAct(*stub_, blocker).status.ok()); });
+  ASSERT_TRUE(WaitFor([&] { return Batcher().running_rows() == 8; }));
+  std::mutex mu;
+  std::vector<std::string> finished;
+  std::vector<std::thread> calls;
+  auto call = [&](const std::string& name, uint32_t priority) {
+    ActRequest r = EmbeddingRequest(10 + calls.size());
+    r.set_num_samples(8);  // Each fills the set: they run one after another.
+    r.set_priority(priority);
+    calls.emplace_back([&, name, r] {
+      ActResult result = CallAct(*stub_, r);
+      EXPECT_TRUE(result.status.ok()) << name << ": " << result.status.error_message();
+      std::lock_guard<std::mutex> lock(mu);
+      finished.push_back(name);
+    });
+    const int queued = static_cast<int>(calls.size());
+    ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == queued; })) << name;
+  };
+  call("low 1", 0);
+  call("low 2", 0);
+  call("high", 5);
+  blocking.join();
+  for (std::thread& t : calls) t.join();
+  EXPECT_EQ(finished, (std::vector<std::string>{"high", "low 1", "low 2"}));
+}
+
+TEST_P(ServerTest, AQueueTimeoutRefusesARequestThatWaitedTooLong) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/3000000);  // The queue holds it 3 s.
+  ActRequest request = EmbeddingRequest(1);
+  request.set_queue_timeout_ms(200);
+  ActResult result = CallAct(*stub_, request);
+  EXPECT_EQ(result.status.error_code(), grpc::DEADLINE_EXCEEDED);
+  EXPECT_THAT(result.status.error_message(), ::testing::HasSubstr("queue_timeout_ms"));
+  EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), 0);
+}
+
+// Deadline-aware denoising (step batching): a request that cannot be on time even at its
+// min_inference_steps is refused at once, before any compute; request batching has no
+// estimates and computes it (it is on time here: its deadline is only the budget).
+TEST_P(ServerTest, ARequestThatCannotBeOnTimeIsRefusedBeforeCompute) {
+  StartTiny();
+  ActRequest request = EmbeddingRequest(1);
+  request.set_scheduler(v1::SCHEDULER_DDPM);
+  request.set_num_inference_steps(100);
+  request.set_min_inference_steps(100);
+  request.set_latency_budget_ms(1);  // 100 U-Net passes in a millisecond: never.
+  ActResult result = CallAct(*stub_, request);
+  if (GetParam() == BatchingMode::kRequest) {
+    // No planner: the budget passes while it is computed or queued.
+    EXPECT_FALSE(result.status.ok());
+    return;
+  }
+  EXPECT_EQ(result.status.error_code(), grpc::DEADLINE_EXCEEDED);
+  EXPECT_THAT(result.status.error_message(), ::testing::HasSubstr("min_inference_steps"));
+  EXPECT_THAT(result.status.error_message(), ::testing::HasSubstr("before any compute"));
+  EXPECT_EQ(Metric("diffclone_deadline_refusals_total{model=\"pour\"}"), 1);
+  EXPECT_EQ(Metric("diffclone_samples_total{model=\"pour\"}"), 0);
+  EXPECT_EQ(Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}"), 0);
+}
+
+// A request whose budget fits fewer steps than it asks for, but at least its minimum, gets a
+// shorter DDIM schedule, and the response says which. The budget is set from the server's
+// own measured pass time, with room for the call itself; a pass slowed past the planner's
+// margin by other work on the machine can still make it late, so it has three tries.
+TEST_P(StepServerTest, ARequestIsGivenFewerStepsToMeetItsDeadline) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/0);
+  // Passes at 64 rows, to measure.
+  ActRequest wide = EmbeddingRequest(1);
+  wide.set_num_samples(64);
+  wide.set_num_inference_steps(20);
+  ASSERT_TRUE(CallAct(*stub_, wide).status.ok());
+  const double pass_ms = 1e3 * Metric("diffclone_unet_pass_seconds_sum{model=\"pour\"}") /
+                         Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}");
+  ASSERT_GT(pass_ms, 0);
+  ActRequest request = wide;
+  request.set_scheduler(v1::SCHEDULER_DDPM);
+  request.set_num_inference_steps(100);
+  request.set_min_inference_steps(2);
+  // Room for about 40 of the 100 passes.
+  const int budget_ms = std::max(20, static_cast<int>(40 * pass_ms));
+  request.set_latency_budget_ms(budget_ms);
+  ActResult result;
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    result = CallAct(*stub_, request);
+    if (result.status.ok()) break;
+  }
+  ASSERT_TRUE(result.status.ok()) << result.status.error_message() << " (budget " << budget_ms
+                                  << " ms, pass " << pass_ms << " ms)";
+  ASSERT_EQ(result.responses.size(), 64u);
+  const ActResponse& r = result.responses[0];
+  EXPECT_EQ(r.scheduler(), v1::SCHEDULER_DDIM);
+  EXPECT_GE(r.num_inference_steps(), 2u);
+  EXPECT_LT(r.num_inference_steps(), 100u);
+  EXPECT_GE(Metric("diffclone_shortened_requests_total{model=\"pour\"}"), 1);
+  std::printf("budget %d ms, pass %.2f ms at 64 rows: %u steps\n", budget_ms, pass_ms,
+              r.num_inference_steps());
+}
+
+// The load generator's open loop against the real server: Poisson arrivals at a small rate,
+// the deadline and priority fields accepted, every response's steps reported and the budget
+// counted.
+TEST_P(ServerTest, LoadGeneratorOpenLoopWithDeadlineFields) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/2000);
+  loadgen::LoadOptions options;
+  options.arrival = loadgen::Arrival::kPoisson;
+  options.rps = 20;  // Per client: 80 calls per second offered in all.
+  options.concurrency = 4;
+  options.total = 40;
+  options.request = EmbeddingRequest(1);  // DDIM-4
+  options.request.set_min_inference_steps(2);
+  options.request.set_priority(5);
+  options.request.set_queue_timeout_ms(10000);
+  options.request.set_latency_budget_ms(10000);
+  absl::StatusOr<loadgen::LoadResult> result = loadgen::RunLoad(options, channel_);
+  ASSERT_TRUE(result.ok()) << result.status();
+  const loadgen::LoadReport& report = result->report;
+  EXPECT_EQ(report.count, 40u);
+  EXPECT_EQ(report.status_code_distribution, (std::map<std::string, uint64_t>{{"OK", 40}}));
+  uint64_t responses = 0;
+  for (const auto& [steps, n] : report.inference_steps_distribution) {
+    EXPECT_GE(steps, 2u);
+    EXPECT_LE(steps, 4u);
+    responses += n;
+  }
+  EXPECT_EQ(responses, 40u);
+  ASSERT_TRUE(report.budget.has_value());
+  EXPECT_EQ(report.budget->within, 40u);
+  EXPECT_DOUBLE_EQ(report.budget->fraction, 1.0);
+}
+
+// Under a budget the server cannot meet at full steps: each call is shortened (never below
+// min_inference_steps) or refused as DeadlineExceeded, and the budget figures add up.
+TEST_P(ServerTest, LoadGeneratorTightBudgetIsShortenedOrRefused) {
+  StartTiny(/*max_batch_size=*/8, /*delay_us=*/2000);
+  loadgen::LoadOptions options;
+  options.arrival = loadgen::Arrival::kPoisson;
+  options.rps = 50;
+  options.concurrency = 16;
+  options.total = 200;
+  options.request = EmbeddingRequest(1);
+  options.request.set_num_inference_steps(50);
+  options.request.set_min_inference_steps(2);
+  options.request.set_latency_budget_ms(5);
+  absl::StatusOr<loadgen::LoadResult> result = loadgen::RunLoad(options, channel_);
+  ASSERT_TRUE(result.ok()) << result.status();
+  const loadgen::LoadReport& report = result->report;
+  EXPECT_EQ(report.count, 200u);
+  for (const auto& [code, n] : report.status_code_distribution) {
+    EXPECT_TRUE(code == "OK" || code == "DeadlineExceeded") << code << ": " << n;
+  }
+  for (const auto& [steps, n] : report.inference_steps_distribution) {
+    EXPECT_GE(steps, 2u);
+    EXPECT_LE(steps, 50u);
+  }
+  ASSERT_TRUE(report.budget.has_value());
+  EXPECT_EQ(report.budget->within + report.budget->late + report.budget->failed, 200u);
+}
+
+std::string ModeName(const ::testing::TestParamInfo<BatchingMode>& info) {
+  return BatchingModeName(info.param);
+}
+INSTANTIATE_TEST_SUITE_P(Batching, ServerTest,
+                         ::testing::Values(BatchingMode::kStep, BatchingMode::kRequest), ModeName);
+INSTANTIATE_TEST_SUITE_P(Batching, StepServerTest, ::testing::Values(BatchingMode::kStep),
+                         ModeName);
 
 TEST(ServerStartTest, SameTaskTwiceIsAnErrorNamingBothFiles) {
   ServerOptions options;

@@ -41,14 +41,32 @@ ABSL_FLAG(std::string, target, "",
 ABSL_FLAG(std::string, call, "Act",
           "Act or Control; ghz's full names diffclone.v1.Policy.Act / "
           "diffclone.v1.Policy.Control (also with '/') are accepted.");
-ABSL_FLAG(int, c, 50, "Concurrency: workers, each making calls back to back (as ghz's -c).");
-ABSL_FLAG(int64_t, n, 200, "Total calls to make, over all workers (as ghz's -n). Ignored with -z.");
+ABSL_FLAG(int, c, 50,
+          "Concurrency: workers, each making calls back to back (as ghz's -c); with --arrival "
+          "poisson, clients, each asking on its own clock.");
+ABSL_FLAG(int64_t, n, 200,
+          "Total calls to make, over all workers (as ghz's -n). Ignored with -z. With --arrival "
+          "poisson, client i makes n / c of them (one more for i < n mod c).");
 ABSL_FLAG(absl::Duration, z, absl::ZeroDuration(),
           "Duration, e.g. 10s or 2m: make calls for this long instead of -n. No call starts "
           "after it; calls in flight finish and count (ghz's --duration-stop=wait).");
 ABSL_FLAG(double, rps, 0,
-          "Global limit on call starts per second over all workers (0: none). Calls follow a "
-          "fixed schedule; when all workers are busy, late calls start as soon as one frees.");
+          "--arrival closed: global limit on call starts per second over all workers (0: "
+          "none); calls follow a fixed schedule, and when all workers are busy late calls start "
+          "as soon as one frees. --arrival poisson: each client's mean calls per second "
+          "(required, > 0; the offered load is c * rps).");
+ABSL_FLAG(std::string, arrival, "closed",
+          "closed: each worker makes its next call when the previous one is answered (ghz's "
+          "model; --rps paces the starts), latency timed from the actual start. poisson (Act "
+          "only): open loop, each client sends at exponentially spaced times of mean 1/--rps "
+          "whether or not earlier calls were answered, latency timed from the scheduled time.");
+ABSL_FLAG(uint64_t, arrival_seed, 1,
+          "--arrival poisson: seed of the clients' schedules (client i draws stream i of it); "
+          "the same seed, rate and -c give the same send times.");
+ABSL_FLAG(int, max_in_flight, diffclone::loadgen::kDefaultMaxInFlight,
+          "--arrival poisson: most calls one client may have outstanding, 1..4096. A call due "
+          "beyond it is not sent and counts as ResourceExhausted (its error names "
+          "--max_in_flight).");
 ABSL_FLAG(std::optional<absl::Duration>, t, std::nullopt,
           "Per-call timeout, as ghz's -t: 20s when neither -t nor --timeout is given; 0: none.");
 ABSL_FLAG(std::optional<absl::Duration>, timeout, std::nullopt, "Same as -t.");
@@ -77,6 +95,18 @@ ABSL_FLAG(int, samples, 1,
           "Action chunks per observation (num_samples): each call reads them all.");
 ABSL_FLAG(std::optional<uint64_t>, seed, std::nullopt,
           "Noise seed sent with every call (unset: the server draws one per request).");
+ABSL_FLAG(int, min_steps, 0,
+          "min_inference_steps: the fewest denoising steps a request accepts when the server "
+          "shortens its schedule to meet a deadline (0: never shortened; at most the "
+          "request's steps).");
+ABSL_FLAG(int, latency_budget_ms, 0,
+          "latency_budget_ms: how long after the server receives it a chunk is still useful "
+          "(0: the gRPC deadline only). When set, the report counts the calls answered OK "
+          "within it, as the client timed them (withinBudget).");
+ABSL_FLAG(int, priority, 0, "priority: queue order, 0..9, higher served first.");
+ABSL_FLAG(int, queue_timeout_ms, 0,
+          "queue_timeout_ms: the longest a request may wait to start before the server refuses "
+          "it with DEADLINE_EXCEEDED (0: no limit but its deadline).");
 ABSL_FLAG(std::string, format, "text",
           "text (ghz's summary), json (ghz's JSON report) or pretty (the same, indented).");
 ABSL_FLAG(std::string, output, "", "Write the report to this file instead of stdout.");
@@ -92,7 +122,10 @@ constexpr int kExitUsage = 2;
 constexpr char kUsage[] = R"(ghz-compatible load generator for the diffclone.v1.Policy service.
 
   diffclone_loadgen --target HOST:PORT [--call Act|Control] [-c 50] [-n 200 | -z 10s]
-                    [--rps R] [-t 20s] [--image FILE | --embedding_zeros] [--format json]
+                    [--rps R] [--arrival closed|poisson] [-t 20s]
+                    [--image FILE | --embedding_zeros] [--format json]
+                    [--min_steps N] [--latency_budget_ms MS] [--priority 0..9]
+                    [--queue_timeout_ms MS]
                     [--tls_ca CA.pem [--tls_cert C.pem --tls_key K.pem]] [--token_file F]
 
 What a call is (the unit that -n counts, --rps paces and the latencies measure):
@@ -109,14 +142,32 @@ What a call is (the unit that -n counts, --rps paces and the latencies measure):
            A response for another request than the one in flight counts as Internal, a stream
            the server ends before all chunks arrive as Unknown.
 
+How calls start (--arrival):
+  closed   (default) ghz's model: -c workers, each making its next call once the previous one
+           is answered; --rps R holds all workers to one schedule of R starts per second. A
+           call is timed from when it starts, so a slow server lowers the offered load.
+  poisson  open loop, Act only: -c clients (robots), each asking on its own clock, R = --rps
+           calls per second per client with exponential gaps (seeded: --arrival_seed), each
+           call sent at its scheduled time whether or not earlier ones were answered. A call
+           is timed (and -t counted) from its scheduled time, so waiting in the client counts
+           (no coordinated omission). Up to --max_in_flight calls per client are outstanding;
+           one due beyond that is not sent and counts as ResourceExhausted.
+
 The request: the model's shape comes from GetModelInfo; joints default to zeros and, without
---image, the observation is a zero image embedding. The same request is sent on every call.
+--image, the observation is a zero image embedding. The same request is sent on every call,
+with --min_steps, --latency_budget_ms, --priority and --queue_timeout_ms as ActRequest's
+min_inference_steps, latency_budget_ms, priority and queue_timeout_ms (the server's step-level
+batching honours them; a request late even at --min_steps is refused as DeadlineExceeded).
 
 The report follows ghz: count, average, rps and the status/error distributions include failed
 calls; fastest, slowest, the histogram and the percentiles (nearest rank, over OK calls) do
 not. rps = count / total, total being the run's wall time. --format json writes ghz's JSON
 (durations in ns, histogram marks in s) plus batchSizeDistribution (responses by the server
-batch size that computed them) and serverTimingsMs (mean queue/decode/encode/denoise/total).
+batch size that computed them), inferenceStepsDistribution (responses by the denoising steps
+the server says it used: fewer than asked where a deadline shortened the schedule),
+serverTimingsMs (mean queue/decode/encode/denoise/total) and, with --latency_budget_ms,
+withinBudget {budgetMs, fraction, within, late, failed, calls}: the fraction of all calls
+answered OK within the budget, as the client timed them.
 
 Exit status: 0 when the run completed (failed calls are in the report), 1 when the server
 could not be reached (no connection, or GetModelInfo failed) or the report could not be
@@ -193,6 +244,23 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   if (!(o.rps >= 0) || !std::isfinite(o.rps)) {
     return absl::InvalidArgumentError("--rps must be a finite number >= 0");
   }
+  DC_ASSIGN_OR_RETURN(o.arrival, lg::ParseArrival(absl::GetFlag(FLAGS_arrival)));
+  o.arrival_seed = absl::GetFlag(FLAGS_arrival_seed);
+  o.max_in_flight = absl::GetFlag(FLAGS_max_in_flight);
+  if (o.max_in_flight < 1 || o.max_in_flight > 4096) {
+    return absl::InvalidArgumentError("--max_in_flight must be between 1 and 4096");
+  }
+  if (o.arrival == lg::Arrival::kPoisson) {
+    if (o.call != lg::CallKind::kAct) {
+      return absl::InvalidArgumentError(
+          "--arrival poisson applies to --call Act only (a Control stream carries one request "
+          "at a time)");
+    }
+    if (!(o.rps > 0)) {
+      return absl::InvalidArgumentError(
+          "--arrival poisson needs --rps R > 0: each client's mean calls per second");
+    }
+  }
 
   const std::optional<absl::Duration> t = absl::GetFlag(FLAGS_t);
   const std::optional<absl::Duration> timeout = absl::GetFlag(FLAGS_timeout);
@@ -264,6 +332,25 @@ absl::StatusOr<Settings> SettingsFromFlags(const std::vector<char*>& positional)
   if (samples < 1) return absl::InvalidArgumentError("--samples must be at least 1");
   r.num_samples = static_cast<uint32_t>(samples);
   r.seed = absl::GetFlag(FLAGS_seed);
+  // Non-negative ints, so they fit the request's uint32 fields (--min_steps against the
+  // request's steps is checked with the model's default, in BuildActRequest).
+  const auto non_negative = [](absl::string_view flag, int value, uint32_t* out) -> absl::Status {
+    if (value < 0) return absl::InvalidArgumentError(absl::StrCat(flag, " must not be negative"));
+    *out = static_cast<uint32_t>(value);
+    return absl::OkStatus();
+  };
+  DC_RETURN_IF_ERROR(
+      non_negative("--min_steps", absl::GetFlag(FLAGS_min_steps), &r.min_inference_steps));
+  DC_RETURN_IF_ERROR(non_negative("--latency_budget_ms", absl::GetFlag(FLAGS_latency_budget_ms),
+                                  &r.latency_budget_ms));
+  DC_RETURN_IF_ERROR(non_negative("--queue_timeout_ms", absl::GetFlag(FLAGS_queue_timeout_ms),
+                                  &r.queue_timeout_ms));
+  const int priority = absl::GetFlag(FLAGS_priority);
+  if (priority < 0 || priority > static_cast<int>(lg::kMaxPriority)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--priority must be between 0 and ", lg::kMaxPriority));
+  }
+  r.priority = static_cast<uint32_t>(priority);
 
   s.format = absl::GetFlag(FLAGS_format);
   if (s.format == "summary") s.format = "text";
@@ -286,7 +373,15 @@ nlohmann::ordered_json OptionsJson(const Settings& s) {
   if (!s.tls.cert_file.empty()) j["cert"] = s.tls.cert_file;
   if (!s.tls.key_file.empty()) j["key"] = s.tls.key_file;
   if (!s.tls.server_name.empty()) j["cname"] = s.tls.server_name;
-  if (o.rps > 0) j["rps"] = o.rps;
+  if (o.arrival == lg::Arrival::kPoisson) {
+    // Not ghz's "rps" (a global rate): each client's.
+    j["arrival"] = std::string(lg::ArrivalName(o.arrival));
+    j["rps-per-client"] = o.rps;
+    j["arrival-seed"] = o.arrival_seed;
+    j["max-in-flight"] = o.max_in_flight;
+  } else if (o.rps > 0) {
+    j["rps"] = o.rps;
+  }
   j["concurrency"] = o.concurrency;
   if (o.duration == absl::ZeroDuration()) j["total"] = o.total;
   j["connections"] = s.connections;

@@ -1,6 +1,7 @@
 #include "client/loadgen/ghz_report.h"
 
 #include <algorithm>
+#include <optional>
 #include <vector>
 
 #include "absl/strings/match.h"
@@ -122,9 +123,21 @@ Json ServerJson(const LoadReport& report) {
   for (const auto& [size, n] : report.batch_size_distribution) {
     j["batchSizeDistribution"][absl::StrCat(size)] = n;
   }
+  j["inferenceStepsDistribution"] = Json::object();
+  for (const auto& [steps, n] : report.inference_steps_distribution) {
+    j["inferenceStepsDistribution"][absl::StrCat(steps)] = n;
+  }
   const ServerTimingsMs& t = report.server_timings;
   j["serverTimingsMs"] = {{"responses", t.responses}, {"queue", t.queue},     {"decode", t.decode},
                           {"encode", t.encode},       {"denoise", t.denoise}, {"total", t.total}};
+  if (const std::optional<BudgetStats>& b = report.budget; b.has_value()) {
+    j["withinBudget"] = {{"budgetMs", b->budget_ns / 1e6},
+                         {"fraction", b->fraction},
+                         {"within", b->within},
+                         {"late", b->late},
+                         {"failed", b->failed},
+                         {"calls", b->calls}};
+  }
   return j;
 }
 
@@ -205,6 +218,24 @@ std::string FormatGhzSummary(const LoadReport& r) {
     for (const auto& [size, n] : r.batch_size_distribution) {
       absl::StrAppend(&out, "  ", Pad(absl::StrCat("[", size, "]"), w), n, " responses\n");
     }
+  }
+  if (!r.inference_steps_distribution.empty()) {
+    out += "\nInference steps distribution (denoising steps the server used per response):\n";
+    const size_t w = KeyWidth(r.inference_steps_distribution) + 3;
+    // Most steps first: the full schedule, then the ones a deadline shortened.
+    for (auto it = r.inference_steps_distribution.rbegin();
+         it != r.inference_steps_distribution.rend(); ++it) {
+      absl::StrAppend(&out, "  ", Pad(absl::StrCat("[", it->first, "]"), w), it->second,
+                      " responses\n");
+    }
+  }
+  if (r.budget.has_value()) {
+    const BudgetStats& b = *r.budget;
+    absl::StrAppend(&out, "\nLatency budget ", FormatNanos(b.budget_ns), ":\n");
+    absl::StrAppend(&out, absl::StrFormat("  within:  %d of %d calls (%.2f %%)\n", b.within,
+                                          b.calls, 100 * b.fraction));
+    absl::StrAppend(&out, "  late:    ", b.late, " (OK over the budget)\n");
+    absl::StrAppend(&out, "  failed:  ", b.failed, " (not OK)\n");
   }
   const ServerTimingsMs& t = r.server_timings;
   if (t.responses > 0) {

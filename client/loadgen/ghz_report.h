@@ -26,9 +26,15 @@ struct RunInfo {
 // ghz's report: date, endReason, options, count, total, average, fastest, slowest, rps,
 // errorDistribution, statusCodeDistribution, latencyDistribution, histogram, details, with
 // durations in integer nanoseconds (Go's time.Duration), histogram marks in seconds, and
-// null histogram / latencyDistribution when no call succeeded, as ghz writes them. Added:
-// "batchSizeDistribution" {"<batch_size>": responses} and "serverTimingsMs" {responses,
-// queue, decode, encode, denoise, total}: the means of the responses' Timings.
+// null histogram / latencyDistribution when no call succeeded, as ghz writes them. Added
+// after "details":
+//  - "batchSizeDistribution" {"<batch_size>": responses};
+//  - "inferenceStepsDistribution" {"<num_inference_steps>": responses}: the steps the server
+//    says each chunk took (fewer than asked when a deadline shortened its schedule);
+//  - "serverTimingsMs" {responses, queue, decode, encode, denoise, total}: the means of the
+//    responses' Timings;
+//  - only when the report has a budget (--latency_budget_ms): "withinBudget" {budgetMs,
+//    fraction, within, late, failed, calls} (BudgetStats).
 nlohmann::ordered_json ToGhzJson(const LoadReport& report, const RunInfo& info);
 
 // The same JSON as text, and a newline, without holding the details as JSON values (a
@@ -36,13 +42,9 @@ nlohmann::ordered_json ToGhzJson(const LoadReport& report, const RunInfo& info);
 // Invalid UTF-8 in server messages is replaced rather than fatal.
 void WriteGhzJson(const LoadReport& report, const RunInfo& info, bool pretty, std::ostream& out);
 
-// The same JSON, written as text without holding the details as JSON values (a million of
-// them would take gigabytes): compact, or indented by 2 with one detail per line. Invalid
-// UTF-8 in server messages is replaced rather than fatal.
-void WriteGhzJson(const LoadReport& report, const RunInfo& info, bool pretty, std::ostream& out);
-
 // ghz's default summary (count, total, slowest, fastest, average, requests/sec, histogram,
-// latency distribution, status codes, errors) followed by batch sizes and server timings.
+// latency distribution, status codes, errors) followed by batch sizes, inference steps, the
+// latency budget's figures (when set) and server timings.
 std::string FormatGhzSummary(const LoadReport& report);
 
 // A duration as ghz's summary writes it: "950 ns" below 10 us, "12.34 ms" below 1 s, "1.50 s".

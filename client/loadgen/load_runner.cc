@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <condition_variable>
 #include <latch>
 #include <mutex>
 #include <optional>
@@ -17,6 +18,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/strip.h"
+#include "client/loadgen/arrivals.h"
 #include "client/loadgen/pacer.h"
 #include "common/status_macros.h"
 #include "diffclone/v1/policy.grpc.pb.h"
@@ -35,12 +37,24 @@ int64_t SteadyNanos(Clock::time_point t) {
 ServerSample SampleOf(const v1::ActResponse& r) {
   ServerSample s;
   s.batch_size = r.batch_size();
+  s.num_inference_steps = r.num_inference_steps();
   s.queue_ms = r.timings().queue_ms();
   s.decode_ms = r.timings().decode_ms();
   s.encode_ms = r.timings().encode_ms();
   s.denoise_ms = r.timings().denoise_ms();
   s.total_ms = r.timings().total_ms();
   return s;
+}
+
+// An Act call's status as the report counts it: OK with a chunk count other than expected
+// fails the observation for a robot (ghz would say OK), so it counts as Unknown.
+std::pair<grpc::StatusCode, std::string> ActOutcome(const grpc::Status& status, uint32_t received,
+                                                    uint32_t expected) {
+  if (status.ok() && received != expected) {
+    return {grpc::StatusCode::UNKNOWN,
+            absl::StrCat("Act returned ", received, " of ", expected, " responses")};
+  }
+  return {status.error_code(), status.ok() ? std::string() : status.error_message()};
 }
 
 // Hands out the run's calls to the workers: how many, and when each may start.
@@ -53,7 +67,29 @@ class Schedule {
     if (options_.duration > absl::ZeroDuration()) {
       deadline_ = start + absl::ToChronoNanoseconds(options_.duration);
     }
-    if (options_.rps > 0) pacer_.emplace(options_.rps, start);
+    if (options_.arrival == Arrival::kClosed && options_.rps > 0) {
+      pacer_.emplace(options_.rps, start);  // kPoisson: each client keeps its own schedule.
+    }
+  }
+
+  // The end of a -z run.
+  const std::optional<Clock::time_point>& deadline() const { return deadline_; }
+
+  // Sleeps until `t`, in slices that notice a cancel; false when the run was cancelled.
+  bool SleepUntil(Clock::time_point t) {
+    for (Clock::time_point now = Clock::now(); now < t; now = Clock::now()) {
+      if (Cancelled()) return false;
+      std::this_thread::sleep_until(std::min(t, now + std::chrono::milliseconds(50)));
+    }
+    return !Cancelled();
+  }
+
+  bool Cancelled() {
+    if (options_.cancel == nullptr || !options_.cancel->load(std::memory_order_relaxed)) {
+      return false;
+    }
+    saw_cancel_.store(true, std::memory_order_relaxed);
+    return true;
   }
 
   // Claims the next call and waits until it may start; false when this worker is done.
@@ -65,10 +101,7 @@ class Schedule {
       const Clock::time_point release = pacer_->ReleaseTime(k);
       if (deadline_ && release >= *deadline_) return false;
       // Slices keep a cancel noticed while waiting for a slot at low rates.
-      for (Clock::time_point now = Clock::now(); now < release; now = Clock::now()) {
-        if (Cancelled()) return false;
-        std::this_thread::sleep_until(std::min(release, now + std::chrono::milliseconds(50)));
-      }
+      if (!SleepUntil(release)) return false;
     }
     return !deadline_ || Clock::now() < *deadline_;
   }
@@ -76,14 +109,6 @@ class Schedule {
   bool saw_cancel() const { return saw_cancel_.load(std::memory_order_relaxed); }
 
  private:
-  bool Cancelled() {
-    if (options_.cancel == nullptr || !options_.cancel->load(std::memory_order_relaxed)) {
-      return false;
-    }
-    saw_cancel_.store(true, std::memory_order_relaxed);
-    return true;
-  }
-
   const LoadOptions& options_;
   std::optional<Clock::time_point> deadline_;
   std::optional<Pacer> pacer_;
@@ -121,17 +146,124 @@ void RunActWorker(const Shared& shared, v1::Policy::Stub* stub, CallLog* log) {
     }
     const grpc::Status status = reader->Finish();
     const Clock::time_point t1 = Clock::now();
-    if (status.ok() && received != shared.responses_per_call) {
-      // OK with the wrong number of chunks fails the observation for a robot; ghz says OK.
-      log->EndCall(
-          NanosBetween(shared.start, t1), NanosBetween(t0, t1), grpc::StatusCode::UNKNOWN,
-          absl::StrCat("Act returned ", received, " of ", shared.responses_per_call, " responses"));
-      continue;
-    }
-    log->EndCall(NanosBetween(shared.start, t1), NanosBetween(t0, t1), status.error_code(),
-                 status.ok() ? std::string() : status.error_message());
+    auto [code, message] = ActOutcome(status, received, shared.responses_per_call);
+    log->EndCall(NanosBetween(shared.start, t1), NanosBetween(t0, t1), code, std::move(message));
   }
 }
+
+// One open-loop client (Arrival::kPoisson): a thread that sends Act calls at their scheduled
+// times through the callback API, and the calls in flight, which end on gRPC's threads.
+class OpenLoopClient {
+ public:
+  // calls: how many to make; nullopt: until the run's deadline.
+  OpenLoopClient(const Shared& shared, v1::Policy::Stub* stub, int index,
+                 std::optional<uint64_t> calls, CallLog* log)
+      : shared_(shared),
+        options_(*shared.options),
+        stub_(stub),
+        index_(index),
+        calls_(calls),
+        log_(log),
+        authorization_(options_.bearer_token.empty()
+                           ? std::string()
+                           : absl::StrCat("Bearer ", options_.bearer_token)) {}
+
+  // Sends on schedule until the client's calls are made, the deadline passes or the run is
+  // cancelled; then waits for every call in flight.
+  void Run() {
+    PoissonArrivals arrivals(options_.rps, options_.arrival_seed, static_cast<uint64_t>(index_));
+    const std::optional<Clock::time_point>& deadline = shared_.schedule->deadline();
+    for (uint64_t k = 0; !calls_ || k < *calls_; ++k) {
+      const Clock::time_point at = shared_.start + std::chrono::nanoseconds(arrivals.Next());
+      if (deadline && at >= *deadline) break;
+      if (!shared_.schedule->SleepUntil(at)) break;
+      Send(at);
+    }
+    std::unique_lock<std::mutex> lock(mu_);
+    idle_.wait(lock, [this] { return in_flight_ == 0; });
+  }
+
+ private:
+  class Call final : public grpc::ClientReadReactor<v1::ActResponse> {
+   public:
+    Call(OpenLoopClient* client, Clock::time_point scheduled)
+        : client_(client), scheduled_(scheduled) {}
+
+    void Start() {
+      const LoadOptions& options = client_->options_;
+      if (options.timeout > absl::ZeroDuration()) {
+        // The timeout runs from the scheduled time, like the latency.
+        const auto left = absl::ToChronoNanoseconds(options.timeout) - (Clock::now() - scheduled_);
+        context_.set_deadline(
+            std::chrono::system_clock::now() +
+            std::chrono::duration_cast<std::chrono::system_clock::duration>(left));
+      }
+      if (!client_->authorization_.empty()) {
+        context_.AddMetadata("authorization", client_->authorization_);
+      }
+      client_->stub_->async()->Act(&context_, &options.request, this);
+      StartRead(&response_);
+      StartCall();
+    }
+
+    void OnReadDone(bool ok) override {
+      if (!ok) return;  // The stream is over; OnDone follows.
+      samples_.push_back(SampleOf(response_));
+      StartRead(&response_);
+    }
+
+    void OnDone(const grpc::Status& status) override {
+      const Clock::time_point t1 = Clock::now();
+      auto [code, message] = ActOutcome(status, static_cast<uint32_t>(samples_.size()),
+                                        client_->shared_.responses_per_call);
+      client_->Finished(samples_, scheduled_, t1, code, std::move(message));
+      delete this;
+    }
+
+   private:
+    OpenLoopClient* client_;
+    Clock::time_point scheduled_;
+    grpc::ClientContext context_;
+    v1::ActResponse response_;
+    std::vector<ServerSample> samples_;
+  };
+
+  void Send(Clock::time_point at) {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      if (in_flight_ >= options_.max_in_flight) {
+        const Clock::time_point now = Clock::now();
+        log_->EndCall(NanosBetween(shared_.start, now), NanosBetween(at, now),
+                      grpc::StatusCode::RESOURCE_EXHAUSTED,
+                      absl::StrCat("loadgen: not sent, ", options_.max_in_flight,
+                                   " calls of this client already in flight (--max_in_flight)"));
+        return;
+      }
+      ++in_flight_;
+    }
+    (new Call(this, at))->Start();  // Deletes itself when done.
+  }
+
+  void Finished(absl::Span<const ServerSample> samples, Clock::time_point scheduled,
+                Clock::time_point t1, grpc::StatusCode code, std::string message) {
+    std::lock_guard<std::mutex> lock(mu_);
+    log_->AddCall(samples, NanosBetween(shared_.start, t1), NanosBetween(scheduled, t1), code,
+                  std::move(message));
+    // Under the lock: once Run sees zero the client may be gone.
+    if (--in_flight_ == 0) idle_.notify_all();
+  }
+
+  const Shared& shared_;
+  const LoadOptions& options_;
+  v1::Policy::Stub* stub_;
+  const int index_;
+  const std::optional<uint64_t> calls_;
+  CallLog* log_;  // Guarded by mu_ (Run's sends and gRPC's threads write it).
+  const std::string authorization_;
+  std::mutex mu_;
+  std::condition_variable idle_;
+  int in_flight_ = 0;  // Guarded by mu_.
+};
 
 // A Control worker's stream as the watchdog sees it. gRPC deadlines bound whole RPCs, and a
 // Control stream outlives many calls, so per-call timeouts are enforced by cancelling the
@@ -322,6 +454,17 @@ absl::StatusOr<CallKind> ParseCallKind(absl::string_view text) {
       "diffclone.v1.Policy.Control (GetModelInfo and ListModels are not load-tested)"));
 }
 
+absl::string_view ArrivalName(Arrival arrival) {
+  return arrival == Arrival::kPoisson ? "poisson" : "closed";
+}
+
+absl::StatusOr<Arrival> ParseArrival(absl::string_view text) {
+  if (text == "closed") return Arrival::kClosed;
+  if (text == "poisson") return Arrival::kPoisson;
+  return absl::InvalidArgumentError(
+      absl::StrCat("--arrival: '", text, "' is neither closed nor poisson"));
+}
+
 absl::Status ValidateLoadOptions(const LoadOptions& o) {
   if (o.concurrency < 1) return absl::InvalidArgumentError("concurrency (-c) must be at least 1");
   if (o.duration < absl::ZeroDuration()) {
@@ -341,6 +484,20 @@ absl::Status ValidateLoadOptions(const LoadOptions& o) {
   }
   if (o.call != CallKind::kControl && o.stream_call_count > 0) {
     return absl::InvalidArgumentError("stream_call_count applies to Control calls only");
+  }
+  if (o.arrival == Arrival::kPoisson) {
+    if (o.call != CallKind::kAct) {
+      return absl::InvalidArgumentError(
+          "arrival poisson applies to Act calls only (a Control stream carries one request at "
+          "a time)");
+    }
+    if (!(o.rps > 0)) {
+      return absl::InvalidArgumentError(
+          "rps (--rps) must be > 0 with arrival poisson: each client's mean calls per second");
+    }
+    if (o.max_in_flight < 1) {
+      return absl::InvalidArgumentError("max_in_flight must be at least 1");
+    }
   }
   return absl::OkStatus();
 }
@@ -373,11 +530,18 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
   shared.schedule = &schedule;
   shared.responses_per_call = std::max<uint32_t>(1, options.request.num_samples());
 
+  const bool open_loop = options.arrival == Arrival::kPoisson;
   std::vector<CallLog> logs(workers);
   if (options.duration == absl::ZeroDuration()) {
     const uint64_t per_worker = options.total / workers + 1;
     for (CallLog& log : logs) {
       log.Reserve(std::min<uint64_t>(per_worker, 1 << 20), shared.responses_per_call);
+    }
+  } else if (open_loop) {
+    const double expected = options.rps * absl::ToDoubleSeconds(options.duration) * 1.1 + 16;
+    for (CallLog& log : logs) {
+      log.Reserve(static_cast<size_t>(std::min(expected, double{1 << 20})),
+                  shared.responses_per_call);
     }
   }
   std::vector<StreamSlot> slots(options.call == CallKind::kControl ? workers : 0);
@@ -393,7 +557,13 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
     v1::Policy::Stub* stub = stubs[i % stubs.size()].get();
     threads.emplace_back([&, i, stub] {
       go.wait();
-      if (options.call == CallKind::kControl) {
+      if (open_loop) {
+        std::optional<uint64_t> calls;
+        if (options.duration == absl::ZeroDuration()) {
+          calls = options.total / workers + (static_cast<uint64_t>(i) < options.total % workers);
+        }
+        OpenLoopClient(shared, stub, i, calls, &logs[i]).Run();
+      } else if (options.call == CallKind::kControl) {
         ControlWorker(shared, stub, &slots[i], &logs[i]).Run();
       } else {
         RunActWorker(shared, stub, &logs[i]);
@@ -421,7 +591,8 @@ absl::StatusOr<LoadResult> RunLoad(const LoadOptions& options,
     }
   }
   if (!any_call) total_ns = NanosBetween(shared.start, joined);
-  result.report = Summarize(logs, total_ns, options.skip_first);
+  result.report = Summarize(logs, total_ns, options.skip_first,
+                            int64_t{options.request.latency_budget_ms()} * 1'000'000);
   if (schedule.saw_cancel()) {
     result.end_reason = EndReason::kCancel;
   } else if (options.duration > absl::ZeroDuration()) {

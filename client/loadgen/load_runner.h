@@ -17,9 +17,22 @@
 //    N calls and opens a new one. Opening a stream is timed as part of the first call on it;
 //    closing one is not timed. A failed call ends its stream and the next call opens another.
 //
-// -c workers each make calls back to back (the sync API, one thread per worker), spread
-// round-robin over the channels. Calls are timed with steady_clock and recorded in
-// per-worker logs, merged after the run, so the timed path takes no lock.
+// How calls start (Arrival):
+//  - kClosed (the default, ghz's model): -c workers each make calls back to back (the sync
+//    API, one thread per worker), optionally held to a global schedule of `rps` starts per
+//    second (pacer.h). A call is timed from when it actually starts, so a slow server slows
+//    the offered load instead of showing in the latencies.
+//  - kPoisson (open loop, Act only): each of the -c workers is a client asking on its own
+//    clock, a Poisson process of `rps` calls per second per client (arrivals.h, seeded by
+//    arrival_seed and the worker's index), each call sent at its scheduled time whether or
+//    not earlier ones were answered (the callback API, up to max_in_flight outstanding per
+//    client; a call due beyond that is not sent and counts as ResourceExhausted with a
+//    message saying so). Calls are timed from their scheduled time, so time spent waiting in
+//    the client counts (no coordinated omission), and the per-call timeout runs from it too.
+//    With `total`, worker i makes total / c calls (one more for i < total % c).
+// Workers are spread round-robin over the channels. Calls are timed with steady_clock and
+// recorded in per-worker logs, merged after the run, so the closed-loop timed path takes no
+// lock (an open-loop client's calls end on gRPC's threads and log under the client's lock).
 #ifndef DIFFCLONE_CLIENT_LOADGEN_LOAD_RUNNER_H_
 #define DIFFCLONE_CLIENT_LOADGEN_LOAD_RUNNER_H_
 
@@ -44,11 +57,18 @@
 namespace diffclone::loadgen {
 
 enum class CallKind { kAct, kControl };
+enum class Arrival { kClosed, kPoisson };
 
 // "diffclone.v1.Policy.Act" / "diffclone.v1.Policy.Control", the names ghz's --call takes.
 absl::string_view CallName(CallKind kind);
 // "Act", "Control", or ghz's "diffclone.v1.Policy.Act" / "diffclone.v1.Policy/Act" forms.
 absl::StatusOr<CallKind> ParseCallKind(absl::string_view text);
+// "closed" / "poisson", as --arrival takes them.
+absl::string_view ArrivalName(Arrival arrival);
+absl::StatusOr<Arrival> ParseArrival(absl::string_view text);
+
+// The most calls one open-loop client may have outstanding, the default of max_in_flight.
+inline constexpr int kDefaultMaxInFlight = 64;
 
 struct LoadOptions {
   CallKind call = CallKind::kAct;
@@ -59,7 +79,12 @@ struct LoadOptions {
   // > 0: make calls for this long instead of `total`. No call starts after it; the calls in
   // flight then finish and count (ghz's --duration-stop=wait).
   absl::Duration duration = absl::ZeroDuration();
-  double rps = 0;  // Global limit on call starts per second (see pacer.h); 0: none.
+  Arrival arrival = Arrival::kClosed;
+  // kClosed: global limit on call starts per second (see pacer.h); 0: none.
+  // kPoisson: each worker's mean rate of calls per second; must be > 0.
+  double rps = 0;
+  uint64_t arrival_seed = 1;                   // kPoisson: the schedules' seed.
+  int max_in_flight = kDefaultMaxInFlight;     // kPoisson: outstanding calls per worker, >= 1.
   absl::Duration timeout = absl::Seconds(20);  // Per call; zero: none.
   uint64_t skip_first = 0;         // Leave the first N calls to complete out of the report.
   uint64_t stream_call_count = 0;  // Control: calls per stream before it is reopened; 0: never.

@@ -24,6 +24,12 @@ void CallLog::EndCall(int64_t end_ns, int64_t latency_ns, grpc::StatusCode code,
   open_first_sample_ = samples_.size();
 }
 
+void CallLog::AddCall(absl::Span<const ServerSample> samples, int64_t end_ns, int64_t latency_ns,
+                      grpc::StatusCode code, std::string error) {
+  samples_.insert(samples_.end(), samples.begin(), samples.end());
+  EndCall(end_ns, latency_ns, code, std::move(error));
+}
+
 std::vector<Percentile> LatencyDistribution(absl::Span<const int64_t> sorted_ns) {
   std::vector<Percentile> out;
   if (sorted_ns.empty()) return out;
@@ -59,7 +65,8 @@ std::vector<Bucket> Histogram(absl::Span<const int64_t> sorted_ns) {
   return out;
 }
 
-LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t skip_first) {
+LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t skip_first,
+                     int64_t budget_ns) {
   struct Ref {
     const CallLog* log;
     const CallRecord* call;
@@ -86,15 +93,20 @@ LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t 
   long double latency_sum = 0;
   long double queue = 0, decode = 0, encode = 0, denoise = 0, server_total = 0;
   report.details.reserve(std::min(calls.size(), kMaxDetails));
+  BudgetStats budget;
+  budget.budget_ns = budget_ns;
   for (const Ref& ref : calls) {
     const CallRecord& call = *ref.call;
     latency_sum += call.latency_ns;
     std::string status = StatusCodeName(call.code);
     std::string error;
     ++report.status_code_distribution[status];
+    ++budget.calls;
     if (call.code == grpc::StatusCode::OK) {
       ok_ns.push_back(call.latency_ns);
+      ++(call.latency_ns <= budget_ns ? budget.within : budget.late);
     } else {
+      ++budget.failed;
       error = ErrorKey(call.code, call.error);
       ++report.error_distribution[error];
     }
@@ -104,6 +116,7 @@ LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t 
     for (size_t i = 0; i < call.num_samples; ++i) {
       const ServerSample& s = ref.log->samples()[call.first_sample + i];
       ++report.batch_size_distribution[s.batch_size];
+      ++report.inference_steps_distribution[s.num_inference_steps];
       queue += s.queue_ms;
       decode += s.decode_ms;
       encode += s.encode_ms;
@@ -121,6 +134,12 @@ LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t 
     report.server_timings.encode = static_cast<double>(encode / r);
     report.server_timings.denoise = static_cast<double>(denoise / r);
     report.server_timings.total = static_cast<double>(server_total / r);
+  }
+  if (budget_ns > 0) {
+    if (budget.calls > 0) {
+      budget.fraction = static_cast<double>(budget.within) / static_cast<double>(budget.calls);
+    }
+    report.budget = budget;
   }
   std::sort(ok_ns.begin(), ok_ns.end());
   if (!ok_ns.empty()) {

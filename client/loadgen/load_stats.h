@@ -1,6 +1,7 @@
 // Per-call results of a load run and the summary ghz prints for them (count, total, average,
 // fastest, slowest, rps, histogram, latency distribution, status and error distributions),
-// plus what the Policy service reports in each response: batch sizes and server timings.
+// plus what the Policy service reports in each response: batch sizes, the denoising steps it
+// used and server timings, and, for requests with a latency budget, how many calls met it.
 //
 // The maths follows ghz (runner/reporter.go) so numbers compare with a real ghz run:
 //  - count, average, rps and the distributions cover every call, failed ones included;
@@ -13,6 +14,7 @@
 #include <cstddef>
 #include <cstdint>
 #include <map>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -26,6 +28,8 @@ namespace diffclone::loadgen {
 // What one ActResponse says about how the server computed it.
 struct ServerSample {
   uint32_t batch_size = 0;
+  // The steps the chunk actually took (the server may shorten a schedule under a deadline).
+  uint32_t num_inference_steps = 0;
   double queue_ms = 0;
   double decode_ms = 0;
   double encode_ms = 0;
@@ -51,6 +55,10 @@ class CallLog {
   void Reserve(size_t calls, size_t samples_per_call);
   // A response of the call in progress.
   void AddSample(const ServerSample& sample) { samples_.push_back(sample); }
+  // A whole call at once: its responses, then EndCall (the open-loop runner's calls end on
+  // gRPC's threads, each with its own samples, and are logged under the worker's lock).
+  void AddCall(absl::Span<const ServerSample> samples, int64_t end_ns, int64_t latency_ns,
+               grpc::StatusCode code, std::string error = {});
   // Closes the call in progress: its samples are those added since the previous EndCall.
   void EndCall(int64_t end_ns, int64_t latency_ns, grpc::StatusCode code, std::string error = {});
 
@@ -94,6 +102,18 @@ struct CallDetail {
   std::string error;   // ErrorKey; empty when OK
 };
 
+// Calls against the requests' latency_budget_ms (--latency_budget_ms), as the client measured
+// them: `within` were answered OK in at most the budget; fraction = within / calls, every call
+// counted (failed ones, DEADLINE_EXCEEDED refusals included, are never within).
+struct BudgetStats {
+  int64_t budget_ns = 0;
+  uint64_t calls = 0;
+  uint64_t within = 0;  // OK and latency <= budget.
+  uint64_t late = 0;    // OK but over the budget.
+  uint64_t failed = 0;  // Not OK.
+  double fraction = 0;  // within / calls; 0 when there were no calls.
+};
+
 // Why the run ended, as ghz names it: all calls made, interrupted, or -z elapsed.
 enum class EndReason { kNormal, kCancel, kTimeout };
 absl::string_view EndReasonName(EndReason reason);  // "normal" | "cancel" | "timeout"
@@ -110,6 +130,9 @@ struct LoadReport {
   std::map<std::string, uint64_t> status_code_distribution;  // StatusCodeName -> calls.
   std::map<std::string, uint64_t> error_distribution;        // ErrorKey -> calls.
   std::map<uint32_t, uint64_t> batch_size_distribution;      // batch_size -> responses.
+  // num_inference_steps -> responses.
+  std::map<uint32_t, uint64_t> inference_steps_distribution;
+  std::optional<BudgetStats> budget;  // Set when Summarize was given a budget.
   ServerTimingsMs server_timings;
   std::vector<CallDetail> details;  // In completion order; the first kMaxDetails only.
 };
@@ -122,7 +145,9 @@ inline constexpr int kHistogramBuckets = 11;
 inline constexpr size_t kMaxDetails = 1000000;
 
 // Merges the logs; total_ns is the run's wall time (from its start to the last completion).
-LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t skip_first);
+// budget_ns > 0: also count the calls answered OK within it (LoadReport::budget).
+LoadReport Summarize(absl::Span<const CallLog> logs, int64_t total_ns, uint64_t skip_first,
+                     int64_t budget_ns = 0);
 
 // Nearest-rank percentiles: p% is the smallest latency with at least p% of the values at or
 // below it, i.e. sorted[ceil(p * n / 100) - 1]. ghz means the same but computes the rank in

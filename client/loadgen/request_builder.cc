@@ -49,6 +49,25 @@ absl::StatusOr<v1::ActRequest> BuildActRequest(const RequestSpec& spec,
     obs->mutable_embedding()->Resize(static_cast<int>(model.embedding_dim()), 0.0f);
   }
 
+  if (spec.priority > kMaxPriority) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--priority: ", spec.priority, " is not between 0 and ", kMaxPriority));
+  }
+  // The request's steps: its own, else the model's default (0 for the baselines, which have
+  // none and ignore both).
+  const uint32_t steps =
+      spec.num_inference_steps > 0 ? spec.num_inference_steps : model.default_num_inference_steps();
+  if (steps > 0 && spec.min_inference_steps > steps) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--min_steps: ", spec.min_inference_steps, " is more than the request's ", steps,
+        " denoising steps (",
+        spec.num_inference_steps > 0 ? "--steps" : absl::StrCat("model ", model_name, "'s default"),
+        ")"));
+  }
+  request.set_min_inference_steps(spec.min_inference_steps);
+  request.set_latency_budget_ms(spec.latency_budget_ms);
+  request.set_priority(spec.priority);
+  request.set_queue_timeout_ms(spec.queue_timeout_ms);
   request.set_num_samples(spec.num_samples);
   request.set_num_inference_steps(spec.num_inference_steps);
   request.set_scheduler(spec.scheduler);

@@ -28,7 +28,15 @@ struct RequestSpec {
   v1::Scheduler scheduler = v1::SCHEDULER_UNSPECIFIED;
   uint32_t num_samples = 0;      // 0: one.
   std::optional<uint64_t> seed;  // Unset: the server draws one.
+  // Deadlines and priorities (ActRequest fields 12-15; 0 leaves each to the server).
+  uint32_t min_inference_steps = 0;  // --min_steps: at most the request's steps.
+  uint32_t latency_budget_ms = 0;    // --latency_budget_ms
+  uint32_t priority = 0;             // --priority: 0..kMaxPriority.
+  uint32_t queue_timeout_ms = 0;     // --queue_timeout_ms
 };
+
+// The highest ActRequest.priority.
+inline constexpr uint32_t kMaxPriority = 9;
 
 absl::StatusOr<v1::ActRequest> BuildActRequest(const RequestSpec& spec, const v1::ModelInfo& model);
 

@@ -1,0 +1,34 @@
+#include "model/denoising_sample.h"
+
+#include <algorithm>
+#include <cmath>
+#include <utility>
+
+namespace diffclone {
+
+PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed)
+    : target_(std::move(target)),
+      weight_(target_.size(), 1.0f),
+      rng_(seed ^ 0xD1B54A32D192ED03ull),  // Not the sample's own stream (SampleInputs).
+      eps_(target_.size()) {
+  // Real-time chunking's soft mask: c = (s - j) / (s + 1) for soft row j of s, weight
+  // c (e^c - 1) / (e - 1): near 1 next to the hard rows, near 0 at the far end.
+  const int soft_rows = soft_values / action_dim;
+  const size_t hard = target_.size() - soft_values;
+  for (int j = 0; j < soft_rows; ++j) {
+    const double c = double(soft_rows - j) / (soft_rows + 1);
+    const float w = static_cast<float>(c * std::expm1(c) / std::expm1(1.0));
+    std::fill_n(weight_.begin() + hard + size_t(j) * action_dim, action_dim, w);
+  }
+}
+
+void PrefixState::Impose(float alpha_bar, float* x) {
+  const float a = std::sqrt(alpha_bar), b = std::sqrt(1.0f - alpha_bar);
+  if (b > 0) rng_.Fill(eps_.data(), static_cast<int64_t>(eps_.size()));
+  for (size_t i = 0; i < target_.size(); ++i) {
+    const float noised = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
+    x[i] = weight_[i] == 1.0f ? noised : weight_[i] * noised + (1.0f - weight_[i]) * x[i];
+  }
+}
+
+}  // namespace diffclone

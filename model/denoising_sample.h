@@ -1,0 +1,77 @@
+// One sample's denoising loop, cut at its steps: what step-level batching keeps per row
+// (docs/architecture.md, "Step-level batching"). Policy::StartSamples makes them,
+// Policy::Step advances any set of them by one step in one U-Net pass, whatever step,
+// scheduler and step count each is at, and Policy::FinishSample turns a done one into its
+// chunk. Policy::Denoise is the same three calls on a batch that starts and ends together, so
+// a seed gives the same chunk however its sample was batched (to the bit on the portable
+// kernels; the AVX-512 ones choose their kernel by batch width, model/gemm.h).
+#ifndef DIFFCLONE_MODEL_DENOISING_SAMPLE_H_
+#define DIFFCLONE_MODEL_DENOISING_SAMPLE_H_
+
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <vector>
+
+#include "model/noise.h"
+#include "model/scheduler.h"
+#include "model/unet.h"
+
+namespace diffclone {
+
+struct DenoiseOptions {
+  SchedulerKind kind = SchedulerKind::kDdpm;
+  int num_inference_steps = 50;  // 0: nothing is sampled (the deterministic kinds).
+  double eta = 0.0;              // DDIM only.
+};
+
+// Keeps one sample consistent with its ActionPrefix (model/policy.h): the prefix in the
+// model's space, and the weight each of its values has (1 for the hard rows, decaying over the
+// soft ones).
+class PrefixState {
+ public:
+  PrefixState() = default;
+  // `target`: the prefix's values normalized; `seed`: the sample's.
+  PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed);
+  bool active() const { return !target_.empty(); }
+  // x's first rows at the noise level alpha_bar: the prefix noised to it, sqrt(abar) y +
+  // sqrt(1 - abar) eps, replacing them (hard rows) or blended in by their weight (soft rows).
+  // alpha_bar = 1 (after the last step) gives the prefix itself.
+  void Impose(float alpha_bar, float* x);
+
+ private:
+  std::vector<float> target_, weight_;
+  GaussianNoise rng_{0};
+  std::vector<float> eps_;
+};
+
+class DenoisingSample {
+ public:
+  const DenoiseOptions& options() const { return options_; }
+  uint64_t seed() const { return seed_; }
+  int steps_done() const { return step_; }
+  int steps_left() const { return options_.num_inference_steps - step_; }
+  bool done() const { return steps_left() == 0; }
+  // The timestep its next step denoises at (done(): none, -1).
+  int next_timestep() const { return done() ? -1 : timesteps_[step_]; }
+
+ private:
+  friend class Policy;
+  DenoiseOptions options_;
+  uint64_t seed_ = 0;
+  std::vector<int> timesteps_;  // Its schedule, options_.num_inference_steps of them.
+  int step_ = 0;
+  std::vector<float> x_;  // horizon * action_dim, in the model's space.
+  GaussianNoise rng_{0};  // x_T's draws, then each step's z, in order.
+  // Injected z of every step (SampleInputs::step_noise), or empty; the caller's memory, which
+  // must outlive the sample.
+  std::span<const float> step_noise_;
+  PrefixState prefix_;
+  // Its FiLM cond terms: row cond_row_ of a cache made for the samples started with it.
+  std::shared_ptr<const ConditionalUnet1D::CondCache> cond_;
+  int cond_row_ = 0;
+};
+
+}  // namespace diffclone
+
+#endif  // DIFFCLONE_MODEL_DENOISING_SAMPLE_H_

@@ -1,0 +1,230 @@
+// ModelBatcher's step mode (server/batcher.h): iteration-level batching over denoising steps.
+#include <algorithm>
+#include <limits>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
+#include "server/batcher.h"
+
+namespace diffclone::server {
+namespace {
+
+// Milliseconds from now to `deadline` (infinite when there is none).
+double BudgetMs(Clock::time_point deadline, Clock::time_point now) {
+  if (deadline == Clock::time_point::max()) return std::numeric_limits<double>::infinity();
+  return MsBetween(now, deadline);
+}
+
+// The schedule a request gets when its deadline allows `steps` of the steps it asked for:
+// DDIM (deterministic for DDPM requests, whose eta-1 noise would need the full schedule).
+DenoiseOptions Shortened(const DenoiseOptions& asked, int steps) {
+  if (steps >= asked.num_inference_steps) return asked;
+  return DenoiseOptions{.kind = SchedulerKind::kDdim,
+                        .num_inference_steps = steps,
+                        .eta = asked.kind == SchedulerKind::kDdim ? asked.eta : 0.0};
+}
+
+int MinSteps(const InferenceRequest& r) {
+  return r.min_inference_steps > 0 ? r.min_inference_steps : r.options.num_inference_steps;
+}
+
+}  // namespace
+
+absl::Status ModelBatcher::RefuseIfLate(const InferenceRequest& request) const {
+  if (batching_ != BatchingMode::kStep || request.deadline == Clock::time_point::max()) {
+    return absl::OkStatus();
+  }
+  // Under mu_: the rows queued ahead of it (its priority or higher: they join first).
+  int ahead = 0;
+  for (const auto& queued : queue_) {
+    if (queued->priority >= request.priority) ahead += queued->num_samples - queued->next_sample;
+  }
+  const int rows = std::min(options_.max_batch_size, planner_.running_rows() + ahead + 1);
+  const StepPlanner::Plan plan = planner_.PlanSteps(
+      request.options.num_inference_steps, MinSteps(request),
+      BudgetMs(request.deadline, Clock::now()), rows, ahead, request.embedding.empty() ? 1 : 0);
+  if (plan.on_time) return absl::OkStatus();
+  model_metrics_.deadline_refusals->Increment();
+  return absl::DeadlineExceededError(
+      absl::StrCat("model '", model_name_, "' cannot answer within the request's deadline even at ",
+                   MinSteps(request), " steps (min_inference_steps): with ", ahead,
+                   " rows queued ahead of it, about ", static_cast<int>(plan.finish_ms),
+                   " ms; refused before any compute"));
+}
+
+void ModelBatcher::StepLoop() {
+  std::vector<RunningRow> running;
+  while (true) {
+    std::vector<Failure> failures;
+    std::vector<Row> rows;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      // An idle executor waits for work (and for company, up to max_queue_delay); a busy one
+      // takes what has queued since its last pass, without waiting.
+      const int space = options_.max_batch_size - static_cast<int>(running.size());
+      rows = TakeRows(lock, &failures, space, /*wait=*/running.empty());
+      if (stopping_ && running.empty() && rows.empty() && failures.empty()) return;
+    }
+    Fail(failures);
+    if (!rows.empty()) Admit(std::move(rows), &running);
+    if (!running.empty()) RunPass(&running);
+  }
+}
+
+void ModelBatcher::Admit(std::vector<Row> rows, std::vector<RunningRow>* running) {
+  const Clock::time_point taken = Clock::now();
+  std::vector<Failure> failures;
+  double encode_ms = 0;
+  int images = 0;
+  for (const Row& row : rows) images += !row.request->prepared && row.request->embedding.empty();
+  Prepare(rows, &failures, &encode_ms);
+  if (images > 0) planner_.ObserveEncode(images, encode_ms);
+  Fail(failures);
+  const Clock::time_point now = Clock::now();
+  // Each request's schedule, once: the longest that its deadline allows.
+  const int set_size = static_cast<int>(running->size() + rows.size());
+  for (const Row& row : rows) {
+    InferenceRequest& r = *row.request;
+    if (r.planned || r.cancelled.load() || !r.prepared) continue;
+    r.planned = true;
+    r.run_options = r.options;
+    const StepPlanner::Plan plan =
+        planner_.PlanSteps(r.options.num_inference_steps, MinSteps(r), BudgetMs(r.deadline, now),
+                           set_size, /*wait_rows=*/0, /*images=*/0);
+    if (!plan.on_time) {
+      model_metrics_.deadline_refusals->Increment();
+      Fail({{row.request,
+             absl::DeadlineExceededError(absl::StrCat(
+                 "model '", model_name_, "' cannot finish the request within its deadline even at ",
+                 MinSteps(r), " steps (min_inference_steps): about ",
+                 static_cast<int>(plan.finish_ms), " ms; no denoising was spent on it"))}});
+      continue;
+    }
+    if (plan.steps < r.options.num_inference_steps) {
+      r.run_options = Shortened(r.options, plan.steps);
+      model_metrics_.shortened->Increment();
+    }
+  }
+  std::erase_if(
+      rows, [](const Row& row) { return row.request->cancelled.load() || !row.request->prepared; });
+  if (rows.empty()) return;
+  const int obs_size = policy_->observation_size();
+  const int chunk = policy_->chunk_size();
+  std::vector<float> observations(rows.size() * obs_size);
+  std::vector<DenoiseOptions> options(rows.size());
+  std::vector<SampleInputs> inputs(rows.size());
+  for (size_t i = 0; i < rows.size(); ++i) {
+    const InferenceRequest& r = *rows[i].request;
+    std::copy(r.observation.begin(), r.observation.end(), observations.begin() + i * obs_size);
+    options[i] = r.run_options;
+    inputs[i].seed = r.seed + uint64_t(rows[i].sample);
+    inputs[i].prefix = {r.prefix_actions, r.prefix_soft_rows};
+    if (!r.initial_noise.empty()) {
+      inputs[i].initial_noise =
+          std::span<const float>(r.initial_noise).subspan(size_t(rows[i].sample) * chunk, chunk);
+    }
+  }
+  absl::StatusOr<std::vector<DenoisingSample>> started =
+      policy_->StartSamples(observations.data(), options, inputs);
+  if (!started.ok()) {
+    // Requests were validated against the model, so this is the server's fault.
+    const absl::Status internal = absl::InternalError(
+        absl::StrCat("starting the denoising failed: ", started.status().message()));
+    for (const Row& row : rows) Fail({{row.request, internal}});
+    return;
+  }
+  for (size_t i = 0; i < rows.size(); ++i) {
+    running->push_back(RunningRow{.request = rows[i].request,
+                                  .sample = rows[i].sample,
+                                  .state = std::move((*started)[i]),
+                                  .queue_ms = MsBetween(rows[i].request->arrival, taken),
+                                  .denoise_start = now,
+                                  .max_rows = 0});
+  }
+}
+
+void ModelBatcher::RunPass(std::vector<RunningRow>* running) {
+  // Rows of requests that were cancelled or failed leave; so do rows whose deadline passed (the
+  // call is over: its chunk would reach nobody).
+  const Clock::time_point start = Clock::now();
+  std::erase_if(*running, [&](const RunningRow& row) {
+    InferenceRequest& r = *row.request;
+    if (r.cancelled.load()) return true;
+    if (r.deadline <= start) {
+      Fail({{row.request, absl::DeadlineExceededError(
+                              "the deadline passed while the request was being denoised")}});
+      return true;
+    }
+    return false;
+  });
+  if (running->empty()) {
+    planner_.ObserveRunning(0, 0);
+    return;
+  }
+  const int rows = static_cast<int>(running->size());
+  std::vector<DenoisingSample*> states(rows);
+  int steps_left = 0;
+  for (int i = 0; i < rows; ++i) {
+    RunningRow& row = (*running)[i];
+    states[i] = &row.state;
+    row.max_rows = std::max(row.max_rows, rows);
+    steps_left += row.state.steps_left();
+  }
+  planner_.ObserveRunning(rows, steps_left);
+  const absl::Status status = policy_->Step(states);
+  const Clock::time_point done = Clock::now();
+  const double pass_ms = MsBetween(start, done);
+  planner_.ObservePass(rows, pass_ms);
+  model_metrics_.pass_seconds->Observe(pass_ms / 1e3);
+  model_metrics_.batch_size->Observe(rows);
+  if (!status.ok()) {
+    const absl::Status internal =
+        absl::InternalError(absl::StrCat("denoising failed: ", status.message()));
+    for (const RunningRow& row : *running) Fail({{row.request, internal}});
+    running->clear();
+    return;
+  }
+  // Finished rows are answered now, in the set's order (a request's samples in theirs).
+  const int action_dim = policy_->config().layout.action_dim;
+  std::vector<float> actions(policy_->chunk_size());
+  std::erase_if(*running, [&](const RunningRow& row) {
+    if (!row.state.done()) return false;
+    InferenceRequest& r = *row.request;
+    if (r.cancelled.load()) return true;
+    if (absl::Status s = policy_->FinishSample(row.state, actions.data()); !s.ok()) {
+      Fail({{row.request, absl::InternalError(absl::StrCat("denoising failed: ", s.message()))}});
+      return true;
+    }
+    // No robot is ever sent a NaN or an infinity: such a chunk fails its whole request.
+    if (absl::Status finite = CheckFinite(actions, action_dim, model_name_, row.state.seed());
+        !finite.ok()) {
+      model_metrics_.nonfinite_chunks->Increment();
+      Fail({{row.request, finite}});
+      return true;
+    }
+    model_metrics_.samples->Increment();
+    model_metrics_.queue_seconds->Observe(row.queue_ms / 1e3);
+    model_metrics_.inference_steps->Observe(row.state.options().num_inference_steps);
+    SampleResult result;
+    result.sample_index = row.sample;
+    result.seed = row.state.seed();
+    result.options = row.state.options();
+    result.actions = actions;
+    result.batch_size = row.max_rows;
+    result.queue_ms = row.queue_ms;
+    result.decode_ms = r.decode_ms;
+    result.encode_ms = r.encode_ms;
+    result.denoise_ms = MsBetween(row.denoise_start, done);
+    result.total_ms = MsBetween(r.arrival, Clock::now());
+    model_metrics_.denoise_seconds->Observe(result.denoise_ms / 1e3);
+    model_metrics_.request_seconds->Observe(result.total_ms / 1e3);
+    r.NotifySample(result);
+    return true;
+  });
+  int left = 0;
+  for (const RunningRow& row : *running) left += row.state.steps_left();
+  planner_.ObserveRunning(static_cast<int>(running->size()), left);
+}
+
+}  // namespace diffclone::server

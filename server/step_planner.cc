@@ -1,0 +1,91 @@
+#include "server/step_planner.h"
+
+#include <algorithm>
+#include <cmath>
+
+namespace diffclone::server {
+namespace {
+
+// Weight of the newest observation in the averages: about the last ten passes count.
+constexpr double kNewest = 0.1;
+// Estimates are multiplied by this before they are held against a deadline: passes vary (an
+// encoder pass between two of them delays the running rows too), and a chunk that is late is
+// no use to the robot, while one with a step fewer is.
+constexpr double kSafety = 1.2;
+
+void Average(double* average, double value) {
+  *average = *average == 0 ? value : (1 - kNewest) * *average + kNewest * value;
+}
+
+}  // namespace
+
+StepPlanner::StepPlanner(int max_rows)
+    : max_rows_(std::max(max_rows, 1)), pass_ms_(max_rows_ + 1) {}
+
+void StepPlanner::ObservePass(int rows, double ms) {
+  if (rows < 1 || rows > max_rows_ || !(ms >= 0)) return;
+  std::lock_guard<std::mutex> lock(mu_);
+  Average(&pass_ms_[rows], ms);
+}
+
+void StepPlanner::ObserveEncode(int images, double ms) {
+  if (images < 1 || !(ms >= 0)) return;
+  std::lock_guard<std::mutex> lock(mu_);
+  Average(&encode_ms_per_image_, ms / images);
+}
+
+void StepPlanner::ObserveRunning(int rows, int steps_left) {
+  std::lock_guard<std::mutex> lock(mu_);
+  running_rows_ = rows;
+  if (rows > 0) Average(&steps_per_row_, double(steps_left) / rows);
+}
+
+int StepPlanner::running_rows() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return running_rows_;
+}
+
+double StepPlanner::PassMs(int rows) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  rows = std::clamp(rows, 1, max_rows_);
+  if (pass_ms_[rows] > 0) return pass_ms_[rows];
+  for (int smaller = rows - 1; smaller >= 1; --smaller) {
+    if (pass_ms_[smaller] > 0) return pass_ms_[smaller] * rows / smaller;
+  }
+  for (int larger = rows + 1; larger <= max_rows_; ++larger) {
+    if (pass_ms_[larger] > 0) return pass_ms_[larger];
+  }
+  return 0;
+}
+
+double StepPlanner::EncodeMs(int images) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return encode_ms_per_image_ * std::max(images, 0);
+}
+
+double StepPlanner::WaitPasses(int wait_rows) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  const int free_rows = max_rows_ - running_rows_;
+  if (wait_rows < free_rows) return 0;
+  // A row stays about twice its average steps left (the set holds rows at every step), and
+  // the full set of max_rows rows frees that many rows per that many passes.
+  const double passes_per_row = std::max(2 * steps_per_row_, 1.0) / max_rows_;
+  return (wait_rows - free_rows + 1) * passes_per_row;
+}
+
+StepPlanner::Plan StepPlanner::PlanSteps(int steps, int min_steps, double budget_ms, int rows,
+                                         int wait_rows, int images) const {
+  Plan plan{.on_time = true, .steps = steps, .finish_ms = 0};
+  const double pass = PassMs(rows);
+  if (!std::isfinite(budget_ms) || pass <= 0) return plan;
+  const double fixed = kSafety * (WaitPasses(wait_rows) * pass + EncodeMs(images));
+  const double per_step = kSafety * pass;
+  // The most steps that fit, within [min_steps, steps].
+  const int fit = static_cast<int>(std::floor((budget_ms - fixed) / per_step));
+  plan.steps = std::clamp(fit, std::max(min_steps, 1), steps);
+  plan.on_time = fit >= std::max(min_steps, 1);
+  plan.finish_ms = fixed + plan.steps * per_step;
+  return plan;
+}
+
+}  // namespace diffclone::server

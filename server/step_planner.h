@@ -1,0 +1,61 @@
+// Deadline-aware denoising for step-level batching (docs/architecture.md, "Deadlines"): what
+// a U-Net pass over B rows and an encoder pass cost on this machine, measured while the server
+// runs, and the schedule a request gets from them. Thread-safe: the executor observes, the
+// gRPC threads plan (a request that cannot be on time is refused as it arrives).
+#ifndef DIFFCLONE_SERVER_STEP_PLANNER_H_
+#define DIFFCLONE_SERVER_STEP_PLANNER_H_
+
+#include <mutex>
+#include <vector>
+
+namespace diffclone::server {
+
+class StepPlanner {
+ public:
+  // Estimates are made for passes of 1..max_rows rows.
+  explicit StepPlanner(int max_rows);
+
+  // A U-Net pass over `rows` rows took `ms`; an encoder pass over `images` images took `ms`
+  // (decoding included); the running set now holds `rows` rows with `steps_left` steps to go
+  // in all.
+  void ObservePass(int rows, double ms);
+  void ObserveEncode(int images, double ms);
+  void ObserveRunning(int rows, int steps_left);
+
+  int running_rows() const;
+
+  // Estimated ms of one pass over `rows` rows: the average of the passes seen at that size,
+  // else scaled from the nearest smaller size seen (linearly: an overestimate, since a pass's
+  // cost grows more slowly than its rows), else the nearest larger; 0 before any pass.
+  double PassMs(int rows) const;
+  // Estimated ms of encoding `images` more images (0 for none, or before any encoder pass).
+  double EncodeMs(int images) const;
+
+  struct Plan {
+    bool on_time = true;   // False: late even at min_steps (refuse it).
+    int steps = 0;         // What it gets: `steps`, or fewer, never below min_steps.
+    double finish_ms = 0;  // When it is expected to be done, from now, at `steps`.
+  };
+  // A request asking for `steps` and accepting `min_steps` (<= steps), with `budget_ms` left,
+  // joining a running set of `rows` rows (itself counted) after `wait_rows` rows ahead of it
+  // have found room, with `images` images to encode first. Without a finite budget or before
+  // any measurement: `steps`, on time.
+  Plan PlanSteps(int steps, int min_steps, double budget_ms, int rows, int wait_rows,
+                 int images) const;
+
+ private:
+  // The passes a request waits before it joins, with `wait_rows` rows ahead of it and a full
+  // running set whose rows leave at its rate (max_rows / steps per row, per pass).
+  double WaitPasses(int wait_rows) const;
+
+  const int max_rows_;
+  mutable std::mutex mu_;
+  std::vector<double> pass_ms_;  // [rows]: exponentially weighted averages; 0: none seen.
+  double encode_ms_per_image_ = 0;
+  int running_rows_ = 0;
+  double steps_per_row_ = 0;  // Average steps left per running row.
+};
+
+}  // namespace diffclone::server
+
+#endif  // DIFFCLONE_SERVER_STEP_PLANNER_H_
