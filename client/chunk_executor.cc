@@ -177,6 +177,26 @@ bool ChunkExecutor::PlannedRowsLeft(double clock) const {
   return current_.has_value() && current_->Position(clock) < current_->execute_end;
 }
 
+int ChunkExecutor::PriorityFor(int64_t tick) const {
+  if (!current_.has_value()) return 9;
+  const double left = current_->execute_end - current_->Position(ClockAt(tick));
+  if (left <= 0 || current_->execute <= 0) return 9;
+  const double used = 1.0 - std::min(left / current_->execute, 1.0);
+  return std::clamp(static_cast<int>(std::floor(8.0 * used + 0.5)), 0, 8);
+}
+
+int ChunkExecutor::BudgetMsFor(int64_t tick) const {
+  const double period_ms = absl::ToDoubleMilliseconds(options_.tick_period);
+  if (period_ms <= 0) return 0;
+  const int execute = current_.has_value() ? current_->execute : options_.execute_steps;
+  double ticks = std::max(execute, 1);
+  if (current_.has_value()) {
+    const double left = current_->execute_end - current_->Position(ClockAt(tick));
+    ticks = std::max(ticks, left / std::max(rate_, 1e-3));
+  }
+  return static_cast<int>(std::ceil(ticks * period_ms));
+}
+
 ChunkExecutor::Prefix ChunkExecutor::PrefixFor(int64_t tick) const {
   Prefix prefix;
   if (options_.continuation != Continuation::kInpaint || !current_.has_value()) return prefix;

@@ -126,6 +126,17 @@ class ChunkExecutor {
     int soft_rows = 0;  // The last soft_rows of them are the soft guide.
   };
   Prefix PrefixFor(int64_t tick) const;
+  // The queue priority for a call sent at `tick` (ActRequest.priority, docs/api.md "Deadlines
+  // and priorities"): how close the robot is to running out of planned rows. 0 with all of a
+  // chunk's execute_steps still ahead, rising to 8 as they run out, 9 when none are left (no
+  // chunk yet, or holding): a server with more robots than it can serve at once answers the
+  // robots about to stop first.
+  int PriorityFor(int64_t tick) const;
+  // The latency budget for a call sent at `tick` (ActRequest.latency_budget_ms), in ms: how
+  // long the current chunk's planned rows last at the current play rate, and at least the
+  // time one chunk's execute_steps take (a robot that is holding still wants a chunk soon, but
+  // a refusal would only make it ask again). 0 without tick_period.
+  int BudgetMsFor(int64_t tick) const;
 
   bool call_in_flight() const { return pending_.valid(); }
   int ask_ahead_steps() const;           // The one in use now, in rows (rounded up).

@@ -128,6 +128,10 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
     return absl::InvalidArgumentError("target: empty; give HOST:PORT");
   }
   DC_ASSIGN_OR_RETURN(v1::Scheduler scheduler, ParseScheduler(options.scheduler));
+  if (options.min_inference_steps < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_inference_steps: ", options.min_inference_steps, " is negative"));
+  }
   if (options.num_inference_steps < 0) {
     return absl::InvalidArgumentError(
         absl::StrCat("num_inference_steps: ", options.num_inference_steps, " is negative"));
@@ -260,6 +264,17 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
   request.mutable_prefix_actions()->Add(observation.prefix_actions.begin(),
                                         observation.prefix_actions.end());
   request.set_soft_overlap_steps(static_cast<uint32_t>(observation.soft_overlap_steps));
+  if (observation.priority < 0 || observation.priority > 9) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("observation.priority: ", observation.priority, " is outside [0, 9]"));
+  }
+  request.set_priority(static_cast<uint32_t>(observation.priority));
+  if (observation.latency_budget_ms < 0) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.latency_budget_ms: ", observation.latency_budget_ms, " is negative"));
+  }
+  request.set_latency_budget_ms(static_cast<uint32_t>(observation.latency_budget_ms));
+  request.set_min_inference_steps(static_cast<uint32_t>(options_.min_inference_steps));
   request.set_num_samples(1);
   request.set_scheduler(scheduler_);
   request.set_num_inference_steps(static_cast<uint32_t>(options_.num_inference_steps));

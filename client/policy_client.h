@@ -46,6 +46,10 @@ struct PolicyClientOptions {
   // "" (the model's default), "ddpm" or "ddim", case-insensitive.
   std::string scheduler{};
   int num_inference_steps = 0;  // 0: the model's default.
+  // ActRequest.min_inference_steps of every call: the fewest steps the server may shorten a
+  // call's schedule to when its latency_budget_ms would otherwise be missed (docs/api.md,
+  // "Deadlines and priorities"). 0: never shortened.
+  int min_inference_steps = 0;
   // Seed of the sampling noise. When set, the i-th Act or ActAsync call of this client (i from
   // 0, in call order) uses seed + i, so a run with the same observations is reproduced
   // exactly. Unset: the server draws a seed per call and reports it in ActionChunk::seed.
@@ -96,6 +100,12 @@ struct Observation {
   // rows are only a guide, with a weight that decays to zero. Empty: an independent chunk.
   std::span<const float> prefix_actions{};
   int soft_overlap_steps = 0;
+  // The call's queue priority, 0 to 9 (ActRequest.priority: a higher one is served first;
+  // ChunkExecutor::PriorityFor says how urgent the robot's call is).
+  int priority = 0;
+  // How long after the server receives it the chunk is still useful (ActRequest's field of
+  // this name; ChunkExecutor::BudgetMsFor); 0: the call's timeout only.
+  int latency_budget_ms = 0;
 };
 
 // One action chunk, checked: actions.size() == horizon * action_dim.

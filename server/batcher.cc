@@ -192,9 +192,9 @@ void ModelBatcher::RequestLoop() {
   }
 }
 
-std::vector<ModelBatcher::Row> ModelBatcher::TakeRows(std::unique_lock<std::mutex>& lock,
-                                                      std::vector<Failure>* failures, int space,
-                                                      bool wait) {
+std::vector<ModelBatcher::Row> ModelBatcher::TakeRows(
+    std::unique_lock<std::mutex>& lock, std::vector<Failure>* failures, int space, bool wait,
+    absl::FunctionRef<bool(const InferenceRequest&)> may_join) {
   // Request mode batches by settings; step mode's rows share passes whatever theirs are.
   const bool by_settings = batching_ == BatchingMode::kRequest;
   auto fits = [&](const InferenceRequest& r, const DenoiseOptions& settings) {
@@ -249,7 +249,7 @@ std::vector<ModelBatcher::Row> ModelBatcher::TakeRows(std::unique_lock<std::mute
   const DenoiseOptions settings = queue_.front()->options;
   for (auto it = queue_.begin(); it != queue_.end() && space > 0;) {
     InferenceRequest& r = **it;
-    if (!fits(r, settings)) {
+    if (!fits(r, settings) || !may_join(r)) {
       ++it;
       continue;
     }

@@ -23,6 +23,7 @@
 #include <thread>
 #include <vector>
 
+#include "absl/functional/function_ref.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
@@ -102,11 +103,20 @@ class ModelBatcher {
   void RunBatch(std::vector<Row> rows);
   // Step mode (server/step_batching.cc).
   void StepLoop();
-  // Prepares `rows` (just taken off the queue) and starts their samples in `running`.
-  void Admit(std::vector<Row> rows, std::vector<RunningRow>* running);
+  // Whether a queued request joins the running set now rather than when it has finished.
+  // Joining is processor sharing: every row's passes get wider, so for requests alike
+  // (DDIM-10 after DDIM-10) first come first served in gangs has the lower latency (measured:
+  // p50 146 against 202 ms at 18 rps, docs/benchmarks.md). A request joins when the set is
+  // empty, when it would finish no later than the set's longest row (a short request overtakes
+  // a long loop), when it outranks every running row, or when waiting for the set to finish
+  // would make it miss its deadline at its min_inference_steps.
+  bool MayJoin(const InferenceRequest& request, const std::vector<RunningRow>& running) const;
+  // Prepares `rows` (just taken off the queue, with `queued_rows` rows left behind them),
+  // plans each request's schedule against its deadline, and starts their samples in `running`.
+  void Admit(std::vector<Row> rows, int queued_rows, std::vector<RunningRow>* running);
   // Drops the rows of abandoned and late requests, runs one U-Net pass over the rest, and
-  // answers the rows that finished.
-  void RunPass(std::vector<RunningRow>* running);
+  // answers the rows that finished. Returns the rows of the pass (0: none ran).
+  int RunPass(std::vector<RunningRow>* running);
 
   // Step mode, under mu_, as `request` arrives: DEADLINE_EXCEEDED when the planner expects it
   // to be late even at its min_inference_steps; OK otherwise (and in request mode).
@@ -115,9 +125,13 @@ class ModelBatcher {
   // Under mu_: takes up to `space` rows off the queue, in its order, after failing expired
   // requests into `failures` (cancelled ones just leave). With `wait`, first waits for a
   // request, then for the head's max_queue_delay or `space` rows to gather (in request mode,
-  // of the head's settings, and only those are taken). Empty when stopping.
-  std::vector<Row> TakeRows(std::unique_lock<std::mutex>& lock, std::vector<Failure>* failures,
-                            int space, bool wait);
+  // of the head's settings, and only those are taken). Only requests `may_join` accepts are
+  // taken. Empty when stopping.
+  std::vector<Row> TakeRows(
+      std::unique_lock<std::mutex>& lock, std::vector<Failure>* failures, int space, bool wait,
+      absl::FunctionRef<bool(const InferenceRequest&)> may_join = [](const InferenceRequest&) {
+        return true;
+      });
   // Decodes and encodes the requests of `rows` not prepared yet; failed ones go to `failures`.
   void Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures, double* encode_ms);
   // Marks each request abandoned and tells its sink.

@@ -53,26 +53,62 @@ absl::Status ModelBatcher::RefuseIfLate(const InferenceRequest& request) const {
                    " ms; refused before any compute"));
 }
 
+bool ModelBatcher::MayJoin(const InferenceRequest& request,
+                           const std::vector<RunningRow>& running) const {
+  if (running.empty() || request.next_sample > 0) return true;
+  int longest = 0, top_priority = 0;
+  for (const RunningRow& row : running) {
+    longest = std::max(longest, row.state.steps_left());
+    top_priority = std::max(top_priority, row.request->priority);
+  }
+  // It ends before the set would anyway: it only widens passes that run regardless (a short
+  // request overtakes a long loop).
+  if (request.options.num_inference_steps <= longest) return true;
+  // It outranks every running row.
+  if (request.priority > top_priority) return true;
+  // Waiting for the set to finish would make it late.
+  if (request.deadline != Clock::time_point::max()) {
+    const int rows = static_cast<int>(running.size());
+    const double step_ms = StepPlanner::kMargin * planner_.PassMs(rows);
+    const double wait_ms = longest * step_ms;
+    const double own_ms = MinSteps(request) * StepPlanner::kMargin *
+                          planner_.PassMs(static_cast<int>(running.size()) + 1);
+    if (BudgetMs(request.deadline, Clock::now()) < wait_ms + own_ms) return true;
+  }
+  return false;
+}
+
 void ModelBatcher::StepLoop() {
   std::vector<RunningRow> running;
   while (true) {
     std::vector<Failure> failures;
     std::vector<Row> rows;
+    int queued_rows = 0;  // Left in the queue after this iteration's take.
     {
       std::unique_lock<std::mutex> lock(mu_);
       // An idle executor waits for work (and for company, up to max_queue_delay); a busy one
       // takes what has queued since its last pass, without waiting.
       const int space = options_.max_batch_size - static_cast<int>(running.size());
-      rows = TakeRows(lock, &failures, space, /*wait=*/running.empty());
+      rows = TakeRows(lock, &failures, space, /*wait=*/running.empty(),
+                      [&](const InferenceRequest& r) { return MayJoin(r, running); });
       if (stopping_ && running.empty() && rows.empty() && failures.empty()) return;
+      for (const auto& r : queue_) queued_rows += r->num_samples - r->next_sample;
     }
+    // What one step costs a running row is the whole iteration: the pass, and the decoding
+    // and encoding of the rows that join before it (they stall the set). The planner learns
+    // that, not the pass alone.
+    const Clock::time_point begin = Clock::now();
     Fail(failures);
-    if (!rows.empty()) Admit(std::move(rows), &running);
-    if (!running.empty()) RunPass(&running);
+    if (!rows.empty()) Admit(std::move(rows), queued_rows, &running);
+    if (!running.empty()) {
+      if (const int passed = RunPass(&running); passed > 0) {
+        planner_.ObservePass(passed, MsBetween(begin, Clock::now()));
+      }
+    }
   }
 }
 
-void ModelBatcher::Admit(std::vector<Row> rows, std::vector<RunningRow>* running) {
+void ModelBatcher::Admit(std::vector<Row> rows, int queued_rows, std::vector<RunningRow>* running) {
   const Clock::time_point taken = Clock::now();
   std::vector<Failure> failures;
   double encode_ms = 0;
@@ -82,8 +118,10 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<RunningRow>* running
   if (images > 0) planner_.ObserveEncode(images, encode_ms);
   Fail(failures);
   const Clock::time_point now = Clock::now();
-  // Each request's schedule, once: the longest that its deadline allows.
-  const int set_size = static_cast<int>(running->size() + rows.size());
+  // Each request's schedule, once: the longest that its deadline allows, with the set as
+  // full as the queue will make it.
+  const int set_size = std::min(options_.max_batch_size,
+                                static_cast<int>(running->size() + rows.size()) + queued_rows);
   for (const Row& row : rows) {
     InferenceRequest& r = *row.request;
     if (r.planned || r.cancelled.load() || !r.prepared) continue;
@@ -144,7 +182,7 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<RunningRow>* running
   }
 }
 
-void ModelBatcher::RunPass(std::vector<RunningRow>* running) {
+int ModelBatcher::RunPass(std::vector<RunningRow>* running) {
   // Rows of requests that were cancelled or failed leave; so do rows whose deadline passed (the
   // call is over: its chunk would reach nobody).
   const Clock::time_point start = Clock::now();
@@ -160,7 +198,7 @@ void ModelBatcher::RunPass(std::vector<RunningRow>* running) {
   });
   if (running->empty()) {
     planner_.ObserveRunning(0, 0);
-    return;
+    return 0;
   }
   const int rows = static_cast<int>(running->size());
   std::vector<DenoisingSample*> states(rows);
@@ -174,16 +212,15 @@ void ModelBatcher::RunPass(std::vector<RunningRow>* running) {
   planner_.ObserveRunning(rows, steps_left);
   const absl::Status status = policy_->Step(states);
   const Clock::time_point done = Clock::now();
-  const double pass_ms = MsBetween(start, done);
-  planner_.ObservePass(rows, pass_ms);
-  model_metrics_.pass_seconds->Observe(pass_ms / 1e3);
+  model_metrics_.pass_seconds->Observe(MsBetween(start, done) / 1e3);
   model_metrics_.batch_size->Observe(rows);
   if (!status.ok()) {
     const absl::Status internal =
         absl::InternalError(absl::StrCat("denoising failed: ", status.message()));
     for (const RunningRow& row : *running) Fail({{row.request, internal}});
     running->clear();
-    return;
+    planner_.ObserveRunning(0, 0);
+    return 0;
   }
   // Finished rows are answered now, in the set's order (a request's samples in theirs).
   const int action_dim = policy_->config().layout.action_dim;
@@ -225,6 +262,7 @@ void ModelBatcher::RunPass(std::vector<RunningRow>* running) {
   int left = 0;
   for (const RunningRow& row : *running) left += row.state.steps_left();
   planner_.ObserveRunning(static_cast<int>(running->size()), left);
+  return rows;
 }
 
 }  // namespace diffclone::server

@@ -8,11 +8,6 @@ namespace {
 
 // Weight of the newest observation in the averages: about the last ten passes count.
 constexpr double kNewest = 0.1;
-// Estimates are multiplied by this before they are held against a deadline: passes vary (an
-// encoder pass between two of them delays the running rows too), and a chunk that is late is
-// no use to the robot, while one with a step fewer is.
-constexpr double kSafety = 1.2;
-
 void Average(double* average, double value) {
   *average = *average == 0 ? value : (1 - kNewest) * *average + kNewest * value;
 }
@@ -78,8 +73,8 @@ StepPlanner::Plan StepPlanner::PlanSteps(int steps, int min_steps, double budget
   Plan plan{.on_time = true, .steps = steps, .finish_ms = 0};
   const double pass = PassMs(rows);
   if (!std::isfinite(budget_ms) || pass <= 0) return plan;
-  const double fixed = kSafety * (WaitPasses(wait_rows) * pass + EncodeMs(images));
-  const double per_step = kSafety * pass;
+  const double fixed = kMargin * (WaitPasses(wait_rows) * pass + EncodeMs(images));
+  const double per_step = kMargin * pass;
   // The most steps that fit, within [min_steps, steps].
   const int fit = static_cast<int>(std::floor((budget_ms - fixed) / per_step));
   plan.steps = std::clamp(fit, std::max(min_steps, 1), steps);

@@ -12,12 +12,20 @@ namespace diffclone::server {
 
 class StepPlanner {
  public:
+  // Estimates are multiplied by this before they are held against a deadline: iterations
+  // vary (rows that join stall the set while they are encoded), and a chunk that is late is no
+  // use to the robot while one with a step fewer is. Measured with 64 open-loop clients
+  // (docs/benchmarks.md): at 1.2, 9% of the requests it planned were late anyway; at 1.5,
+  // under 1%.
+  static constexpr double kMargin = 1.5;
+
   // Estimates are made for passes of 1..max_rows rows.
   explicit StepPlanner(int max_rows);
 
-  // A U-Net pass over `rows` rows took `ms`; an encoder pass over `images` images took `ms`
-  // (decoding included); the running set now holds `rows` rows with `steps_left` steps to go
-  // in all.
+  // A step of a running set of `rows` rows took `ms` (its U-Net pass, and whatever the
+  // executor did between passes: the encoding of rows that joined); an encoder pass over
+  // `images` images took `ms`; the running set now holds `rows` rows with `steps_left` steps
+  // to go in all.
   void ObservePass(int rows, double ms);
   void ObserveEncode(int images, double ms);
   void ObserveRunning(int rows, int steps_left);

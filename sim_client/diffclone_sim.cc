@@ -60,6 +60,11 @@ ABSL_FLAG(std::string, token_file, "",
 ABSL_FLAG(std::string, model, "", "eval, fleet: the server's model (default: its default model).");
 ABSL_FLAG(std::string, scheduler, "", "eval, fleet: ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "eval, fleet: denoising steps (default: the model's).");
+ABSL_FLAG(int, min_steps, 0,
+          "fleet: the fewest denoising steps a robot accepts; with it, each call carries a "
+          "latency budget (the time the robot's planned rows last), and a server with "
+          "--batching step shortens schedules to meet it (docs/api.md, \"Deadlines and "
+          "priorities\"). 0: never shortened, no budget.");
 ABSL_FLAG(int, execute_steps, 0,
           "eval, fleet: rows of each chunk executed before asking again (default: the "
           "model's).");
@@ -360,6 +365,7 @@ int Fleet() {
                     .model = absl::GetFlag(FLAGS_model),
                     .scheduler = absl::GetFlag(FLAGS_scheduler),
                     .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                    .min_inference_steps = absl::GetFlag(FLAGS_min_steps),
                     .timeout = absl::GetFlag(FLAGS_timeout)};
   options.policy.token_file = absl::GetFlag(FLAGS_token_file);
   options.policy_seed = absl::GetFlag(FLAGS_policy_seed);
@@ -417,7 +423,7 @@ int main(int argc, char** argv) {
       "  diffclone_sim fleet --server HOST:PORT [--robots 2] [--episodes 25] [--seed 0]\n"
       "      [--lockstep] [--continuation auto|none|blend|inpaint] [--motion_limits "
       "franka|velocity]\n"
-      "      [--extra_latency_ms 0] [--min_rate 0.25] [--json OUT]\n"
+      "      [--extra_latency_ms 0] [--min_rate 0.25] [--min_steps 0] [--json OUT]\n"
       "      N Pandas in one process, each driven as diffclone_robot drives one, 100 Hz on the\n"
       "      wall clock: rewards, late and held ticks, the safety filter, the commanded motion\n"
       "      against the Franka limits (docs/simulation.md, \"The fleet harness\")");

@@ -173,6 +173,12 @@ absl::Status FleetRobot::Ask(int64_t tick) {
   const client::ChunkExecutor::Prefix prefix = executor_.PrefixFor(tick);
   request.prefix_actions = prefix.actions;
   request.soft_overlap_steps = prefix.soft_rows;
+  // Deadlines and priorities (docs/api.md): the robots about to run out are served first,
+  // and with --min_steps the server may shorten a call to make it in time.
+  request.priority = executor_.PriorityFor(tick);
+  if (options_.policy.min_inference_steps > 0) {
+    request.latency_budget_ms = executor_.BudgetMsFor(tick);
+  }
   // Send copies the observation before it returns.
   executor_.Submit(tick, Delayed(stream_->Send(request), options_.extra_latency_ms));
   return absl::OkStatus();

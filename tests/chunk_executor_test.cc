@@ -76,6 +76,39 @@ TEST(ChunkExecutor, RunsExecuteStepsRowsThenEntersTheNextChunkAtTheCurrentTick) 
   EXPECT_EQ(e.chunks_received(), 2);
 }
 
+// The queue priority a call carries: how close the robot is to running out of planned rows.
+TEST(ChunkExecutor, PriorityRisesAsThePlannedRowsRunOut) {
+  ChunkExecutor e = Make({.execute_steps = 8, .ask_ahead_steps = 0});
+  EXPECT_EQ(e.PriorityFor(0), 9);  // No chunk: the arm holds until one comes.
+  Call c0;
+  e.Submit(0, c0.Future());
+  c0.promise.set_value(MakeChunk(100));
+  std::vector<int> priorities;
+  for (int tick = 0; tick < 10; ++tick) {
+    ASSERT_TRUE(e.Tick(tick).ok());
+    priorities.push_back(e.PriorityFor(tick));
+  }
+  // At tick k the chunk's row k runs: 8 - k planned rows are left, 0 from tick 8 on.
+  EXPECT_EQ(priorities, (std::vector<int>{0, 1, 2, 3, 4, 5, 6, 7, 9, 9}));
+}
+
+// The latency budget a call carries: how long the planned rows last, at least a chunk's worth.
+TEST(ChunkExecutor, BudgetIsTheTimeThePlannedRowsLast) {
+  EXPECT_EQ(Make({.execute_steps = 8}).BudgetMsFor(0), 0);  // No tick period: no budget.
+  ChunkExecutor e = Make({.execute_steps = 8,
+                          .ask_ahead_steps = -1,
+                          .tick_period = absl::Milliseconds(10),
+                          .min_rate = 0.5});
+  EXPECT_EQ(e.BudgetMsFor(0), 80);  // No chunk yet: one chunk's execute_steps.
+  Call c0;
+  e.Submit(0, c0.Future());
+  c0.promise.set_value(MakeChunk(100));
+  ASSERT_TRUE(e.Tick(0).ok());
+  EXPECT_EQ(e.BudgetMsFor(0), 80);  // Eight planned rows at rate 1.
+  for (int tick = 1; tick <= 6; ++tick) ASSERT_TRUE(e.Tick(tick).ok());
+  EXPECT_EQ(e.BudgetMsFor(6), 80);  // Two rows left: still a chunk's worth at least.
+}
+
 TEST(ChunkExecutor, FollowsTheChunkPastExecuteStepsWhenTheNextIsLateThenHolds) {
   ChunkExecutor e = Make({.execute_steps = 8, .ask_ahead_steps = 0});
   Call c0, c1;

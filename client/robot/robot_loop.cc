@@ -265,6 +265,7 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
         const client::ChunkExecutor::Prefix prefix = executor_.PrefixFor(tick);
         observation.prefix_actions = prefix.actions;
         observation.soft_overlap_steps = prefix.soft_rows;
+        observation.priority = executor_.PriorityFor(tick);
         if (options_.jpeg_quality == 0) {
           observation.image = client::RgbImageView{raw.width, raw.height, raw.rgb};
         } else {

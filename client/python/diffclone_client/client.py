@@ -119,7 +119,9 @@ class PolicyClient:
             num_samples: int = 1, scheduler: Optional[str] = None, steps: Optional[int] = None,
             eta: Optional[float] = None, seed: Optional[int] = None, prefix_actions: Any = None,
             soft_overlap_steps: int = 0, embedding: Any = None, initial_noise: Any = None,
-            timestamp_ns: int = 0, timeout: Optional[float] = None) -> ActResult:
+            timestamp_ns: int = 0, priority: int = 0, min_steps: int = 0,
+            latency_budget_ms: int = 0, queue_timeout_ms: int = 0,
+            timeout: Optional[float] = None) -> ActResult:
         """One observation in, `num_samples` chunks out (docs/api.md "The request").
 
         image: HxWx3 uint8 RGB (sent raw) or JPEG/PNG bytes; or None with `embedding`.
@@ -129,6 +131,8 @@ class PolicyClient:
         prefix_actions: (rows, action_dim) targets the robot executes from this observation's
         tick on; the chunk then begins with them and continues from them. soft_overlap_steps:
         its last rows only guide (docs/api.md "Continuing the motion").
+        priority (0-9, higher first), min_steps, latency_budget_ms, queue_timeout_ms: docs/api.md
+        "Deadlines and priorities"; the result's .num_inference_steps is what the server used.
         Returns an ActResult: .actions (horizon, action_dim) float32, .seed, .batch_size,
         .timings, .model, .latency_ms, and .chunks / .samples for every sample.
         """
@@ -136,7 +140,10 @@ class PolicyClient:
                                scheduler=scheduler, steps=steps, eta=eta, seed=seed,
                                prefix_actions=prefix_actions,
                                soft_overlap_steps=soft_overlap_steps, embedding=embedding,
-                               initial_noise=initial_noise, timestamp_ns=timestamp_ns)
+                               initial_noise=initial_noise, timestamp_ns=timestamp_ns,
+                               priority=priority, min_steps=min_steps,
+                               latency_budget_ms=latency_budget_ms,
+                               queue_timeout_ms=queue_timeout_ms)
         return self.act_request(request, timeout=timeout)
 
     def act_request(self, request: "policy_pb2.ActRequest",

@@ -51,7 +51,9 @@ def make_request(image: Image, joints: Sequence[float], *, model: Optional[str] 
                  seed: Optional[int] = None, prefix_actions: Any = None,
                  soft_overlap_steps: int = 0, embedding: Any = None,
                  initial_noise: Any = None, timestamp_ns: int = 0,
-                 observe_only: bool = False) -> "policy_pb2.ActRequest":
+                 observe_only: bool = False, priority: int = 0, min_steps: int = 0,
+                 latency_budget_ms: int = 0,
+                 queue_timeout_ms: int = 0) -> "policy_pb2.ActRequest":
     """The ActRequest for one observation (docs/api.md "The request"); see PolicyClient.act."""
     request = policy_pb2.ActRequest(model=model or "", num_samples=int(num_samples),
                                     observe_only=observe_only)
@@ -87,4 +89,11 @@ def make_request(image: Image, joints: Sequence[float], *, model: Optional[str] 
         request.prefix_actions.extend(prefix.reshape(-1).tolist())
     if soft_overlap_steps:
         request.soft_overlap_steps = int(soft_overlap_steps)
+    # Deadlines and priorities (docs/api.md): the server range-checks them and names the field.
+    for field, value in (("priority", priority), ("min_inference_steps", min_steps),
+                         ("latency_budget_ms", latency_budget_ms),
+                         ("queue_timeout_ms", queue_timeout_ms)):
+        if value < 0 or value >= 1 << 32:
+            raise invalid_argument(f"{field}: {value} is not a uint32")
+        setattr(request, field, int(value))
     return request

@@ -89,6 +89,11 @@ class ServerTest(unittest.TestCase):
         soft = self.act(seed=4, prefix_actions=prefix, soft_overlap_steps=2)
         np.testing.assert_allclose(soft.actions[:3], prefix[:3], rtol=1e-5, atol=1e-5)
 
+    def test_priority_and_a_generous_budget_are_served_with_the_steps_used(self):
+        r = self.act(seed=5, steps=4, min_steps=2, priority=9, latency_budget_ms=60000,
+                     queue_timeout_ms=60000)
+        self.assertEqual(r.chunks[0].num_inference_steps, 4)  # Nothing needed shortening.
+
     def test_control_answers_in_order(self):
         seeds = [21, 22, 23, 24, 25]
         with self.client.control() as stream:
@@ -136,6 +141,12 @@ class ServerTest(unittest.TestCase):
              grpc.StatusCode.INVALID_ARGUMENT, "soft_overlap_steps"),
             (dict(initial_noise=np.zeros(5)), grpc.StatusCode.INVALID_ARGUMENT, "initial_noise"),
             (dict(timeout=0.001), grpc.StatusCode.DEADLINE_EXCEEDED, ""),
+            (dict(priority=10), grpc.StatusCode.INVALID_ARGUMENT, "priority: 10"),
+            (dict(steps=4, min_steps=5), grpc.StatusCode.INVALID_ARGUMENT,
+             "min_inference_steps: 5"),
+            # 100 U-Net passes in a millisecond: refused before any compute.
+            (dict(scheduler="ddpm", steps=100, min_steps=100, latency_budget_ms=1),
+             grpc.StatusCode.DEADLINE_EXCEEDED, "min_inference_steps"),
         ]
         for kwargs, code, message in cases:
             with self.subTest(kwargs=list(kwargs)):
