@@ -112,8 +112,13 @@ void ModelBatcher::Admit(std::vector<Row> rows, int queued_rows, std::vector<Run
   const Clock::time_point taken = Clock::now();
   std::vector<Failure> failures;
   double encode_ms = 0;
-  int images = 0;
-  for (const Row& row : rows) images += !row.request->prepared && row.request->embedding.empty();
+  int images = 0;  // Requests (not rows: a request's samples share one image) to encode.
+  for (size_t i = 0; i < rows.size(); ++i) {
+    const InferenceRequest& r = *rows[i].request;
+    if ((i == 0 || rows[i].request != rows[i - 1].request) && !r.prepared && r.embedding.empty()) {
+      ++images;
+    }
+  }
   Prepare(rows, &failures, &encode_ms);
   if (images > 0) planner_.ObserveEncode(images, encode_ms);
   Fail(failures);
