@@ -244,6 +244,17 @@ absl::Status Policy::EncodeInputs(const float* encoder_inputs, int count, float*
   return absl::OkStatus();
 }
 
+absl::Status Policy::CheckObservations(const float* observations, int count) const {
+  const int obs = observation_size();
+  for (int64_t i = 0; i < int64_t{count} * obs; ++i) {
+    if (!std::isfinite(observations[i])) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("observation ", i / obs, " value ", i % obs, " is not finite"));
+    }
+  }
+  return absl::OkStatus();
+}
+
 absl::Status Policy::Denoise(const float* observations, int batch, const DenoiseOptions& options,
                              std::span<const SampleInputs> noise, float* actions,
                              const ParallelFor* parallel) const {
@@ -255,16 +266,13 @@ absl::Status Policy::Denoise(const float* observations, int batch, const Denoise
     return absl::InvalidArgumentError(
         absl::StrCat("batch ", batch, " with ", noise.size(), " noise entries"));
   }
-  const int obs = observation_size();
-  for (int64_t i = 0; i < int64_t{batch} * obs; ++i) {
-    if (!std::isfinite(observations[i])) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("observation ", i / obs, " value ", i % obs, " is not finite"));
-    }
+  if (is_deterministic()) {
+    DC_RETURN_IF_ERROR(CheckObservations(observations, batch));
+    for (const SampleInputs& inputs : noise) DC_RETURN_IF_ERROR(CheckPrefix(inputs.prefix));
+    return RunBaseline(observations, batch, actions, parallel);
   }
-  for (const SampleInputs& inputs : noise) DC_RETURN_IF_ERROR(CheckPrefix(inputs.prefix));
-  if (is_deterministic()) return RunBaseline(observations, batch, actions, parallel);
-  // The loop, cut at its steps, run whole: the batch starts and ends together.
+  // The loop, cut at its steps, run whole: the batch starts and ends together. StartSamples
+  // checks the observations and the sample inputs.
   const std::vector<DenoiseOptions> each(batch, options);
   absl::StatusOr<std::vector<DenoisingSample>> samples =
       StartSamples(observations, each, noise, parallel);
@@ -293,16 +301,11 @@ absl::StatusOr<std::vector<DenoisingSample>> Policy::StartSamples(
   }
   const int obs = observation_size();
   const int n = chunk_size();
+  DC_RETURN_IF_ERROR(CheckObservations(observations, count));
   for (int b = 0; b < count; ++b) {
     const std::string which = count > 1 ? absl::StrCat("sample ", b, ": ") : "";
     if (absl::Status s = ValidateOptions(options[b]); !s.ok()) {
       return absl::InvalidArgumentError(absl::StrCat(which, s.message()));
-    }
-    for (int i = 0; i < obs; ++i) {
-      if (!std::isfinite(observations[int64_t{b} * obs + i])) {
-        return absl::InvalidArgumentError(
-            absl::StrCat("observation ", b, " value ", i, " is not finite"));
-      }
     }
     DC_RETURN_IF_ERROR(CheckPrefix(inputs[b].prefix));
     if (!inputs[b].initial_noise.empty() && inputs[b].initial_noise.size() != size_t(n)) {

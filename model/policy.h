@@ -197,6 +197,8 @@ class Policy {
   std::unique_ptr<ResNetEncoder> encoder_;
   bool encoder_bf16_ = false;
   absl::Status LoadDiffusion(const std::string& path);
+  // INVALID_ARGUMENT naming the first value of `count` raw observations that is not finite.
+  absl::Status CheckObservations(const float* observations, int count) const;
   absl::Status LoadBaseline();
   absl::Status RunBaseline(const float* observations, int batch, float* actions,
                            const ParallelFor* parallel) const;

@@ -29,7 +29,7 @@
 
 namespace diffclone::server {
 
-// Test names end in the mode, not its bytes.
+// gtest prints the mode (in failures, and after each case's name), not its bytes.
 void PrintTo(BatchingMode mode, std::ostream* out) { *out << BatchingModeName(mode); }
 
 namespace {
