@@ -32,6 +32,7 @@
 #include <deque>
 #include <future>
 #include <optional>
+#include <span>
 #include <vector>
 
 #include "absl/status/status.h"
@@ -142,6 +143,12 @@ class ChunkExecutor {
   int ask_ahead_steps() const;           // The one in use now, in rows (rounded up).
   double rate() const { return rate_; }  // Rows played per tick now (min_rate).
   int64_t chunks_received() const { return next_chunk_id_; }
+  // The current chunk's rows as the server returned them (horizon x action_dim, row-major):
+  // what a smoothness measure of the policy itself looks at. Empty before the first chunk.
+  std::span<const float> current_actions() const {
+    return current_.has_value() ? std::span<const float>(current_->actions)
+                                : std::span<const float>();
+  }
   const ChunkExecutorOptions& options() const { return options_; }
 
  private:

@@ -132,6 +132,9 @@ absl::StatusOr<std::unique_ptr<PolicyClient>> PolicyClient::Create(
     return absl::InvalidArgumentError(
         absl::StrCat("min_inference_steps: ", options.min_inference_steps, " is negative"));
   }
+  if (options.eta.has_value() && !(*options.eta >= 0 && *options.eta <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("eta: ", *options.eta, " is not in [0, 1]"));
+  }
   if (options.num_inference_steps < 0) {
     return absl::InvalidArgumentError(
         absl::StrCat("num_inference_steps: ", options.num_inference_steps, " is negative"));
@@ -278,6 +281,7 @@ absl::StatusOr<v1::ActRequest> PolicyClient::MakeRequest(const Observation& obse
   request.set_num_samples(1);
   request.set_scheduler(scheduler_);
   request.set_num_inference_steps(static_cast<uint32_t>(options_.num_inference_steps));
+  if (options_.eta.has_value()) request.set_eta(*options_.eta);
   // Taken last, so a call refused above does not use up a seed.
   const uint64_t index = next_request_.fetch_add(1);
   if (options_.seed.has_value()) request.set_seed(*options_.seed + index);

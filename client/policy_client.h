@@ -46,6 +46,8 @@ struct PolicyClientOptions {
   // "" (the model's default), "ddpm" or "ddim", case-insensitive.
   std::string scheduler{};
   int num_inference_steps = 0;  // 0: the model's default.
+  // DDIM's eta in [0, 1] for every call (ActRequest.eta); unset: the model's default.
+  std::optional<float> eta{};
   // ActRequest.min_inference_steps of every call: the fewest steps the server may shorten a
   // call's schedule to when its latency_budget_ms would otherwise be missed (docs/api.md,
   // "Deadlines and priorities"). 0: never shortened.

@@ -62,6 +62,8 @@ class DenoisingSample {
   std::vector<int> timesteps_;  // Its schedule, options_.num_inference_steps of them.
   int step_ = 0;
   std::vector<float> x_;  // horizon * action_dim, in the model's space.
+  // What the actions are relative to (Normalizer::ActionOrigins); empty for absolute ones.
+  std::vector<float> action_origin_;
   GaussianNoise rng_{0};  // x_T's draws, then each step's z, in order.
   // Injected z of every step (SampleInputs::step_noise), or empty; the caller's memory, which
   // must outlive the sample.

@@ -234,6 +234,11 @@ absl::StatusOr<ModelConfig> ParseBaselineTail(const json& metadata, ModelConfig 
       return absl::InvalidArgumentError(
           "layout.embedding_dim = 0: policy.kind 'vinn' searches embeddings");
     }
+    if (c.layout.actions != LayoutConfig::Actions::kAbsolute) {
+      return absl::InvalidArgumentError(
+          "layout.actions other than 'absolute': policy.kind 'vinn' returns its stored chunks "
+          "as they are");
+    }
   } else {
     DC_RETURN_IF_ERROR(ParseNormalizer(metadata, &c.normalizer));
   }
@@ -272,6 +277,18 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.Int("execute_steps", &c.layout.execute_steps, 1));
   DC_RETURN_IF_ERROR(l.Int("image_size", &c.layout.image_size, 1));
   DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
+  std::string actions = "absolute";
+  DC_RETURN_IF_ERROR(l.String("actions", &actions));
+  DC_RETURN_IF_ERROR(l.OneOf("actions", actions, {"absolute", "relative", "increments"}));
+  c.layout.actions = actions == "relative"     ? LayoutConfig::Actions::kRelative
+                     : actions == "increments" ? LayoutConfig::Actions::kIncrements
+                                               : LayoutConfig::Actions::kAbsolute;
+  if (c.layout.actions == LayoutConfig::Actions::kRelative &&
+      c.layout.action_dim > c.layout.joint_dim) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "layout.actions = 'relative' adds the observed joints to the actions, but action_dim ",
+        c.layout.action_dim, " > joint_dim ", c.layout.joint_dim));
+  }
 
   DC_ASSIGN_OR_RETURN(const json* encoder, Section(metadata, "encoder", true));
   FieldReader e(*encoder, "encoder.");

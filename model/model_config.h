@@ -19,6 +19,14 @@ struct LayoutConfig {
   int execute_steps = 8;
   int image_size = 224;
   int n_obs_steps = 1;
+  // layout.actions: what the policy's unnormalized output rows are (the Normalizer turns them
+  // into joint targets).
+  enum class Actions {
+    kAbsolute,   // "absolute" (the default): the targets.
+    kRelative,   // "relative": targets minus the latest observation's joint positions.
+    kIncrements  // "increments": row 0 the target, row r > 0 target[r] - target[r - 1].
+  };
+  Actions actions = Actions::kAbsolute;
   int obs_dim() const { return joint_dim + embedding_dim; }
 };
 

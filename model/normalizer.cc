@@ -1,5 +1,6 @@
 #include "model/normalizer.h"
 
+#include <algorithm>
 #include <cmath>
 
 #include "absl/strings/str_cat.h"
@@ -21,6 +22,11 @@ absl::StatusOr<Normalizer> Normalizer::Load(const WeightsFile& w, const ModelCon
   Normalizer n;
   n.obs_total_ = l.n_obs_steps * l.obs_dim();
   n.action_total_ = l.horizon * l.action_dim;
+  n.action_dim_ = l.action_dim;
+  if (l.actions == LayoutConfig::Actions::kRelative) {
+    n.latest_obs_ = (l.n_obs_steps - 1) * l.obs_dim();
+  }
+  n.increments_ = l.actions == LayoutConfig::Actions::kIncrements;
   if (config.normalizer.type == "mean_std") {
     // DiffClone: obs_n = (obs - mean) / std; a = mean + std * x over the flat chunk.
     DC_ASSIGN_OR_RETURN(std::vector<float> mean, Read(w, "normalizer.inp_mean", l.obs_dim()));
@@ -74,24 +80,43 @@ void Normalizer::NormalizeObservation(const float* obs, int batch, float* out) c
   }
 }
 
-void Normalizer::UnnormalizeActions(const float* x, int batch, float* out) const {
+std::vector<float> Normalizer::ActionOrigins(const float* obs, int batch) const {
+  if (latest_obs_ < 0) return {};
+  std::vector<float> origins(int64_t{batch} * action_dim_);
+  for (int b = 0; b < batch; ++b) {
+    std::copy_n(obs + int64_t{b} * obs_total_ + latest_obs_, action_dim_,
+                origins.begin() + int64_t{b} * action_dim_);
+  }
+  return origins;
+}
+
+void Normalizer::UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
+                                    float* out) const {
   const int period = static_cast<int>(action_scale_.size());
   for (int i = 0; i < batch * action_total_; ++i) {
     const int f = i % period;
     out[i] = mean_std_ ? action_offset_[f] + action_scale_[f] * x[i]
                        : (x[i] - action_offset_[f]) / action_scale_[f];
+    if (!origins.empty()) {
+      out[i] += origins[int64_t{i / action_total_} * action_dim_ + i % action_dim_];
+    }
+    // Row r > 0 of a chunk adds to row r - 1, already a target.
+    if (increments_ && i % action_total_ >= action_dim_) out[i] += out[i - action_dim_];
   }
 }
 
-void Normalizer::NormalizeActions(const float* actions, int n, float* out) const {
+void Normalizer::NormalizeActions(const float* actions, int n, std::span<const float> origin,
+                                  float* out) const {
   const int period = static_cast<int>(action_scale_.size());
   for (int i = 0; i < n; ++i) {
     const int f = i % period;
+    float a = origin.empty() ? actions[i] : actions[i] - origin[i % action_dim_];
+    if (increments_ && i >= action_dim_) a = actions[i] - actions[i - action_dim_];
     if (!mean_std_) {
-      out[i] = actions[i] * action_scale_[f] + action_offset_[f];
+      out[i] = a * action_scale_[f] + action_offset_[f];
     } else {
       // A std of 0 (a dimension the data never moved): every sample gives the mean there.
-      out[i] = action_scale_[f] == 0 ? 0.0f : (actions[i] - action_offset_[f]) / action_scale_[f];
+      out[i] = action_scale_[f] == 0 ? 0.0f : (a - action_offset_[f]) / action_scale_[f];
     }
   }
 }

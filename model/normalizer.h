@@ -3,6 +3,7 @@
 #ifndef DIFFCLONE_MODEL_NORMALIZER_H_
 #define DIFFCLONE_MODEL_NORMALIZER_H_
 
+#include <span>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -17,10 +18,19 @@ class Normalizer {
 
   // obs: [batch, n_obs_steps * obs_dim], raw -> normalized (the U-Net's global_cond).
   void NormalizeObservation(const float* obs, int batch, float* out) const;
-  // x: [batch, horizon * action_dim] in the model's space -> actions.
-  void UnnormalizeActions(const float* x, int batch, float* out) const;
-  // The inverse: the first n values of one chunk of actions -> the model's space.
-  void NormalizeActions(const float* actions, int n, float* out) const;
+  // What the actions of each of `batch` observations (raw, as for NormalizeObservation) are
+  // relative to: with layout.actions 'relative', the latest step's first action_dim joint
+  // positions, [batch, action_dim]; otherwise empty (absolute targets).
+  std::vector<float> ActionOrigins(const float* obs, int batch) const;
+  // x: [batch, horizon * action_dim] in the model's space -> actions (joint targets; with
+  // layout.actions 'increments' the rows are summed up). `origins`: what ActionOrigins gave
+  // for the batch's observations (ignored when empty).
+  void UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
+                          float* out) const;
+  // The inverse for one chunk: its first n values (whole rows) -> the model's space, relative
+  // to `origin` (one observation's ActionOrigins; ignored when empty).
+  void NormalizeActions(const float* actions, int n, std::span<const float> origin,
+                        float* out) const;
 
  private:
   // mean_std: obs_scale_/offset_ hold std/mean and actions are offset + scale * x.
@@ -32,6 +42,9 @@ class Normalizer {
   bool mean_std_ = true;
   int obs_total_ = 0;
   int action_total_ = 0;
+  int action_dim_ = 0;
+  int latest_obs_ = -1;  // Offset of the latest observation step's joints; -1: not relative.
+  bool increments_ = false;
 };
 
 }  // namespace diffclone

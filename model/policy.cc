@@ -324,11 +324,17 @@ absl::StatusOr<std::vector<DenoisingSample>> Policy::StartSamples(
   auto cond = std::make_shared<const ConditionalUnet1D::CondCache>(
       unet_->PrecomputeCond(cond_input.data(), count, parallel));
 
+  const std::vector<float> origins = normalizer_->ActionOrigins(observations, count);
+  const int action_dim = config_.layout.action_dim;
   std::vector<DenoisingSample> samples(count);
   for (int b = 0; b < count; ++b) {
     DenoisingSample& s = samples[b];
     const SampleInputs& in = inputs[b];
     s.options_ = options[b];
+    if (!origins.empty()) {
+      s.action_origin_.assign(origins.begin() + int64_t{b} * action_dim,
+                              origins.begin() + int64_t{b + 1} * action_dim);
+    }
     s.seed_ = in.seed;
     absl::StatusOr<std::vector<int>> timesteps =
         scheduler_->Timesteps(options[b].num_inference_steps);
@@ -351,7 +357,7 @@ absl::StatusOr<std::vector<DenoisingSample>> Policy::StartSamples(
     if (!in.prefix.actions.empty()) {
       std::vector<float> target(in.prefix.actions.size());
       normalizer_->NormalizeActions(in.prefix.actions.data(), static_cast<int>(target.size()),
-                                    target.data());
+                                    s.action_origin_, target.data());
       s.prefix_ = PrefixState(std::move(target), in.prefix.soft_rows * config_.layout.action_dim,
                               config_.layout.action_dim, in.seed);
       s.prefix_.Impose(scheduler_->alphas_cumprod()[s.timesteps_[0]], s.x_.data());
@@ -416,7 +422,7 @@ absl::Status Policy::FinishSample(const DenoisingSample& sample, float* actions)
         absl::StrCat("the sample has ", sample.steps_left(), " of its ",
                      sample.options_.num_inference_steps, " steps left"));
   }
-  normalizer_->UnnormalizeActions(sample.x_.data(), 1, actions);
+  normalizer_->UnnormalizeActions(sample.x_.data(), 1, sample.action_origin_, actions);
   return absl::OkStatus();
 }
 
@@ -453,7 +459,8 @@ absl::Status Policy::RunBaseline(const float* observations, int batch, float* ac
   std::vector<float> normalized(int64_t{batch} * obs), out(int64_t{batch} * chunk_size());
   normalizer_->NormalizeObservation(observations, batch, normalized.data());
   bc_mlp_->Forward(normalized.data(), batch, out.data(), parallel);
-  normalizer_->UnnormalizeActions(out.data(), batch, actions);
+  normalizer_->UnnormalizeActions(out.data(), batch,
+                                  normalizer_->ActionOrigins(observations, batch), actions);
   return absl::OkStatus();
 }
 

@@ -3,30 +3,48 @@
 #   1. the simulation's expert records demonstrations (seeds 1000-1199, never evaluated on);
 #   2. the visual encoder (ResNet-18 at base width 32, spatial-softmax keypoints) is trained on
 #      their frames, frozen, and embeds every frame;
-#   3. DiffClone's U-Net is trained on the embeddings and joint positions with the paper's recipe;
+#   3. DiffClone's U-Net is trained on the embeddings and joint positions (the shipped recipe:
+#      min-max actions relative to the joints, an EMA of the weights; docs/training.md);
 #   4. the checkpoints are exported to one f16 weights file.
 #   scripts/train_pour.sh [WORK_DIR] [OUT.bin]     (defaults: build/train_pour, models/pour.bin)
-# Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 6000).
+# Resumable: rerun the same command after a stop (Ctrl-C, a reboot) and it goes on where it
+# was. Finished stages are kept (demos/, encoder/), the U-Net continues from
+# WORK_DIR/diffclone/train_state.pth (written every 500 steps and on SIGINT/SIGTERM) to the
+# same result as one sitting.
+# Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 8000),
+#   RECIPE (shipped | original: DiffClone's z-scores, absolute targets, raw weights).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-build/train_pour}
 out=${2:-models/pour.bin}
 episodes=${EPISODES:-200}
 py=/usr/bin/python3
+case ${RECIPE:-shipped} in
+  shipped) recipe=(--normalization minmax --actions relative --ema-power 0.75) ;;
+  original) recipe=(--normalization zscore --actions absolute --ema-power 0) ;;
+  *) echo "train_pour.sh: RECIPE=$RECIPE is not shipped or original" >&2; exit 2 ;;
+esac
 scripts/build.sh >/dev/null
 mkdir -p "$work" "$(dirname "$out")"
 start=$(date +%s)
 
 if [[ ! -f $work/demos/dataset.json ]]; then
+  rm -rf "$work/demos"  # A recording cut short: start it again.
   build/sim_client/diffclone_sim record --episodes "$episodes" --seed 1000 --frame_every 4 \
     --out "$work/demos"
 fi
-"$py" model/python/train/train_encoder.py --demos "$work/demos" --out "$work/encoder" \
-  --objective tank --width 32 --keypoints 32 --resize 128 --crop 128 \
-  --epochs "${ENCODER_EPOCHS:-2}" --frame-stride 2 --batch-size 64 --threads 2
+if [[ ! -f $work/encoder/encoder_report.json ]]; then  # Written last.
+  "$py" model/python/train/train_encoder.py --demos "$work/demos" --out "$work/encoder" \
+    --objective tank --width 32 --keypoints 32 --resize 128 --crop 128 \
+    --epochs "${ENCODER_EPOCHS:-2}" --frame-stride 2 --batch-size 64 --threads 2
+fi
 "$py" model/python/train/train_diffclone.py --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/diffclone" --down-dims 64,128,256 \
-  --step-embed-dim 64 --max-steps "${STEPS:-6000}" --threads 1
+  --step-embed-dim 64 --max-steps "${STEPS:-8000}" --threads 1 "${recipe[@]}" --resume
+if [[ ! -f $work/diffclone/Agent.pth || $work/diffclone/train_state.pth -nt $work/diffclone/Agent.pth ]]; then
+  echo "train_pour.sh: the U-Net stopped before its last step; rerun to continue" >&2
+  exit 1
+fi
 "$py" model/python/export.py --agent "$work/diffclone/Agent.pth" \
   --stats "$work/diffclone/policy_stats.pkl" --config "$work/diffclone/hydra.yaml" \
   --encoder "$work/encoder/encoder.pth" --resize 128 --crop 128 --dtype f16 --task pour \

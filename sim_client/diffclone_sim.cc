@@ -60,6 +60,9 @@ ABSL_FLAG(std::string, token_file, "",
 ABSL_FLAG(std::string, model, "", "eval, fleet: the server's model (default: its default model).");
 ABSL_FLAG(std::string, scheduler, "", "eval, fleet: ddpm or ddim (default: the model's).");
 ABSL_FLAG(int, steps, 0, "eval, fleet: denoising steps (default: the model's).");
+ABSL_FLAG(double, eta, -1,
+          "eval, fleet: DDIM's eta in [0, 1] (0: deterministic, 1: DDPM-like noise); -1: the "
+          "model's default.");
 ABSL_FLAG(int, min_steps, 0,
           "fleet: the fewest denoising steps a robot accepts; with it, each call carries a "
           "latency budget (the time the robot's planned rows last), and a server with "
@@ -121,6 +124,12 @@ using Clock = std::chrono::steady_clock;
 int Fail(const std::string& message) {
   std::cerr << "diffclone_sim: " << message << "\n";
   return 1;
+}
+
+// --eta: unset below 0 (PolicyClient::Create refuses values above 1).
+std::optional<float> EtaFlag() {
+  const double eta = absl::GetFlag(FLAGS_eta);
+  return eta < 0 ? std::nullopt : std::optional<float>(static_cast<float>(eta));
 }
 
 absl::StatusOr<sim::RenderBackend> ParseBackend(const std::string& name) {
@@ -205,6 +214,7 @@ int Eval(sim::PourEnv& env) {
                                         .model = absl::GetFlag(FLAGS_model),
                                         .scheduler = absl::GetFlag(FLAGS_scheduler),
                                         .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                                        .eta = EtaFlag(),
                                         .seed = absl::GetFlag(FLAGS_policy_seed),
                                         .timeout = absl::GetFlag(FLAGS_timeout)};
     options.token_file = absl::GetFlag(FLAGS_token_file);
@@ -235,6 +245,7 @@ int Eval(sim::PourEnv& env) {
              {"model_version", info->version()},
              {"scheduler", absl::GetFlag(FLAGS_scheduler)},
              {"num_inference_steps", absl::GetFlag(FLAGS_steps)},
+             {"eta", absl::GetFlag(FLAGS_eta)},
              {"execute_steps", (*server_driver)->execute_steps()},
              {"ask_early_steps", absl::GetFlag(FLAGS_ask_early_steps)},
              {"continuation", client::ContinuationName(*continuation)},
@@ -341,8 +352,11 @@ int Bridge() {
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(1));
   std::vector<sim::EpisodeResult> results;
   for (const sim::SimEpisode& e : (*bridge)->finished_episodes()) {
-    results.push_back(
-        {.seed = e.seed, .final_reward = e.reward, .length = e.length, .latencies_ms = {}});
+    sim::EpisodeResult r;
+    r.seed = e.seed;
+    r.final_reward = e.reward;
+    r.length = e.length;
+    results.push_back(std::move(r));
   }
   if (!results.empty()) {
     std::printf(
@@ -365,6 +379,7 @@ int Fleet() {
                     .model = absl::GetFlag(FLAGS_model),
                     .scheduler = absl::GetFlag(FLAGS_scheduler),
                     .num_inference_steps = absl::GetFlag(FLAGS_steps),
+                    .eta = EtaFlag(),
                     .min_inference_steps = absl::GetFlag(FLAGS_min_steps),
                     .timeout = absl::GetFlag(FLAGS_timeout)};
   options.policy.token_file = absl::GetFlag(FLAGS_token_file);

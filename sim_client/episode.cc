@@ -1,5 +1,9 @@
 #include "sim_client/episode.h"
 
+#include <algorithm>
+#include <cmath>
+#include <optional>
+
 #include "common/status_macros.h"
 
 namespace diffclone::sim {
@@ -10,8 +14,17 @@ absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t 
   result.seed = seed;
   env.Reset(seed);
   DC_RETURN_IF_ERROR(driver.Begin(env));
+  std::optional<ArmPose> last;
   while (!env.done() && (max_steps <= 0 || env.steps() < max_steps)) {
     DC_ASSIGN_OR_RETURN(ArmPose targets, driver.Act(env));
+    if (last.has_value()) {
+      double step = 0;
+      for (size_t j = 0; j < targets.size(); ++j) {
+        step = std::max(step, std::abs(targets[j] - (*last)[j]));
+      }
+      result.target_steps.push_back(step);
+    }
+    last = targets;
     if (observer != nullptr) {
       DC_RETURN_IF_ERROR(observer->BeforeStep(env, targets));
     }
@@ -23,6 +36,7 @@ absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t 
   }
   result.length = env.steps();
   result.latencies_ms = driver.TakeLatenciesMs();
+  result.chunk_row_steps = driver.TakeChunkRowSteps();
   return result;
 }
 

@@ -22,6 +22,10 @@ class Driver {
   virtual absl::StatusOr<ArmPose> Act(PourEnv& env) = 0;
   // Round-trip times of the policy calls made since Begin (empty for a local driver).
   virtual std::vector<double> TakeLatenciesMs() { return {}; }
+  // For each pair of consecutive rows of every chunk received since Begin, as the server
+  // returned it, the largest joint change (rad): the policy's own smoothness, before any
+  // executor blending or filter. Empty for a local driver.
+  virtual std::vector<double> TakeChunkRowSteps() { return {}; }
 };
 
 // Watches the episode: BeforeStep sees the environment as the driver saw it and the targets it
@@ -38,6 +42,9 @@ struct EpisodeResult {
   double final_reward = 0;
   int length = 0;                    // Control steps taken.
   std::vector<double> latencies_ms;  // The driver's policy calls.
+  // The largest joint change of the commanded target from each step to the next (rad).
+  std::vector<double> target_steps;
+  std::vector<double> chunk_row_steps;  // Driver::TakeChunkRowSteps.
 };
 
 // Resets `env` to `seed` and runs until done, or for `max_steps` steps when that is sooner (0:

@@ -14,11 +14,28 @@ double Percentile(std::vector<double> values, double p) {
   return values[std::clamp<size_t>(rank, 1, values.size()) - 1];
 }
 
+namespace {
+
+StepSizes SizesOf(const std::vector<double>& steps) {
+  StepSizes s;
+  s.count = static_cast<int64_t>(steps.size());
+  s.p50 = Percentile(steps, 50);
+  s.p99 = Percentile(steps, 99);
+  s.max = steps.empty() ? 0 : *std::max_element(steps.begin(), steps.end());
+  return s;
+}
+
+nlohmann::json ToJson(const StepSizes& s) {
+  return {{"p50", s.p50}, {"p99", s.p99}, {"max", s.max}, {"count", s.count}};
+}
+
+}  // namespace
+
 EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
   EvalSummary s;
   s.rollouts = static_cast<int>(results.size());
   if (results.empty()) return s;
-  std::vector<double> latencies;
+  std::vector<double> latencies, row_steps, target_steps;
   s.min_length = results.front().length;
   for (const EpisodeResult& r : results) {
     s.mean_reward += r.final_reward;
@@ -29,7 +46,11 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
     s.min_length = std::min(s.min_length, r.length);
     s.max_length = std::max(s.max_length, r.length);
     latencies.insert(latencies.end(), r.latencies_ms.begin(), r.latencies_ms.end());
+    row_steps.insert(row_steps.end(), r.chunk_row_steps.begin(), r.chunk_row_steps.end());
+    target_steps.insert(target_steps.end(), r.target_steps.begin(), r.target_steps.end());
   }
+  s.chunk_row_step = SizesOf(row_steps);
+  s.target_step = SizesOf(target_steps);
   s.mean_reward /= s.rollouts;
   s.success_rate /= s.rollouts;
   s.full_rate /= s.rollouts;
@@ -43,15 +64,20 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
 std::string FormatTable(const std::string& policy, const EvalSummary& s) {
   std::string table =
       "| policy | rollouts | mean reward | success rate | all poured | max reward | "
-      "length mean (min-max) | Act calls | Act p50 ms | Act p95 ms |\n"
-      "|---|---|---|---|---|---|---|---|---|---|\n";
+      "length mean (min-max) | Act calls | Act p50 ms | Act p95 ms | chunk row step p50 / p99 / "
+      "max rad | target step p50 / p99 / max rad |\n"
+      "|---|---|---|---|---|---|---|---|---|---|---|---|\n";
   const std::string latency =
       s.calls > 0 ? absl::StrFormat("| %.1f | %.1f |", s.latency_p50_ms, s.latency_p95_ms)
                   : std::string("| - | - |");
-  table +=
-      absl::StrFormat("| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s\n", policy,
-                      s.rollouts, s.mean_reward, 100 * s.success_rate, 100 * s.full_rate,
-                      s.max_reward, s.mean_length, s.min_length, s.max_length, s.calls, latency);
+  auto steps = [](const StepSizes& z) {
+    return z.count > 0 ? absl::StrFormat(" %.4f / %.4f / %.4f |", z.p50, z.p99, z.max)
+                       : std::string(" - |");
+  };
+  table += absl::StrFormat(
+      "| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s%s%s\n", policy, s.rollouts,
+      s.mean_reward, 100 * s.success_rate, 100 * s.full_rate, s.max_reward, s.mean_length,
+      s.min_length, s.max_length, s.calls, latency, steps(s.chunk_row_step), steps(s.target_step));
   return table;
 }
 
@@ -76,6 +102,8 @@ nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSumma
   json["mean_length"] = s.mean_length;
   json["act_calls"] = s.calls;
   json["act_latency_ms"] = {{"p50", s.latency_p50_ms}, {"p95", s.latency_p95_ms}};
+  json["chunk_row_step"] = ToJson(s.chunk_row_step);
+  json["target_step"] = ToJson(s.target_step);
   return json;
 }
 

@@ -13,6 +13,12 @@
 
 namespace diffclone::sim {
 
+// A distribution of step sizes (rad): its median, 99th percentile and largest.
+struct StepSizes {
+  double p50 = 0, p99 = 0, max = 0;
+  int64_t count = 0;
+};
+
 struct EvalSummary {
   int rollouts = 0;
   double mean_reward = 0;
@@ -23,6 +29,9 @@ struct EvalSummary {
   int min_length = 0, max_length = 0;
   int calls = 0;  // Policy calls over all rollouts (0 for a local driver).
   double latency_p50_ms = 0, latency_p95_ms = 0;
+  // Smoothness: the largest joint change between consecutive rows of the chunks as the server
+  // returned them (none for a local driver), and of the commanded targets tick to tick.
+  StepSizes chunk_row_step, target_step;
 };
 
 EvalSummary Summarize(const std::vector<EpisodeResult>& results);

@@ -55,6 +55,8 @@ absl::StatusOr<std::unique_ptr<ServerDriver>> ServerDriver::Create(
 absl::Status ServerDriver::Begin(PourEnv&) {
   executor_.Reset();  // Waits for a call left over from an aborted episode.
   latencies_ms_.clear();
+  row_steps_.clear();
+  last_chunk_ = -1;
   return absl::OkStatus();
 }
 
@@ -80,6 +82,18 @@ absl::StatusOr<ArmPose> ServerDriver::Act(PourEnv& env) {
   DC_ASSIGN_OR_RETURN(const client::TickTarget& next,
                       executor_.Tick(tick, absl::InfiniteDuration()));
   if (next.call_latency_ms.has_value()) latencies_ms_.push_back(*next.call_latency_ms);
+  if (next.chunk != last_chunk_) {
+    last_chunk_ = next.chunk;
+    const std::span<const float> rows = executor_.current_actions();
+    for (size_t r = 1; r < rows.size() / kArmJoints; ++r) {
+      double step = 0;
+      for (int j = 0; j < kArmJoints; ++j) {
+        step = std::max(
+            step, double(std::abs(rows[r * kArmJoints + j] - rows[(r - 1) * kArmJoints + j])));
+      }
+      row_steps_.push_back(step);
+    }
+  }
   if (!next.target.has_value() || next.target->size() != kArmJoints) {
     return absl::InternalError(absl::StrCat(
         "the server's chunk has no ", kArmJoints, "-joint row for step ", tick,
@@ -91,5 +105,7 @@ absl::StatusOr<ArmPose> ServerDriver::Act(PourEnv& env) {
 }
 
 std::vector<double> ServerDriver::TakeLatenciesMs() { return std::move(latencies_ms_); }
+
+std::vector<double> ServerDriver::TakeChunkRowSteps() { return std::move(row_steps_); }
 
 }  // namespace diffclone::sim

@@ -44,6 +44,7 @@ class ServerDriver : public Driver {
   absl::Status Begin(PourEnv& env) override;
   absl::StatusOr<ArmPose> Act(PourEnv& env) override;
   std::vector<double> TakeLatenciesMs() override;
+  std::vector<double> TakeChunkRowSteps() override;
 
   int execute_steps() const { return execute_steps_; }
   int horizon() const { return horizon_; }
@@ -58,6 +59,8 @@ class ServerDriver : public Driver {
   int execute_steps_ = 0, horizon_ = 0;
   client::ChunkExecutor executor_;
   std::vector<double> latencies_ms_;
+  std::vector<double> row_steps_;  // TakeChunkRowSteps.
+  int64_t last_chunk_ = -1;        // The chunk whose rows row_steps_ has.
 };
 
 }  // namespace diffclone::sim

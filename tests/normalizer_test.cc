@@ -64,7 +64,7 @@ TEST_F(NormalizerTest, MeanStdTilesObservationStepsAndUnnormalizesTheFlatChunk) 
   EXPECT_THAT(out, ::testing::ElementsAre(1, 1, 2, 0, 0, 0, 2, 0, 1, -1, 2, -2));
   const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
   float a[8];
-  n->UnnormalizeActions(x, 2, a);
+  n->UnnormalizeActions(x, 2, {}, a);
   EXPECT_THAT(a, ::testing::ElementsAre(1, 3, 5, 7, -1, 1, 3.5, 11));
 }
 
@@ -82,8 +82,69 @@ TEST_F(NormalizerTest, MinMaxIsLinearPerFeatureAndInvertsForActions) {
   // Actions: the inverse, (y - offset) / scale per action dimension over the horizon.
   const float y[4] = {3, 7, 1, -1};
   float a[4];
-  n->UnnormalizeActions(y, 1, a);
+  n->UnnormalizeActions(y, 1, {}, a);
   EXPECT_THAT(a, ::testing::ElementsAre(1, 2, 0, 0));
+}
+
+TEST_F(NormalizerTest, RelativeActionsAreAddedToTheLatestObservedJoints) {
+  nlohmann::json meta = SmallMetadata("mean_std");
+  meta["layout"]["actions"] = "relative";
+  absl::StatusOr<Normalizer> n = Load(meta, {{"normalizer.inp_mean", {1, 2, 3}},
+                                             {"normalizer.inp_std", {2, 4, 0.5}},
+                                             {"normalizer.out_mean", {0, 1, 2, 3}},
+                                             {"normalizer.out_std", {1, 2, 3, 4}}});
+  ASSERT_TRUE(n.ok()) << n.status();
+  // Two samples of two observation steps; the latest step's joints are (1, 2) and (-1, 10).
+  const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
+  const std::vector<float> origins = n->ActionOrigins(obs, 2);
+  EXPECT_THAT(origins, ::testing::ElementsAre(1, 2, -1, 10));
+  const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
+  float a[8];
+  n->UnnormalizeActions(x, 2, origins, a);
+  // The absolute test's chunks (1, 3, 5, 7 and -1, 1, 3.5, 11) plus each sample's joints.
+  EXPECT_THAT(a, ::testing::ElementsAre(2, 5, 6, 9, -2, 11, 2.5, 21));
+  // NormalizeActions inverts it, for a chunk's first rows, relative to that sample's origin.
+  float back[4];
+  n->NormalizeActions(a + 4, 4, std::span<const float>(origins).subspan(2), back);
+  EXPECT_THAT(back, ::testing::ElementsAre(-1, 0, 0.5, 2));
+  // Absolute files have no origins.
+  absl::StatusOr<Normalizer> absolute =
+      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2, 3}},
+                                       {"normalizer.inp_std", {2, 4, 0.5}},
+                                       {"normalizer.out_mean", {0, 1, 2, 3}},
+                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  ASSERT_TRUE(absolute.ok()) << absolute.status();
+  EXPECT_TRUE(absolute->ActionOrigins(obs, 2).empty());
+}
+
+TEST_F(NormalizerTest, IncrementsAreSummedUpFromTheFirstRow) {
+  nlohmann::json meta = SmallMetadata("mean_std");
+  meta["layout"]["actions"] = "increments";
+  absl::StatusOr<Normalizer> n = Load(meta, {{"normalizer.inp_mean", {1, 2, 3}},
+                                             {"normalizer.inp_std", {2, 4, 0.5}},
+                                             {"normalizer.out_mean", {0, 1, 2, 3}},
+                                             {"normalizer.out_std", {1, 2, 3, 4}}});
+  ASSERT_TRUE(n.ok()) << n.status();
+  const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
+  EXPECT_TRUE(n->ActionOrigins(obs, 2).empty());
+  const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
+  float a[8];
+  n->UnnormalizeActions(x, 2, {}, a);
+  // Unnormalized rows (1, 3), (5, 7) and (-1, 1), (3.5, 11); row 1 adds to row 0.
+  EXPECT_THAT(a, ::testing::ElementsAre(1, 3, 6, 10, -1, 1, 2.5, 12));
+  float back[4];
+  n->NormalizeActions(a + 4, 4, {}, back);
+  EXPECT_THAT(back, ::testing::ElementsAre(-1, 0, 0.5, 2));
+}
+
+TEST_F(NormalizerTest, RelativeActionsNeedAJointPerAction) {
+  nlohmann::json meta = SmallMetadata("mean_std");
+  meta["layout"]["actions"] = "sideways";
+  EXPECT_THAT(ParseModelConfig(meta).status().message(), HasSubstr("layout.actions"));
+  meta["layout"]["actions"] = "relative";
+  meta["layout"]["action_dim"] = 3;
+  meta["unet"]["input_dim"] = 3;
+  EXPECT_THAT(ParseModelConfig(meta).status().message(), HasSubstr("action_dim 3 > joint_dim 2"));
 }
 
 TEST_F(NormalizerTest, BadStatisticsAreNamed) {

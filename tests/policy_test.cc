@@ -265,6 +265,57 @@ TEST(Policy, SamplesBeginWithTheirPrefix) {
   }
 }
 
+// layout.actions: the same weights and noise give the same model-space sample, which a
+// 'relative' file returns plus the observed joints and an 'increments' file summed up row by
+// row; a prefix (absolute targets) is still where each chunk begins.
+TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
+  const std::string dir = testing::FixtureDir("tiny");
+  const std::string bytes = testing::ReadFile(dir + "/model.bin");
+  auto load_as = [&](const std::string& actions) {
+    nlohmann::json meta = testing::WeightsMetadata(bytes);
+    meta["layout"]["actions"] = actions;
+    const std::string path = (std::filesystem::temp_directory_path() /
+                              absl::StrCat("policy_test_", actions, "_", ::getpid(), ".bin"))
+                                 .string();
+    testing::WriteFile(path, testing::WithWeightsMetadata(bytes, meta));
+    absl::StatusOr<std::unique_ptr<Policy>> policy = Policy::Load(path);
+    std::filesystem::remove(path);
+    return policy;
+  };
+  absl::StatusOr<std::unique_ptr<Policy>> absolute = Policy::Load(dir + "/model.bin");
+  absl::StatusOr<std::unique_ptr<Policy>> relative = load_as("relative");
+  absl::StatusOr<std::unique_ptr<Policy>> increments = load_as("increments");
+  ASSERT_TRUE(absolute.ok() && relative.ok() && increments.ok())
+      << relative.status() << increments.status();
+  const NpyArray obs = testing::LoadNpy(dir + "/ref/policy_obs.npy");
+  const int n = (*absolute)->chunk_size(), dim = (*absolute)->config().layout.action_dim;
+  const int rows = n / dim;
+  const DenoiseOptions options{SchedulerKind::kDdim, 10, 0.0};
+  auto sample = [&](const Policy& policy, const SampleInputs& in) {
+    std::vector<float> out(n);
+    EXPECT_TRUE(policy.Denoise(obs.f32.data(), 1, options, {&in, 1}, out.data()).ok());
+    return out;
+  };
+  const SampleInputs plain{7, {}, {}, {}};
+  const std::vector<float> a = sample(**absolute, plain), r = sample(**relative, plain),
+                           c = sample(**increments, plain);
+  std::vector<float> summed(a);
+  for (int i = dim; i < n; ++i) summed[i] += summed[i - dim];
+  for (int i = 0; i < n; ++i) {
+    EXPECT_NEAR(r[i], a[i] + obs.f32[i % dim], 1e-5 * (1 + std::abs(a[i]))) << i;
+    EXPECT_NEAR(c[i], summed[i], 1e-5 * rows * (1 + std::abs(summed[i]))) << i;
+  }
+  // Inpainting: the prefix (absolute targets) comes back as the chunk's first rows.
+  constexpr int kRows = 5;
+  for (const auto* policy : {&*relative, &*increments}) {
+    const std::vector<float> prefix(a.begin(), a.begin() + kRows * dim);
+    const std::vector<float> got = sample(**policy, SampleInputs{7, {}, {}, {prefix, 0}});
+    for (int i = 0; i < kRows * dim; ++i) {
+      EXPECT_NEAR(got[i], prefix[i], 1e-4 * (1 + std::abs(prefix[i]))) << i;
+    }
+  }
+}
+
 TEST(Policy, BadPrefixesAreErrorsNamingTheField) {
   absl::StatusOr<std::unique_ptr<Policy>> policy =
       Policy::Load(testing::FixtureDir("tiny") + "/model.bin");

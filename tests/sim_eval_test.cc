@@ -185,7 +185,16 @@ TEST(EvalReport, SummarizesAsThePaperCounts) {
   }
   results[0].latencies_ms = {10, 20, 30};
   results[1].latencies_ms = {40};
+  results[0].chunk_row_steps = {0.01, 0.5, 0.02};
+  results[1].chunk_row_steps = {0.03};
+  results[2].target_steps = {0.002, 0.001};
   const EvalSummary s = Summarize(results);
+  EXPECT_EQ(s.chunk_row_step.count, 4);
+  EXPECT_EQ(s.chunk_row_step.p50, 0.02);  // Nearest rank: the 2nd of 4.
+  EXPECT_EQ(s.chunk_row_step.p99, 0.5);
+  EXPECT_EQ(s.chunk_row_step.max, 0.5);
+  EXPECT_EQ(s.target_step.p50, 0.001);
+  EXPECT_EQ(s.target_step.max, 0.002);
   EXPECT_EQ(s.rollouts, 4);
   EXPECT_DOUBLE_EQ(s.mean_reward, 43.75);
   EXPECT_DOUBLE_EQ(s.success_rate, 0.75);
@@ -202,6 +211,8 @@ TEST(EvalReport, SummarizesAsThePaperCounts) {
   EXPECT_EQ(json["rewards"], nlohmann::json({100.0, 0.0, 50.0, 25.0}));
   EXPECT_EQ(json["lengths"], nlohmann::json({700, 2000, 2000, 900}));
   EXPECT_DOUBLE_EQ(json["success_rate"].get<double>(), 0.75);
+  EXPECT_EQ(json["chunk_row_step"]["max"], 0.5);
+  EXPECT_EQ(json["target_step"]["count"], 2);
   EXPECT_THAT(FormatTable("test", s), HasSubstr("| test | 4 | 43.75 | 75% | 25% | 100.0 |"));
 }
 
@@ -343,6 +354,24 @@ TEST_F(ClosedLoopTest, AnEpisodeRunsThroughTheServer) {
     for (int j = 0; j < kArmJoints; ++j) {
       EXPECT_NEAR(log.sent[execute + row][j], second.at(row, j), 1e-5) << "row " << row;
     }
+  }
+  // Its smoothness as returned: the largest joint change between its consecutive rows, 15 per
+  // chunk; and the commanded targets' from each step to the next.
+  ASSERT_EQ(result->chunk_row_steps.size(), result->latencies_ms.size() * 15);
+  for (int r = 1; r < 16; ++r) {
+    double step = 0;
+    for (int j = 0; j < kArmJoints; ++j) {
+      step = std::max(step, double(std::abs(second.at(r, j) - second.at(r - 1, j))));
+    }
+    EXPECT_NEAR(result->chunk_row_steps[15 + r - 1], step, 2e-5) << "row " << r;
+  }
+  ASSERT_EQ(result->target_steps.size(), size_t(kShortEpisode - 1));
+  for (size_t t = 1; t < log.sent.size(); ++t) {
+    double step = 0;
+    for (int j = 0; j < kArmJoints; ++j) {
+      step = std::max(step, std::abs(log.sent[t][j] - log.sent[t - 1][j]));
+    }
+    EXPECT_NEAR(result->target_steps[t - 1], step, 1e-12) << "step " << t;
   }
 
   // The same seeds, the same episode: the loop is reproducible end to end.

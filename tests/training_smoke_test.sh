@@ -15,16 +15,70 @@ source "$src/tests/smoke_server.sh"
   --out "$work/demos"
 "$py" "$src/model/python/train/train_encoder.py" --demos "$work/demos" --out "$work/encoder" \
   --objective tank --width 8 --keypoints 4 --resize 64 --crop 64 --epochs 2 --batch-size 32
-"$py" "$src/model/python/train/train_diffclone.py" --demos "$work/demos" \
-  --embeddings "$work/encoder/embeddings" --out "$work/ckpt" --down-dims 16,32 \
-  --step-embed-dim 16 --n-groups 4 --max-steps 200 --warmup-steps 20 --batch-size 32
-for f in Agent.pth policy_stats.pkl hydra.yaml loss.png train_log.json; do
+# The shipped recipe's flags (docs/training.md), on one thread so that runs are repeatable.
+train=("$py" "$src/model/python/train/train_diffclone.py" --demos "$work/demos"
+  --embeddings "$work/encoder/embeddings" --down-dims 16,32 --step-embed-dim 16 --n-groups 4
+  --max-steps 200 --warmup-steps 20 --batch-size 32 --threads 1 --normalization minmax
+  --actions relative --ema-power 0.75 --checkpoint-every 50)
+"${train[@]}" --out "$work/ckpt"
+for f in Agent.pth policy_stats.pkl hydra.yaml loss.png train_log.json train_state.pth; do
   test -s "$work/ckpt/$f" || { echo "training wrote no $f"; exit 1; }
 done
-"$py" "$src/model/python/export.py" --agent "$work/ckpt/Agent.pth" \
-  --stats "$work/ckpt/policy_stats.pkl" --config "$work/ckpt/hydra.yaml" \
-  --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 \
-  --out "$work/smoke.bin" --dtype f16 --task pour --scheduler ddim --scheduler-steps 4
+# Stopped at step 120 and resumed (as after an interrupted sitting), the run ends where the
+# run straight through did.
+"${train[@]}" --out "$work/resumed" --stop-after 120 | tee "$work/stop.log"
+grep -q "stopped at step 120/200" "$work/stop.log"
+test ! -e "$work/resumed/Agent.pth" || { echo "a stopped run wrote Agent.pth"; exit 1; }
+"${train[@]}" --out "$work/resumed" --resume | tee "$work/resume.log"
+grep -q "resumed .* at step 120/200" "$work/resume.log"
+# A state from other settings is refused, not continued.
+if "${train[@]}" --out "$work/resumed" --resume --lr 3e-4 2> "$work/refused.log"; then
+  echo "resumed another run's state"; exit 1
+fi
+grep -q "different run" "$work/refused.log"
+
+export_to() {  # OUT.bin [export.py flags]
+  local out=$1
+  shift
+  "$py" "$src/model/python/export.py" --agent "$work/ckpt/Agent.pth" \
+    --stats "$work/ckpt/policy_stats.pkl" --config "$work/ckpt/hydra.yaml" \
+    --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 \
+    --out "$out" --dtype f16 --task pour --scheduler ddim --scheduler-steps 4 "$@"
+}
+export_to "$work/smoke.bin"
+export_to "$work/ema32.bin" --dtype f32
+export_to "$work/raw32.bin" --dtype f32 --weights raw
+"$py" - "$src/model/python" "$work" <<'PY'
+import sys
+import numpy as np
+import torch
+sys.path.insert(0, sys.argv[1])
+import weights_format
+from diffclone_ref import safe_load
+work = sys.argv[2]
+a = safe_load.load_torch_file(f"{work}/ckpt/Agent.pth")
+b = safe_load.load_torch_file(f"{work}/resumed/Agent.pth")
+for part in ("decoder", "ema"):
+    diff = max((a[part][k] - b[part][k]).abs().max().item() for k in a[part])
+    assert diff <= 1e-6, f"resumed run's {part} differs by {diff}"
+assert a["ema_updates"] == 200, a["ema_updates"]
+meta, _ = weights_format.read(f"{work}/smoke.bin")
+assert meta["layout"]["actions"] == "relative", meta["layout"]
+assert meta["scheduler"]["clip_sample_range"] == 1.0, meta["scheduler"]
+# The file holds the EMA, not the raw weights; --weights raw holds those (f32: exactly).
+_, ema_file = weights_format.read(f"{work}/ema32.bin")
+_, raw_file = weights_format.read(f"{work}/raw32.bin")
+worst_ema = worst_raw = moved = 0.0
+for key, ema in a["ema"].items():
+    name = "unet." + key[len("model."):]
+    want, raw_w = ema.float().numpy(), a["decoder"][key].float().numpy()
+    worst_ema = max(worst_ema, float(np.abs(ema_file[name] - want).max()))
+    worst_raw = max(worst_raw, float(np.abs(raw_file[name] - raw_w).max()))
+    moved = max(moved, float(np.abs(want - raw_w).max()))
+assert worst_ema == 0 and worst_raw == 0, (worst_ema, worst_raw)
+assert moved > 1e-5, f"the EMA equals the raw weights ({moved})"
+print(f"resume: equal; EMA exported exactly, {moved:.3g} at most from the raw weights")
+PY
 
 start_server "$build" --weights "$work/smoke.bin"
 "$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --episodes 1 --seed 0 \

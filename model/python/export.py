@@ -33,6 +33,8 @@ docs/baselines.md); each goes with --encoder, the visual encoder it was trained 
 inputs:
   --agent     DiffClone's Agent.pth (torch zip): {'epoch', 'optimizer', 'decoder': state_dict};
               the decoder holds inp_mean, inp_std, out_mean, out_std and model.<U-Net keys>.
+              An 'ema' dict of the same model.<U-Net keys> (train_diffclone.py --ema-power),
+              when present, is exported instead of the decoder's weights (--weights raw: not).
               U-Net input_dim, global_cond_dim, diffusion_step_embed_dim, down_dims,
               kernel_size and cond_predict_scale are inferred from its shapes; horizon from
               out_mean (horizon * input_dim values); n_obs_steps from global_cond_dim / inp_mean.
@@ -57,6 +59,9 @@ inputs:
                   H: 16                  # prediction horizon
                   n_obs_steps: 1
                   execute_steps: 8
+                  actions: absolute      # or relative: targets minus the observed joints;
+                                         # or increments: row 0 the target, later rows steps
+                                         # (layout.actions in the file; the server undoes it)
                   unet: {down_dims: [256, 512, 1024], diffusion_step_embed_dim: 256,
                          kernel_size: 5, n_groups: 8, cond_predict_scale: true}
                 scheduler:               # diffusers 0.21.4 fields + default, num_inference_steps, eta
@@ -122,6 +127,9 @@ def parse_args(argv):
                    help="actions executed per chunk (default: config's execute_steps, else 8)")
     p.add_argument("--scheduler-steps", "--scheduler_steps", type=int, dest="scheduler_steps",
                    help="default inference steps (default: config's num_inference_steps, else 50)")
+    p.add_argument("--weights", choices=("ema", "raw"), default="ema",
+                   help="with an Agent.pth that holds an EMA of the weights ('ema', from "
+                   "train_diffclone.py --ema-power): export the EMA (default) or the raw weights")
     p.add_argument("--scheduler", choices=("ddpm", "ddim"), dest="scheduler_default",
                    help="default sampler for requests (default: config's, else ddpm)")
     args = p.parse_args(argv)
@@ -165,6 +173,17 @@ class Agent:
         hydra_unet = run_config.unet_settings(cfg)
         self.decoder = checkpoints.load_decoder(args.agent)
         errors += non_tensors(self.decoder, args.agent)
+        ema, updates = checkpoints.load_ema(args.agent)
+        if ema is not None and args.weights == "ema":
+            raw = sorted(k for k in self.decoder if k.startswith("model."))
+            if sorted(ema) != raw:
+                errors.append(f"{args.agent}: 'ema' holds {len(ema)} tensors, not the decoder's "
+                              f"{len(raw)} model.* keys (first differing: "
+                              f"{sorted(set(ema) ^ set(raw))[:3]})")
+            else:
+                self.decoder = {**self.decoder, **ema}
+                notes.append(f"exported the EMA of the weights ({updates} updates; --weights "
+                             f"raw for the raw ones)")
         shapes = infer.shapes_of(self.decoder)
         unet_shapes = {k[len("model."):]: s for k, s in shapes.items() if k.startswith("model.")}
         # Shapes decide; the config fills in what they cannot tell (n_groups) and must agree.
@@ -513,6 +532,16 @@ def build(args):
     layout = {"joint_dim": joint_dim, "embedding_dim": enc.dim, "horizon": horizon,
               "action_dim": action_dim, "execute_steps": int(execute),
               "image_size": args.crop, "n_obs_steps": agent.n_obs}
+    actions = run_config.lookup(cfg, "actions", "absolute")
+    if actions not in ("absolute", "relative", "increments"):
+        raise ExportError(f"{args.config}: actions is {actions!r}, not absolute, relative or "
+                          f"increments")
+    if actions == "relative":
+        if action_dim > joint_dim:
+            raise ExportError(f"{args.config}: actions relative to the joints need an action "
+                              f"per joint; action_dim {action_dim} > joint_dim {joint_dim}")
+    if actions != "absolute":
+        layout["actions"] = actions
     meta = common_meta(args, sources, layout, enc, args.dtype)
     meta["unet"] = {k: (list(ucfg[k]) if k == "down_dims" else ucfg[k]) for k in UNET_ORDER}
     meta["normalizer"] = {"type": "mean_std"}

@@ -31,6 +31,19 @@ def load_decoder(path):
     return agent["decoder"]
 
 
+def load_ema(path):
+    """Agent.pth -> its `ema` dict (model.<U-Net keys>: the averaged weights that
+    train_diffclone.py --ema-power writes) and its update count, or (None, 0) when it has none
+    (the original's checkpoints)."""
+    agent = _load(path)
+    ema = agent.get("ema") if isinstance(agent, dict) else None
+    if ema is None:
+        return None, 0
+    if not isinstance(ema, dict) or not all(isinstance(v, torch.Tensor) for v in ema.values()):
+        raise CheckpointError(f"{path}: 'ema' is not a state dict of tensors")
+    return ema, int(agent.get("ema_updates", 0))
+
+
 def load_stats(path):
     """policy_stats.pkl -> {inp_mean, inp_std, out_mean, out_std} as flat float32 tensors."""
     try:

@@ -8,11 +8,13 @@ from .schedulers import make_scheduler
 
 
 def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, step_noise=None,
-                   eta=0.0, horizon=16, action_dim=7):
+                   eta=0.0, horizon=16, action_dim=7, actions="absolute"):
     """obs (B, obs_dim) raw -> actions (B, horizon, action_dim).
 
     x_t: initial noise (B, horizon, action_dim). step_noise: (num_steps, B, horizon, action_dim),
-    the z of the i-th step (DDPM, or DDIM with eta > 0); unused at t = 0.
+    the z of the i-th step (DDPM, or DDIM with eta > 0); unused at t = 0. actions (layout.actions):
+    absolute; relative to the observed joints (obs[:, :action_dim]); or increments (row 0 the
+    target, later rows steps from the row before).
     """
     sched = make_scheduler(scheduler_config, kind)
     sched.set_timesteps(num_steps)
@@ -27,7 +29,16 @@ def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, ste
             x = sched.step(eps, t, x, eta=eta, noise=z)
     b = x.shape[0]
     a = stats["out_mean"] + stats["out_std"] * x.reshape(b, horizon * action_dim)
-    return a.reshape(b, horizon, action_dim)
+    return to_targets(a.reshape(b, horizon, action_dim), obs, actions)
+
+
+def to_targets(a, obs, actions):
+    """Unnormalized actions (B, horizon, action_dim) -> joint targets, for layout.actions
+    absolute, relative (plus the observed joints obs[:, :action_dim]) or increments (summed
+    over the rows)."""
+    if actions == "relative":
+        return a + obs[:, None, :a.shape[2]]
+    return torch.cumsum(a, dim=1) if actions == "increments" else a
 
 
 def unet_outputs(unet, x, cond, timesteps):

@@ -79,11 +79,61 @@ def plot_losses(log, path, title, ylabel):
     plt.close(fig)
 
 
-def fit(model, opt, lr_sched, loss_on, train_idx, args, total, validate=None):
+class Ema:
+    """An exponential moving average of a model's weights, as Diffusion Policy's EMAModel keeps
+    it for every checkpoint it evaluates (raw weights sample noticeably noisier): after update
+    k (1-based) the decay is 1 - k^-power (0 for the first update, which copies the weights),
+    capped at max_decay. With power 0.75 it averages over about the last 4 k^0.75 / 3 steps
+    (some 1,500 at step 10,000)."""
+
+    def __init__(self, model, power=0.75, max_decay=0.9999):
+        import copy
+
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.power, self.max_decay, self.updates = power, max_decay, 0
+
+    def decay(self):
+        """The decay the next update uses."""
+        k = self.updates + 1
+        return 0.0 if k <= 1 else min(self.max_decay, 1.0 - k ** -self.power)
+
+    def update(self, model):
+        import torch
+
+        d = self.decay()
+        with torch.no_grad():
+            for e, p in zip(self.model.parameters(), model.parameters()):
+                e.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        self.updates += 1
+
+    def state_dict(self):
+        return {"model": self.model.state_dict(), "power": self.power,
+                "max_decay": self.max_decay, "updates": self.updates}
+
+    def load_state_dict(self, state):
+        self.model.load_state_dict(state["model"])
+        self.power, self.max_decay = float(state["power"]), float(state["max_decay"])
+        self.updates = int(state["updates"])
+
+
+def fit(model, opt, lr_sched, loss_on, train_idx, args, total, validate=None, ema=None,
+        state_path=None, fingerprint=None):
     """The epoch loop the trainers share: shuffled batches of args.batch_size from train_idx
     until `total` steps, the running loss logged every args.log_every steps with the rate and
-    the time left, and `validate()` (the mean validation loss, or None to skip) after each
-    epoch. Returns (log {"train": [(step, loss)], "val": [(step, loss)]}, epochs, seconds)."""
+    the time left, `ema.update(model)` after every step, and `validate()` (the mean validation
+    loss, or None to skip) after each epoch, on the EMA weights when there are some.
+
+    Resumable: with `state_path`, everything the rest of the run depends on (weights, EMA,
+    optimizer, schedule, the epoch's shuffle and position in it, torch's RNG, the log) is
+    written there every args.checkpoint_every steps, when args.stop_after steps are done, and
+    on SIGTERM/SIGINT; with args.resume the run continues from it, and ends as the same run
+    without the stop would have (bit for bit on one thread). `fingerprint` (the settings that
+    decide the run) must match the saved one. Returns (log {"train": [(step, loss)], "val":
+    [(step, loss)]}, epochs, seconds, stopped): `stopped` when the run ended before `total`."""
+    import os
+    import signal
     import time
 
     import numpy as np
@@ -92,34 +142,94 @@ def fit(model, opt, lr_sched, loss_on, train_idx, args, total, validate=None):
     log = {"train": [], "val": []}
     train_t = torch.from_numpy(train_idx)
     steps_per_epoch = max(1, len(train_idx) // args.batch_size)
-    step, epoch, t0, running = 0, 0, time.time(), []
-    while step < total:
-        perm = train_t[torch.randperm(len(train_t))]
-        model.train()
-        for b in range(steps_per_epoch):
-            if step >= total:
+    step, epoch, b0, perm, running, spent = 0, 0, 0, None, [], 0.0
+    if state_path and getattr(args, "resume", False) and os.path.exists(state_path):
+        s = torch.load(state_path, weights_only=False)
+        if s["fingerprint"] != fingerprint:
+            diff = {k: (s["fingerprint"].get(k), v) for k, v in fingerprint.items()
+                    if s["fingerprint"].get(k) != v}
+            raise ResumeError(f"{state_path} was written by a different run (saved, now): {diff}")
+        model.load_state_dict(s["model"])
+        opt.load_state_dict(s["optimizer"])
+        lr_sched.load_state_dict(s["lr_sched"])
+        if ema is not None:
+            ema.load_state_dict(s["ema"])
+        step, epoch, b0, perm = s["step"], s["epoch"], s["batch"], s["perm"]
+        running, log, spent = s["running"], s["log"], s["seconds"]
+        torch.set_rng_state(s["torch_rng"])
+        print(f"resumed {state_path} at step {step}/{total} (epoch {epoch})", flush=True)
+
+    def save():
+        tmp = f"{state_path}.tmp{os.getpid()}"
+        torch.save({"fingerprint": fingerprint, "model": model.state_dict(),
+                    "optimizer": opt.state_dict(), "lr_sched": lr_sched.state_dict(),
+                    "ema": ema.state_dict() if ema is not None else None, "step": step,
+                    "epoch": epoch, "batch": b, "perm": perm, "running": running, "log": log,
+                    "seconds": spent + time.time() - t0, "torch_rng": torch.get_rng_state()},
+                   tmp)
+        os.replace(tmp, state_path)
+
+    interrupted = []
+    old = {}
+    if state_path:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            old[sig] = signal.signal(sig, lambda signum, _: interrupted.append(signum))
+    every = getattr(args, "checkpoint_every", 0)
+    stop_after = getattr(args, "stop_after", 0)
+    t0, start_step, stopped = time.time(), step, False
+    try:
+        while step < total and not stopped:
+            if perm is None:
+                perm = train_t[torch.randperm(len(train_t))]
+                b0 = 0
+            model.train()
+            for b in range(b0, steps_per_epoch):
+                if step >= total:
+                    break
+                loss = loss_on(perm[b * args.batch_size:(b + 1) * args.batch_size])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                lr_sched.step()
+                if ema is not None:
+                    ema.update(model)
+                step += 1
+                running.append(loss.item())
+                if step % args.log_every == 0 or step == total:
+                    mean = float(np.mean(running))
+                    running = []
+                    log["train"].append((step, mean))
+                    rate = (step - start_step) / (time.time() - t0)
+                    print(f"epoch {epoch} step {step}/{total} loss {mean:.4f} "
+                          f"lr {lr_sched.get_last_lr()[0]:.2e} {rate:.1f} steps/s "
+                          f"{(total - step) / rate / 60:.1f} min left", flush=True)
+                if state_path and (interrupted or step == stop_after or
+                                   (every and step % every == 0 and step < total)):
+                    b += 1  # The next batch to run.
+                    save()
+                    if interrupted or step == stop_after:
+                        why = f"signal {interrupted[0]}" if interrupted else "--stop-after"
+                        print(f"stopped at step {step}/{total} ({why}); {state_path} holds "
+                              f"the run: rerun with --resume to continue", flush=True)
+                        stopped = True
+                        break
+            if stopped:
                 break
-            loss = loss_on(perm[b * args.batch_size:(b + 1) * args.batch_size])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            lr_sched.step()
-            step += 1
-            running.append(loss.item())
-            if step % args.log_every == 0 or step == total:
-                mean = float(np.mean(running))
-                running = []
-                log["train"].append((step, mean))
-                rate = step / (time.time() - t0)
-                print(f"epoch {epoch} step {step}/{total} loss {mean:.4f} "
-                      f"lr {lr_sched.get_last_lr()[0]:.2e} {rate:.1f} steps/s "
-                      f"{(total - step) / rate / 60:.1f} min left", flush=True)
-        epoch += 1
-        if validate is not None:
-            model.eval()
-            with torch.no_grad():
-                val = validate()
-            if val is not None:
-                log["val"].append((step, float(val)))
-                print(f"epoch {epoch - 1} validation loss {val:.4f}", flush=True)
-    return log, epoch, time.time() - t0
+            epoch += 1
+            perm = None
+            if validate is not None:
+                judged = ema.model if ema is not None else model
+                judged.eval()
+                with torch.no_grad():
+                    val = validate(judged)
+                if val is not None:
+                    log["val"].append((step, float(val)))
+                    print(f"epoch {epoch - 1} validation loss {val:.4f}", flush=True)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    return log, epoch, spent + time.time() - t0, stopped
+
+
+class ResumeError(Exception):
+    """A saved training state that does not belong to this run."""

@@ -41,3 +41,33 @@ def mean_std_stats(obs, labels, min_std=1e-3):
     """The normalizer: per-dimension mean and std, std floored so constant inputs stay finite."""
     return {"inp_mean": obs.mean(0), "inp_std": np.maximum(obs.std(0), min_std),
             "out_mean": labels.mean(0), "out_std": np.maximum(labels.std(0), min_std)}
+
+
+def min_max_stats(obs, labels, min_half_range=1e-3):
+    """Diffusion Policy's normalization, per dimension, onto [-1, 1], written in the mean/std
+    form the weights file holds: mean = the range's middle, std = half its width (floored as
+    mean_std_stats floors the std). The sampler's clamp at 1 is then exact: no training label
+    lies beyond it."""
+    def mid_half(x):
+        lo, hi = x.min(0), x.max(0)
+        return (hi + lo) / 2, np.maximum((hi - lo) / 2, min_half_range)
+    inp_mid, inp_half = mid_half(obs)
+    out_mid, out_half = mid_half(labels)
+    return {"inp_mean": inp_mid, "inp_std": inp_half, "out_mean": out_mid, "out_std": out_half}
+
+
+def to_increments(labels, horizon):
+    """Labels [N, horizon * A] of joint targets -> row 0 the target, row r > 0 the step from
+    row r - 1: a chunk's rows are then small numbers whose errors are its jitter, and its
+    start stays anchored to where the arm should be."""
+    chunks = labels.reshape(len(labels), horizon, -1)
+    out = chunks.copy()
+    out[:, 1:] = chunks[:, 1:] - chunks[:, :-1]
+    return out.reshape(len(labels), -1)
+
+
+def relative_to_joints(labels, obs, horizon):
+    """Labels [N, horizon * A] of absolute joint targets -> each minus the sample's observed
+    joint positions (obs[:, :A]): the chunk as motion from where the arm is."""
+    a = labels.shape[1] // horizon
+    return labels - np.tile(obs[:, :a], (1, horizon))

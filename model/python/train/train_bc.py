@@ -85,18 +85,18 @@ def main(argv=None):
           f"{n_params / 1e6:.2f}M parameters; {total} steps ({steps_per_epoch} per epoch, "
           f"batch {args.batch_size})", flush=True)
 
-    def loss_on(idx):
-        return torch.nn.functional.mse_loss(model(obs_n[idx]), lab_n[idx])
+    def loss_on(idx, net=model):
+        return torch.nn.functional.mse_loss(net(obs_n[idx]), lab_n[idx])
 
-    def validate():
+    def validate(net):
         if not n_val:
             return None
-        vl = [loss_on(torch.from_numpy(val_idx[i:i + 4096])).item() * len(val_idx[i:i + 4096])
+        vl = [loss_on(torch.from_numpy(val_idx[i:i + 4096]), net).item() * len(val_idx[i:i + 4096])
               for i in range(0, n_val, 4096)]
         return sum(vl) / n_val
 
-    log, epoch, elapsed = common.fit(model, opt, lr_sched, loss_on, train_idx, args, total,
-                                     validate)
+    log, epoch, elapsed, _ = common.fit(model, opt, lr_sched, loss_on, train_idx, args, total,
+                                        validate)
     log.update({"args": vars(args), "parameters": n_params, "seconds": elapsed})
     step = total  # fit runs every step of the schedule.
     if n_val:  # In the robot's units: what the exported model will get wrong.

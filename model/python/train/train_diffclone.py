@@ -4,9 +4,17 @@ paper's recipe (shared spec "Training recipe"): trajectories filtered by final r
 normalization, ConditionalUnet1D, DDPM with 100 training timesteps (epsilon, MSE), Adam 1e-4 with
 weight decay 1e-6, cosine schedule with warm-up, batch 128, an 80/20 random split, seeded.
 
+Departures, each a flag (the original's setting by default): --normalization minmax
+(Diffusion Policy's [-1, 1] range, where the clamp at 1 is exact), --actions relative (targets
+relative to the observed joints) or increments (row 0 the target, later rows steps), --ema-power
+(an EMA of the weights, exported instead of them).
+
 Writes the original's checkpoint layout, which model/python/export.py converts to a .bin:
   OUT/Agent.pth         {'epoch', 'optimizer', 'decoder': {inp_mean, inp_std, out_mean, out_std,
-                         model.<U-Net keys>}}
+                         model.<U-Net keys>}}, with an EMA also 'ema': {model.<U-Net keys>}
+                         and 'ema_updates'
+  OUT/train_state.pth   the run so far (every --checkpoint-every steps, on --stop-after and on
+                         SIGTERM/SIGINT): --resume continues it to the same end
   OUT/policy_stats.pkl  {inp_mean, inp_std, out_mean, out_std} (torch tensors)
   OUT/hydra.yaml        the run config export.py reads (agent, unet, scheduler)
   OUT/train_log.json, OUT/loss.png
@@ -40,7 +48,29 @@ def parse_args(argv):
     p.add_argument("--step-embed-dim", type=int, default=256)
     p.add_argument("--kernel-size", type=int, default=5)
     p.add_argument("--n-groups", type=int, default=8)
-    return p.parse_args(argv)
+    p.add_argument("--normalization", choices=("zscore", "minmax"), default="zscore",
+                   help="zscore: DiffClone's per-dimension mean/std, the x0 clamp at the labels' "
+                   "largest |z|; minmax: Diffusion Policy's per-dimension range onto [-1, 1], the "
+                   "clamp at 1 (default zscore)")
+    p.add_argument("--actions", choices=("absolute", "relative", "increments"),
+                   default="absolute",
+                   help="what the U-Net learns: absolute joint targets (the original); targets "
+                   "relative to the observed joint positions (the server adds them back); or "
+                   "increments: row 0 the target, each later row its step from the one before "
+                   "(the server sums them up)")
+    p.add_argument("--ema-power", type=float, default=0.0,
+                   help="keep an EMA of the weights (Diffusion Policy's EMAModel, power 0.75 "
+                   "there), exported instead of the raw weights; 0: none (the original)")
+    p.add_argument("--checkpoint-every", type=int, default=500,
+                   help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/train_state.pth when it exists")
+    p.add_argument("--stop-after", type=int, default=0,
+                   help="stop after this many steps, keeping the state for --resume (0: run on)")
+    args = p.parse_args(argv)
+    if args.ema_power < 0:
+        p.error(f"--ema-power {args.ema_power} must be >= 0")
+    return args
 
 
 def main(argv=None):
@@ -58,10 +88,19 @@ def main(argv=None):
     order = rng.permutation(n)
     n_val = int(round(args.val_fraction * n))
     val_idx, train_idx = order[:n_val], order[n_val:]
-    stats = samples_lib.mean_std_stats(obs[train_idx], labels[train_idx])
-    obs_n = torch.from_numpy((obs - stats["inp_mean"]) / stats["inp_std"])
-    lab_n = torch.from_numpy((labels - stats["out_mean"]) / stats["out_std"])
     action_dim = kept[0].actions.shape[1]
+    if args.actions == "relative":
+        if action_dim > kept[0].joints.shape[1]:
+            sys.exit(f"train_diffclone.py: --actions relative needs an action per joint; the "
+                     f"actions have {action_dim} values, the joints {kept[0].joints.shape[1]}")
+        labels = samples_lib.relative_to_joints(labels, obs, args.horizon)
+    elif args.actions == "increments":
+        labels = samples_lib.to_increments(labels, args.horizon)
+    stats_of = (samples_lib.min_max_stats if args.normalization == "minmax"
+                else samples_lib.mean_std_stats)
+    stats = stats_of(obs[train_idx], labels[train_idx])
+    obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
+    lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward}); "
           f"{len(train_idx)} training and {n_val} validation samples; obs dim {obs.shape[1]}",
@@ -78,7 +117,9 @@ def main(argv=None):
     # labels are z-scores: a quarter of the pouring labels lie beyond 1, and the clamp cut off
     # every reach further than one standard deviation from the mean. Clamp at the training
     # labels' own range instead; it still stops a diverging sample.
-    sched["clip_sample_range"] = float(np.ceil(np.abs(lab_n.numpy()).max()))
+    # (Min-max labels of the training split lie in [-1, 1]; validation ones may lie a little past.)
+    sched["clip_sample_range"] = (1.0 if args.normalization == "minmax"
+                                  else float(np.ceil(np.abs(lab_n.numpy()).max())))
     abar = schedulers.alphas_cumprod_for(sched).float()
     n_train_t = int(sched["num_train_timesteps"])
 
@@ -92,50 +133,75 @@ def main(argv=None):
     print(f"U-Net {down_dims}, {n_params / 1e6:.2f}M parameters; {total} steps "
           f"({steps_per_epoch} per epoch, batch {args.batch_size})", flush=True)
 
-    def loss_on(idx, gen=None):
+    def loss_on(idx, gen=None, net=model):
         x0 = lab_n[idx]
         cond = obs_n[idx]
         t = torch.randint(0, n_train_t, (len(idx),), generator=gen)
         eps = torch.randn(x0.shape, generator=gen)
         a = abar[t].view(-1, 1, 1)
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
-        return torch.nn.functional.mse_loss(model(xt, t, cond), eps)
+        return torch.nn.functional.mse_loss(net(xt, t, cond), eps)
 
-    def validate():
+    def validate(net):
         if not n_val:
             return None
         gen = torch.Generator().manual_seed(1234)  # The same noise each time: comparable.
-        vl = [loss_on(torch.from_numpy(val_idx[i:i + 512]), gen).item() * len(val_idx[i:i + 512])
+        vl = [loss_on(torch.from_numpy(val_idx[i:i + 512]), gen, net).item() * len(val_idx[i:i + 512])
               for i in range(0, n_val, 512)]
         return sum(vl) / n_val
 
-    log, epoch, elapsed = common.fit(model, opt, lr_sched, loss_on, train_idx, args, total,
-                                     validate)
+    ema = common.Ema(model, power=args.ema_power) if args.ema_power > 0 else None
+    os.makedirs(args.out, exist_ok=True)
+    def write_config(epochs, steps, seconds):
+        config = {"agent": {
+            "type": "diffusion", "in_dim": int(obs.shape[1]), "out_dim": args.horizon * action_dim,
+            "H": args.horizon, "n_obs_steps": 1, "execute_steps": args.execute_steps,
+            "actions": args.actions, "normalization": args.normalization,
+            "unet": {"down_dims": down_dims, "diffusion_step_embed_dim": args.step_embed_dim,
+                     "kernel_size": args.kernel_size, "n_groups": args.n_groups,
+                     "cond_predict_scale": True}},
+            "scheduler": {k: v for k, v in sched.items()},
+            "training": {"epochs": epochs, "steps": steps, "batch_size": args.batch_size,
+                         "lr": args.lr, "weight_decay": args.weight_decay,
+                         "warmup_steps": args.warmup_steps, "seed": args.seed,
+                         "ema_power": args.ema_power,
+                         "trajectories": len(kept), "samples": n, "seconds": round(seconds, 1)}}
+        with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
+            yaml.safe_dump(config, f, sort_keys=False)
+
+    # The stats and the config are known before the first step: a state saved mid-run can be
+    # exported (snapshot.py). Both are written again, complete, at the end.
+    st = {k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in stats.items()}
+    with open(os.path.join(args.out, "policy_stats.pkl"), "wb") as f:
+        pickle.dump(st, f)
+    write_config(0, 0, 0)
+    # What decides the run: a saved state of another run is refused rather than continued.
+    fingerprint = {k: getattr(args, k) for k in (
+        "demos", "toto", "embeddings", "horizon", "min_reward", "top_k", "val_fraction", "seed",
+        "epochs", "max_steps", "batch_size", "lr", "weight_decay", "warmup_steps", "down_dims",
+        "step_embed_dim", "kernel_size", "n_groups", "normalization", "actions", "ema_power")}
+    fingerprint["samples"] = n
+    try:
+        log, epoch, elapsed, stopped = common.fit(
+            model, opt, lr_sched, loss_on, train_idx, args, total, validate, ema=ema,
+            state_path=os.path.join(args.out, "train_state.pth"), fingerprint=fingerprint)
+    except common.ResumeError as e:
+        sys.exit(f"train_diffclone.py: {e}")
+    if stopped:
+        return
     log.update({"args": vars(args), "parameters": n_params, "seconds": elapsed})
     step = total  # fit runs every step of the schedule.
     print(f"trained {step} steps in {elapsed / 60:.1f} min", flush=True)
 
-    os.makedirs(args.out, exist_ok=True)
-    st = {k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in stats.items()}
     decoder = {k: v.clone() for k, v in st.items()}
     decoder.update({f"model.{k}": v for k, v in model.state_dict().items()})
-    torch.save({"epoch": epoch, "optimizer": opt.state_dict(), "decoder": decoder},
-               os.path.join(args.out, "Agent.pth"))
-    with open(os.path.join(args.out, "policy_stats.pkl"), "wb") as f:
-        pickle.dump(st, f)
-    config = {"agent": {
-        "type": "diffusion", "in_dim": int(obs.shape[1]), "out_dim": args.horizon * action_dim,
-        "H": args.horizon, "n_obs_steps": 1, "execute_steps": args.execute_steps,
-        "unet": {"down_dims": down_dims, "diffusion_step_embed_dim": args.step_embed_dim,
-                 "kernel_size": args.kernel_size, "n_groups": args.n_groups,
-                 "cond_predict_scale": True}},
-        "scheduler": {k: v for k, v in sched.items()},
-        "training": {"epochs": epoch, "steps": step, "batch_size": args.batch_size,
-                     "lr": args.lr, "weight_decay": args.weight_decay,
-                     "warmup_steps": args.warmup_steps, "seed": args.seed,
-                     "trajectories": len(kept), "samples": n, "seconds": round(elapsed, 1)}}
-    with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
-        yaml.safe_dump(config, f, sort_keys=False)
+    agent = {"epoch": epoch, "optimizer": opt.state_dict(), "decoder": decoder}
+    if ema is not None:
+        # The original's layout plus the averaged U-Net weights, which export.py prefers.
+        agent["ema"] = {f"model.{k}": v for k, v in ema.model.state_dict().items()}
+        agent["ema_updates"] = ema.updates  # (A float here would defeat weights-only loading.)
+    torch.save(agent, os.path.join(args.out, "Agent.pth"))
+    write_config(epoch, step, elapsed)
     with open(os.path.join(args.out, "train_log.json"), "w", encoding="utf-8") as f:
         json.dump(log, f)
     common.plot_losses(log, os.path.join(args.out, "loss.png"), "DiffClone training",

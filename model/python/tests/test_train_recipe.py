@@ -1,0 +1,66 @@
+"""The training recipe's parts: the EMA's decay schedule, min-max normalization onto [-1, 1],
+and the action representations the server undoes (layout.actions)."""
+import unittest
+
+import numpy as np
+import torch
+
+from diffclone_ref import pipeline
+from train import common, samples
+
+
+class EmaTest(unittest.TestCase):
+    def test_decay_follows_diffusion_policys_schedule(self):
+        net = torch.nn.Linear(2, 1)
+        ema = common.Ema(net, power=0.75)
+        self.assertEqual(ema.decay(), 0.0)  # The first update copies the weights.
+        with torch.no_grad():
+            net.weight.fill_(1.0)
+        ema.update(net)
+        self.assertTrue(torch.equal(ema.model.weight, net.weight))
+        self.assertAlmostEqual(ema.decay(), 1 - 2 ** -0.75)
+        with torch.no_grad():
+            net.weight.fill_(3.0)
+        ema.update(net)
+        d = 1 - 2 ** -0.75
+        self.assertTrue(torch.allclose(ema.model.weight, torch.full_like(net.weight, d + 3 * (1 - d))))
+        ema.updates = 10 ** 9
+        self.assertEqual(ema.decay(), 0.9999)  # Capped.
+
+    def test_state_round_trips(self):
+        net = torch.nn.Linear(3, 2)
+        ema = common.Ema(net)
+        ema.update(net)
+        other = common.Ema(torch.nn.Linear(3, 2))
+        other.load_state_dict(ema.state_dict())
+        self.assertEqual(other.updates, 1)
+        self.assertTrue(torch.equal(other.model.bias, net.bias))
+
+
+class ActionsTest(unittest.TestCase):
+    def setUp(self):
+        rng = np.random.default_rng(0)
+        self.obs = rng.normal(size=(6, 9)).astype(np.float32)
+        self.labels = rng.normal(size=(6, 4 * 7)).astype(np.float32)  # horizon 4, 7 joints
+
+    def test_min_max_maps_every_dimension_onto_minus_one_one(self):
+        st = samples.min_max_stats(self.obs, self.labels)
+        z = (self.labels - st["out_mean"]) / st["out_std"]
+        np.testing.assert_allclose(z.min(0), -1, atol=1e-6)
+        np.testing.assert_allclose(z.max(0), 1, atol=1e-6)
+
+    def test_each_representation_comes_back_as_targets(self):
+        """What the trainer learns, turned back by the reference pipeline's rule (the server's
+        is model/normalizer.cc), is the targets again."""
+        want = self.labels.reshape(6, 4, 7)
+        obs = torch.from_numpy(self.obs)
+        for actions, learned in (
+                ("absolute", self.labels),
+                ("relative", samples.relative_to_joints(self.labels, self.obs, 4)),
+                ("increments", samples.to_increments(self.labels, 4))):
+            got = pipeline.to_targets(torch.from_numpy(learned.reshape(6, 4, 7)), obs, actions)
+            np.testing.assert_allclose(got.numpy(), want, atol=1e-5, err_msg=actions)
+
+
+if __name__ == "__main__":
+    unittest.main()
