@@ -4,14 +4,14 @@
 #   2. the visual encoder (ResNet-18 at base width 32, spatial-softmax keypoints) is trained on
 #      their frames, frozen, and embeds every frame;
 #   3. DiffClone's U-Net is trained on the embeddings and joint positions (the shipped recipe:
-#      min-max actions relative to the joints, an EMA of the weights; docs/training.md);
+#      min-max normalization, an EMA of the weights, 10,000 steps; docs/training.md);
 #   4. the checkpoints are exported to one f16 weights file.
 #   scripts/train_pour.sh [WORK_DIR] [OUT.bin]     (defaults: build/train_pour, models/pour.bin)
 # Resumable: rerun the same command after a stop (Ctrl-C, a reboot) and it goes on where it
 # was. Finished stages are kept (demos/, encoder/), the U-Net continues from
 # WORK_DIR/diffclone/train_state.pth (written every 500 steps and on SIGINT/SIGTERM) to the
 # same result as one sitting.
-# Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 8000),
+# Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 10000),
 #   RECIPE (shipped | original: DiffClone's z-scores, absolute targets, raw weights).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,7 +20,7 @@ out=${2:-models/pour.bin}
 episodes=${EPISODES:-200}
 py=/usr/bin/python3
 case ${RECIPE:-shipped} in
-  shipped) recipe=(--normalization minmax --actions relative --ema-power 0.75) ;;
+  shipped) recipe=(--normalization minmax --actions absolute --ema-power 0.75) ;;
   original) recipe=(--normalization zscore --actions absolute --ema-power 0) ;;
   *) echo "train_pour.sh: RECIPE=$RECIPE is not shipped or original" >&2; exit 2 ;;
 esac
@@ -40,7 +40,7 @@ if [[ ! -f $work/encoder/encoder_report.json ]]; then  # Written last.
 fi
 "$py" model/python/train/train_diffclone.py --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/diffclone" --down-dims 64,128,256 \
-  --step-embed-dim 64 --max-steps "${STEPS:-8000}" --threads 1 "${recipe[@]}" --resume
+  --step-embed-dim 64 --max-steps "${STEPS:-10000}" --threads 1 "${recipe[@]}" --resume
 if [[ ! -f $work/diffclone/Agent.pth || $work/diffclone/train_state.pth -nt $work/diffclone/Agent.pth ]]; then
   echo "train_pour.sh: the U-Net stopped before its last step; rerun to continue" >&2
   exit 1

@@ -64,7 +64,7 @@ set(DIFFCLONE_TESTS_READING_TINY auth_test baselines_server_test baselines_test 
 set(DIFFCLONE_TESTS_READING_FULL policy_test resnet_test unet_test)
 # Cases that take a minute or more on the 2-vCPU machine (label `slow`; `ctest -LE slow` is
 # the quick run): whole gtest names, matched exactly.
-set(DIFFCLONE_SLOW_CASES PourModel.PoursThroughTheServerOnFixedSeeds)
+set(DIFFCLONE_SLOW_CASES PourModel.PoursCompletelyAndSmoothlyThroughTheServerOnFixedSeeds)
 
 string(JOIN ":" slow_filter ${DIFFCLONE_SLOW_CASES})
 

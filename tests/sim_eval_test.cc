@@ -32,11 +32,16 @@ namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 
 // The closed-loop regression of models/pour.bin (PourModel below): the first four evaluation
-// seeds. Measured with DDIM-10 (docs/results.md): rewards 100, 91.7, 100, 75 (25 rollouts:
-// 100% success, mean 89.7); the bounds sit well below.
+// seeds, DDIM-10 with inpainting. Measured: all four pour everything (100 each); chunk row
+// steps p99 0.082, max 0.245 rad (50 rollouts, docs/results.md: 100% / 100% all poured, p99
+// 0.072-0.074, max 0.34). The row-step bounds hold today's smoothness against regressions;
+// they are not yet the Franka-smooth 0.03 / 0.1 the policy-quality issue asks for.
 constexpr uint64_t kRegressionSeeds[] = {0, 1, 2, 3};
 constexpr int kRegressionMinSuccesses = 3;
-constexpr double kRegressionMinMeanReward = 50;
+constexpr int kRegressionMinAllPoured = 3;
+constexpr double kRegressionMinMeanReward = 80;
+constexpr double kRegressionMaxRowStepP99 = 0.12;  // rad
+constexpr double kRegressionMaxRowStep = 0.5;
 
 std::unique_ptr<PourEnv> MakeEnv(int horizon = 2000) {
   absl::StatusOr<std::unique_ptr<PourEnv>> env = PourEnv::Create({.horizon = horizon});
@@ -418,10 +423,12 @@ TEST_F(ClosedLoopTest, OptionsThatDoNotFitTheModelAreRefused) {
   EXPECT_THAT(std::string(early.status().message()), HasSubstr("ask_early_steps"));
 }
 
-// The shipped model pours: models/pour.bin through a real server on loopback, in closed loop,
-// with its default sampler, on fixed seeds. The bound sits well below the rate measured over
-// 25 rollouts (docs/results.md), so only a real regression fails it.
-TEST(PourModel, PoursThroughTheServerOnFixedSeeds) {
+// The shipped model pours, completely and smoothly: models/pour.bin through a real server on
+// loopback, in closed loop, with its default sampler and eval's default continuation
+// (inpaint), on fixed seeds. The bounds sit below what 50 rollouts measured
+// (docs/results.md), so only a real regression fails them: success, all poured, and the
+// largest joint change between consecutive rows of the chunks as the server returned them.
+TEST(PourModel, PoursCompletelyAndSmoothlyThroughTheServerOnFixedSeeds) {
   const std::string model = diffclone::testing::PourModel();
   ASSERT_TRUE(fs::exists(model)) << model << " is missing: scripts/train_pour.sh makes it";
   std::unique_ptr<server::PolicyServer> server =
@@ -432,20 +439,28 @@ TEST(PourModel, PoursThroughTheServerOnFixedSeeds) {
   ASSERT_TRUE(client.ok());
   auto [env, renderer] = RenderedEnv();
   ASSERT_NE(renderer, nullptr);
-  auto driver = ServerDriver::Create(client->get(), renderer, {});
+  auto driver = ServerDriver::Create(client->get(), renderer,
+                                     {.continuation = client::Continuation::kInpaint});
   ASSERT_TRUE(driver.ok()) << driver.status();
-  int poured = 0;
-  double total = 0;
+  std::vector<EpisodeResult> results;
   for (uint64_t seed : kRegressionSeeds) {
     absl::StatusOr<EpisodeResult> result = RunEpisode(*env, **driver, seed);
     ASSERT_TRUE(result.ok()) << result.status();
-    poured += result->final_reward > 0;
-    total += result->final_reward;
     std::printf("seed %llu: reward %.1f in %d steps\n", static_cast<unsigned long long>(seed),
                 result->final_reward, result->length);
+    results.push_back(*std::move(result));
   }
-  EXPECT_GE(poured, kRegressionMinSuccesses);
-  EXPECT_GE(total / std::size(kRegressionSeeds), kRegressionMinMeanReward);
+  const EvalSummary s = Summarize(results);
+  std::printf(
+      "success %.0f%%, all poured %.0f%%, mean reward %.1f; chunk row step p50 %.4f p99 "
+      "%.4f max %.4f rad\n",
+      100 * s.success_rate, 100 * s.full_rate, s.mean_reward, s.chunk_row_step.p50,
+      s.chunk_row_step.p99, s.chunk_row_step.max);
+  EXPECT_GE(s.success_rate * s.rollouts, kRegressionMinSuccesses - 1e-9);
+  EXPECT_GE(s.full_rate * s.rollouts, kRegressionMinAllPoured - 1e-9);
+  EXPECT_GE(s.mean_reward, kRegressionMinMeanReward);
+  EXPECT_LE(s.chunk_row_step.p99, kRegressionMaxRowStepP99);
+  EXPECT_LE(s.chunk_row_step.max, kRegressionMaxRowStep);
 }
 
 // The program itself, as the README runs it.
