@@ -1,7 +1,5 @@
 #include "sim_client/episode.h"
 
-#include <algorithm>
-#include <cmath>
 #include <optional>
 
 #include "common/status_macros.h"
@@ -17,13 +15,7 @@ absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t 
   std::optional<ArmPose> last;
   while (!env.done() && (max_steps <= 0 || env.steps() < max_steps)) {
     DC_ASSIGN_OR_RETURN(ArmPose targets, driver.Act(env));
-    if (last.has_value()) {
-      double step = 0;
-      for (size_t j = 0; j < targets.size(); ++j) {
-        step = std::max(step, std::abs(targets[j] - (*last)[j]));
-      }
-      result.target_steps.push_back(step);
-    }
+    if (last.has_value()) result.target_steps.push_back(LargestJointChange(targets, *last));
     last = targets;
     if (observer != nullptr) {
       DC_RETURN_IF_ERROR(observer->BeforeStep(env, targets));

@@ -3,7 +3,10 @@
 #ifndef DIFFCLONE_SIM_CLIENT_EPISODE_H_
 #define DIFFCLONE_SIM_CLIENT_EPISODE_H_
 
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
+#include <span>
 #include <vector>
 
 #include "absl/status/status.h"
@@ -36,6 +39,22 @@ class EpisodeObserver {
   virtual absl::Status BeforeStep(PourEnv& env, const ArmPose& targets) = 0;
   virtual absl::Status AfterStep(const PourStep& step) = 0;
 };
+
+// The size of one step of a motion: the largest |a[j] - b[j]| over the joints both have (rad).
+template <typename T>
+double LargestJointChange(std::span<const T> a, std::span<const T> b) {
+  double largest = 0;
+  for (size_t j = 0; j < a.size() && j < b.size(); ++j) {
+    largest = std::max(largest, std::abs(double(a[j]) - double(b[j])));
+  }
+  return largest;
+}
+inline double LargestJointChange(std::span<const double> a, std::span<const double> b) {
+  return LargestJointChange<double>(a, b);
+}
+inline double LargestJointChange(std::span<const float> a, std::span<const float> b) {
+  return LargestJointChange<float>(a, b);
+}
 
 struct EpisodeResult {
   uint64_t seed = 0;

@@ -48,14 +48,6 @@ std::future<absl::StatusOr<client::ActionChunk>> Delayed(
       });
 }
 
-double LargestChange(std::span<const double> a, std::span<const double> b) {
-  double largest = 0;
-  for (size_t j = 0; j < a.size() && j < b.size(); ++j) {
-    largest = std::max(largest, std::abs(a[j] - b[j]));
-  }
-  return largest;
-}
-
 double Max(const std::vector<double>& values) {
   return values.empty() ? 0 : *std::max_element(values.begin(), values.end());
 }
@@ -267,7 +259,7 @@ absl::Status FleetRobot::RunEpisode(int episode, const std::atomic<bool>& stop,
     // a hold, follow no chunk: the step from where the arm stands is the filter's to shape
     // (it shows in the commanded motion), not a switch.
     if (next.target.has_value() && last_proposed.has_value()) {
-      const double change = LargestChange(*next.target, *last_proposed);
+      const double change = LargestJointChange(*next.target, *last_proposed);
       (next.chunk != last_chunk ? report->switch_steps : report->within_steps).push_back(change);
     }
     const robot::FilteredTarget safe =

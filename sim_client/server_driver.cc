@@ -86,12 +86,8 @@ absl::StatusOr<ArmPose> ServerDriver::Act(PourEnv& env) {
     last_chunk_ = next.chunk;
     const std::span<const float> rows = executor_.current_actions();
     for (size_t r = 1; r < rows.size() / kArmJoints; ++r) {
-      double step = 0;
-      for (int j = 0; j < kArmJoints; ++j) {
-        step = std::max(
-            step, double(std::abs(rows[r * kArmJoints + j] - rows[(r - 1) * kArmJoints + j])));
-      }
-      row_steps_.push_back(step);
+      row_steps_.push_back(LargestJointChange(rows.subspan(r * kArmJoints, kArmJoints),
+                                              rows.subspan((r - 1) * kArmJoints, kArmJoints)));
     }
   }
   if (!next.target.has_value() || next.target->size() != kArmJoints) {

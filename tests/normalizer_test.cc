@@ -29,6 +29,13 @@ nlohmann::json SmallMetadata(const std::string& type) {
           {"scheduler", nlohmann::json::object()}};
 }
 
+// The statistics of SmallMetadata's mean_std tests.
+const std::vector<std::pair<std::string, std::vector<float>>> kMeanStd = {
+    {"normalizer.inp_mean", {1, 2, 3}},
+    {"normalizer.inp_std", {2, 4, 0.5}},
+    {"normalizer.out_mean", {0, 1, 2, 3}},
+    {"normalizer.out_std", {1, 2, 3, 4}}};
+
 class NormalizerTest : public ::testing::Test {
  protected:
   absl::StatusOr<Normalizer> Load(
@@ -51,11 +58,7 @@ class NormalizerTest : public ::testing::Test {
 };
 
 TEST_F(NormalizerTest, MeanStdTilesObservationStepsAndUnnormalizesTheFlatChunk) {
-  absl::StatusOr<Normalizer> n =
-      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2, 3}},
-                                       {"normalizer.inp_std", {2, 4, 0.5}},
-                                       {"normalizer.out_mean", {0, 1, 2, 3}},
-                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  absl::StatusOr<Normalizer> n = Load(SmallMetadata("mean_std"), kMeanStd);
   ASSERT_TRUE(n.ok()) << n.status();
   // Two samples of two observation steps of (2 joints + 1 embedding value).
   const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
@@ -89,10 +92,7 @@ TEST_F(NormalizerTest, MinMaxIsLinearPerFeatureAndInvertsForActions) {
 TEST_F(NormalizerTest, RelativeActionsAreAddedToTheLatestObservedJoints) {
   nlohmann::json meta = SmallMetadata("mean_std");
   meta["layout"]["actions"] = "relative";
-  absl::StatusOr<Normalizer> n = Load(meta, {{"normalizer.inp_mean", {1, 2, 3}},
-                                             {"normalizer.inp_std", {2, 4, 0.5}},
-                                             {"normalizer.out_mean", {0, 1, 2, 3}},
-                                             {"normalizer.out_std", {1, 2, 3, 4}}});
+  absl::StatusOr<Normalizer> n = Load(meta, kMeanStd);
   ASSERT_TRUE(n.ok()) << n.status();
   // Two samples of two observation steps; the latest step's joints are (1, 2) and (-1, 10).
   const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
@@ -108,11 +108,7 @@ TEST_F(NormalizerTest, RelativeActionsAreAddedToTheLatestObservedJoints) {
   n->NormalizeActions(a + 4, 4, std::span<const float>(origins).subspan(2), back);
   EXPECT_THAT(back, ::testing::ElementsAre(-1, 0, 0.5, 2));
   // Absolute files have no origins.
-  absl::StatusOr<Normalizer> absolute =
-      Load(SmallMetadata("mean_std"), {{"normalizer.inp_mean", {1, 2, 3}},
-                                       {"normalizer.inp_std", {2, 4, 0.5}},
-                                       {"normalizer.out_mean", {0, 1, 2, 3}},
-                                       {"normalizer.out_std", {1, 2, 3, 4}}});
+  absl::StatusOr<Normalizer> absolute = Load(SmallMetadata("mean_std"), kMeanStd);
   ASSERT_TRUE(absolute.ok()) << absolute.status();
   EXPECT_TRUE(absolute->ActionOrigins(obs, 2).empty());
 }
@@ -120,10 +116,7 @@ TEST_F(NormalizerTest, RelativeActionsAreAddedToTheLatestObservedJoints) {
 TEST_F(NormalizerTest, IncrementsAreSummedUpFromTheFirstRow) {
   nlohmann::json meta = SmallMetadata("mean_std");
   meta["layout"]["actions"] = "increments";
-  absl::StatusOr<Normalizer> n = Load(meta, {{"normalizer.inp_mean", {1, 2, 3}},
-                                             {"normalizer.inp_std", {2, 4, 0.5}},
-                                             {"normalizer.out_mean", {0, 1, 2, 3}},
-                                             {"normalizer.out_std", {1, 2, 3, 4}}});
+  absl::StatusOr<Normalizer> n = Load(meta, kMeanStd);
   ASSERT_TRUE(n.ok()) << n.status();
   const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
   EXPECT_TRUE(n->ActionOrigins(obs, 2).empty());
