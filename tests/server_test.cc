@@ -9,6 +9,8 @@
 #include <chrono>
 #include <cmath>
 #include <limits>
+#include <map>
+#include <mutex>
 #include <thread>
 
 #include <gmock/gmock.h>
@@ -761,27 +763,34 @@ TEST_P(ServerTest, AShortRequestOvertakesALongBatchOnlyWithStepBatching) {
 }
 
 // Priority: with the running set full, queued requests join in priority order, first come
-// first served within one.
+// first served within one. The order is the server's: each request starts at its arrival plus
+// its queue_ms (the order in which the client threads see their answers is the scheduler's).
 TEST_P(ServerTest, AHighPriorityRequestIsServedBeforeEarlierLowOnes) {
   StartTiny(/*max_batch_size=*/8, /*delay_us=*/0);
-  ActRequest blocker = EmbeddingRequest(1);
-  blocker.set_scheduler(v1::SCHEDULER_DDPM);
-  blocker.set_num_inference_steps(100);
-  blocker.set_num_samples(8);  // The whole running set (or batch), for 100 passes.
-  std::thread blocking([&] { EXPECT_TRUE(CallAct(*stub_, blocker).status.ok()); });
+  auto ddpm100 = [](ActRequest r) {
+    r.set_scheduler(v1::SCHEDULER_DDPM);
+    r.set_num_inference_steps(100);
+    r.set_num_samples(8);  // The whole running set (or batch), for 100 passes.
+    return r;
+  };
+  std::thread blocking(
+      [&] { EXPECT_TRUE(CallAct(*stub_, ddpm100(EmbeddingRequest(1))).status.ok()); });
   ASSERT_TRUE(WaitFor([&] { return Batcher().running_rows() == 8; }));
+  using Steady = std::chrono::steady_clock;
+  const Steady::time_point first_sent = Steady::now();
+  std::map<std::string, double> queue_ms;
   std::mutex mu;
-  std::vector<std::string> finished;
   std::vector<std::thread> calls;
   auto call = [&](const std::string& name, uint32_t priority) {
-    ActRequest r = EmbeddingRequest(10 + calls.size());
-    r.set_num_samples(8);  // Each fills the set: they run one after another.
+    // Each fills the set and runs 100 passes: the three run one after another, each far longer
+    // than the few milliseconds between their arrivals.
+    ActRequest r = ddpm100(EmbeddingRequest(10 + calls.size()));
     r.set_priority(priority);
     calls.emplace_back([&, name, r] {
       ActResult result = CallAct(*stub_, r);
-      EXPECT_TRUE(result.status.ok()) << name << ": " << result.status.error_message();
+      ASSERT_TRUE(result.status.ok()) << name << ": " << result.status.error_message();
       std::lock_guard<std::mutex> lock(mu);
-      finished.push_back(name);
+      queue_ms[name] = result.responses.at(0).timings().queue_ms();
     });
     const int queued = static_cast<int>(calls.size());
     ASSERT_TRUE(WaitFor([&] { return Batcher().queue_depth() == queued; })) << name;
@@ -789,9 +798,20 @@ TEST_P(ServerTest, AHighPriorityRequestIsServedBeforeEarlierLowOnes) {
   call("low 1", 0);
   call("low 2", 0);
   call("high", 5);
+  // The three arrived within this span, in this order.
+  const double arrivals_ms =
+      std::chrono::duration<double, std::milli>(Steady::now() - first_sent).count();
+  ASSERT_EQ(Batcher().running_rows(), 8) << "the blocker finished before all three were queued";
   blocking.join();
   for (std::thread& t : calls) t.join();
-  EXPECT_EQ(finished, (std::vector<std::string>{"high", "low 1", "low 2"}));
+  ASSERT_EQ(queue_ms.size(), 3u);
+  // "high" (arrived last) started before "low 1": low 1's wait exceeds high's by more than the
+  // arrivals' span. "low 2" (arrived after low 1) started after it: it waited no less.
+  const std::string waits =
+      absl::StrCat("queue_ms: low 1 ", queue_ms["low 1"], ", low 2 ", queue_ms["low 2"], ", high ",
+                   queue_ms["high"], "; arrivals within ", arrivals_ms, " ms");
+  EXPECT_GT(queue_ms["low 1"], queue_ms["high"] + arrivals_ms) << waits;
+  EXPECT_GE(queue_ms["low 2"], queue_ms["low 1"]) << waits;
 }
 
 TEST_P(ServerTest, AQueueTimeoutRefusesARequestThatWaitedTooLong) {
