@@ -157,6 +157,12 @@ int main(int argc, char** argv) {
   const diffclone::Policy& policy = **loaded;
   const diffclone::ModelConfig& config = policy.config();
   diffclone::GaussianNoise rng(1);
+  // Which precision each part runs in (weights/activations for the U-Net), for the record
+  // (in --json, on every row).
+  if (!absl::GetFlag(FLAGS_json)) {
+    std::printf("precision: encoder %s, U-Net %s (weights/activations)\n",
+                policy.encoder_precision(), policy.unet_precision().c_str());
+  }
   if (wanted("encoder") && policy.has_encoder()) {
     const int crop = config.encoder.crop;
     int threads = absl::GetFlag(FLAGS_threads);
@@ -242,6 +248,10 @@ int main(int argc, char** argv) {
         report(name, batch, ms, 0);
       }
     }
+  }
+  for (nlohmann::json& row : rows) {
+    row["encoder_precision"] = policy.encoder_precision();
+    row["unet_precision"] = policy.unet_precision();
   }
   if (absl::GetFlag(FLAGS_json)) std::cout << rows.dump(1) << "\n";
   return 0;

@@ -17,9 +17,9 @@ absl::StatusOr<std::unique_ptr<BcMlp>> BcMlp::Load(const WeightsFile& weights,
   for (size_t i = 0; i + 1 < dims.size(); ++i) {
     const std::string prefix = absl::StrCat("bc_mlp.layers.", i, ".");
     const int in = dims[i], out = dims[i + 1];
-    DC_ASSIGN_OR_RETURN(const TensorInfo* w, weights.GetRaw(prefix + "weight", {out, in}));
+    DC_ASSIGN_OR_RETURN(WeightMatrix w, LoadWeightMatrix(weights, prefix + "weight", {out, in}));
     DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + "bias", {out}));
-    mlp->layers_.push_back({MakeWeightMatrix(weights, *w, out, in), b.data});
+    mlp->layers_.push_back({w, b.data});
   }
   return mlp;
 }

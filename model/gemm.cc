@@ -1,10 +1,13 @@
 #include "model/gemm.h"
 
 #include <algorithm>
+#include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <vector>
 
+#include "absl/strings/str_cat.h"
+#include "common/status_macros.h"
 #include "model/gemm_avx512.h"
 #include "model/layers.h"
 
@@ -30,6 +33,8 @@ int ElemTypeOf(DType d) {
       return gemm_avx512::kF16;
     case DType::kBF16:
       return gemm_avx512::kBF16;
+    case DType::kI8:
+      return gemm_avx512::kI8;
     case DType::kF32:
       break;
   }
@@ -54,6 +59,13 @@ bool DetectBf16Dot() {
   return CpuHasAvx512Bf16();
 }
 
+bool DetectInt8Dot() {
+  if (!GemmUsesAvx512()) return false;
+  const char* env = std::getenv("DIFFCLONE_INT8_DOT");
+  if (env != nullptr && std::strcmp(env, "0") == 0) return false;
+  return CpuHasAvx512Vnni();
+}
+
 // Round to nearest even, as VDPBF16PS's own conversions do (activations are finite).
 uint16_t FloatToBf16(float f) {
   uint32_t u;
@@ -67,6 +79,11 @@ void WidenRow(const WeightMatrix& a, int64_t i, float* dst) {
   const int64_t off = i * a.ld;
   if (a.dtype == DType::kF32) {
     std::memcpy(dst, static_cast<const float*>(a.data) + off, a.cols * sizeof(float));
+    return;
+  }
+  if (a.dtype == DType::kI8) {
+    const int8_t* src = static_cast<const int8_t*>(a.data) + off;
+    for (int64_t c = 0; c < a.cols; ++c) dst[c] = float(src[c]) * a.row_scale[i];
     return;
   }
   const uint16_t* src = static_cast<const uint16_t*>(a.data) + off;
@@ -113,20 +130,58 @@ float WeightMatrix::At(int64_t r, int64_t c) const {
       return HalfToFloat(static_cast<const uint16_t*>(data)[i]);
     case DType::kBF16:
       return BFloat16ToFloat(static_cast<const uint16_t*>(data)[i]);
+    case DType::kI8:
+      return float(static_cast<const int8_t*>(data)[i]) * row_scale[r];
     case DType::kF32:
       break;
   }
   return static_cast<const float*>(data)[i];
 }
 
-WeightMatrix MakeWeightMatrix(const WeightsFile& weights, const TensorInfo& info, int64_t rows,
-                              int64_t cols) {
-  return WeightMatrix{weights.RawData(info), info.dtype, rows, cols, cols};
+absl::StatusOr<WeightMatrix> LoadWeightMatrix(const WeightsFile& weights, const std::string& name,
+                                              const Shape& shape) {
+  DC_ASSIGN_OR_RETURN(const TensorInfo* info, weights.GetRaw(name, shape));
+  if (info->dtype == DType::kI8 && info->scale_axis != 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(weights.path(), ": tensor '", name, "' is i8 scaled along axis ",
+                     info->scale_axis, "; its layer needs one scale per output channel (axis 0)"));
+  }
+  int64_t cols = 1;
+  for (size_t d = 1; d < shape.size(); ++d) cols *= shape[d];
+  return WeightMatrix{weights.RawData(*info), info->dtype, shape[0], cols, cols,
+                      weights.Scales(*info)};
 }
 
 bool CpuHasAvx512Bf16() {
   __builtin_cpu_init();
   return __builtin_cpu_supports("avx512bf16");
+}
+
+bool CpuHasAvx512Vnni() {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512vnni");
+}
+
+bool GemmQuantizesInt8Activations() {
+  static const bool int8_dot = DetectInt8Dot();
+  return int8_dot;
+}
+
+void QuantizeActivationRow(const float* values, int64_t k, uint8_t* u8, float* scale,
+                           int32_t* zero) {
+  float lo = 0, hi = 0;
+  for (int64_t i = 0; i < k; ++i) {
+    lo = std::min(lo, values[i]);
+    hi = std::max(hi, values[i]);
+  }
+  *scale = hi > lo ? (hi - lo) / 255.0f : 1.0f;
+  const float inverse = 1.0f / *scale;
+  const float z = std::clamp(std::nearbyint(-lo * inverse), 0.0f, 255.0f);
+  *zero = static_cast<int32_t>(z);
+  for (int64_t i = 0; i < k; ++i) {
+    const float q = std::clamp(std::nearbyint(values[i] * inverse) + z, 0.0f, 255.0f);
+    u8[i] = static_cast<uint8_t>(q);
+  }
 }
 
 bool GemmUsesAvx512() {
@@ -145,6 +200,10 @@ TransposedB::Layout TransposedB::For(const WeightMatrix& a, int64_t n, GemmKerne
   if (a.dtype == DType::kBF16 && n <= kGemmBf16DotMaxColumns && GemmRoundsBf16Activations()) {
     return Layout::kBf16;
   }
+  if (a.dtype == DType::kI8 && n <= kGemmInt8DotMaxColumns && a.cols <= kGemmInt8DotMaxK &&
+      GemmQuantizesInt8Activations()) {
+    return Layout::kI8;
+  }
   return n <= kDotMaxColumns ? Layout::kF32 : Layout::kNone;
 }
 
@@ -157,6 +216,11 @@ void TransposedB::Reset(Layout layout, int64_t k, int64_t n) {
   if (layout == Layout::kBf16) {
     stride_ = ((k + 31) / 32 | 1) * 32;
     bf16_.resize(size_t(n * stride_));
+  } else if (layout == Layout::kI8) {
+    stride_ = ((k + 63) / 64 | 1) * 64;
+    u8_.resize(size_t(n * stride_));
+    row_scale_.resize(size_t(n));
+    row_zero_.resize(size_t(n));
   } else {
     stride_ = ((k + 15) / 16 | 1) * 16;
     f32_.resize(size_t(n * stride_));
@@ -167,6 +231,9 @@ void TransposedB::SetRow(int64_t j, const float* values) {
   if (layout_ == Layout::kBf16) {
     uint16_t* row = bf16_.data() + j * stride_;
     for (int64_t i = 0; i < k_; ++i) row[i] = FloatToBf16(values[i]);
+  } else if (layout_ == Layout::kI8) {  // (Only made where the AVX-512 kernels run.)
+    gemm_avx512::QuantizeRowU8(values, k_, u8_.data() + j * stride_, row_scale_.data() + j,
+                               row_zero_.data() + j);
   } else {
     std::memcpy(f32_.data() + j * stride_, values, size_t(k_) * sizeof(float));
   }
@@ -199,7 +266,15 @@ void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, floa
                               const ParallelFor* parallel) {
   const int64_t m = a.rows, k = a.cols, n = bt.n();
   if (m == 0 || n == 0 || k == 0) return;
-  if (bt.layout() == TransposedB::Layout::kBf16) {
+  if (bt.layout() == TransposedB::Layout::kI8) {
+    const uint8_t* b8 = bt.u8();
+    const float* b_scale = bt.row_scales();
+    const int32_t* b_zero = bt.row_zeros();
+    SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+      gemm_avx512::DotRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale, k, m0, m1, b8,
+                             bt.stride(), b_scale, b_zero, n, out);
+    });
+  } else if (bt.layout() == TransposedB::Layout::kBf16) {
     const uint16_t* b16 = bt.bf16();  // Tasks run on other threads: capture data, not names.
     SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
       gemm_avx512::DotRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, b16,
@@ -208,7 +283,8 @@ void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, floa
   } else {
     const float* b32 = bt.f32();
     SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, b32, bt.stride(), n, out);
+      gemm_avx512::DotRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1, b32,
+                           bt.stride(), n, out);
     });
   }
 }
@@ -244,7 +320,8 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
   }
   SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
     if (avx512) {
-      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, k, m0, m1, panel, n, out);
+      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1, panel,
+                                 n, out);
     } else {
       PortableRows(a, m0, m1, b, n, out);
     }

@@ -2,6 +2,8 @@
 // with W read in place in its stored type (f32, f16 or bf16: half weights stay half in memory,
 // so a batch-1 step streams half the bytes) and X, out float32. Accumulation is always fp32.
 //
+// int8 weights (one scale per row) are widened and scaled in registers the same way: weight-only
+// quantization, with activations and accumulation in fp32.
 // Two kernels, chosen at run time:
 //  - AVX-512 (model/gemm_avx512.cc), used when the CPU has avx512f/bw/vl: a dot-product kernel
 //    for few columns (batch 1: N = B*T is 4..16, where the weights are streamed once and the
@@ -16,26 +18,30 @@
 #include <cstdint>
 #include <vector>
 
+#include "absl/status/statusor.h"
 #include "model/parallel.h"
 #include "model/weights_file.h"
 
 namespace diffclone {
 
 // A row-major matrix view in a stored dtype; row r starts `ld` elements after row r-1.
+// kI8 matrices have one scale per row: element (r, c) is q(r, c) * row_scale[r].
 struct WeightMatrix {
   const void* data = nullptr;
   DType dtype = DType::kF32;
   int64_t rows = 0, cols = 0, ld = 0;
+  const float* row_scale = nullptr;  // kI8 only: `rows` values.
 
   // Columns [first, first + count) of this matrix (same rows and ld).
   WeightMatrix Cols(int64_t first, int64_t count) const;
   float At(int64_t r, int64_t c) const;  // Slow: for tests and references.
 };
 
-// The stored tensor `info` of `weights` as a [rows, cols] matrix (rows * cols must equal its
-// element count; the caller has shape-checked it).
-WeightMatrix MakeWeightMatrix(const WeightsFile& weights, const TensorInfo& info, int64_t rows,
-                              int64_t cols);
+// The tensor `name` of `weights`, which must have shape `shape`, as a [shape[0], rest] matrix
+// (a Linear's [out, in], a Conv1d's [out, in, k]: a row per output channel). An i8 tensor must
+// be scaled along axis 0, one scale per row. Errors name the file and the tensor.
+absl::StatusOr<WeightMatrix> LoadWeightMatrix(const WeightsFile& weights, const std::string& name,
+                                              const Shape& shape);
 
 enum class GemmKernel {
   kAuto,      // AVX-512 when the CPU has it, unless DIFFCLONE_GEMM=portable is set.
@@ -52,6 +58,20 @@ bool CpuHasAvx512Bf16();
 // up to kGemmBf16DotMaxColumns columns, as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0;
 // accumulation stays fp32.
 bool GemmRoundsBf16Activations();
+// True when the CPU has avx512_vnni (VPDPBUSD), whatever the environment variables say.
+bool CpuHasAvx512Vnni();
+
+// True when kAuto multiplies int8 weights by activations quantized to 8 bits (VPDPBUSD, four
+// multiply-adds per lane per instruction) for products of up to kGemmInt8DotMaxColumns
+// columns, as on CPUs with avx512_vnni unless DIFFCLONE_INT8_DOT=0. Each column of B (a
+// receptive field) gets its own range at run time (QuantizeActivationRow): no calibration set,
+// and no activation outlier elsewhere in the batch coarsens it. Sums are exact in int32; the
+// scales are applied in fp32. Elsewhere int8 weights are widened (int8/f32).
+bool GemmQuantizesInt8Activations();
+inline constexpr int64_t kGemmInt8DotMaxColumns = 512;
+// The int8 dot kernel's int32 sums hold 255 * 127 * K: K is bounded to keep them exact.
+inline constexpr int64_t kGemmInt8DotMaxK = 1 << 16;
+
 // VDPBF16PS does two multiply-adds per lane per instruction, so its dot kernel stays ahead of
 // the fp32 broadcast kernel up to this width (measured at U-Net B=16: 214 against 106
 // GFLOP/s); its rounded B^T (n x K bf16) is then a few MB at most.
@@ -68,14 +88,16 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
 // pass ran on one thread while the other waited, a sixth of a U-Net step.
 class TransposedB {
  public:
-  enum class Layout { kNone, kF32, kBf16 };
+  // kI8: each row quantized to uint8 with its own scale s and zero point z:
+  // value = s * (u8 - z).
+  enum class Layout { kNone, kF32, kBf16, kI8 };
 
   // The layout GemmAccumulate would use for a times n columns: kNone = it wants B row-major.
   static Layout For(const WeightMatrix& a, int64_t n, GemmKernel kernel = GemmKernel::kAuto);
 
   // Sizes the storage (kept across calls) for n rows of k values; rows past k are zero.
   void Reset(Layout layout, int64_t k, int64_t n);
-  // Row j's k values, stored (rounded to bf16 in the kBf16 layout).
+  // Row j's k values, stored (rounded to bf16 in the kBf16 layout, quantized in kI8).
   void SetRow(int64_t j, const float* values);
   // For kF32 producers that write row j in place (k floats).
   float* MutableF32Row(int64_t j) { return f32_.data() + j * stride_; }
@@ -86,13 +108,28 @@ class TransposedB {
   int64_t stride() const { return stride_; }
   const float* f32() const { return f32_.data(); }
   const uint16_t* bf16() const { return bf16_.data(); }
+  const uint8_t* u8() const { return u8_.data(); }
+  const float* row_scales() const { return row_scale_.data(); }  // kI8: one per row.
+  const int32_t* row_zeros() const { return row_zero_.data(); }  // kI8: one per row.
 
  private:
   Layout layout_ = Layout::kNone;
   int64_t k_ = 0, n_ = 0, stride_ = 0;
   std::vector<float> f32_;
   std::vector<uint16_t> bf16_;
+  std::vector<uint8_t> u8_;
+  std::vector<float> row_scale_;
+  std::vector<int32_t> row_zero_;
 };
+
+// The kI8 layout's quantization of k values, asymmetric: over [lo, hi] = [min(v, 0), max(v, 0)],
+// *scale = (hi - lo) / 255 (1 when all are zero), *zero = round(-lo / *scale), u8[i] =
+// round(v[i] / *scale) + *zero clamped to [0, 255] (rounding to nearest even). Zero is exact (the
+// padding of a receptive field), and a Mish output, which is never below -0.31, gets nearly all
+// 256 levels on its positive side, where a symmetric code would spend half of them on negative
+// values it never takes. (Exposed for the kernel tests.)
+void QuantizeActivationRow(const float* values, int64_t k, uint8_t* u8, float* scale,
+                           int32_t* zero);
 
 // out[M, N] += a[M, K] * B, with B given by bt (made for this a: bt.layout() == For(a, n),
 // not kNone; bt.k() == K).

@@ -200,10 +200,9 @@ absl::StatusOr<Conv1d> Conv1d::Load(const WeightsFile& weights, const std::strin
   conv.k_ = kernel_size;
   conv.stride_ = stride;
   conv.pad_ = padding < 0 ? kernel_size / 2 : padding;
-  DC_ASSIGN_OR_RETURN(const TensorInfo* w,
-                      weights.GetRaw(prefix + ".weight", {out_channels, in_channels, kernel_size}));
+  DC_ASSIGN_OR_RETURN(conv.weight_, LoadWeightMatrix(weights, prefix + ".weight",
+                                                     {out_channels, in_channels, kernel_size}));
   DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + ".bias", {out_channels}));
-  conv.weight_ = MakeWeightMatrix(weights, *w, out_channels, int64_t(in_channels) * kernel_size);
   conv.bias_ = std::move(b);
   return conv;
 }
@@ -227,14 +226,18 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
     // The dot kernels' B^T straight from the input: row b*Tout + o is output o's receptive
     // field, [c * K + j] = in[c, b*T + o*stride + j - pad] (zero outside [0, T)).
     thread_local TransposedB bt;
-    thread_local std::vector<float> field;
     const int64_t kdim = int64_t(cin_) * k_, nin = int64_t(batch) * t;
     bt.Reset(layout, kdim, n);
-    field.resize(size_t(kdim));
-    for (int b = 0; b < batch; ++b) {
-      for (int o = 0; o < tout; ++o) {
-        const int64_t j = int64_t(b) * tout + o;
-        float* row = layout == TransposedB::Layout::kF32 ? bt.MutableF32Row(j) : field.data();
+    TransposedB* rows = &bt;  // Tasks run on other threads: capture the object, not the name.
+    // Rows [j0, j1) of B^T. Rows are independent (SetRow writes row j alone), so they are
+    // split over the threads when there are enough: built on one thread, they left the other
+    // waiting for a tenth of a batched full-size step.
+    auto build = [&, rows](int64_t j0, int64_t j1) {
+      thread_local std::vector<float> field;
+      field.resize(size_t(kdim));
+      for (int64_t j = j0; j < j1; ++j) {
+        const int b = static_cast<int>(j / tout), o = static_cast<int>(j % tout);
+        float* row = layout == TransposedB::Layout::kF32 ? rows->MutableF32Row(j) : field.data();
         const int s0 = o * stride_ - pad_;
         const int lo = std::clamp(-s0, 0, k_), hi = std::clamp(t - s0, lo, k_);
         const float* src = in + int64_t(b) * t + s0;
@@ -243,8 +246,17 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
           for (int i = lo; i < hi; ++i) row[i] = src[i];
           for (int i = hi; i < k_; ++i) row[i] = 0.0f;
         }
-        if (layout == TransposedB::Layout::kBf16) bt.SetRow(j, field.data());
+        if (layout != TransposedB::Layout::kF32) rows->SetRow(j, field.data());
       }
+    };
+    constexpr int64_t kMinParallelValues = 1 << 16;
+    const int threads = ParallelThreads(parallel);
+    if (threads <= 1 || n * kdim < kMinParallelValues || n < 2) {
+      build(0, n);
+    } else {
+      const int64_t tasks = std::min<int64_t>(n, 2 * threads);
+      (*parallel)(static_cast<int>(tasks),
+                  [&](int task) { build(n * task / tasks, n * (task + 1) / tasks); });
     }
     GemmAccumulateTransposed(weight_, bt, out, parallel);
     return;
@@ -289,6 +301,19 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
   }
   conv.weight_ = WeightMatrix{wt->data(), w->dtype, rows, in_channels, in_channels};
   conv.weight_t_ = std::move(wt);
+  if (w->dtype == DType::kI8) {
+    // Scaled per output channel (axis 1 of [in, out, K]): row co*K + j of W^T has scale[co].
+    if (w->scale_axis != 1) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          weights.path(), ": tensor '", prefix, ".weight' is i8 scaled along axis ", w->scale_axis,
+          "; a transposed convolution needs one scale per output channel (axis 1)"));
+    }
+    const float* scales = weights.Scales(*w);
+    auto row_scale = std::make_shared<std::vector<float>>(size_t(rows));
+    for (int64_t r = 0; r < rows; ++r) (*row_scale)[r] = scales[r / kernel_size];
+    conv.weight_.row_scale = row_scale->data();
+    conv.row_scale_ = std::move(row_scale);
+  }
   conv.bias_ = std::move(b);
   return conv;
 }

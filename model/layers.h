@@ -80,6 +80,7 @@ class ConvTranspose1d {
 
  private:
   std::shared_ptr<const std::vector<std::byte>> weight_t_;  // Owns weight_'s memory.
+  std::shared_ptr<const std::vector<float>> row_scale_;     // i8: owns weight_.row_scale.
   WeightMatrix weight_;                                     // W^T [out*K, in].
   TensorRef bias_;
   int cin_ = 0, cout_ = 0, k_ = 1, stride_ = 1, pad_ = 0;

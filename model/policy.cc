@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 #include "common/status_macros.h"
 #include "model/gemm.h"
 #include "model/noise.h"
@@ -40,6 +41,25 @@ absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision 
 }
 
 }  // namespace
+
+std::string Policy::unet_precision() const {
+  if (kind() == PolicyKind::kVinn) return "none";
+  const char* prefix = kind() == PolicyKind::kDiffusion ? "unet." : "bc_mlp.";
+  auto precision = [](DType stored) -> std::string {
+    if (stored == DType::kBF16 && GemmRoundsBf16Activations()) return "bf16/bf16";
+    if (stored == DType::kI8 && GemmQuantizesInt8Activations()) return "int8/int8";
+    return absl::StrCat(stored == DType::kI8 ? "int8" : DTypeName(stored), "/f32");
+  };
+  // The stored types of the weight matrices (rank >= 2; biases and norms are always f32), in
+  // the file's order: an int8 file with parts kept in bf16 says both ("int8/int8+bf16/bf16").
+  std::vector<std::string> kinds;
+  for (const TensorInfo& t : weights_->tensors()) {
+    if (t.name.rfind(prefix, 0) != 0 || t.shape.size() < 2) continue;
+    std::string p = precision(t.dtype);
+    if (std::find(kinds.begin(), kinds.end(), p) == kinds.end()) kinds.push_back(std::move(p));
+  }
+  return kinds.empty() ? "f32/f32" : absl::StrJoin(kinds, "+");
+}
 
 absl::Status Policy::CheckPrefix(const ActionPrefix& prefix) const {
   const int dim = config_.layout.action_dim, horizon = config_.layout.horizon;

@@ -61,10 +61,9 @@ absl::Status ConditionalUnet1D::LoadBlock(const WeightsFile& weights, const std:
 
   rb->channels = config_.cond_predict_scale ? 2 * cout : cout;
   const int cond_dim = config_.diffusion_step_embed_dim + config_.global_cond_dim;
-  DC_ASSIGN_OR_RETURN(const TensorInfo* w,
-                      weights.GetRaw(prefix + "cond_encoder.1.weight", {rb->channels, cond_dim}));
+  DC_ASSIGN_OR_RETURN(rb->cond_weight, LoadWeightMatrix(weights, prefix + "cond_encoder.1.weight",
+                                                        {rb->channels, cond_dim}));
   DC_ASSIGN_OR_RETURN(TensorRef b, weights.Get(prefix + "cond_encoder.1.bias", {rb->channels}));
-  rb->cond_weight = MakeWeightMatrix(weights, *w, rb->channels, cond_dim);
   rb->cond_bias = std::move(b);
 
   rb->has_residual = cin != cout;

@@ -40,6 +40,7 @@ T ReadLE(const std::byte* p) {
 // The index of `t`'s first NaN or infinity, or -1. An IEEE value is non-finite when its
 // exponent bits are all ones: 0x7f800000 (f32), 0x7c00 (f16), 0x7f80 (bf16).
 int64_t FirstNonFinite(const TensorInfo& t, const std::byte* data) {
+  if (t.dtype == DType::kI8) return -1;  // Integers; their scales are checked with them.
   const int64_t n = static_cast<int64_t>(t.nbytes) / DTypeSize(t.dtype);
   for (int64_t i = 0; i < n; ++i) {
     bool finite;
@@ -58,6 +59,7 @@ absl::StatusOr<DType> ParseDType(const std::string& s) {
   if (s == "f32") return DType::kF32;
   if (s == "f16") return DType::kF16;
   if (s == "bf16") return DType::kBF16;
+  if (s == "i8") return DType::kI8;
   return absl::InvalidArgumentError(absl::StrCat("unknown dtype '", s, "'"));
 }
 
@@ -71,11 +73,22 @@ const char* DTypeName(DType dtype) {
       return "f16";
     case DType::kBF16:
       return "bf16";
+    case DType::kI8:
+      return "i8";
   }
   return "?";
 }
 
-int DTypeSize(DType dtype) { return dtype == DType::kF32 ? 4 : 2; }
+int DTypeSize(DType dtype) {
+  switch (dtype) {
+    case DType::kF32:
+      return 4;
+    case DType::kI8:
+      return 1;
+    default:
+      return 2;
+  }
+}
 
 float HalfToFloat(uint16_t h) {
   const uint32_t sign = uint32_t(h & 0x8000) << 16;
@@ -242,6 +255,21 @@ absl::Status WeightsFile::Parse() {
         !entry.contains("nbytes") || !entry["nbytes"].is_number_unsigned()) {
       return bad("offset or nbytes missing");
     }
+    if (entry.contains("scale") != (info.dtype == DType::kI8) ||
+        entry.contains("scale_axis") != (info.dtype == DType::kI8)) {
+      return bad("'scale' and 'scale_axis' belong to i8 tensors, and every i8 tensor has both");
+    }
+    if (info.dtype == DType::kI8) {
+      if (!entry["scale"].is_string()) return bad("'scale' is not a tensor name");
+      if (!entry["scale_axis"].is_number_unsigned() ||
+          entry["scale_axis"].get<uint64_t>() >= info.shape.size()) {
+        return bad(absl::StrCat("'scale_axis' is not an axis of shape ", ShapeString(info.shape)));
+      }
+      info.scale_axis = static_cast<int>(entry["scale_axis"].get<uint64_t>());
+      scale_names_.push_back(entry["scale"].get<std::string>());
+    } else {
+      scale_names_.emplace_back();
+    }
     info.offset = entry["offset"].get<uint64_t>();
     info.nbytes = entry["nbytes"].get<uint64_t>();
     // The shape is untrusted: multiply with overflow checks before anything trusts the count.
@@ -280,6 +308,36 @@ absl::Status WeightsFile::Parse() {
                        "] is not finite (NaN or infinity); a model's weights must all be finite"));
     }
   }
+  return LinkScales();
+}
+
+absl::Status WeightsFile::LinkScales() {
+  for (size_t i = 0; i < tensors_.size(); ++i) {
+    TensorInfo& t = tensors_[i];
+    if (t.dtype != DType::kI8) continue;
+    const std::string& name = scale_names_[i];
+    auto bad = [&](absl::string_view what) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("tensor '", t.name, "': its scale tensor '", name, "' ", what));
+    };
+    const TensorInfo* scale = Find(name);
+    if (scale == nullptr) return bad("is missing");
+    const Shape expected = {t.shape[t.scale_axis]};
+    if (scale->dtype != DType::kF32 || scale->shape != expected) {
+      return bad(absl::StrCat("is ", DTypeName(scale->dtype), " ", ShapeString(scale->shape),
+                              ", expected f32 ", ShapeString(expected), " (one per slice along ",
+                              "axis ", t.scale_axis, ")"));
+    }
+    const float* values = reinterpret_cast<const float*>(RawData(*scale));
+    for (int64_t c = 0; c < expected[0]; ++c) {
+      if (!(values[c] > 0)) {  // Finite already: every f32 tensor was checked.
+        return bad(absl::StrCat("has ", values[c], " at [", c,
+                                "]: a scale must be positive (a zero would erase the slice)"));
+      }
+    }
+    t.scale = scale;
+  }
+  scale_names_.clear();
   return absl::OkStatus();
 }
 
@@ -303,6 +361,7 @@ absl::StatusOr<const TensorInfo*> WeightsFile::GetRaw(std::string_view name,
   }
   std::lock_guard<std::mutex> lock(mu_);
   used_.emplace(name);
+  if (info->scale != nullptr) used_.emplace(info->scale->name);
   return info;
 }
 
@@ -316,9 +375,20 @@ absl::StatusOr<TensorRef> WeightsFile::Get(std::string_view name, const Shape& e
     const int64_t n = NumElements(t.shape);
     std::vector<float> values(n);
     const std::byte* src = RawData(t);
-    for (int64_t i = 0; i < n; ++i) {
-      const uint16_t v = ReadLE<uint16_t>(src + 2 * i);
-      values[i] = t.dtype == DType::kF16 ? HalfToFloat(v) : BFloat16ToFloat(v);
+    if (t.dtype == DType::kI8) {
+      // Element i lies in slice (i / inner) % shape[axis], inner = the axes after it.
+      int64_t inner = 1;
+      for (size_t d = t.scale_axis + 1; d < t.shape.size(); ++d) inner *= t.shape[d];
+      const float* scales = Scales(t);
+      for (int64_t i = 0; i < n; ++i) {
+        values[i] =
+            float(static_cast<int8_t>(src[i])) * scales[(i / inner) % t.shape[t.scale_axis]];
+      }
+    } else {
+      for (int64_t i = 0; i < n; ++i) {
+        const uint16_t v = ReadLE<uint16_t>(src + 2 * i);
+        values[i] = t.dtype == DType::kF16 ? HalfToFloat(v) : BFloat16ToFloat(v);
+      }
     }
     it = widened_.emplace(std::string(name), std::move(values)).first;
   }

@@ -21,7 +21,9 @@
 
 namespace diffclone {
 
-enum class DType { kF32, kF16, kBF16 };
+// kI8: symmetric int8 with one f32 scale per slice along `scale_axis` (value = q * scale),
+// the scales in a tensor of their own (TensorInfo::scale).
+enum class DType { kF32, kF16, kBF16, kI8 };
 
 const char* DTypeName(DType dtype);
 int DTypeSize(DType dtype);
@@ -32,6 +34,10 @@ struct TensorInfo {
   Shape shape;
   uint64_t offset = 0;  // From the start of the data region.
   uint64_t nbytes = 0;
+  // kI8 only: the f32 tensor of its scales, shape [shape[scale_axis]], every one finite and > 0
+  // (checked at Open); marked used with this tensor.
+  const TensorInfo* scale = nullptr;
+  int scale_axis = 0;
 };
 
 inline constexpr char kWeightsMagic[8] = {'D', 'I', 'F', 'F', 'C', 'L', 'O', 'N'};
@@ -55,13 +61,18 @@ class WeightsFile {
   bool Contains(std::string_view name) const { return Find(name) != nullptr; }
 
   // Float view of `name`, which must have exactly the shape `expected`. f32 tensors are read
-  // in place from the mapping; f16/bf16 are widened once into memory this object owns.
+  // in place from the mapping; f16/bf16 are widened (i8 dequantized with its scales) once into
+  // memory this object owns.
   // Marks the tensor used (see CheckAllUsed).
   absl::StatusOr<TensorRef> Get(std::string_view name, const Shape& expected) const;
 
   // The stored bytes of `name` (any dtype), shape-checked like Get; marks it used.
   absl::StatusOr<const TensorInfo*> GetRaw(std::string_view name, const Shape& expected) const;
   const std::byte* RawData(const TensorInfo& info) const { return data_ + info.offset; }
+  // An i8 tensor's scales (info.scale's values), or null for other dtypes.
+  const float* Scales(const TensorInfo& info) const {
+    return info.scale == nullptr ? nullptr : reinterpret_cast<const float*>(RawData(*info.scale));
+  }
 
   // Fails naming every tensor under `prefix` that no Get/GetRaw asked for: such a tensor means
   // the configuration and the weights disagree.
@@ -70,6 +81,7 @@ class WeightsFile {
  private:
   WeightsFile() = default;
   absl::Status Parse();
+  absl::Status LinkScales();
 
   std::string path_;
   int fd_ = -1;
@@ -79,6 +91,7 @@ class WeightsFile {
   nlohmann::json metadata_;
   std::vector<TensorInfo> tensors_;
   std::map<std::string, size_t, std::less<>> index_;
+  std::vector<std::string> scale_names_;  // Per tensor while parsing: an i8 one's scale tensor.
 
   mutable std::mutex mu_;
   mutable std::set<std::string, std::less<>> used_;

@@ -13,6 +13,8 @@ std::string WeightsDtype(const WeightsFile& weights) {
   std::set<std::string> dtypes;
   for (const TensorInfo& t : weights.tensors()) dtypes.insert(DTypeName(t.dtype));
   if (dtypes.size() == 1) return *dtypes.begin();
+  // int8 files: the U-Net's weights in int8, the encoder's in bf16, small tensors in f32.
+  if (dtypes.count("i8")) return "int8";
   // Half files keep small tensors (norms, biases) in f32: name the half type when there is one.
   for (const char* half : {"bf16", "f16"}) {
     if (dtypes.count(half)) return dtypes.size() == 2 && dtypes.count("f32") ? half : "mixed";

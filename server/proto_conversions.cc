@@ -280,6 +280,7 @@ diffclone::v1::ModelInfo ModelInfoProto(const ServedModel& m) {
   info.set_unet_parameters(m.unet_parameters);
   info.set_max_batch_size(m.max_batch_size);
   info.set_encoder_precision(policy.encoder_precision());
+  info.set_unet_precision(policy.unet_precision());
   info.set_supports_prefix_actions(policy.supports_prefix());
   info.set_batching(BatchingModeName(m.batcher->batching()));
   return info;

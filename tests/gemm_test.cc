@@ -1,5 +1,6 @@
 // GemmAccumulate (model/gemm.h) against a double-precision reference over odd shapes, for every
-// stored dtype, on the AVX-512 kernels (when the CPU has them) and the portable path.
+// stored dtype (int8 with a scale per row included), on the AVX-512 kernels (when the CPU has
+// them) and the portable path.
 #include "model/gemm.h"
 
 #include <cmath>
@@ -33,16 +34,28 @@ uint16_t ToHalf(float f) {
 struct Stored {
   std::vector<float> f32;
   std::vector<uint16_t> half;
+  std::vector<int8_t> i8;
+  std::vector<float> row_scale;  // i8: one per row.
   WeightMatrix View(DType dtype, int64_t rows, int64_t cols, int64_t ld) const {
-    const void* p = dtype == DType::kF32 ? static_cast<const void*>(f32.data()) : half.data();
-    return WeightMatrix{p, dtype, rows, cols, ld};
+    const void* p = dtype == DType::kF32  ? static_cast<const void*>(f32.data())
+                    : dtype == DType::kI8 ? static_cast<const void*>(i8.data())
+                                          : half.data();
+    return WeightMatrix{p, dtype, rows, cols, ld, dtype == DType::kI8 ? row_scale.data() : nullptr};
   }
 };
 
-Stored MakeStored(DType dtype, size_t n, std::mt19937& rng) {
+// n values in `rows` rows; i8 values span the whole range [-127, 127], each row its own scale.
+Stored MakeStored(DType dtype, size_t n, std::mt19937& rng, int64_t rows = 1) {
   std::normal_distribution<float> d;
   Stored s;
-  if (dtype == DType::kF32) {
+  if (dtype == DType::kI8) {
+    std::uniform_int_distribution<int> q(-127, 127);
+    std::uniform_real_distribution<float> scale(1e-3f, 0.05f);
+    s.i8.resize(n);
+    for (int8_t& v : s.i8) v = static_cast<int8_t>(q(rng));
+    s.row_scale.resize(size_t(rows));
+    for (float& v : s.row_scale) v = scale(rng);
+  } else if (dtype == DType::kF32) {
     s.f32.resize(n);
     for (float& v : s.f32) v = d(rng);
   } else {
@@ -58,7 +71,7 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
   std::normal_distribution<float> d;
   // a is a column window [pad, pad + k) of an [m, k + 2 pad] matrix: strided, unaligned rows.
   const int64_t ld = k + 2 * pad;
-  const Stored stored = MakeStored(dtype, size_t(m * ld), rng);
+  const Stored stored = MakeStored(dtype, size_t(m * ld), rng, m);
   const WeightMatrix a = stored.View(dtype, m, ld, ld).Cols(pad, k);
   std::vector<float> b(size_t(k * n)), out(size_t(m * n));
   for (float& v : b) v = d(rng);
@@ -73,6 +86,19 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
       std::memcpy(&u, &v, sizeof(u));
       u = (u + 0x7fffu + ((u >> 16) & 1u)) & 0xffff0000u;
       std::memcpy(&v, &u, sizeof(u));
+    }
+  }
+  // Likewise int8 weights against activations quantized per column (QuantizeActivationRow).
+  if (dtype == DType::kI8 && kernel == GemmKernel::kAuto && n <= kGemmInt8DotMaxColumns &&
+      GemmQuantizesInt8Activations()) {
+    std::vector<float> column(static_cast<size_t>(k));
+    std::vector<uint8_t> q(static_cast<size_t>(k));
+    for (int64_t j = 0; j < n; ++j) {
+      for (int64_t l = 0; l < k; ++l) column[l] = b[l * n + j];
+      float s;
+      int32_t z;
+      QuantizeActivationRow(column.data(), k, q.data(), &s, &z);
+      for (int64_t l = 0; l < k; ++l) bref[l * n + j] = s * float(int(q[l]) - z);
     }
   }
   std::vector<double> expect(out.begin(), out.end());
@@ -102,9 +128,61 @@ TEST(GemmTest, Bf16OnBothSidesOfTheDotKernelWidth) {
   }
 }
 
+// The int8 dot kernel (VPDPBUSD) and the widening kernels either side of its width, and K
+// across its 64-byte steps (tails of 1..63 bytes).
+TEST(GemmTest, Int8OnBothSidesOfTheDotKernelWidth) {
+  for (int64_t n : {kGemmInt8DotMaxColumns, kGemmInt8DotMaxColumns + 1}) {
+    ExpectMatches(DType::kI8, /*m=*/7, /*k=*/33, n, /*pad=*/1, GemmKernel::kAuto, nullptr);
+  }
+  for (int64_t k : {63, 64, 65, 127, 128, 129, 1000}) {
+    ExpectMatches(DType::kI8, /*m=*/11, k, /*n=*/9, /*pad=*/2, GemmKernel::kAuto, nullptr);
+  }
+}
+
+// Activations quantize over their range with zero included and exact; AVX-512's rows (TransposedB
+// kI8) are QuantizeActivationRow's, bit for bit, at any length.
+TEST(GemmTest, ActivationRowsQuantizeOverTheirRange) {
+  const std::vector<float> values = {0.0f, 1.0f, -0.5f, 2.0f, 0.3f};
+  std::vector<uint8_t> q(values.size());
+  float scale = 0;
+  int32_t zero = -1;
+  QuantizeActivationRow(values.data(), int64_t(values.size()), q.data(), &scale, &zero);
+  EXPECT_FLOAT_EQ(scale, 2.5f / 255.0f);
+  EXPECT_EQ(zero, 51);
+  EXPECT_EQ(q, (std::vector<uint8_t>{51, 153, 0, 255, 82}));
+  const std::vector<float> zeros(5, 0.0f);
+  QuantizeActivationRow(zeros.data(), 5, q.data(), &scale, &zero);
+  EXPECT_EQ(scale, 1.0f);
+  EXPECT_EQ(zero, 0);
+  EXPECT_EQ(q, std::vector<uint8_t>(5, 0));
+  const std::vector<float> positive = {0.5f, 1.0f};  // The range starts at 0: zero point 0.
+  QuantizeActivationRow(positive.data(), 2, q.data(), &scale, &zero);
+  EXPECT_EQ(zero, 0);
+  EXPECT_EQ(q[1], 255);
+
+  if (TransposedB::For(WeightMatrix{nullptr, DType::kI8, 1, 100, 100}, 4) !=
+      TransposedB::Layout::kI8) {
+    return;
+  }
+  std::mt19937 rng(3);
+  std::normal_distribution<float> d(0.3f, 1.0f);
+  for (int64_t k : {1, 15, 16, 17, 100}) {
+    std::vector<float> row(static_cast<size_t>(k));
+    for (float& v : row) v = d(rng);
+    TransposedB bt;
+    bt.Reset(TransposedB::Layout::kI8, k, 1);
+    bt.SetRow(0, row.data());
+    std::vector<uint8_t> want(static_cast<size_t>(k));
+    QuantizeActivationRow(row.data(), k, want.data(), &scale, &zero);
+    EXPECT_EQ(bt.row_scales()[0], scale) << k;
+    EXPECT_EQ(bt.row_zeros()[0], zero) << k;
+    EXPECT_EQ(std::vector<uint8_t>(bt.u8(), bt.u8() + k), want) << k;
+  }
+}
+
 TEST(GemmTest, MatchesReferenceOnOddShapes) {
   for (GemmKernel kernel : {GemmKernel::kAuto, GemmKernel::kPortable}) {
-    for (DType dtype : {DType::kF32, DType::kF16, DType::kBF16}) {
+    for (DType dtype : {DType::kF32, DType::kF16, DType::kBF16, DType::kI8}) {
       for (int64_t m : {1, 2, 5, 7, 13, 31, 67}) {
         for (int64_t k : {1, 3, 15, 16, 17, 40, 300}) {
           for (int64_t n : {1, 3, 4, 7, 8, 9, 16, 17, 33, 64, 70, 130}) {
@@ -120,7 +198,7 @@ TEST(GemmTest, ParallelSplitsMatch) {
   ThreadPool pool(3);
   const ParallelFor parallel = pool.AsParallelFor();
   for (GemmKernel kernel : {GemmKernel::kAuto, GemmKernel::kPortable}) {
-    for (DType dtype : {DType::kF32, DType::kBF16}) {
+    for (DType dtype : {DType::kF32, DType::kBF16, DType::kI8}) {
       for (int64_t n : {4, 16, 64, 100}) {
         ExpectMatches(dtype, 257, 600, n, 1, kernel, &parallel);
         ExpectMatches(dtype, 1000, 261, n, 0, kernel, &parallel);
@@ -136,20 +214,25 @@ TEST(GemmTest, ParallelIsBitIdenticalToSerial) {
   ThreadPool pool(2);
   const ParallelFor parallel = pool.AsParallelFor();
   std::mt19937 rng(7);
-  for (int64_t n : {4, 16, 64}) {
-    const int64_t m = 301, k = 517;
-    const Stored stored = MakeStored(DType::kBF16, size_t(m * k), rng);
-    const WeightMatrix a = stored.View(DType::kBF16, m, k, k);
-    std::vector<float> b(size_t(k * n), 0.5f), serial(size_t(m * n), 0.0f), split = serial;
-    for (size_t i = 0; i < b.size(); ++i) b[i] = float(i % 13) - 6.0f;
-    GemmAccumulate(a, b.data(), n, serial.data());
-    GemmAccumulate(a, b.data(), n, split.data(), &parallel);
-    EXPECT_EQ(serial, split) << "n=" << n;
+  for (DType dtype : {DType::kBF16, DType::kI8}) {
+    for (int64_t n : {4, 16, 64}) {
+      const int64_t m = 301, k = 517;
+      const Stored stored = MakeStored(dtype, size_t(m * k), rng, m);
+      const WeightMatrix a = stored.View(dtype, m, k, k);
+      std::vector<float> b(size_t(k * n), 0.5f), serial(size_t(m * n), 0.0f), split = serial;
+      for (size_t i = 0; i < b.size(); ++i) b[i] = float(i % 13) - 6.0f;
+      GemmAccumulate(a, b.data(), n, serial.data());
+      GemmAccumulate(a, b.data(), n, split.data(), &parallel);
+      EXPECT_EQ(serial, split) << DTypeName(dtype) << " n=" << n;
+    }
   }
 }
 
 TEST(GemmTest, ReportsKernel) {
-  std::printf("AVX-512 kernels %s\n", GemmUsesAvx512() ? "in use" : "not available");
+  std::printf("AVX-512 kernels %s; bf16 dot %s; int8 dot (VNNI) %s\n",
+              GemmUsesAvx512() ? "in use" : "not available",
+              GemmRoundsBf16Activations() ? "in use" : "off",
+              GemmQuantizesInt8Activations() ? "in use" : "off");
 }
 
 }  // namespace

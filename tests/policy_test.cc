@@ -78,6 +78,13 @@ TEST(PolicyParityFull, SamplersMatchPyTorch) { ExpectSamplerParity("full", "mode
 TEST(PolicyParityFull, Bf16SamplersStayClose) {
   ExpectSamplerParity("full", "model_bf16.bin", 5e-2);
 }
+// int8 U-Net weights (one scale per output channel) and a bf16 encoder: the cost of both.
+TEST(PolicyParity, TinyInt8SamplersStayClose) {
+  ExpectSamplerParity("tiny", "model_int8.bin", 5e-2);
+}
+TEST(PolicyParityFull, Int8SamplersStayClose) {
+  ExpectSamplerParity("full", "model_int8.bin", 5e-2);
+}
 
 // The narrow ResNet-18 (width 16) + spatial softmax (16 keypoints) model as a whole Policy,
 // the path diffclone_infer and the server take: images decoded, preprocessed and encoded in
@@ -165,6 +172,22 @@ TEST(Policy, EncoderPrecisionFollowsTheFile) {
   EXPECT_EQ(asked.ok(), bf16_cpu) << asked.status();
   if (asked.ok()) {
     EXPECT_STREQ((*asked)->encoder_precision(), "bf16");
+  }
+}
+
+// What the U-Net multiplies follows the file and the CPU (ModelInfo.unet_precision).
+TEST(Policy, UnetPrecisionFollowsTheFileAndTheCpu) {
+  const std::string dir = testing::FixtureDir("tiny");
+  const std::vector<std::pair<std::string, std::string>> cases = {
+      {"model.bin", "f32/f32"},
+      {"model_f16.bin", "f16/f32"},
+      {"model_bf16.bin", GemmRoundsBf16Activations() ? "bf16/bf16" : "bf16/f32"},
+      {"model_int8.bin", GemmQuantizesInt8Activations() ? "int8/int8" : "int8/f32"},
+      {"model_vinn.bin", "none"}};
+  for (const auto& [file, precision] : cases) {
+    absl::StatusOr<std::unique_ptr<Policy>> p = Policy::Load(dir + "/" + file);
+    ASSERT_TRUE(p.ok()) << p.status();
+    EXPECT_EQ((*p)->unet_precision(), precision) << file;
   }
 }
 

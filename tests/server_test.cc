@@ -158,6 +158,7 @@ TEST_P(ServerTest, ModelInfoDescribesTheModel) {
   EXPECT_GT(info.unet_parameters(), 0u);
   EXPECT_EQ(info.max_batch_size(), 8u);
   EXPECT_EQ(info.encoder_precision(), "f32");  // An f32 file: the parity mode.
+  EXPECT_EQ(info.unet_precision(), "f32/f32");
   EXPECT_EQ(info.batching(), BatchingModeName(GetParam()));
 
   grpc::ClientContext list_context;

@@ -584,9 +584,10 @@ TEST(UnetParityTest, TinyFp32) {
   EXPECT_LT(ParityError(f, "tiny f32"), 1e-4);
 }
 
-TEST(UnetParityTest, TinyHalfPrecisionFiles) {
-  for (const auto& [file, bound] :
-       {std::pair<std::string, double>{"model_f16.bin", 5e-3}, {"model_bf16.bin", 3e-2}}) {
+TEST(UnetParityTest, TinyHalfPrecisionAndInt8Files) {
+  for (const auto& [file, bound] : {std::pair<std::string, double>{"model_f16.bin", 5e-3},
+                                    {"model_bf16.bin", 3e-2},
+                                    {"model_int8.bin", 8e-2}}) {
     Fixture f;
     if (!LoadFixture("tiny", file, &f)) {
       if (!HasFailure()) GTEST_SKIP() << "tiny fixture missing";

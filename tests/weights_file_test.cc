@@ -204,6 +204,72 @@ TEST_F(WeightsFileTest, HalfPrecisionFilesWidenToTheSameValues) {
   EXPECT_GT(checked, 10);
 }
 
+// An int8 file: every i8 tensor dequantizes (q * its channel's scale) to within half a
+// quantization step of the f32 file's value, and its scales are checked behind the checksums.
+TEST_F(WeightsFileTest, Int8FilesDequantizeWithinHalfAStepAndCheckTheirScales) {
+  const std::string int8_path = testing::FixtureDir("tiny") + "/model_int8.bin";
+  absl::StatusOr<std::unique_ptr<WeightsFile>> f32 = WeightsFile::Open(source_);
+  absl::StatusOr<std::unique_ptr<WeightsFile>> i8 = WeightsFile::Open(int8_path);
+  ASSERT_TRUE(f32.ok() && i8.ok()) << i8.status();
+  int checked = 0;
+  for (const TensorInfo& t : (*i8)->tensors()) {
+    if (t.dtype != DType::kI8) continue;
+    ++checked;
+    ASSERT_NE(t.scale, nullptr) << t.name;
+    int64_t inner = 1;
+    for (size_t d = t.scale_axis + 1; d < t.shape.size(); ++d) inner *= t.shape[d];
+    TensorRef want = *(*f32)->Get(t.name, t.shape);
+    TensorRef got = *(*i8)->Get(t.name, t.shape);
+    const float* scales = (*i8)->Scales(t);
+    for (int64_t i = 0; i < want.numel(); ++i) {
+      const float scale = scales[(i / inner) % t.shape[t.scale_axis]];
+      ASSERT_NEAR(got.data[i], want.data[i], 0.5001f * scale) << t.name << "[" << i << "]";
+    }
+  }
+  EXPECT_GT(checked, 10);
+  // The whole model builds from it (the scales count as used with their tensors).
+  EXPECT_TRUE(Policy::Load(int8_path).ok());
+
+  const std::string bytes = testing::ReadFile(int8_path);
+  const nlohmann::json meta = testing::WeightsMetadata(bytes);
+  size_t conv = 0;  // The first i8 tensor's entry.
+  while (meta["tensors"][conv]["dtype"] != "i8") ++conv;
+  const std::string name = meta["tensors"][conv]["name"];
+  auto refusal = [&](const std::function<void(nlohmann::json&)>& edit) {
+    nlohmann::json m = meta;
+    edit(m);
+    return std::string(WeightsFile::Open(Write("case.bin", testing::WithWeightsMetadata(bytes, m)))
+                           .status()
+                           .message());
+  };
+  auto entry_of = [&](const nlohmann::json& m, const std::string& tensor) {
+    for (const nlohmann::json& e : m["tensors"]) {
+      if (e["name"] == tensor) return e;
+    }
+    return nlohmann::json();
+  };
+  // Its scales replaced by another tensor: missing, the wrong shape, or values that are not
+  // positive (the layer's bias, which has negative entries).
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv]["scale"] = "unet.nope"; }),
+              ::testing::AllOf(HasSubstr(name), HasSubstr("'unet.nope' is missing")));
+  const std::string bias = name.substr(0, name.size() - std::string("weight").size()) + "bias";
+  ASSERT_FALSE(entry_of(meta, bias).is_null()) << bias;
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv]["scale"] = bias; }),
+              ::testing::AllOf(HasSubstr(name), HasSubstr("must be positive")));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) {
+                m["tensors"][conv]["scale"] = meta["tensors"][0]["name"];  // Another shape.
+              }),
+              ::testing::AllOf(HasSubstr(name), HasSubstr("expected f32")));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv]["scale_axis"] = 9; }),
+              ::testing::AllOf(HasSubstr(name), HasSubstr("'scale_axis' is not an axis")));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv]["scale_axis"] = "0"; }),
+              HasSubstr("'scale_axis' is not an axis"));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv].erase("scale"); }),
+              ::testing::AllOf(HasSubstr(name), HasSubstr("every i8 tensor has both")));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][0]["scale"] = name + ".scale"; }),
+              HasSubstr("belong to i8 tensors"));
+}
+
 // The image statistics divide and scale every pixel: a float must hold them, and std > 0.
 TEST_F(WeightsFileTest, EncoderStatisticsAreBounded) {
   for (const auto& [key, values] : {std::pair{"std", std::vector<double>{0.2, 0.0, 0.2}},

@@ -20,6 +20,7 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import weights_format  # noqa: E402
 from diffclone_ref import baselines, checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
+from diffclone_ref import unet  # noqa: E402
 
 NORMALIZER_KEYS = checkpoints.NORMALIZER_KEYS
 EXPORTER = "model/python/export.py"
@@ -86,7 +87,9 @@ inputs:
   --scheduler-steps belong to --agent and are refused.
 
 --dtype f16|bf16 stores weights of rank >= 2 in that type; biases, GroupNorm parameters and the
-normalizer stay f32 (and VINN's keys and values). Exit status: 0 on success, 1 on any mismatch or invalid input (all
+normalizer stay f32 (and VINN's keys and values). --dtype int8 (--agent only) stores the U-Net's
+convolution and linear weights as symmetric int8 with one f32 scale per output channel
+(max |w| / 127; axis 1 of a transposed convolution's [in, out, k]), and the encoder's in bf16. Exit status: 0 on success, 1 on any mismatch or invalid input (all
 problems are listed on stderr), 2 on bad command-line arguments.
 """
 
@@ -114,8 +117,12 @@ def parse_args(argv):
     p.add_argument("--embedding-dim", type=int, metavar="N",
                    help="with --encoder none: the embedding size (default 2048)")
     p.add_argument("--out", required=True, metavar="OUT.bin", help="weights file to write")
-    p.add_argument("--dtype", choices=("f32", "f16", "bf16"), default="f32",
-                   help="storage type of weight matrices/kernels (default f32: exact parity)")
+    p.add_argument("--dtype", choices=("f32", "f16", "bf16", "int8"), default="f32",
+                   help="storage type of weight matrices/kernels (default f32: exact parity; "
+                   "int8: the U-Net's in int8 per output channel, the encoder's in bf16)")
+    p.add_argument("--int8-keep", dest="int8_keep", default="", metavar="PREFIXES",
+                   help="with --dtype int8: comma-separated U-Net tensor-name prefixes (without "
+                   "'unet.') whose weights stay bf16, e.g. final_conv")
     p.add_argument("--resize", type=int, default=encoders.RESIZE, metavar="N",
                    help=f"encoder input: Resize(N) of the short side (default {encoders.RESIZE})")
     p.add_argument("--crop", type=int, default=encoders.CROP, metavar="N",
@@ -136,7 +143,8 @@ def parse_args(argv):
     if args.agent is None:
         given = [f for f, v in (("--stats", args.stats), ("--config", args.config),
                                 ("--scheduler", args.scheduler_default),
-                                ("--scheduler-steps", args.scheduler_steps)) if v is not None]
+                                ("--scheduler-steps", args.scheduler_steps),
+                                ("--dtype int8", args.dtype == "int8" or None)) if v is not None]
         if given:
             p.error(f"{', '.join(given)}: only for --agent (a diffusion policy); "
                     f"{'--bc' if args.bc else '--vinn'} has no scheduler or separate stats")
@@ -518,13 +526,23 @@ def build(args):
         raise ExportError("\n".join(errors))
 
     def dtype_for(array):  # weights of rank >= 2 take --dtype; biases, GroupNorm stay f32
-        return args.dtype if np.ndim(array) >= 2 else "f32"
+        if np.ndim(array) < 2:
+            return "f32"
+        return "bf16" if args.dtype == "int8" else args.dtype
 
     tensors = [("encoder." + n, a, dtype_for(a)) for n, a in enc.folded().items()]
+    transposed = transposed_convolutions(ucfg) if args.dtype == "int8" else set()
     for key in agent.expected:
         if key.startswith("model."):
             array = agent.decoder[key].detach().float().numpy()
-            tensors.append(("unet." + key[len("model."):], array, dtype_for(array)))
+            name = key[len("model."):]
+            keep = [k for k in args.int8_keep.split(",") if k]
+            if args.dtype == "int8" and np.ndim(array) >= 2 and not any(
+                    name.startswith(k) for k in keep):
+                axis = 1 if name in transposed else 0  # The output channels.
+                tensors.append(("unet." + name, weights_format.quantize_int8(array, axis), "i8"))
+            else:  # (dtype_for: bf16 for the weights an int8 file keeps.)
+                tensors.append(("unet." + name, array, dtype_for(array)))
     tensors += [("normalizer." + k, agent.norm[k].numpy(), "f32") for k in NORMALIZER_KEYS]
 
     sources = [("agent", args.agent), ("stats", args.stats), ("config", args.config),
@@ -549,6 +567,18 @@ def build(args):
     return meta, tensors, notes
 
 
+def transposed_convolutions(ucfg):
+    """Names of the U-Net's ConvTranspose1d weights (layout [in, out, k]): their output
+    channels are axis 1."""
+    net = unet.ConditionalUnet1D(
+        input_dim=ucfg["input_dim"], global_cond_dim=ucfg["global_cond_dim"],
+        diffusion_step_embed_dim=ucfg["diffusion_step_embed_dim"], down_dims=list(ucfg["down_dims"]),
+        kernel_size=ucfg["kernel_size"], n_groups=ucfg["n_groups"],
+        cond_predict_scale=ucfg["cond_predict_scale"])
+    return {f"{m}.weight" for m, mod in net.named_modules()
+            if isinstance(mod, torch.nn.ConvTranspose1d)}
+
+
 def main(argv=None):
     args = parse_args(argv)
     try:
@@ -566,7 +596,7 @@ def main(argv=None):
         return 1
     for n in notes:
         print(f"export.py: note: {n}", file=sys.stderr)
-    n_params = sum(int(np.prod(np.shape(a))) for _, a, _ in tensors)
+    n_params = sum(int(np.prod(np.shape(a.q if d == "i8" else a))) for _, a, d in tensors)
     kind = meta.get("policy", {}).get("kind", "diffusion")
     print(f"export.py: wrote {args.out}: policy {kind}, {len(tensors)} tensors, {n_params} "
           f"values, {os.path.getsize(args.out)} bytes, encoder {meta['encoder']['arch']} "

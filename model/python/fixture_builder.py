@@ -412,7 +412,7 @@ def build(size, out, photos):
         enc_file = f"{ck}/encoder.pth.tar"
         jobs = [("model.bin", run_export(ck, f"{out}/model.bin", enc_file, "f32",
                                          f"parity-{size}"))]
-        for dt in ("bf16", "f16"):
+        for dt in ("bf16", "f16", "int8"):
             jobs.append((f"model_{dt}.bin", run_export(ck, f"{out}/model_{dt}.bin", enc_file, dt,
                                                        f"parity-{size}-{dt}")))
         if size == "tiny":  # A second task, for serving two models side by side.

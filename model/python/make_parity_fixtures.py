@@ -20,8 +20,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 SIZES = ("tiny", "full")
 # Everything the builder writes; only these are removed before a rebuild, never the whole DIR.
 OUTPUTS = ["STAMP", "checkpoints", "ref", "images", "model.bin", "model_bf16.bin",
-           "model_f16.bin", "model_deltas.bin", "model_scoop.bin", "model_spatial.bin",
-           "model_spatial_r50.bin", "model_bc.bin", "model_vinn.bin"]
+           "model_f16.bin", "model_int8.bin", "model_deltas.bin", "model_scoop.bin",
+           "model_spatial.bin", "model_spatial_r50.bin", "model_bc.bin", "model_vinn.bin"]
 
 
 def stamp_of(size, photos):

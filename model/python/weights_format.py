@@ -5,6 +5,7 @@ Layout: a 64-byte little-endian header, UTF-8 JSON metadata at offset 64, zero p
 The reader here mirrors the checks of the C++ reader (model/weights_file.cc) so the Python tests
 can round-trip files; the server never uses it.
 """
+import collections
 import json
 import struct
 import zlib
@@ -16,7 +17,7 @@ MAGIC = b"DIFFCLON"
 VERSION = 1
 HEADER_SIZE = 64
 ALIGN = 64
-DTYPES = {"f32": 4, "f16": 2, "bf16": 2}
+DTYPES = {"f32": 4, "f16": 2, "bf16": 2, "i8": 1}
 # magic, version, header size, meta off, meta size, data off, data size, crc meta, crc data, 0
 _HEADER = struct.Struct("<8sIIQQQQIII")
 assert _HEADER.size == 60
@@ -24,6 +25,31 @@ assert _HEADER.size == 60
 
 class WeightsFormatError(ValueError):
     pass
+
+
+# An "i8" tensor: int8 values q and one f32 scale per slice along `axis` (value = q * scale).
+# write() stores q as NAME (dtype i8, with "scale" and "scale_axis" in its entry) and the
+# scales as the f32 tensor NAME.scale.
+Int8Tensor = collections.namedtuple("Int8Tensor", "q scale axis")
+
+
+def quantize_int8(array, axis):
+    """Symmetric per-slice int8 of a float array: scale = max |x| / 127 over each slice along
+    `axis` (1 for an all-zero slice), q = round(x / scale) in [-127, 127]."""
+    a = np.asarray(array, dtype=np.float32)
+    others = tuple(d for d in range(a.ndim) if d != axis)
+    peak = np.abs(a).max(axis=others) if others else np.abs(a)
+    scale = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
+    shape = [1] * a.ndim
+    shape[axis] = -1
+    q = np.clip(np.rint(a / scale.reshape(shape)), -127, 127).astype(np.int8)
+    return Int8Tensor(q, scale, axis)
+
+
+def dequantize_int8(t):
+    shape = [1] * t.q.ndim
+    shape[t.axis] = -1
+    return t.q.astype(np.float32) * t.scale.reshape(shape)
 
 
 def _align(n):
@@ -42,6 +68,10 @@ def bf16_bits_to_f32(bits):
 
 def encode(array, dtype):
     """Bytes of `array` (any float array) stored as `dtype`; refuses values that overflow."""
+    if dtype == "i8":
+        if not isinstance(array, Int8Tensor) or array.q.dtype != np.int8:
+            raise WeightsFormatError("an i8 tensor must be an Int8Tensor of int8 values")
+        return memoryview(np.ascontiguousarray(array.q)).cast("B")
     a = np.ascontiguousarray(array, dtype=np.float32)
     if not np.all(np.isfinite(a)):
         raise WeightsFormatError("tensor has non-finite values")
@@ -57,14 +87,21 @@ def encode(array, dtype):
         if not np.all(np.isfinite(bf16_bits_to_f32(out))):
             raise WeightsFormatError("tensor overflows bfloat16")
     else:
-        raise WeightsFormatError(f"unknown dtype {dtype!r} (expected f32, f16 or bf16)")
+        raise WeightsFormatError(f"unknown dtype {dtype!r} (expected f32, f16, bf16 or i8)")
     # A byte view, not a copy: the full model is written without duplicating it in memory.
     return memoryview(np.ascontiguousarray(out)).cast("B")
 
 
 def write(path, metadata, tensors):
     """Writes `path`. `metadata` is the JSON object without "tensors"; `tensors` is a list of
-    (name, array, dtype). The "tensors" table (offsets, nbytes) is added here."""
+    (name, array, dtype), an "i8" one with an Int8Tensor as its array (its scales follow it as
+    NAME.scale). The "tensors" table (offsets, nbytes) is added here."""
+    expanded = []
+    for name, array, dtype in tensors:
+        expanded.append((name, array, dtype))
+        if dtype == "i8" and isinstance(array, Int8Tensor):
+            expanded.append((f"{name}.scale", array.scale, "f32"))
+    tensors = expanded
     names = [name for name, _, _ in tensors]
     if len(set(names)) != len(names):
         dups = sorted({n for n in names if names.count(n) > 1})
@@ -76,8 +113,12 @@ def write(path, metadata, tensors):
         except WeightsFormatError as e:
             raise WeightsFormatError(f"{name}: {e}") from None
         offset = _align(offset)
-        table.append({"name": name, "dtype": dtype, "shape": [int(s) for s in np.shape(array)],
-                      "offset": offset, "nbytes": len(blob)})
+        shape = np.shape(array.q if dtype == "i8" else array)
+        entry = {"name": name, "dtype": dtype, "shape": [int(s) for s in shape],
+                 "offset": offset, "nbytes": len(blob)}
+        if dtype == "i8":
+            entry.update({"scale": f"{name}.scale", "scale_axis": int(array.axis)})
+        table.append(entry)
         blobs.append((offset, blob))
         offset += len(blob)
     data_size = offset
@@ -109,7 +150,8 @@ def write(path, metadata, tensors):
 
 def read(path, widen=True):
     """Reads and validates `path` -> (metadata, {name: array}). f16/bf16 are widened to float32
-    when `widen`, else returned as their raw uint16/float16 arrays."""
+    (i8 dequantized with its scales) when `widen`, else returned as their raw uint16/float16
+    arrays (i8 as Int8Tensor)."""
     with open(path, "rb") as f:
         buf = f.read()
 
@@ -161,8 +203,20 @@ def read(path, widen=True):
         elif dtype == "f16":
             arr = np.frombuffer(raw, "<f2")
             arr = arr.astype(np.float32) if widen else arr.copy()
+        elif dtype == "i8":
+            arr = np.frombuffer(raw, np.int8).copy()
         else:
             arr = np.frombuffer(raw, "<u2")
             arr = bf16_bits_to_f32(arr) if widen else arr.copy()
         out[name] = arr.reshape(shape)
+    for t in meta["tensors"]:
+        if t["dtype"] != "i8":
+            continue
+        name, scale, axis = t["name"], out.get(t.get("scale")), t.get("scale_axis")
+        if (scale is None or not isinstance(axis, int) or not 0 <= axis < out[name].ndim
+                or scale.shape != (out[name].shape[axis],) or not np.all(scale > 0)):
+            fail(f"tensor {name}: its scale tensor {t.get('scale')!r} is missing or is not "
+                 f"[shape[scale_axis]] positive values")
+        q = Int8Tensor(out[name], scale, axis)
+        out[name] = dequantize_int8(q) if widen else q
     return meta, out

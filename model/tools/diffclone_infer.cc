@@ -191,6 +191,8 @@ int main(int argc, char** argv) {
   out["execute_steps"] = layout.execute_steps;
   out["model"] = config.name;
   out["policy_kind"] = diffclone::PolicyKindName(policy.kind());
+  out["encoder_precision"] = policy.encoder_precision();
+  out["unet_precision"] = policy.unet_precision();
   if (policy.is_deterministic()) {  // bc_mlp, vinn: --scheduler, --steps, --seed do nothing.
     out["scheduler"] = "none";
     out["steps"] = 0;

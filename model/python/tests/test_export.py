@@ -70,6 +70,42 @@ class ExportTest(unittest.TestCase):
         folded = encoders.fold_state_dict(self.enc_sd)
         np.testing.assert_array_equal(t["encoder.layer3.0.downsample.bias"], folded["layer3.0.downsample.bias"])
 
+    def test_int8_export(self):
+        rc, out = self.export("--dtype", "int8", out="int8.bin")
+        self.assertEqual(rc, 0, out)
+        meta, t = weights_format.read(self.path("int8.bin"))
+        entries = {e["name"]: e for e in meta["tensors"]}
+        self.assertEqual(entries["encoder.conv1.weight"]["dtype"], "bf16")
+        self.assertEqual(entries["unet.final_conv.1.bias"]["dtype"], "f32")
+        quantized = [n for n, e in entries.items() if e["dtype"] == "i8"]
+        self.assertTrue(quantized)
+        for key, value in self.decoder.items():
+            if not key.startswith("model.") or value.dim() < 2:
+                continue
+            name = "unet." + key[len("model."):]
+            e = entries[name]
+            self.assertEqual(e["dtype"], "i8", name)
+            # The output channels: axis 1 of a transposed convolution's [in, out, k].
+            axis = 1 if ".2.conv." in name and name.startswith("unet.up_modules") else 0
+            self.assertEqual(e["scale_axis"], axis, name)
+            w = value.float().numpy()
+            others = tuple(d for d in range(w.ndim) if d != axis)
+            step = (np.abs(w).max(axis=others) / 127).reshape([-1 if d == axis else 1
+                                                                for d in range(w.ndim)])
+            self.assertTrue(np.all(np.abs(t[name] - w) <= 0.5001 * step + 1e-12), name)
+        # --int8-keep: the named parts stay bf16.
+        rc, out = self.export("--dtype", "int8", "--int8-keep", "final_conv", out="keep.bin")
+        self.assertEqual(rc, 0, out)
+        meta, _ = weights_format.read(self.path("keep.bin"))
+        kept = {e["name"]: e["dtype"] for e in meta["tensors"] if e["name"].startswith("unet.final_conv")
+                and e["name"].endswith("weight") and len(e["shape"]) >= 2}
+        self.assertTrue(kept)
+        self.assertEqual(set(kept.values()), {"bf16"})
+        rc, out = helpers.run_export("--bc", self.agent, "--encoder", "none", "--dtype", "int8",
+                                     "--out", self.path("bc_int8.bin"))
+        self.assertEqual(rc, 2)
+        self.assertIn("--dtype int8", out)
+
     def test_plain_and_deltas_encoders(self):
         plain = self.path("plain.pth")
         torch.save(dict(self.enc_sd, **{"fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000)}), plain)

@@ -81,6 +81,33 @@ class RoundTripTest(unittest.TestCase):
         self.assertEqual(wf.bf16_bits_to_f32(bits)[1], 1.0 + 2 ** -7)
         self.assertEqual(wf.bf16_bits_to_f32(bits)[2], 1.0 + 2 ** -6)  # tie, odd below: up
 
+    def test_int8_round_trip(self):
+        rng = np.random.default_rng(1)
+        w = rng.standard_normal((4, 6, 3)).astype(np.float32)
+        w[2] = 0  # An all-zero channel still gets a positive scale.
+        for axis in (0, 1):
+            q = wf.quantize_int8(w, axis)
+            self.assertEqual(q.q.dtype, np.int8)
+            self.assertEqual(q.scale.shape, (w.shape[axis],))
+            self.assertTrue(np.all(q.scale > 0))
+            self.assertEqual(int(np.abs(q.q).max()), 127)
+            shape = [1, 1, 1]
+            shape[axis] = -1
+            # Within half a step of each channel's scale.
+            self.assertTrue(np.all(np.abs(wf.dequantize_int8(q) - w)
+                                   <= 0.5001 * q.scale.reshape(shape)))
+            wf.write(self.path, self.meta, [("w", q, "i8"), ("b", np.ones(3, np.float32), "f32")])
+            meta, t = wf.read(self.path)
+            entry = meta["tensors"][0]
+            self.assertEqual((entry["dtype"], entry["scale"], entry["scale_axis"]), ("i8", "w.scale", axis))
+            self.assertEqual(entry["nbytes"], w.size)
+            np.testing.assert_array_equal(t["w"], wf.dequantize_int8(q))
+            np.testing.assert_array_equal(t["w.scale"], q.scale)
+            _, raw = wf.read(self.path, widen=False)
+            np.testing.assert_array_equal(raw["w"].q, q.q)
+        with self.assertRaisesRegex(wf.WeightsFormatError, "Int8Tensor"):
+            wf.write(self.path, {}, [("x", np.zeros(3, np.float32), "i8")])
+
     def test_corruption_is_detected(self):
         wf.write(self.path, self.meta, self.tensors)
         buf = bytearray(slurp(self.path))

@@ -7,7 +7,8 @@ weight decay 1e-6, cosine schedule with warm-up, batch 128, an 80/20 random spli
 Departures, each a flag (the original's setting by default): --normalization minmax
 (Diffusion Policy's [-1, 1] range, where the clamp at 1 is exact), --actions relative (targets
 relative to the observed joints) or increments (row 0 the target, later rows steps), --ema-power
-(an EMA of the weights, exported instead of them).
+(an EMA of the weights, exported instead of them), --prediction sample (the U-Net predicts
+the clean chunk, x0, instead of the noise).
 
 Writes the original's checkpoint layout, which model/python/export.py converts to a .bin:
   OUT/Agent.pth         {'epoch', 'optimizer', 'decoder': {inp_mean, inp_std, out_mean, out_std,
@@ -52,6 +53,11 @@ def parse_args(argv):
                    help="zscore: DiffClone's per-dimension mean/std, the x0 clamp at the labels' "
                    "largest |z|; minmax: Diffusion Policy's per-dimension range onto [-1, 1], the "
                    "clamp at 1 (default zscore)")
+    p.add_argument("--prediction", choices=("epsilon", "sample"), default="epsilon",
+                   help="what the U-Net predicts from a noisy chunk: its noise (epsilon, the "
+                   "original's) or the clean chunk itself (sample: x0-prediction; the sampler's "
+                   "last step returns the network's output, not a noisy sample minus predicted "
+                   "noise)")
     p.add_argument("--actions", choices=("absolute", "relative", "increments"),
                    default="absolute",
                    help="what the U-Net learns: absolute joint targets (the original); targets "
@@ -113,6 +119,7 @@ def main(argv=None):
         kernel_size=args.kernel_size, n_groups=args.n_groups, cond_predict_scale=True)
     n_params = sum(p.numel() for p in model.parameters())
     sched = dict(schedulers.DIFFCLONE_SCHEDULER)
+    sched["prediction_type"] = args.prediction
     # DiffClone's sampler clamps the predicted x0 to [-1, 1] (diffusers' clip_sample), but its
     # labels are z-scores: a quarter of the pouring labels lie beyond 1, and the clamp cut off
     # every reach further than one standard deviation from the mean. Clamp at the training
@@ -140,7 +147,8 @@ def main(argv=None):
         eps = torch.randn(x0.shape, generator=gen)
         a = abar[t].view(-1, 1, 1)
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
-        return torch.nn.functional.mse_loss(net(xt, t, cond), eps)
+        target = eps if args.prediction == "epsilon" else x0
+        return torch.nn.functional.mse_loss(net(xt, t, cond), target)
 
     def validate(net):
         if not n_val:
@@ -180,6 +188,8 @@ def main(argv=None):
         "demos", "toto", "embeddings", "horizon", "min_reward", "top_k", "val_fraction", "seed",
         "epochs", "max_steps", "batch_size", "lr", "weight_decay", "warmup_steps", "down_dims",
         "step_embed_dim", "kernel_size", "n_groups", "normalization", "actions", "ema_power")}
+    if args.prediction != "epsilon":  # (States saved before the flag existed stay resumable.)
+        fingerprint["prediction"] = args.prediction
     fingerprint["samples"] = n
     try:
         log, epoch, elapsed, stopped = common.fit(
@@ -205,7 +215,8 @@ def main(argv=None):
     with open(os.path.join(args.out, "train_log.json"), "w", encoding="utf-8") as f:
         json.dump(log, f)
     common.plot_losses(log, os.path.join(args.out, "loss.png"), "DiffClone training",
-                       "noise-prediction MSE")
+                       "noise-prediction MSE" if args.prediction == "epsilon"
+                       else "x0-prediction MSE")
     print(f"wrote {args.out}/Agent.pth, policy_stats.pkl, hydra.yaml, loss.png", flush=True)
 
 
