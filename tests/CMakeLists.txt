@@ -181,3 +181,9 @@ add_test(NAME StepBatching.PortableKernelsGiveTheSameChunks
          COMMAND policy_test --gtest_filter=StepBatching.*)
 set_tests_properties(StepBatching.PortableKernelsGiveTheSameChunks PROPERTIES
                      ENVIRONMENT "DIFFCLONE_GEMM=portable" FIXTURES_REQUIRED fixtures_tiny)
+
+# The AVX-512 kernels that widen int8 and bf16 weights at few columns, which the VNNI and
+# VDPBF16PS dot kernels take over on CPUs that have them (tests/gemm_test.cc, every dtype).
+add_test(NAME GemmTest.WideningKernelsWithoutTheDotInstructions COMMAND gemm_test)
+set_tests_properties(GemmTest.WideningKernelsWithoutTheDotInstructions PROPERTIES
+                     ENVIRONMENT "DIFFCLONE_INT8_DOT=0;DIFFCLONE_BF16_DOT=0")
