@@ -266,8 +266,24 @@ TEST_F(WeightsFileTest, Int8FilesDequantizeWithinHalfAStepAndCheckTheirScales) {
               HasSubstr("'scale_axis' is not an axis"));
   EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv].erase("scale"); }),
               ::testing::AllOf(HasSubstr(name), HasSubstr("every i8 tensor has both")));
+  EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][conv]["scale"] = name + ".scale"; }),
+              ::testing::IsEmpty());  // The file as exported, for the sweep below.
   EXPECT_THAT(refusal([&](nlohmann::json& m) { m["tensors"][0]["scale"] = name + ".scale"; }),
               HasSubstr("belong to i8 tensors"));
+  // Every JSON type and extreme in either field (as HostileWeightsFile does for the rest): an
+  // error naming the tensor, never an exception or a crash, unless it is the exported value.
+  for (const char* field : {"scale", "scale_axis"}) {
+    for (const nlohmann::json& value :
+         {nlohmann::json("x"), nlohmann::json(-1), nlohmann::json(0), nlohmann::json(1),
+          nlohmann::json(std::numeric_limits<uint64_t>::max()), nlohmann::json(0.5),
+          nlohmann::json(true), nlohmann::json(nullptr), nlohmann::json::array(),
+          nlohmann::json::object({{"a", 1}})}) {
+      if (meta["tensors"][conv][field] == value) continue;
+      const std::string message =
+          refusal([&](nlohmann::json& m) { m["tensors"][conv][field] = value; });
+      EXPECT_THAT(message, HasSubstr(name)) << field << " = " << value.dump();
+    }
+  }
 }
 
 // The image statistics divide and scale every pixel: a float must hold them, and std > 0.
