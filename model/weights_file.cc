@@ -232,6 +232,7 @@ absl::Status WeightsFile::Parse() {
   if (it == metadata_.end() || !it->is_array()) {
     return absl::InvalidArgumentError("metadata field 'tensors' is missing or not a list");
   }
+  std::vector<std::string> scale_names;  // Per tensor: an i8 one's scale tensor, else "".
   for (const nlohmann::json& entry : *it) {
     TensorInfo info;
     if (!entry.is_object() || !entry.contains("name") || !entry["name"].is_string()) {
@@ -266,9 +267,9 @@ absl::Status WeightsFile::Parse() {
         return bad(absl::StrCat("'scale_axis' is not an axis of shape ", ShapeString(info.shape)));
       }
       info.scale_axis = static_cast<int>(entry["scale_axis"].get<uint64_t>());
-      scale_names_.push_back(entry["scale"].get<std::string>());
+      scale_names.push_back(entry["scale"].get<std::string>());
     } else {
-      scale_names_.emplace_back();
+      scale_names.emplace_back();
     }
     info.offset = entry["offset"].get<uint64_t>();
     info.nbytes = entry["nbytes"].get<uint64_t>();
@@ -308,14 +309,14 @@ absl::Status WeightsFile::Parse() {
                        "] is not finite (NaN or infinity); a model's weights must all be finite"));
     }
   }
-  return LinkScales();
+  return LinkScales(scale_names);
 }
 
-absl::Status WeightsFile::LinkScales() {
+absl::Status WeightsFile::LinkScales(const std::vector<std::string>& scale_names) {
   for (size_t i = 0; i < tensors_.size(); ++i) {
     TensorInfo& t = tensors_[i];
     if (t.dtype != DType::kI8) continue;
-    const std::string& name = scale_names_[i];
+    const std::string& name = scale_names[i];
     auto bad = [&](absl::string_view what) {
       return absl::InvalidArgumentError(
           absl::StrCat("tensor '", t.name, "': its scale tensor '", name, "' ", what));
@@ -337,7 +338,6 @@ absl::Status WeightsFile::LinkScales() {
     }
     t.scale = scale;
   }
-  scale_names_.clear();
   return absl::OkStatus();
 }
 

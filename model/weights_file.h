@@ -81,7 +81,8 @@ class WeightsFile {
  private:
   WeightsFile() = default;
   absl::Status Parse();
-  absl::Status LinkScales();
+  // Points every i8 tensor at its scale tensor (scale_names[i]: tensor i's), checking it.
+  absl::Status LinkScales(const std::vector<std::string>& scale_names);
 
   std::string path_;
   int fd_ = -1;
@@ -91,7 +92,6 @@ class WeightsFile {
   nlohmann::json metadata_;
   std::vector<TensorInfo> tensors_;
   std::map<std::string, size_t, std::less<>> index_;
-  std::vector<std::string> scale_names_;  // Per tensor while parsing: an i8 one's scale tensor.
 
   mutable std::mutex mu_;
   mutable std::set<std::string, std::less<>> used_;

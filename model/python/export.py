@@ -532,11 +532,11 @@ def build(args):
 
     tensors = [("encoder." + n, a, dtype_for(a)) for n, a in enc.folded().items()]
     transposed = transposed_convolutions(ucfg) if args.dtype == "int8" else set()
+    keep = [k for k in args.int8_keep.split(",") if k]
     for key in agent.expected:
         if key.startswith("model."):
             array = agent.decoder[key].detach().float().numpy()
             name = key[len("model."):]
-            keep = [k for k in args.int8_keep.split(",") if k]
             if args.dtype == "int8" and np.ndim(array) >= 2 and not any(
                     name.startswith(k) for k in keep):
                 axis = 1 if name in transposed else 0  # The output channels.
