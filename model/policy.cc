@@ -20,24 +20,35 @@ absl::Status NoEncoderError(const std::string& model) {
       absl::StrCat("model '", model, "' has no image encoder: send an embedding"));
 }
 
-absl::StatusOr<bool> EncoderInBf16(const WeightsFile& weights, EncoderPrecision precision) {
+// What `precision` runs the file's encoder in.
+absl::StatusOr<ResNetEncoder::Options> EncoderOptions(const WeightsFile& weights,
+                                                      EncoderPrecision precision) {
+  const bool bf16_cpu = CpuHasAvx512Bf16() && ResNetEncoder::HasBf16Mode();
+  const bool int8_file = ResNetEncoder::IsInt8File(weights);
   switch (precision) {
     case EncoderPrecision::kF32:
-      return false;
+      return ResNetEncoder::Options{};
     case EncoderPrecision::kBf16:
-      if (!CpuHasAvx512Bf16() || !ResNetEncoder::HasBf16Mode()) {
+      if (!bf16_cpu) {
         return absl::FailedPreconditionError(
             "the encoder's bf16 mode needs oneDNN and a CPU with avx512_bf16");
       }
-      return true;
+      return ResNetEncoder::Options{.bf16 = true};
+    case EncoderPrecision::kInt8:  // ResNetEncoder::Load says what is missing.
+      return ResNetEncoder::Options{.bf16 = bf16_cpu, .int8 = true};
     case EncoderPrecision::kAuto:
       break;
   }
-  if (!CpuHasAvx512Bf16() || !ResNetEncoder::HasBf16Mode()) return false;
-  for (const TensorInfo& t : weights.tensors()) {
-    if (t.name.rfind("encoder.", 0) == 0 && t.shape.size() == 4) return t.dtype == DType::kBF16;
+  if (int8_file && ResNetEncoder::HasInt8Mode()) {
+    return ResNetEncoder::Options{.bf16 = bf16_cpu, .int8 = true};
   }
-  return false;
+  if (!bf16_cpu) return ResNetEncoder::Options{};
+  for (const TensorInfo& t : weights.tensors()) {
+    if (t.name.rfind("encoder.", 0) == 0 && t.shape.size() == 4) {
+      return ResNetEncoder::Options{.bf16 = t.dtype == DType::kBF16};
+    }
+  }
+  return ResNetEncoder::Options{};
 }
 
 }  // namespace
@@ -113,11 +124,12 @@ absl::StatusOr<std::unique_ptr<Policy>> Policy::Load(const std::string& path,
   p->config_ = *std::move(config);
 
   if (p->config_.encoder.arch != "none") {
-    absl::StatusOr<bool> bf16 = EncoderInBf16(*p->weights_, options.encoder_precision);
-    if (!bf16.ok()) return bf16.status();
-    p->encoder_bf16_ = *bf16;
-    absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder = ResNetEncoder::Load(
-        *p->weights_, p->config_.encoder, ResNetEncoder::Options{.bf16 = *bf16});
+    absl::StatusOr<ResNetEncoder::Options> encoder_options =
+        EncoderOptions(*p->weights_, options.encoder_precision);
+    if (!encoder_options.ok()) return encoder_options.status();
+    p->encoder_bf16_ = encoder_options->bf16;
+    absl::StatusOr<std::unique_ptr<ResNetEncoder>> encoder =
+        ResNetEncoder::Load(*p->weights_, p->config_.encoder, *encoder_options);
     if (!encoder.ok()) return encoder.status();
     p->encoder_ = *std::move(encoder);
   }

@@ -77,10 +77,13 @@ struct SampleInputs {
 };
 
 enum class EncoderPrecision {
-  kAuto,  // bf16 when the file stores the encoder's weights in bf16 and the CPU has
-          // avx512_bf16 (a bf16 file is the speed mode); fp32 otherwise.
-  kF32,   // The parity mode.
+  kAuto,  // int8 for an int8 encoder (oneDNN builds); bf16 when the file stores the
+          // encoder's weights in bf16 and the CPU has avx512_bf16 (a bf16 file is the speed
+          // mode); fp32 otherwise.
+  kF32,   // The parity mode (an int8 file's dequantized weights).
   kBf16,  // ResNetEncoder::Options::bf16 (oneDNN builds; CPUs with avx512_bf16).
+  kInt8,  // ResNetEncoder::Options::int8 (oneDNN builds; int8 files), the stem in bf16 where
+          // the CPU has avx512_bf16.
 };
 
 struct PolicyOptions {
@@ -103,9 +106,12 @@ class Policy {
   // bc_mlp and vinn: the same chunk for the same observation, whatever the options and noise.
   bool is_deterministic() const { return kind() != PolicyKind::kDiffusion; }
   bool has_encoder() const { return encoder_ != nullptr; }
-  // What the encoder computes in: "f32" or "bf16" ("none" without an encoder).
+  // What the encoder computes in: "f32", "bf16" or "int8" (u8 activations, s8 weights; the
+  // stem in bf16 or f32), "none" without an encoder.
   const char* encoder_precision() const {
-    return encoder_ == nullptr ? "none" : encoder_bf16_ ? "bf16" : "f32";
+    if (encoder_ == nullptr) return "none";
+    if (encoder_->int8()) return "int8";
+    return encoder_bf16_ ? "bf16" : "f32";
   }
   // What the U-Net's (bc_mlp's) products multiply, "weights/activations" (ModelInfo's
   // unet_precision): f32/f32, f16/f32, bf16/f32, bf16/bf16, int8/f32, int8/int8 (up to

@@ -78,6 +78,22 @@ enum Slot { kIn = 0, kX, kT1, kT2, kD, kR, kNumSlots };
 constexpr size_t kAlign = 64;  // oneDNN's kernels want cache-line aligned buffers.
 
 size_t AlignUp(size_t n) { return (n + kAlign - 1) / kAlign * kAlign; }
+
+// `md` with another element type of the same size (a u8 output over an s8 residual).
+memory::desc WithType(const memory::desc& md, Dt type) {
+  memory::desc out = md;
+  out.data.data_type = memory::convert_to_c(type);
+  return out;
+}
+
+// One int8 convolution's scales (value = code * scale): its input's, its output's (of type
+// out_dt) and, for a block's last one, the residual's (of type res_dt) it sums in.
+struct Int8Step {
+  float in = 1.0f, out = 1.0f;
+  Dt out_dt = Dt::u8;
+  float res = 1.0f;
+  Dt res_dt = Dt::u8;
+};
 }  // namespace
 
 struct ResNetEncoder::Dnnl {
@@ -95,7 +111,8 @@ struct ResNetEncoder::Dnnl {
   };
 
   dnnl::engine engine{dnnl::engine::kind::cpu, 0};
-  Dt dt = Dt::f32;
+  Dt dt = Dt::f32;  // Of every layer, or (int8 mode) of the stem.
+  bool int8 = false;
 
   // Guards plans and reordered. Held while a plan is built (first use of a shape: JIT
   // compilation, tens of ms), which the other callers then share.
@@ -106,6 +123,9 @@ struct ResNetEncoder::Dnnl {
   // Per conv (by its address), the weights and bias reordered into each layout a primitive
   // asked for: built once, shared by every plan that uses that layout.
   std::map<const void*, std::vector<memory>> reordered;
+  // int8 mode: per conv (by its address), its bias in the int32 sums' units, bias / (input
+  // scale * weight scale): oneDNN adds the bias before the output scale.
+  std::map<const void*, std::vector<float>> int8_bias;
 
   // `user` in the layout `md`, reordered once and cached.
   memory Reordered(memory user, const memory::desc& md) {
@@ -146,45 +166,79 @@ std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
     plan->steps.push_back(std::move(st));
     return plan->steps.back();
   };
-  // Brings (slot, md) into layout `want`, through kR when it differs.
-  auto ensure = [&](int& slot, memory::desc& md, const memory::desc& want) {
-    if (md == want) return;
+  // Reorders (slot, md) into (dst, want), values times `scale` (quantizing to or from int8:
+  // rounded and saturated to want's type).
+  auto reorder_to = [&](int slot, const memory::desc& md, int dst, const memory::desc& want,
+                        float scale) {
     dnnl::primitive_attr attr;
     attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
+    if (scale != 1.0f) attr.set_output_scales(0, {scale});
     dnnl::reorder::primitive_desc pd(engine, md, engine, want, attr);
-    add(dnnl::reorder(pd), slot, md, kR, want, pd.scratchpad_desc());
+    add(dnnl::reorder(pd), slot, md, dst, want, pd.scratchpad_desc());
+  };
+  // Brings (slot, md) into layout `want`, through kR when it differs.
+  auto ensure = [&](int& slot, memory::desc& md, const memory::desc& want, float scale = 1.0f) {
+    if (md == want && scale == 1.0f) return;
+    reorder_to(slot, md, kR, want, scale);
     slot = kR;
     md = want;
   };
 
   // out = act(conv(src) + bias [+ out]). dst_md: the residual's layout when summing, else
-  // chosen by oneDNN. Returns the output layout.
+  // chosen by oneDNN. With `q` (int8 mode) src is u8 of scale q->in (value = code * scale),
+  // out of type q->out_dt and scale q->out, the residual in its own type and scale. Returns
+  // the output layout.
   auto conv = [&](const Conv& c, int src, memory::desc src_md, int dst,
-                  const memory::desc* residual_md, bool relu) -> memory::desc {
+                  const memory::desc* residual_md, bool relu,
+                  const Int8Step* q = nullptr) -> memory::desc {
     const memory::dims in = src_md.dims();
     const memory::dim oh = ConvOutSize(static_cast<int>(in[2]), c.k, c.stride, c.pad);
     const memory::dim ow = ConvOutSize(static_cast<int>(in[3]), c.k, c.stride, c.pad);
-    const memory::desc w_user({c.cout, c.cin, c.k, c.k}, Dt::f32, Tag::oihw);
+    const Dt src_dt = q != nullptr ? Dt::u8 : dt;
+    const Dt w_dt = q != nullptr ? Dt::s8 : dt;
+    const Dt dst_dt = q != nullptr ? q->out_dt : dt;
+    const memory::desc w_user({c.cout, c.cin, c.k, c.k}, q != nullptr ? Dt::s8 : Dt::f32,
+                              Tag::oihw);
     const memory::desc b_md({c.cout}, Dt::f32, Tag::x);
     dnnl::post_ops po;
-    if (residual_md != nullptr) po.append_sum(1.0f);
-    if (relu) po.append_eltwise(1.0f, dnnl::algorithm::eltwise_relu, 0.0f, 0.0f);
     dnnl::primitive_attr attr;
+    const float* bias = c.bias;
+    if (q != nullptr) {
+      // dst = out_scale[oc] * (sum + bias') + res_scale / out * residual, in the output's code.
+      // (The scales are the same in every plan, so the bias is made once: a plan running on
+      // another thread may be reading it.)
+      std::vector<float> out_scale(c.cout);
+      std::vector<float>& qbias = int8_bias[&c];
+      const bool make_bias = qbias.empty();
+      qbias.resize(c.cout);
+      for (int o = 0; o < c.cout; ++o) {
+        const float unit = q->in * c.weight_scale[o];  // Of one int32 sum step.
+        out_scale[o] = unit / q->out;
+        if (make_bias) qbias[o] = c.bias[o] / unit;
+      }
+      bias = qbias.data();
+      attr.set_output_scales(1 << 1, out_scale);  // Per output channel (dimension 1).
+      if (residual_md != nullptr) po.append_sum(q->res / q->out, q->res_dt);
+    } else if (residual_md != nullptr) {
+      po.append_sum(1.0f);
+    }
+    if (relu) po.append_eltwise(1.0f, dnnl::algorithm::eltwise_relu, 0.0f, 0.0f);
     attr.set_post_ops(po);
     attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
-    const memory::desc dst_md =
-        residual_md != nullptr ? *residual_md : memory::desc({b, c.cout, oh, ow}, dt, Tag::any);
+    const memory::desc dst_md = residual_md != nullptr
+                                    ? WithType(*residual_md, dst_dt)
+                                    : memory::desc({b, c.cout, oh, ow}, dst_dt, Tag::any);
     const memory::dims strides{c.stride, c.stride}, pad{c.pad, c.pad};
     // Winograd for 3x3 stride-1 (a quarter of ResNet-50's time saved at the same ~1e-5 error
     // against PyTorch as direct); oneDNN has it for f32 on AVX-512 only, else direct.
     auto make = [&](const memory::desc& s) {
       auto pd_for = [&](dnnl::algorithm alg) {
         dnnl::convolution_forward::desc d(dnnl::prop_kind::forward_inference, alg, s,
-                                          memory::desc({c.cout, c.cin, c.k, c.k}, dt, Tag::any),
+                                          memory::desc({c.cout, c.cin, c.k, c.k}, w_dt, Tag::any),
                                           b_md, dst_md, strides, pad, pad);
         return dnnl::convolution_forward::primitive_desc(d, attr, engine);
       };
-      if (c.k == 3 && c.stride == 1 && dt == Dt::f32) {
+      if (c.k == 3 && c.stride == 1 && q == nullptr && dt == Dt::f32) {
         try {
           return pd_for(dnnl::algorithm::convolution_winograd);
         } catch (const dnnl::error&) {
@@ -196,7 +250,7 @@ std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
     // implementation takes it: then the one oneDNN prefers, reordered to.
     dnnl::convolution_forward::primitive_desc pd;
     bool have = false;
-    if (src_md.data_type() == dt) {
+    if (src_md.data_type() == src_dt) {
       try {
         pd = make(src_md);
         const std::string impl = pd.impl_info_str();
@@ -205,53 +259,77 @@ std::shared_ptr<const ResNetEncoder::Dnnl::Plan> ResNetEncoder::Dnnl::Build(
       }
     }
     if (!have) {
-      pd = make(memory::desc(in, dt, Tag::any));
+      pd = make(memory::desc(in, src_dt, Tag::any));
       ensure(src, src_md, pd.src_desc());
     }
     Step& st =
         add(dnnl::convolution_forward(pd), src, src_md, dst, pd.dst_desc(), pd.scratchpad_desc());
-    st.weights = Reordered(memory(w_user, engine, const_cast<float*>(c.weight)), pd.weights_desc());
-    st.bias = Reordered(memory(b_md, engine, const_cast<float*>(c.bias)), pd.bias_desc());
+    void* w = q != nullptr ? static_cast<void*>(const_cast<int8_t*>(c.qweight))
+                           : static_cast<void*>(const_cast<float*>(c.weight));
+    st.weights = Reordered(memory(w_user, engine, w), pd.weights_desc());
+    st.bias = Reordered(memory(b_md, engine, const_cast<float*>(bias)), pd.bias_desc());
     return pd.dst_desc();
   };
+  // int8 mode: the scale of a u8 activation (ReLU'd: [0, max]) and of an s8 one ([-max, max]).
+  auto u8_scale = [](const Conv& c) { return c.out_max / 255.0f; };
+  auto s8_scale = [](const Conv& c) { return c.out_max / 127.0f; };
 
   try {
     int x = kX, d = kD;
     memory::desc md({b, 3, height, width}, Dt::f32, Tag::nchw);
     md = conv(enc.stem_, kIn, md, kT1, nullptr, true);
+    int pool_src = kT1;
+    float x_scale = 1.0f;  // int8 mode: the current activation's scale.
+    if (int8) {            // The stem's output to u8 (max pooling commutes with it).
+      x_scale = u8_scale(enc.stem_);
+      const memory::desc q(md.dims(), Dt::u8, Tag::nhwc);
+      reorder_to(kT1, md, kT2, q, 1.0f / x_scale);
+      md = q;
+      pool_src = kT2;
+    }
     {  // Max pool 3x3/2, padding 1 (oneDNN never picks a padded element, as PyTorch).
       const memory::dims in = md.dims();
       const memory::dim oh = ConvOutSize(static_cast<int>(in[2]), 3, 2, 1);
       const memory::dim ow = ConvOutSize(static_cast<int>(in[3]), 3, 2, 1);
-      dnnl::pooling_forward::desc pdesc(
-          dnnl::prop_kind::forward_inference, dnnl::algorithm::pooling_max, md,
-          memory::desc({b, in[1], oh, ow}, dt, Tag::any), {2, 2}, {3, 3}, {1, 1}, {1, 1});
+      dnnl::pooling_forward::desc pdesc(dnnl::prop_kind::forward_inference,
+                                        dnnl::algorithm::pooling_max, md,
+                                        memory::desc({b, in[1], oh, ow}, md.data_type(), Tag::any),
+                                        {2, 2}, {3, 3}, {1, 1}, {1, 1});
       dnnl::primitive_attr attr;
       attr.set_scratchpad_mode(dnnl::scratchpad_mode::user);
       dnnl::pooling_forward::primitive_desc pd(pdesc, attr, engine);
-      add(dnnl::pooling_forward(pd), kT1, md, x, pd.dst_desc(), pd.scratchpad_desc());
+      add(dnnl::pooling_forward(pd), pool_src, md, x, pd.dst_desc(), pd.scratchpad_desc());
       md = pd.dst_desc();
     }
     for (const Block& blk : enc.blocks_) {
       memory::desc res_md = md;
       int res = x;
+      // int8 mode: each conv's input and output scales; the residual's.
+      Int8Step q1{x_scale, u8_scale(blk.conv1)}, q2{q1.out, u8_scale(blk.conv2)};
+      Int8Step q3{q2.out, u8_scale(blk.conv3)};
+      Int8Step& last = enc.bottleneck_ ? q3 : q2;
+      last.res = x_scale;
       if (blk.has_downsample) {
-        res_md = conv(blk.downsample, x, md, d, nullptr, false);
+        const Int8Step qd{x_scale, s8_scale(blk.downsample), Dt::s8};
+        res_md = conv(blk.downsample, x, md, d, nullptr, false, int8 ? &qd : nullptr);
         res = d;
+        last.res = qd.out;
+        last.res_dt = Dt::s8;
       }
-      const memory::desc m1 = conv(blk.conv1, x, md, kT1, nullptr, true);
+      const memory::desc m1 = conv(blk.conv1, x, md, kT1, nullptr, true, int8 ? &q1 : nullptr);
       if (enc.bottleneck_) {
-        const memory::desc m2 = conv(blk.conv2, kT1, m1, kT2, nullptr, true);
-        md = conv(blk.conv3, kT2, m2, res, &res_md, true);
+        const memory::desc m2 = conv(blk.conv2, kT1, m1, kT2, nullptr, true, int8 ? &q2 : nullptr);
+        md = conv(blk.conv3, kT2, m2, res, &res_md, true, int8 ? &q3 : nullptr);
       } else {
-        md = conv(blk.conv2, kT1, m1, res, &res_md, true);
+        md = conv(blk.conv2, kT1, m1, res, &res_md, true, int8 ? &q2 : nullptr);
       }
+      if (int8) x_scale = last.out;
       if (blk.has_downsample) std::swap(x, d);
     }
     // The last activation as plain f32 [B][C][H][W] for the average pool or spatial softmax.
     const memory::dims out = md.dims();
     int src = x;
-    ensure(src, md, memory::desc(out, Dt::f32, Tag::nchw));
+    ensure(src, md, memory::desc(out, Dt::f32, Tag::nchw), x_scale);
     plan->out_slot = src;
     plan->out_c = static_cast<int>(out[1]);
     plan->out_h = static_cast<int>(out[2]);
@@ -348,6 +426,14 @@ bool ResNetEncoder::HasBf16Mode() {
 #endif
 }
 
+bool ResNetEncoder::IsInt8File(const WeightsFile& weights) {
+  // The stem may be any type; a layer's convolution says it.
+  for (const TensorInfo& t : weights.tensors()) {
+    if (t.dtype == DType::kI8 && t.name.rfind("encoder.layer", 0) == 0) return true;
+  }
+  return false;
+}
+
 ResNetEncoder::~ResNetEncoder() = default;
 
 size_t ResNetEncoder::Workspace::bytes() const {
@@ -386,10 +472,21 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
   enc->bottleneck_ = spec->bottleneck;
   const int expansion = spec->bottleneck ? 4 : 1;
   enc->feature_dim_ = 8 * w * expansion;
+  const bool int8_file = IsInt8File(weights);
+  if (options.int8 && !HasInt8Mode()) {
+    return absl::FailedPreconditionError(
+        "the encoder's int8 mode needs a build with oneDNN (libdnnl-dev)");
+  }
+  if (options.int8 && !int8_file) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(weights.path(),
+                     ": the encoder's int8 mode needs an int8 encoder (export.py --dtype int8 "
+                     "--calibration IMAGES); this file's convolutions are not int8"));
+  }
+  enc->int8_ = options.int8;
 #ifdef DIFFCLONE_HAVE_DNNL
   enc->dnnl_->dt = options.bf16 ? dnnl::memory::data_type::bf16 : dnnl::memory::data_type::f32;
-#else
-  (void)options;
+  enc->dnnl_->int8 = options.int8;
 #endif
 
   auto load_conv = [&](const std::string& name, int cin, int cout, int k, int stride,
@@ -405,6 +502,32 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     c.pad = pad;
     c.weight = w.data;
     c.bias = b.data;
+    if (!int8_file) return c;
+    // An int8 file: every conv but the stem int8, every one with its calibrated range.
+    const TensorInfo* info = weights.Find(full + ".weight");
+    if (info->dtype == DType::kI8) {
+      c.qweight = reinterpret_cast<const int8_t*>(weights.RawData(*info));
+      c.weight_scale = weights.Scales(*info);
+    } else if (name != "conv1") {
+      return absl::InvalidArgumentError(
+          absl::StrCat(weights.path(), ": ", full, ".weight is ", DTypeName(info->dtype),
+                       " but the encoder's other convolutions are i8: an int8 encoder stores every "
+                       "convolution but the stem in int8"));
+    }
+    const std::string max_name = full + ".output_max";
+    if (!weights.Contains(max_name)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(weights.path(), ": ", max_name,
+                       " is missing: an int8 encoder needs every convolution's calibrated output "
+                       "range (export.py --calibration)"));
+    }
+    DC_ASSIGN_OR_RETURN(TensorRef m, weights.Get(max_name, {1}));
+    c.out_max = m.data[0];
+    if (!std::isfinite(c.out_max) || c.out_max <= 0 || c.out_max > 1e30f) {
+      return absl::InvalidArgumentError(
+          absl::StrCat(weights.path(), ": ", max_name, " is ", c.out_max,
+                       ": a calibrated range must be finite and > 0"));
+    }
     return c;
   };
 

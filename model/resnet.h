@@ -12,10 +12,13 @@
 // default): one oneDNN convolution primitive per layer, bias + ReLU and the residual sum fused
 // as post-ops, activations in oneDNN's blocked layouts (nChw16c) between layers, weights
 // reordered into the primitives' layouts once. Primitives are built per (batch, height, width,
-// threads) at first use and cached. Without oneDNN (or when it cannot handle a shape): Eigen,
-// activations kept as [C][B][H][W] (channel-major over the whole batch), so every convolution
-// is one GEMM: W [Cout, Cin*k*k] times the im2col matrix [Cin*k*k, B*Ho*Wo] (1x1 stride-1
-// convolutions use the activation itself), with bias, residual and ReLU fused around it.
+// threads) at first use and cached. An int8 file (docs/weights-format.md, "int8") can run in
+// int8 there: every convolution but the stem on u8 activations and s8 weights, the ranges of
+// the activations static, from the file's calibrated `output_max` of each convolution. Without
+// oneDNN (or when it cannot handle a shape): Eigen, activations kept as [C][B][H][W] (channel-major
+// over the whole batch), so every convolution is one GEMM: W [Cout, Cin*k*k] times the im2col
+// matrix [Cin*k*k, B*Ho*Wo] (1x1 stride-1 convolutions use the activation itself), with bias,
+// residual and ReLU fused around it.
 #ifndef DIFFCLONE_MODEL_RESNET_H_
 #define DIFFCLONE_MODEL_RESNET_H_
 
@@ -40,6 +43,13 @@ class ResNetEncoder {
     // differ from PyTorch's fp32 by up to ~7e-2 of their largest value (tests/resnet_test.cc
     // reports it); fp32, the default, is the parity mode (~1e-5). Ignored without oneDNN.
     bool bf16 = false;
+    // int8 mode (an int8 file, oneDNN builds): every convolution but the stem on oneDNN's
+    // u8 x s8 kernels (int32 sums; bias, residual sum and ReLU fused, then requantized to the
+    // next layer's u8 range), the stem in bf16 or f32 as `bf16` says, its max-pooled output
+    // quantized once; the last feature map back in f32 for the head. Load fails without oneDNN
+    // or on a file whose encoder is not int8. Off, an int8 file's convolutions run on their
+    // dequantized weights (the parity mode of the quantization alone).
+    bool int8 = false;
   };
 
   // Scratch memory for Forward. Reusing one per thread avoids reallocating (and page-faulting)
@@ -74,8 +84,12 @@ class ResNetEncoder {
     return Load(weights, config, Options());
   }
 
-  // True when this build runs the encoder on oneDNN, so Options::bf16 takes effect.
+  // True when this build runs the encoder on oneDNN, so Options::bf16 and int8 take effect.
   static bool HasBf16Mode();
+  static bool HasInt8Mode() { return HasBf16Mode(); }
+  // True when the file stores the encoder's convolutions (but the stem) in int8, each with
+  // its encoder.<conv>.output_max: what Options::int8 runs.
+  static bool IsInt8File(const WeightsFile& weights);
 
   ~ResNetEncoder();
   ResNetEncoder(const ResNetEncoder&) = delete;
@@ -84,6 +98,7 @@ class ResNetEncoder {
   const std::string& arch() const { return arch_; }
   int width() const { return width_; }
   const std::string& head() const { return head_; }
+  bool int8() const { return int8_; }
   // Size of one feature vector: the pooled width (8w or 32w: 512 or 2048 for w = 64), or
   // the head's output.
   int output_dim() const { return output_dim_; }
@@ -105,6 +120,12 @@ class ResNetEncoder {
     int cin = 0, cout = 0, k = 1, stride = 1, pad = 0;
     const float* weight = nullptr;  // [cout, cin * k * k]
     const float* bias = nullptr;    // [cout]
+    // An int8 file's: weight = qweight * weight_scale[output channel]; out_max is the largest
+    // value the convolution stores (after its ReLU, and the residual sum for a block's last
+    // one; |value| for a downsample), from calibration.
+    const int8_t* qweight = nullptr;      // [cout, cin * k * k]
+    const float* weight_scale = nullptr;  // [cout]
+    float out_max = 0;
   };
   struct Block {
     Conv conv1, conv2, conv3;  // conv3 only for bottlenecks.
@@ -159,6 +180,7 @@ class ResNetEncoder {
   int width_ = 64;
   std::string head_;
   bool bottleneck_ = false;
+  bool int8_ = false;  // Options::int8.
   Conv stem_;
   std::vector<Block> blocks_;
   int feature_dim_ = 0;

@@ -46,8 +46,9 @@ ABSL_FLAG(int, max_queue, 256,
 ABSL_FLAG(int, threads, 0, "Compute threads per model (0: one per CPU).");
 ABSL_FLAG(std::string, encoder_precision, "auto",
           "The image encoder's arithmetic: f32 (exact parity with PyTorch), bf16 (about twice "
-          "as fast; needs avx512_bf16), or auto: bf16 for files whose encoder weights are "
-          "stored in bf16 (the speed mode), f32 otherwise.");
+          "as fast; needs avx512_bf16), int8 (files exported with --dtype int8 --calibration; "
+          "u8 activations in calibrated ranges), or auto: int8 for int8 encoders, bf16 for "
+          "files whose encoder weights are stored in bf16 (the speed mode), f32 otherwise.");
 ABSL_FLAG(absl::Duration, grace_period, absl::Seconds(10),
           "On SIGTERM/SIGINT: how long calls in flight may take to finish before they are "
           "cancelled.");
@@ -194,8 +195,10 @@ int main(int argc, char** argv) {
     options.encoder_precision = diffclone::EncoderPrecision::kF32;
   } else if (p == "bf16") {
     options.encoder_precision = diffclone::EncoderPrecision::kBf16;
+  } else if (p == "int8") {
+    options.encoder_precision = diffclone::EncoderPrecision::kInt8;
   } else if (p != "auto") {
-    return Fail("--encoder_precision must be auto, f32 or bf16");
+    return Fail("--encoder_precision must be auto, f32, bf16 or int8");
   }
 
   if (options.port < 0 || options.port > 65535) return Fail("--port must be in [0, 65535]");

@@ -173,6 +173,22 @@ TEST(Policy, EncoderPrecisionFollowsTheFile) {
   if (asked.ok()) {
     EXPECT_STREQ((*asked)->encoder_precision(), "bf16");
   }
+
+  // An int8 encoder runs in int8 where oneDNN is built in; kF32 and kBf16 run its dequantized
+  // weights; kInt8 on a file that is not int8 is refused, saying why.
+  const bool int8_build = ResNetEncoder::HasInt8Mode();
+  absl::StatusOr<std::unique_ptr<Policy>> int8 = Policy::Load(dir + "/model_int8.bin");
+  ASSERT_TRUE(int8.ok()) << int8.status();
+  EXPECT_STREQ((*int8)->encoder_precision(), int8_build ? "int8" : "f32");
+  absl::StatusOr<std::unique_ptr<Policy>> dequantized = Policy::Load(
+      dir + "/model_int8.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kF32});
+  ASSERT_TRUE(dequantized.ok()) << dequantized.status();
+  EXPECT_STREQ((*dequantized)->encoder_precision(), "f32");
+  absl::StatusOr<std::unique_ptr<Policy>> not_int8 = Policy::Load(
+      dir + "/model_bf16.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kInt8});
+  EXPECT_FALSE(not_int8.ok());
+  EXPECT_THAT(std::string(not_int8.status().message()),
+              ::testing::HasSubstr(int8_build ? "not int8" : "oneDNN"));
 }
 
 // What the U-Net multiplies follows the file and the CPU (ModelInfo.unet_precision).
@@ -182,7 +198,9 @@ TEST(Policy, UnetPrecisionFollowsTheFileAndTheCpu) {
       {"model.bin", "f32/f32"},
       {"model_f16.bin", "f16/f32"},
       {"model_bf16.bin", GemmRoundsBf16Activations() ? "bf16/bf16" : "bf16/f32"},
-      {"model_int8.bin", GemmQuantizesInt8Activations() ? "int8/int8" : "int8/f32"},
+      // int8 but the outermost level, kept in f16 (export.py --int8-keep auto).
+      {"model_int8.bin",
+       std::string(GemmQuantizesInt8Activations() ? "int8/int8" : "int8/f32") + "+f16/f32"},
       {"model_vinn.bin", "none"}};
   for (const auto& [file, precision] : cases) {
     absl::StatusOr<std::unique_ptr<Policy>> p = Policy::Load(dir + "/" + file);

@@ -10,7 +10,9 @@
 #include <cmath>
 #include <condition_variable>
 #include <cstdio>
+#include <cstring>
 #include <filesystem>
+#include <limits>
 #include <mutex>
 #include <span>
 #include <string>
@@ -20,6 +22,7 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "model/gemm.h"
 #include "model/model_config.h"
 #include "model/preprocess.h"
 #include "model/weights_file.h"
@@ -203,7 +206,7 @@ void CheckParity(const std::string& size, const std::string& encoder_file,
   const double err_batch = testing::MaxRelativeError(batched, batch_expected);
   std::printf("  batch of %d on 3 threads vs one at a time: rel error %.3g\n", batch, err_batch);
   // Not bitwise: oneDNN picks its kernels (Winograd tile sizes, blockings) per batch size.
-  EXPECT_LE(err_batch, options.bf16 ? 1e-2 : 5e-5);
+  EXPECT_LE(err_batch, options.bf16 || options.int8 ? 1e-2 : 5e-5);
 }
 
 TEST(ResNetTest, ResNet18MatchesPyTorch) { CheckParity("tiny", "model.bin", ""); }
@@ -352,6 +355,87 @@ TEST(ResNetFull, ResNet50Bf16SpeedModeIsClose) {
   std::printf("  resnet50 bf16 vs PyTorch fp32: max rel error %.3g\n", worst);
   ::testing::Test::RecordProperty("max_rel_error_bf16", std::to_string(worst));
   EXPECT_LE(worst, 0.1);
+}
+
+// The int8 encoder (export.py --dtype int8 --calibration: s8 weights per output channel, u8
+// activations in the ranges calibrated on the fixture's source photos, the stem in bf16 where
+// the CPU has it) is a speed mode: its error against PyTorch's fp32 features is reported and
+// bounded loosely, to catch a broken path (a wrong scale or a lost residual is off by ~1). The
+// same file with Options::int8 off runs the dequantized weights in f32: the weights' share.
+ResNetEncoder::Options Int8Options() {
+  return ResNetEncoder::Options{.bf16 = CpuHasAvx512Bf16() && ResNetEncoder::HasBf16Mode(),
+                                .int8 = true};
+}
+
+// Measured (relative to the features' largest value): ResNet-18 3-5% (weights alone 2-3%);
+// the random ResNet-50 10-19% (weights alone 5-14%: sixteen blocks of random weights amplify
+// a per-channel rounding that trained ones absorb; the closed-loop judgement is on a trained
+// model, docs/benchmarks.md "int8").
+TEST(ResNetTest, ResNet18Int8IsClose) {
+  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
+  CheckParity("tiny", "model_int8.bin", "", 0.1, 0.1, Int8Options());
+  CheckParity("tiny", "model_int8.bin", "", 0.06, 0.06);
+}
+
+TEST(ResNetFull, ResNet50Int8IsClose) {
+  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
+  CheckParity("full", "model_int8.bin", "", 0.3, 0.3, Int8Options());
+  CheckParity("full", "model_int8.bin", "", 0.25, 0.25);
+}
+
+// An int8 encoder's calibrated ranges are checked when it is built, each refusal naming the
+// tensor; the int8 mode needs an int8 file.
+TEST(ResNetTest, Int8EncoderRangesAreCheckedAtLoad) {
+  const std::string dir = testing::FixtureDir("tiny");
+  const std::string bytes = testing::ReadFile(dir + "/model_int8.bin");
+  const nlohmann::json meta = testing::WeightsMetadata(bytes);
+  testing::TempDir tmp;
+  auto load = [&](const std::string& file_bytes, const ResNetEncoder::Options& options) {
+    absl::StatusOr<std::unique_ptr<WeightsFile>> weights =
+        WeightsFile::Open(tmp.Write("case.bin", file_bytes));
+    if (!weights.ok()) return weights.status();
+    absl::StatusOr<ModelConfig> config = ParseModelConfig((*weights)->metadata());
+    if (!config.ok()) return config.status();
+    return ResNetEncoder::Load(**weights, config->encoder, options).status();
+  };
+  const ResNetEncoder::Options int8 = Int8Options();
+  if (ResNetEncoder::HasInt8Mode()) {
+    ASSERT_TRUE(load(bytes, int8).ok());
+  }
+  ASSERT_TRUE(load(bytes, ResNetEncoder::Options()).ok());
+
+  const std::string name = "encoder.layer1.0.conv1.output_max";
+  size_t entry = meta["tensors"].size();
+  for (size_t i = 0; i < meta["tensors"].size(); ++i) {
+    if (meta["tensors"][i]["name"] == name) entry = i;
+  }
+  ASSERT_LT(entry, meta["tensors"].size()) << name << " not in the fixture";
+  // Both modes refuse: a file whose ranges are wrong is wrong however it runs.
+  for (const ResNetEncoder::Options& options : {ResNetEncoder::Options(), int8}) {
+    if (options.int8 && !ResNetEncoder::HasInt8Mode()) continue;
+    nlohmann::json without = meta;
+    without["tensors"].erase(entry);
+    absl::Status missing = load(testing::WithWeightsMetadata(bytes, without), options);
+    EXPECT_THAT(std::string(missing.message()),
+                ::testing::AllOf(HasSubstr(name), HasSubstr("is missing")));
+    uint64_t data_offset = 0;
+    std::memcpy(&data_offset, bytes.data() + 32, 8);
+    const size_t at = data_offset + meta["tensors"][entry]["offset"].get<size_t>();
+    // (The reader refuses the non-finite ones, the encoder the others.)
+    for (float bad : {0.0f, -1.0f, std::numeric_limits<float>::quiet_NaN(),
+                      std::numeric_limits<float>::infinity()}) {
+      std::string patched = bytes;
+      std::memcpy(patched.data() + at, &bad, 4);
+      absl::Status refused = load(testing::WithWeightsMetadata(patched, meta), options);
+      EXPECT_THAT(std::string(refused.message()),
+                  ::testing::AllOf(HasSubstr(name), HasSubstr("finite")))
+          << bad;
+    }
+  }
+  const absl::Status not_int8 =
+      load(testing::ReadFile(dir + "/model_bf16.bin"), ResNetEncoder::Options{.int8 = true});
+  EXPECT_EQ(not_int8.code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_THAT(not_int8.message(), HasSubstr(ResNetEncoder::HasInt8Mode() ? "not int8" : "oneDNN"));
 }
 
 // Server workers call Forward concurrently on one encoder, each with its own workspace; the

@@ -232,8 +232,13 @@ TEST_F(WeightsFileTest, Int8FilesDequantizeWithinHalfAStepAndCheckTheirScales) {
 
   const std::string bytes = testing::ReadFile(int8_path);
   const nlohmann::json meta = testing::WeightsMetadata(bytes);
-  size_t conv = 0;  // The first i8 tensor's entry.
-  while (meta["tensors"][conv]["dtype"] != "i8") ++conv;
+  // The first i8 U-Net tensor's entry: its axes differ in size, so a scale tensor along
+  // another axis has the wrong shape (an encoder conv's [c, c, 3, 3] has two that fit).
+  size_t conv = 0;
+  while (meta["tensors"][conv]["dtype"] != "i8" ||
+         meta["tensors"][conv]["name"].get<std::string>().rfind("unet.", 0) != 0) {
+    ++conv;
+  }
   const std::string name = meta["tensors"][conv]["name"];
   auto refusal = [&](const std::function<void(nlohmann::json&)>& edit) {
     nlohmann::json m = meta;

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import encoder_int8  # noqa: E402
 import weights_format  # noqa: E402
 from diffclone_ref import baselines, checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
 from diffclone_ref import unet  # noqa: E402
@@ -89,7 +90,11 @@ inputs:
 --dtype f16|bf16 stores weights of rank >= 2 in that type; biases, GroupNorm parameters and the
 normalizer stay f32 (and VINN's keys and values). --dtype int8 (--agent only) stores the U-Net's
 convolution and linear weights as symmetric int8 with one f32 scale per output channel
-(max |w| / 127; axis 1 of a transposed convolution's [in, out, k]), and the encoder's in bf16. Exit status: 0 on success, 1 on any mismatch or invalid input (all
+(max |w| / 127; axis 1 of a transposed convolution's [in, out, k]) but the outermost level's
+(--int8-keep auto: f16), and the encoder's in bf16;
+with --calibration the encoder's convolutions but the stem go int8 the same way, each with the
+largest value it stores over the calibration images as encoder.<conv>.output_max (the static
+range of the C++ encoder's u8 activations; model/python/encoder_int8.py). Exit status: 0 on success, 1 on any mismatch or invalid input (all
 problems are listed on stderr), 2 on bad command-line arguments.
 """
 
@@ -119,10 +124,20 @@ def parse_args(argv):
     p.add_argument("--out", required=True, metavar="OUT.bin", help="weights file to write")
     p.add_argument("--dtype", choices=("f32", "f16", "bf16", "int8"), default="f32",
                    help="storage type of weight matrices/kernels (default f32: exact parity; "
-                   "int8: the U-Net's in int8 per output channel, the encoder's in bf16)")
-    p.add_argument("--int8-keep", dest="int8_keep", default="", metavar="PREFIXES",
-                   help="with --dtype int8: comma-separated U-Net tensor-name prefixes (without "
-                   "'unet.') whose weights stay bf16, e.g. final_conv")
+                   "int8: the U-Net's in int8 per output channel, the encoder's in bf16, or "
+                   "in int8 too with --calibration)")
+    p.add_argument("--calibration", nargs="+", metavar="IMAGES",
+                   help="with --dtype int8: camera frames of the task (files or directories of "
+                   ".jpg/.png, e.g. a recorded expert run): the encoder's convolutions go int8 "
+                   "too, with activation ranges calibrated on them")
+    p.add_argument("--calibration-count", dest="calibration_count", type=int, default=64,
+                   metavar="N", help="with --calibration: use at most N of the images, evenly "
+                   "spaced over the sorted set (default 64)")
+    p.add_argument("--int8-keep", dest="int8_keep", default="auto", metavar="PREFIXES",
+                   help="with --dtype int8: the U-Net layers whose weights stay f16: 'auto' "
+                   "(default) the outermost level, at full temporal resolution (down_modules.0, "
+                   "the last up module, final_conv); 'none'; or comma-separated tensor-name "
+                   "prefixes without 'unet.', e.g. final_conv")
     p.add_argument("--resize", type=int, default=encoders.RESIZE, metavar="N",
                    help=f"encoder input: Resize(N) of the short side (default {encoders.RESIZE})")
     p.add_argument("--crop", type=int, default=encoders.CROP, metavar="N",
@@ -148,6 +163,12 @@ def parse_args(argv):
         if given:
             p.error(f"{', '.join(given)}: only for --agent (a diffusion policy); "
                     f"{'--bc' if args.bc else '--vinn'} has no scheduler or separate stats")
+    if args.calibration and args.dtype != "int8":
+        p.error("--calibration: only with --dtype int8")
+    if args.calibration and args.encoder == "none":
+        p.error("--calibration: there is no encoder to calibrate (--encoder none)")
+    if args.calibration_count < 1:
+        p.error(f"--calibration-count {args.calibration_count} must be >= 1")
     if args.k is not None and args.vinn is None:
         p.error("--k: only for --vinn")
     return args
@@ -530,9 +551,21 @@ def build(args):
             return "f32"
         return "bf16" if args.dtype == "int8" else args.dtype
 
-    tensors = [("encoder." + n, a, dtype_for(a)) for n, a in enc.folded().items()]
+    if args.calibration:
+        try:
+            images = encoder_int8.load_images(
+                encoder_int8.image_paths(args.calibration, args.calibration_count),
+                args.resize, args.crop, encoders.IMAGENET_MEAN, encoders.IMAGENET_STD)
+            enc_tensors = encoder_int8.quantize_encoder(enc.folded(), enc.arch, enc.head,
+                                                        enc.width, images, "bf16")
+        except encoder_int8.CalibrationError as e:
+            raise ExportError(f"--calibration: {e}") from e
+        notes.append(f"encoder int8, activation ranges calibrated on {images.shape[0]} images")
+    else:
+        enc_tensors = [(n, a, dtype_for(a)) for n, a in enc.folded().items()]
+    tensors = [("encoder." + n, a, d) for n, a, d in enc_tensors]
     transposed = transposed_convolutions(ucfg) if args.dtype == "int8" else set()
-    keep = [k for k in args.int8_keep.split(",") if k]
+    keep = int8_keep_prefixes(args.int8_keep, ucfg)
     for key in agent.expected:
         if key.startswith("model."):
             array = agent.decoder[key].detach().float().numpy()
@@ -541,7 +574,10 @@ def build(args):
                     name.startswith(k) for k in keep):
                 axis = 1 if name in transposed else 0  # The output channels.
                 tensors.append(("unet." + name, weights_format.quantize_int8(array, axis), "i8"))
-            else:  # (dtype_for: bf16 for the weights an int8 file keeps.)
+            elif args.dtype == "int8" and np.ndim(array) >= 2:
+                # Kept: f16, whose products keep the activations in f32 (int8_keep_prefixes).
+                tensors.append(("unet." + name, array, "f16"))
+            else:
                 tensors.append(("unet." + name, array, dtype_for(array)))
     tensors += [("normalizer." + k, agent.norm[k].numpy(), "f32") for k in NORMALIZER_KEYS]
 
@@ -561,10 +597,28 @@ def build(args):
     if actions != "absolute":
         layout["actions"] = actions
     meta = common_meta(args, sources, layout, enc, args.dtype)
+    if args.calibration:
+        meta["provenance"]["calibration"] = {"images": int(images.shape[0]),
+                                             "sources": list(args.calibration)}
     meta["unet"] = {k: (list(ucfg[k]) if k == "down_dims" else ucfg[k]) for k in UNET_ORDER}
     meta["normalizer"] = {"type": "mean_std"}
     meta["scheduler"] = sched
     return meta, tensors, notes
+
+
+def int8_keep_prefixes(value, ucfg):
+    """--int8-keep's U-Net name prefixes. 'auto': the outermost level, the layers that run at
+    the chunk's full temporal resolution (the first down module, the last up module, the final
+    conv): int8's rounding noise is independent from one row of the chunk to the next, and there
+    it shows as row-to-row jitter. They are stored f16, whose products keep the activations in
+    f32: bf16's rounding of the activations is noise of the same kind (docs/benchmarks.md,
+    "int8": kept in f16 they bring the closed-loop median back to the f16 file's)."""
+    if value == "auto":
+        levels = len(ucfg["down_dims"])
+        return ["down_modules.0", "final_conv"] + ([f"up_modules.{levels - 2}"] if levels > 1 else [])
+    if value == "none":
+        return []
+    return [k for k in value.split(",") if k]
 
 
 def transposed_convolutions(ucfg):

@@ -277,10 +277,11 @@ def save_baselines(ck, features, emb_dim, seed):
     return bc, stats, keys.numpy(), values.numpy()
 
 
-def run_export(ck, out, encoder, dtype, name, task="pour"):
+def run_export(ck, out, encoder, dtype, name, task="pour", extra=()):
     cmd = [sys.executable, os.path.join(HERE, "export.py"), "--agent", f"{ck}/Agent.pth",
            "--stats", f"{ck}/policy_stats.pkl", "--config", f"{ck}/hydra.yaml",
-           "--encoder", encoder, "--out", out, "--dtype", dtype, "--task", task, "--name", name]
+           "--encoder", encoder, "--out", out, "--dtype", dtype, "--task", task, "--name", name,
+           *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -413,8 +414,11 @@ def build(size, out, photos):
         jobs = [("model.bin", run_export(ck, f"{out}/model.bin", enc_file, "f32",
                                          f"parity-{size}"))]
         for dt in ("bf16", "f16", "int8"):
+            # int8: the encoder too, calibrated on the source photos (the test images are
+            # crops and resizes of them).
+            extra = ("--calibration", photos) if dt == "int8" else ()
             jobs.append((f"model_{dt}.bin", run_export(ck, f"{out}/model_{dt}.bin", enc_file, dt,
-                                                       f"parity-{size}-{dt}")))
+                                                       f"parity-{size}-{dt}", extra=extra)))
         if size == "tiny":  # A second task, for serving two models side by side.
             jobs.append(("model_scoop.bin", run_export(ck, f"{out}/model_scoop.bin", enc_file,
                                                        "f16", "parity-tiny-scoop", task="scoop")))

@@ -1,10 +1,14 @@
 """export.py run as a user would: a good export, and the failures it must report."""
 import os
+import subprocess
+import sys
 import tempfile
 import unittest
 
 import numpy as np
 import torch
+from PIL import Image
+from torchvision import transforms
 
 import weights_format
 from diffclone_ref import encoders
@@ -71,7 +75,7 @@ class ExportTest(unittest.TestCase):
         np.testing.assert_array_equal(t["encoder.layer3.0.downsample.bias"], folded["layer3.0.downsample.bias"])
 
     def test_int8_export(self):
-        rc, out = self.export("--dtype", "int8", out="int8.bin")
+        rc, out = self.export("--dtype", "int8", "--int8-keep", "none", out="int8.bin")
         self.assertEqual(rc, 0, out)
         meta, t = weights_format.read(self.path("int8.bin"))
         entries = {e["name"]: e for e in meta["tensors"]}
@@ -93,18 +97,131 @@ class ExportTest(unittest.TestCase):
             step = (np.abs(w).max(axis=others) / 127).reshape([-1 if d == axis else 1
                                                                 for d in range(w.ndim)])
             self.assertTrue(np.all(np.abs(t[name] - w) <= 0.5001 * step + 1e-12), name)
-        # --int8-keep: the named parts stay bf16.
+        # --int8-keep: the named parts stay f16.
         rc, out = self.export("--dtype", "int8", "--int8-keep", "final_conv", out="keep.bin")
         self.assertEqual(rc, 0, out)
         meta, _ = weights_format.read(self.path("keep.bin"))
         kept = {e["name"]: e["dtype"] for e in meta["tensors"] if e["name"].startswith("unet.final_conv")
                 and e["name"].endswith("weight") and len(e["shape"]) >= 2}
         self.assertTrue(kept)
-        self.assertEqual(set(kept.values()), {"bf16"})
+        self.assertEqual(set(kept.values()), {"f16"})
+        # The default, auto: the outermost level (the helpers' U-Net has two: the first down
+        # module, up_modules.0 and final_conv) in f16, the rest int8.
+        rc, out = self.export("--dtype", "int8", out="auto.bin")
+        self.assertEqual(rc, 0, out)
+        meta, _ = weights_format.read(self.path("auto.bin"))
+        weights = {e["name"][len("unet."):]: e["dtype"] for e in meta["tensors"]
+                   if e["name"].startswith("unet.") and len(e["shape"]) >= 2}
+        outer = ("down_modules.0.", "up_modules.0.", "final_conv.")
+        self.assertEqual({d for n, d in weights.items() if n.startswith(outer)}, {"f16"})
+        self.assertEqual({d for n, d in weights.items() if not n.startswith(outer)}, {"i8"})
         rc, out = helpers.run_export("--bc", self.agent, "--encoder", "none", "--dtype", "int8",
                                      "--out", self.path("bc_int8.bin"))
         self.assertEqual(rc, 2)
         self.assertIn("--dtype int8", out)
+
+    def calibration_dir(self):
+        """Four small frames (JPEG and PNG) and a file that is not an image, in their own dir."""
+        d = self.path("calib")
+        if not os.path.isdir(d):
+            os.makedirs(os.path.join(d, "sub"))
+            rng = np.random.default_rng(3)
+            for i, name in enumerate(("a.jpg", "b.png", "sub/c.jpg", "sub/d.png")):
+                y, x = np.mgrid[0:96, 0:128]
+                img = np.stack([x * 2, y * 2, (x + y + 40 * i) % 256], -1) + rng.normal(0, 20, (96, 128, 3))
+                Image.fromarray(np.clip(img, 0, 255).astype(np.uint8)).save(os.path.join(d, name))
+            with open(os.path.join(d, "notes.txt"), "w") as f:
+                f.write("not an image")
+        return d
+
+    def test_int8_encoder_calibration(self):
+        calib = self.calibration_dir()
+        rc, out = self.export("--dtype", "int8", "--calibration", calib, out="int8_enc.bin")
+        self.assertEqual(rc, 0, out)
+        meta, t = weights_format.read(self.path("int8_enc.bin"))
+        self.assertEqual(meta["provenance"]["calibration"], {"images": 4, "sources": [calib]})
+        entries = {e["name"]: e for e in meta["tensors"]}
+        self.assertEqual(entries["encoder.conv1.weight"]["dtype"], "bf16")  # The stem.
+        convs = [n[: -len(".weight")] for n, e in entries.items() if n.startswith("encoder.")
+                 and n.endswith(".weight") and len(e["shape"]) == 4]
+        self.assertEqual(len(convs), 20)  # ResNet-18: the stem, 16 block convs, 3 downsamples.
+        for conv in convs:
+            if conv != "encoder.conv1":
+                self.assertEqual(entries[conv + ".weight"]["dtype"], "i8", conv)
+                self.assertEqual(entries[conv + ".weight"]["scale_axis"], 0, conv)
+            self.assertEqual(entries[conv + ".output_max"]["shape"], [1], conv)
+            self.assertGreater(float(t[conv + ".output_max"][0]), 0, conv)
+        # The last block's range is the largest value of layer4's output, computed here with the
+        # unfolded torchvision model on the same preprocessing.
+        paths = sorted(os.path.join(r, f) for r, _, fs in os.walk(calib) for f in fs
+                       if not f.endswith(".txt"))
+        tf = transforms.Compose([transforms.Resize(encoders.RESIZE), transforms.CenterCrop(encoders.CROP),
+                                 transforms.ToTensor(),
+                                 transforms.Normalize(encoders.IMAGENET_MEAN, encoders.IMAGENET_STD)])
+        x = torch.stack([tf(Image.open(p).convert("RGB")) for p in paths])
+        m = self.enc_model.eval()
+        with torch.no_grad():
+            f = m.layer4(m.layer3(m.layer2(m.layer1(m.maxpool(m.relu(m.bn1(m.conv1(x))))))))
+        self.assertAlmostEqual(float(t["encoder.layer4.1.conv2.output_max"][0]), f.max().item(),
+                               delta=1e-4 * f.max().item())
+        # At most N images, and what is refused.
+        rc, out = self.export("--dtype", "int8", "--calibration", calib, "--calibration-count", "2",
+                              out="int8_two.bin")
+        self.assertEqual(rc, 0, out)
+        self.assertEqual(weights_format.read(self.path("int8_two.bin"))[0]["provenance"]["calibration"]["images"], 2)
+        rc, out = self.export("--dtype", "bf16", "--calibration", calib, out="no.bin")
+        self.assertEqual(rc, 2)
+        self.assertIn("only with --dtype int8", out)
+        missing = self.path("no_such_dir")
+        rc, out = self.export("--dtype", "int8", "--calibration", missing, out="no.bin")
+        self.assertEqual(rc, 1)
+        self.assertIn(missing, out)
+        empty = self.path("empty_calib")
+        os.makedirs(empty, exist_ok=True)
+        rc, out = self.export("--dtype", "int8", "--calibration", empty, out="no.bin")
+        self.assertEqual(rc, 1)
+        self.assertIn("no .jpg/.jpeg/.png calibration images", out)
+        not_image = os.path.join(calib, "notes.txt")
+        rc, out = self.export("--dtype", "int8", "--calibration", not_image, out="no.bin")
+        self.assertEqual(rc, 1)
+        self.assertIn("cannot read it as an image", out)
+        self.assertFalse(os.path.exists(self.path("no.bin")))
+
+    def test_int8_from_an_existing_file(self):
+        """tools/int8_from_weights.py on an f32 export writes what export.py --dtype int8 would."""
+        calib = self.calibration_dir()
+        rc, out = self.export(out="f32.bin")
+        self.assertEqual(rc, 0, out)
+        rc, out = self.export("--dtype", "int8", "--calibration", calib, out="direct.bin")
+        self.assertEqual(rc, 0, out)
+        p = subprocess.run([sys.executable, os.path.join(helpers.PYTHON_DIR, "tools", "int8_from_weights.py"),
+                            self.path("f32.bin"), "--out", self.path("converted.bin"),
+                            "--calibration", calib], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+        self.assertEqual(p.returncode, 0, p.stdout)
+        m1, direct = weights_format.read(self.path("direct.bin"), widen=False)
+        m2, converted = weights_format.read(self.path("converted.bin"), widen=False)
+        self.assertEqual(m2["provenance"]["converted_from"]["path"], self.path("f32.bin"))
+        self.assertEqual(m1["layout"], m2["layout"])
+        self.assertEqual(set(direct), set(converted))
+        d1 = {e["name"]: e["dtype"] for e in m1["tensors"]}
+        d2 = {e["name"]: e["dtype"] for e in m2["tensors"]}
+        for name, a in direct.items():
+            if d1[name] == "i8":
+                self.assertEqual(d2[name], "i8", name)
+                np.testing.assert_array_equal(a.q, converted[name].q, err_msg=name)
+            elif name.endswith(".output_max"):
+                np.testing.assert_allclose(a, converted[name], rtol=1e-5, err_msg=name)
+        # The U-Net's types agree (the kept level f16); the stem keeps the source's type (f32
+        # here) where export.py writes bf16.
+        self.assertEqual({n: d for n, d in d1.items() if n.startswith("unet.")},
+                         {n: d for n, d in d2.items() if n.startswith("unet.")})
+        self.assertEqual((d1["encoder.conv1.weight"], d2["encoder.conv1.weight"]), ("bf16", "f32"))
+        p = subprocess.run([sys.executable, os.path.join(helpers.PYTHON_DIR, "tools", "int8_from_weights.py"),
+                            self.path("nothing.bin"), "--out", self.path("x.bin")],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.assertEqual(p.returncode, 1)
+        self.assertIn("nothing.bin", p.stdout)
 
     def test_plain_and_deltas_encoders(self):
         plain = self.path("plain.pth")
