@@ -39,7 +39,9 @@ absl::StatusOr<ResNetEncoder::Options> EncoderOptions(const WeightsFile& weights
     case EncoderPrecision::kAuto:
       break;
   }
-  if (int8_file && ResNetEncoder::HasInt8Mode()) {
+  // Without VNNI oneDNN's u8 x s8 kernels sum pairs of products in int16 (VPMADDUBSW), which
+  // saturates on full-range codes: such CPUs run the dequantized weights.
+  if (int8_file && ResNetEncoder::HasInt8Mode() && CpuHasAvx512Vnni()) {
     return ResNetEncoder::Options{.bf16 = bf16_cpu, .int8 = true};
   }
   if (!bf16_cpu) return ResNetEncoder::Options{};

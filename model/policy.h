@@ -77,7 +77,8 @@ struct SampleInputs {
 };
 
 enum class EncoderPrecision {
-  kAuto,  // int8 for an int8 encoder (oneDNN builds); bf16 when the file stores the
+  kAuto,  // int8 for an int8 encoder (oneDNN builds, CPUs with avx512_vnni: without it
+          // oneDNN's u8 x s8 kernels saturate int16 pair sums); bf16 when the file stores the
           // encoder's weights in bf16 and the CPU has avx512_bf16 (a bf16 file is the speed
           // mode); fp32 otherwise.
   kF32,   // The parity mode (an int8 file's dequantized weights).

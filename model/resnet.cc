@@ -24,6 +24,9 @@ namespace diffclone {
 namespace {
 
 constexpr char kPrefix[] = "encoder.";
+// An int8 encoder's ranges and weight scales, bounded so that the int8 plan never divides by
+// zero or a subnormal (1 / input scale, bias / (input scale * weight scale)).
+constexpr float kMinOutputMax = 1e-12f, kMaxOutputMax = 1e12f, kMinInt8Scale = 1e-20f;
 
 struct ArchSpec {
   const char* name;
@@ -506,8 +509,22 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     // An int8 file: every conv but the stem int8, every one with its calibrated range.
     const TensorInfo* info = weights.Find(full + ".weight");
     if (info->dtype == DType::kI8) {
+      // One scale per output channel: the reader only knows the scales fit their axis (a
+      // [c, c, 3, 3] kernel has two that do).
+      if (info->scale_axis != 0) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            weights.path(), ": ", full, ".weight has its int8 scales along axis ", info->scale_axis,
+            "; an encoder convolution's are along axis 0 (output channels)"));
+      }
       c.qweight = reinterpret_cast<const int8_t*>(weights.RawData(*info));
       c.weight_scale = weights.Scales(*info);
+      for (int o = 0; o < cout; ++o) {
+        if (!(c.weight_scale[o] >= kMinInt8Scale)) {
+          return absl::InvalidArgumentError(absl::StrCat(
+              weights.path(), ": ", full, ".weight.scale[", o, "] is ", c.weight_scale[o],
+              ": below ", kMinInt8Scale, ", the int8 sums' unit would not be a normal float"));
+        }
+      }
     } else if (name != "conv1") {
       return absl::InvalidArgumentError(
           absl::StrCat(weights.path(), ": ", full, ".weight is ", DTypeName(info->dtype),
@@ -523,10 +540,11 @@ absl::StatusOr<std::unique_ptr<ResNetEncoder>> ResNetEncoder::Load(const Weights
     }
     DC_ASSIGN_OR_RETURN(TensorRef m, weights.Get(max_name, {1}));
     c.out_max = m.data[0];
-    if (!std::isfinite(c.out_max) || c.out_max <= 0 || c.out_max > 1e30f) {
+    if (!(c.out_max >= kMinOutputMax && c.out_max <= kMaxOutputMax)) {
       return absl::InvalidArgumentError(
           absl::StrCat(weights.path(), ": ", max_name, " is ", c.out_max,
-                       ": a calibrated range must be finite and > 0"));
+                       ": a calibrated range must be finite and within [", kMinOutputMax, ", ",
+                       kMaxOutputMax, "]"));
     }
     return c;
   };

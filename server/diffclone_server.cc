@@ -47,7 +47,8 @@ ABSL_FLAG(int, threads, 0, "Compute threads per model (0: one per CPU).");
 ABSL_FLAG(std::string, encoder_precision, "auto",
           "The image encoder's arithmetic: f32 (exact parity with PyTorch), bf16 (about twice "
           "as fast; needs avx512_bf16), int8 (files exported with --dtype int8 --calibration; "
-          "u8 activations in calibrated ranges), or auto: int8 for int8 encoders, bf16 for "
+          "u8 activations in calibrated ranges), or auto: int8 for int8 encoders on CPUs with "
+          "avx512_vnni, bf16 for "
           "files whose encoder weights are stored in bf16 (the speed mode), f32 otherwise.");
 ABSL_FLAG(absl::Duration, grace_period, absl::Seconds(10),
           "On SIGTERM/SIGINT: how long calls in flight may take to finish before they are "

@@ -174,12 +174,15 @@ TEST(Policy, EncoderPrecisionFollowsTheFile) {
     EXPECT_STREQ((*asked)->encoder_precision(), "bf16");
   }
 
-  // An int8 encoder runs in int8 where oneDNN is built in; kF32 and kBf16 run its dequantized
+  // An int8 encoder runs in int8 where oneDNN is built in and the CPU has VNNI (else, as kF32
+  // and kBf16 do, its dequantized
   // weights; kInt8 on a file that is not int8 is refused, saying why.
   const bool int8_build = ResNetEncoder::HasInt8Mode();
   absl::StatusOr<std::unique_ptr<Policy>> int8 = Policy::Load(dir + "/model_int8.bin");
   ASSERT_TRUE(int8.ok()) << int8.status();
-  EXPECT_STREQ((*int8)->encoder_precision(), int8_build ? "int8" : "f32");
+  EXPECT_STREQ((*int8)->encoder_precision(), int8_build && CpuHasAvx512Vnni() ? "int8"
+                                             : bf16_cpu                       ? "bf16"
+                                                                              : "f32");
   absl::StatusOr<std::unique_ptr<Policy>> dequantized = Policy::Load(
       dir + "/model_int8.bin", PolicyOptions{.encoder_precision = EncoderPrecision::kF32});
   ASSERT_TRUE(dequantized.ok()) << dequantized.status();

@@ -371,16 +371,20 @@ ResNetEncoder::Options Int8Options() {
 // the random ResNet-50 10-19% (weights alone 5-14%: sixteen blocks of random weights amplify
 // a per-channel rounding that trained ones absorb; the closed-loop judgement is on a trained
 // model, docs/benchmarks.md "int8").
+// (Without avx512_vnni oneDNN's u8 x s8 kernels saturate their int16 pair sums on full-range
+// codes, which is why the policy runs such CPUs on the dequantized weights.)
 TEST(ResNetTest, ResNet18Int8IsClose) {
-  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
-  CheckParity("tiny", "model_int8.bin", "", 0.1, 0.1, Int8Options());
   CheckParity("tiny", "model_int8.bin", "", 0.06, 0.06);
+  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
+  if (!CpuHasAvx512Vnni()) GTEST_SKIP() << "no avx512_vnni";
+  CheckParity("tiny", "model_int8.bin", "", 0.1, 0.1, Int8Options());
 }
 
 TEST(ResNetFull, ResNet50Int8IsClose) {
-  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
-  CheckParity("full", "model_int8.bin", "", 0.3, 0.3, Int8Options());
   CheckParity("full", "model_int8.bin", "", 0.25, 0.25);
+  if (!ResNetEncoder::HasInt8Mode()) GTEST_SKIP() << "built without oneDNN";
+  if (!CpuHasAvx512Vnni()) GTEST_SKIP() << "no avx512_vnni";
+  CheckParity("full", "model_int8.bin", "", 0.3, 0.3, Int8Options());
 }
 
 // An int8 encoder's calibrated ranges are checked when it is built, each refusal naming the
@@ -431,6 +435,37 @@ TEST(ResNetTest, Int8EncoderRangesAreCheckedAtLoad) {
                   ::testing::AllOf(HasSubstr(name), HasSubstr("finite")))
           << bad;
     }
+  }
+  // An encoder conv's scales must be per output channel: layer1.0.conv1 is [c, c, 3, 3], so
+  // scales along axis 1 fit the reader's shape check; and none may be so small that the int8
+  // sums' unit underflows.
+  const std::string conv = "encoder.layer1.0.conv1.weight";
+  size_t conv_entry = meta["tensors"].size(), scale_entry = conv_entry;
+  for (size_t i = 0; i < meta["tensors"].size(); ++i) {
+    if (meta["tensors"][i]["name"] == conv) conv_entry = i;
+    if (meta["tensors"][i]["name"] == conv + ".scale") scale_entry = i;
+  }
+  ASSERT_LT(conv_entry, meta["tensors"].size());
+  ASSERT_LT(scale_entry, meta["tensors"].size());
+  ASSERT_EQ(meta["tensors"][conv_entry]["shape"][0], meta["tensors"][conv_entry]["shape"][1]);
+  nlohmann::json other_axis = meta;
+  other_axis["tensors"][conv_entry]["scale_axis"] = 1;
+  EXPECT_THAT(
+      std::string(load(testing::WithWeightsMetadata(bytes, other_axis), ResNetEncoder::Options())
+                      .message()),
+      ::testing::AllOf(HasSubstr(conv), HasSubstr("along axis 0")));
+  {
+    uint64_t data_offset = 0;
+    std::memcpy(&data_offset, bytes.data() + 32, 8);
+    std::string patched = bytes;
+    const float tiny = 1e-30f;
+    std::memcpy(
+        patched.data() + data_offset + meta["tensors"][scale_entry]["offset"].get<size_t>() + 4,
+        &tiny, 4);
+    EXPECT_THAT(
+        std::string(
+            load(testing::WithWeightsMetadata(patched, meta), ResNetEncoder::Options()).message()),
+        HasSubstr(conv + ".scale[1]"));
   }
   const absl::Status not_int8 =
       load(testing::ReadFile(dir + "/model_bf16.bin"), ResNetEncoder::Options{.int8 = true});

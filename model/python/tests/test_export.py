@@ -217,6 +217,20 @@ class ExportTest(unittest.TestCase):
         self.assertEqual({n: d for n, d in d1.items() if n.startswith("unet.")},
                          {n: d for n, d in d2.items() if n.startswith("unet.")})
         self.assertEqual((d1["encoder.conv1.weight"], d2["encoder.conv1.weight"]), ("bf16", "f32"))
+        # Without --calibration an int8 encoder stays as it is: converting the converted file
+        # again changes no tensor.
+        p = subprocess.run([sys.executable, os.path.join(helpers.PYTHON_DIR, "tools", "int8_from_weights.py"),
+                            self.path("converted.bin"), "--out", self.path("again.bin")],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.assertEqual(p.returncode, 0, p.stdout)
+        m3, again = weights_format.read(self.path("again.bin"), widen=False)
+        self.assertEqual([e["name"] for e in m3["tensors"]], [e["name"] for e in m2["tensors"]])
+        self.assertEqual({e["name"]: e["dtype"] for e in m3["tensors"]}, d2)
+        for name, a in converted.items():
+            if d2[name] == "i8":
+                np.testing.assert_array_equal(a.q, again[name].q, err_msg=name)
+            else:
+                np.testing.assert_array_equal(a, again[name], err_msg=name)
         p = subprocess.run([sys.executable, os.path.join(helpers.PYTHON_DIR, "tools", "int8_from_weights.py"),
                             self.path("nothing.bin"), "--out", self.path("x.bin")],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -50,10 +50,16 @@ def convert(src, out, calibration, calibration_count, int8_keep):
         head_dtype = kept_dtype("encoder.conv1.weight")
         tensors = [("encoder." + n, a, d) for n, a, d in encoder_int8.quantize_encoder(
             folded, enc["arch"], enc["head"], enc["width"], images, head_dtype)]
-    else:
-        tensors = [("encoder." + n, a, kept_dtype("encoder." + n)) for n, a in folded.items()]
-        if any(n.endswith(".output_max") for n in arrays):
-            tensors += [(n, a, "f32") for n, a in arrays.items() if n.endswith(".output_max")]
+    else:  # As stored: an int8 encoder stays int8, each conv with its range after it.
+        raw = weights_format.read(src, widen=False)[1]
+        tensors = []
+        for n, a in folded.items():
+            name = "encoder." + n
+            tensors.append((name, raw[name], "i8") if stored[name] == "i8"
+                           else (name, a, stored[name]))
+            if n.endswith(".bias") and name[: -len(".bias")] + ".output_max" in arrays:
+                peak = name[: -len(".bias")] + ".output_max"
+                tensors.append((peak, arrays[peak], "f32"))
     for name, array in arrays.items():
         if name.startswith("encoder.") or name in scales:
             continue
