@@ -65,6 +65,11 @@ def load_images(paths, resize, crop, mean, std):
     return torch.stack(out)
 
 
+def calibration_images(paths, limit, resize, crop, mean, std):
+    """load_images of image_paths(paths, limit): what --calibration names, preprocessed."""
+    return load_images(image_paths(paths, limit), resize, crop, mean, std)
+
+
 def output_maxima(folded, arch, head, width, images, batch=16):
     """{conv name: the largest value it stores} over `images` ([N, 3, H, W] normalized), the
     folded float encoder (encoders.FoldedResNet) in float32. Conv names are the folded ones
@@ -114,17 +119,16 @@ def quantize_encoder(folded, arch, head, width, images, keep_dtype):
     maxima = output_maxima(folded, arch, head, width, images)
     out = []
     for name, array in folded.items():
-        conv = name[: -len(".weight")] if name.endswith(".weight") else None
-        if conv is not None and conv in maxima and conv != STEM:
+        conv, _, leaf = name.rpartition(".")
+        if leaf == "weight" and conv in maxima and conv != STEM:
             out.append((name, weights_format.quantize_int8(array, 0), "i8"))
         else:
             out.append((name, array, keep_dtype if np.ndim(array) >= 2 else "f32"))
-        if name.endswith(".bias") and name[: -len(".bias")] in maxima:
-            peak = maxima[name[: -len(".bias")]]
+        if leaf == "bias" and conv in maxima:  # The range follows the conv's bias.
+            peak = maxima[conv]
             if not np.isfinite(peak) or peak <= 0:
                 raise CalibrationError(
-                    f"encoder {name[: -len('.bias')]}: its output is {peak} on every calibration "
-                    f"image, so no int8 range can be set: calibrate on images of the task")
-            out.append((name[: -len(".bias")] + ".output_max", np.array([peak], np.float32),
-                        "f32"))
+                    f"encoder {conv}: its output is {peak} on every calibration image, so no "
+                    f"int8 range can be set: calibrate on images of the task")
+            out.append((conv + ".output_max", np.array([peak], np.float32), "f32"))
     return out

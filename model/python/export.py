@@ -553,9 +553,9 @@ def build(args):
 
     if args.calibration:
         try:
-            images = encoder_int8.load_images(
-                encoder_int8.image_paths(args.calibration, args.calibration_count),
-                args.resize, args.crop, encoders.IMAGENET_MEAN, encoders.IMAGENET_STD)
+            images = encoder_int8.calibration_images(
+                args.calibration, args.calibration_count, args.resize, args.crop,
+                encoders.IMAGENET_MEAN, encoders.IMAGENET_STD)
             enc_tensors = encoder_int8.quantize_encoder(enc.folded(), enc.arch, enc.head,
                                                         enc.width, images, "bf16")
         except encoder_int8.CalibrationError as e:
@@ -570,13 +570,8 @@ def build(args):
         if key.startswith("model."):
             array = agent.decoder[key].detach().float().numpy()
             name = key[len("model."):]
-            if args.dtype == "int8" and np.ndim(array) >= 2 and not any(
-                    name.startswith(k) for k in keep):
-                axis = 1 if name in transposed else 0  # The output channels.
-                tensors.append(("unet." + name, weights_format.quantize_int8(array, axis), "i8"))
-            elif args.dtype == "int8" and np.ndim(array) >= 2:
-                # Kept: f16, whose products keep the activations in f32 (int8_keep_prefixes).
-                tensors.append(("unet." + name, array, "f16"))
+            if args.dtype == "int8" and np.ndim(array) >= 2:
+                tensors.append(("unet." + name, *int8_unet_weight(name, array, keep, transposed)))
             else:
                 tensors.append(("unet." + name, array, dtype_for(array)))
     tensors += [("normalizer." + k, agent.norm[k].numpy(), "f32") for k in NORMALIZER_KEYS]
@@ -619,6 +614,15 @@ def int8_keep_prefixes(value, ucfg):
     if value == "none":
         return []
     return [k for k in value.split(",") if k]
+
+
+def int8_unet_weight(name, array, keep, transposed):
+    """(array, dtype) of a U-Net weight of rank >= 2 (`name` without 'unet.') in an int8 file:
+    symmetric int8 per output channel (axis 1 of the ConvTranspose1d weights in `transposed`),
+    or f16 where a prefix of `keep` (int8_keep_prefixes) names it."""
+    if any(name.startswith(k) for k in keep):
+        return array, "f16"
+    return weights_format.quantize_int8(array, 1 if name in transposed else 0), "i8"
 
 
 def transposed_convolutions(ucfg):

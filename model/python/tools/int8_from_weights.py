@@ -45,8 +45,8 @@ def convert(src, out, calibration, calibration_count, int8_keep):
     if calibration:
         if enc["arch"] == "none":
             raise export.ExportError(f"{src}: --calibration: the file has no encoder")
-        images = encoder_int8.load_images(encoder_int8.image_paths(calibration, calibration_count),
-                                          enc["resize"], enc["crop"], enc["mean"], enc["std"])
+        images = encoder_int8.calibration_images(calibration, calibration_count, enc["resize"],
+                                                 enc["crop"], enc["mean"], enc["std"])
         head_dtype = kept_dtype("encoder.conv1.weight")
         tensors = [("encoder." + n, a, d) for n, a, d in encoder_int8.quantize_encoder(
             folded, enc["arch"], enc["head"], enc["width"], images, head_dtype)]
@@ -64,11 +64,8 @@ def convert(src, out, calibration, calibration_count, int8_keep):
         if name.startswith("encoder.") or name in scales:
             continue
         short = name[len("unet."):] if name.startswith("unet.") else None
-        if short is not None and np.ndim(array) >= 2 and not any(short.startswith(k) for k in keep):
-            axis = 1 if short in transposed else 0
-            tensors.append((name, weights_format.quantize_int8(array, axis), "i8"))
-        elif short is not None and np.ndim(array) >= 2:
-            tensors.append((name, array, "f16"))  # Kept, as export.py keeps them.
+        if short is not None and np.ndim(array) >= 2:
+            tensors.append((name, *export.int8_unet_weight(short, array, keep, transposed)))
         else:
             tensors.append((name, array, kept_dtype(name)))
 
