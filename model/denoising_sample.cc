@@ -6,11 +6,17 @@
 
 namespace diffclone {
 
-PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed)
+PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed,
+                         const Normalizer* dct)
     : target_(std::move(target)),
       weight_(target_.size(), 1.0f),
       rng_(seed ^ 0xD1B54A32D192ED03ull),  // Not the sample's own stream (SampleInputs).
-      eps_(target_.size()) {
+      eps_(target_.size()),
+      dct_(dct) {
+  if (dct_ != nullptr) {
+    chunk_eps_.resize(dct_->chunk_size());
+    noised_.resize(target_.size());
+  }
   // Real-time chunking's soft mask: c = (s - j) / (s + 1) for soft row j of s, weight
   // c (e^c - 1) / (e - 1): near 1 next to the hard rows, near 0 at the far end.
   const int soft_rows = soft_values / action_dim;
@@ -24,7 +30,22 @@ PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_
 
 void PrefixState::Impose(float alpha_bar, float* x) {
   const float a = std::sqrt(alpha_bar), b = std::sqrt(1.0f - alpha_bar);
-  if (b > 0) rng_.Fill(eps_.data(), static_cast<int64_t>(eps_.size()));
+  if (b > 0) {
+    if (dct_ != nullptr) {  // White noise on the coefficients is colored on the rows.
+      rng_.Fill(chunk_eps_.data(), static_cast<int64_t>(chunk_eps_.size()));
+      dct_->RowsFromModel(chunk_eps_.data(), chunk_eps_.data());
+      std::copy_n(chunk_eps_.begin(), eps_.size(), eps_.begin());
+    } else {
+      rng_.Fill(eps_.data(), static_cast<int64_t>(eps_.size()));
+    }
+  }
+  if (dct_ != nullptr) {
+    for (size_t i = 0; i < target_.size(); ++i) {
+      noised_[i] = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
+    }
+    dct_->MatchRows(noised_.data(), weight_.data(), static_cast<int>(target_.size()), x);
+    return;
+  }
   for (size_t i = 0; i < target_.size(); ++i) {
     const float noised = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
     x[i] = weight_[i] == 1.0f ? noised : weight_[i] * noised + (1.0f - weight_[i]) * x[i];

@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "model/noise.h"
+#include "model/normalizer.h"
 #include "model/scheduler.h"
 #include "model/unet.h"
 
@@ -31,18 +32,27 @@ struct DenoiseOptions {
 class PrefixState {
  public:
   PrefixState() = default;
-  // `target`: the prefix's values normalized; `seed`: the sample's.
-  PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed);
+  // `target`: the prefix's values normalized (Normalizer::NormalizeActions); `seed`: the
+  // sample's. `dct`: the normalizer of a layout.actions 'dct' model, whose prefix is imposed
+  // on the chunk's rows (Normalizer::RowsFromModel), not on the model's values; else null.
+  PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed,
+              const Normalizer* dct = nullptr);
   bool active() const { return !target_.empty(); }
   // x's first rows at the noise level alpha_bar: the prefix noised to it, sqrt(abar) y +
   // sqrt(1 - abar) eps, replacing them (hard rows) or blended in by their weight (soft rows).
-  // alpha_bar = 1 (after the last step) gives the prefix itself.
+  // alpha_bar = 1 (after the last step) gives the prefix itself. With `dct`, x meets the
+  // noised prefix on its rows (x's noise mapped to rows, as the forward process maps it:
+  // RowsFromModel is linear) by the smallest change of its values, the soft rows as noisy
+  // observations of them (Normalizer::MatchRows): the rows after the prefix bend to continue
+  // it, where a row-by-row blend would put steps into the chunk.
   void Impose(float alpha_bar, float* x);
 
  private:
   std::vector<float> target_, weight_;
   GaussianNoise rng_{0};
   std::vector<float> eps_;
+  const Normalizer* dct_ = nullptr;
+  std::vector<float> chunk_eps_, noised_;  // dct_: a chunk; the prefix's values.
 };
 
 class DenoisingSample {

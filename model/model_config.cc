@@ -279,9 +279,10 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
   std::string actions = "absolute";
   DC_RETURN_IF_ERROR(l.String("actions", &actions));
-  DC_RETURN_IF_ERROR(l.OneOf("actions", actions, {"absolute", "relative", "increments"}));
+  DC_RETURN_IF_ERROR(l.OneOf("actions", actions, {"absolute", "relative", "increments", "dct"}));
   c.layout.actions = actions == "relative"     ? LayoutConfig::Actions::kRelative
                      : actions == "increments" ? LayoutConfig::Actions::kIncrements
+                     : actions == "dct"        ? LayoutConfig::Actions::kDct
                                                : LayoutConfig::Actions::kAbsolute;
   if (c.layout.actions == LayoutConfig::Actions::kRelative &&
       c.layout.action_dim > c.layout.joint_dim) {

@@ -22,9 +22,13 @@ struct LayoutConfig {
   // layout.actions: what the policy's unnormalized output rows are (the Normalizer turns them
   // into joint targets).
   enum class Actions {
-    kAbsolute,   // "absolute" (the default): the targets.
-    kRelative,   // "relative": targets minus the latest observation's joint positions.
-    kIncrements  // "increments": row 0 the target, row r > 0 target[r] - target[r - 1].
+    kAbsolute,    // "absolute" (the default): the targets.
+    kRelative,    // "relative": targets minus the latest observation's joint positions.
+    kIncrements,  // "increments": row 0 the target, row r > 0 target[r] - target[r - 1].
+    // "dct": the chunk's orthonormal DCT-II along its rows, per action dimension (row k the
+    // k-th coefficient), each coefficient normalized by its own statistics, so an error in a
+    // fast one is as small as the data's fast motion (docs/training.md).
+    kDct
   };
   Actions actions = Actions::kAbsolute;
   int obs_dim() const { return joint_dim + embedding_dim; }

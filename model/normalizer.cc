@@ -27,6 +27,14 @@ absl::StatusOr<Normalizer> Normalizer::Load(const WeightsFile& w, const ModelCon
     n.latest_obs_ = (l.n_obs_steps - 1) * l.obs_dim();
   }
   n.increments_ = l.actions == LayoutConfig::Actions::kIncrements;
+  const bool dct = l.actions == LayoutConfig::Actions::kDct;
+  if (dct && config.normalizer.type != "mean_std") {
+    return absl::InvalidArgumentError(
+        absl::StrCat(w.path(),
+                     ": layout.actions 'dct' normalizes each coefficient on its own, which needs "
+                     "normalizer.type 'mean_std' (statistics per chunk value), not '",
+                     config.normalizer.type, "'"));
+  }
   if (config.normalizer.type == "mean_std") {
     // DiffClone: obs_n = (obs - mean) / std; a = mean + std * x over the flat chunk.
     DC_ASSIGN_OR_RETURN(std::vector<float> mean, Read(w, "normalizer.inp_mean", l.obs_dim()));
@@ -68,7 +76,100 @@ absl::StatusOr<Normalizer> Normalizer::Load(const WeightsFile& w, const ModelCon
     n.action_offset_ = std::move(aoffset);
     n.mean_std_ = false;
   }
+  if (dct) n.InitDct(l.horizon);
   return n;
+}
+
+void Normalizer::InitDct(int horizon) {
+  dct_.resize(size_t(horizon) * horizon);
+  for (int k = 0; k < horizon; ++k) {
+    const double norm = std::sqrt((k == 0 ? 1.0 : 2.0) / horizon);
+    for (int r = 0; r < horizon; ++r) {
+      dct_[size_t(k) * horizon + r] =
+          static_cast<float>(norm * std::cos(M_PI * k * (2 * r + 1) / (2.0 * horizon)));
+    }
+  }
+  dct_offset_.assign(action_total_, 0.0f);
+  FromCoefficients(action_offset_.data(), dct_offset_.data());
+}
+
+void Normalizer::FromCoefficients(const float* c, float* rows) const {
+  const int horizon = action_total_ / action_dim_;
+  for (int r = 0; r < horizon; ++r) {
+    for (int j = 0; j < action_dim_; ++j) {
+      double sum = 0;
+      for (int k = 0; k < horizon; ++k) {
+        sum += double(dct_[size_t(k) * horizon + r]) * c[k * action_dim_ + j];
+      }
+      rows[r * action_dim_ + j] = static_cast<float>(sum);
+    }
+  }
+}
+
+void Normalizer::RowsFromModel(const float* x, float* rows) const {
+  std::vector<float> c(action_total_);
+  for (int i = 0; i < action_total_; ++i) c[i] = action_scale_[i] * x[i];
+  FromCoefficients(c.data(), rows);
+}
+
+void Normalizer::MatchRows(const float* rows, const float* weights, int n, float* x) const {
+  const int horizon = action_total_ / action_dim_;
+  const int p = n / action_dim_;
+  std::vector<float> now(action_total_);
+  RowsFromModel(x, now.data());
+  // Per action dimension: A[i][k] = D[k][i] * scale_k maps the model's values to row i < p;
+  // the change is A^T (A A^T + S)^-1 (rows - now), S the soft rows' observation variances, by
+  // Cholesky in double (the spreads span 1e-3 to
+  // several rad: A A^T is well within double's range, not always within float's).
+  std::vector<double> a(size_t(p) * horizon), g(size_t(p) * p), y(p);
+  for (int j = 0; j < action_dim_; ++j) {
+    for (int i = 0; i < p; ++i) {
+      for (int k = 0; k < horizon; ++k) {
+        a[size_t(i) * horizon + k] =
+            double(dct_[size_t(k) * horizon + i]) * action_scale_[k * action_dim_ + j];
+      }
+    }
+    double trace = 0;
+    for (int i = 0; i < p; ++i) {
+      for (int m = 0; m <= i; ++m) {
+        double sum = 0;
+        for (int k = 0; k < horizon; ++k)
+          sum += a[size_t(i) * horizon + k] * a[size_t(m) * horizon + k];
+        g[size_t(i) * p + m] = sum;
+      }
+      trace += g[size_t(i) * p + i];
+    }
+    for (int i = 0; i < p; ++i) {
+      const double w = std::clamp(double(weights[i * action_dim_ + j]), 1e-9, 1.0);
+      g[size_t(i) * p + i] *= 1 + (1 - w) / w;
+    }
+    // Cholesky, lower triangle in place; a ridge far below any spread keeps it defined when a
+    // coefficient the rows need has none (a dimension the data never moved).
+    const double ridge = 1e-12 * (trace / std::max(p, 1) + 1e-30);
+    for (int i = 0; i < p; ++i) {
+      for (int m = 0; m <= i; ++m) {
+        double sum = g[size_t(i) * p + m] + (i == m ? ridge : 0.0);
+        for (int q = 0; q < m; ++q) sum -= g[size_t(i) * p + q] * g[size_t(m) * p + q];
+        g[size_t(i) * p + m] =
+            i == m ? std::sqrt(std::max(sum, ridge)) : sum / g[size_t(m) * p + m];
+      }
+    }
+    for (int i = 0; i < p; ++i) {  // L z = r, then L^T y = z.
+      double sum = double(rows[i * action_dim_ + j]) - now[i * action_dim_ + j];
+      for (int q = 0; q < i; ++q) sum -= g[size_t(i) * p + q] * y[q];
+      y[i] = sum / g[size_t(i) * p + i];
+    }
+    for (int i = p - 1; i >= 0; --i) {
+      double sum = y[i];
+      for (int q = i + 1; q < p; ++q) sum -= g[size_t(q) * p + i] * y[q];
+      y[i] = sum / g[size_t(i) * p + i];
+    }
+    for (int k = 0; k < horizon; ++k) {
+      double change = 0;
+      for (int i = 0; i < p; ++i) change += a[size_t(i) * horizon + k] * y[i];
+      x[k * action_dim_ + j] += static_cast<float>(change);
+    }
+  }
 }
 
 void Normalizer::NormalizeObservation(const float* obs, int batch, float* out) const {
@@ -92,6 +193,14 @@ std::vector<float> Normalizer::ActionOrigins(const float* obs, int batch) const 
 
 void Normalizer::UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
                                     float* out) const {
+  if (dct()) {  // (Absolute targets: ParseModelConfig has no origins with 'dct'.)
+    for (int b = 0; b < batch; ++b) {
+      const int64_t at = int64_t{b} * action_total_;
+      RowsFromModel(x + at, out + at);
+      for (int i = 0; i < action_total_; ++i) out[at + i] += dct_offset_[i];
+    }
+    return;
+  }
   const int period = static_cast<int>(action_scale_.size());
   for (int i = 0; i < batch * action_total_; ++i) {
     const int f = i % period;
@@ -107,6 +216,10 @@ void Normalizer::UnnormalizeActions(const float* x, int batch, std::span<const f
 
 void Normalizer::NormalizeActions(const float* actions, int n, std::span<const float> origin,
                                   float* out) const {
+  if (dct()) {
+    for (int i = 0; i < n; ++i) out[i] = actions[i] - dct_offset_[i];
+    return;
+  }
   const int period = static_cast<int>(action_scale_.size());
   for (int i = 0; i < n; ++i) {
     const int f = i % period;

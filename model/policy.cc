@@ -393,7 +393,8 @@ absl::StatusOr<std::vector<DenoisingSample>> Policy::StartSamples(
       normalizer_->NormalizeActions(in.prefix.actions.data(), static_cast<int>(target.size()),
                                     s.action_origin_, target.data());
       s.prefix_ = PrefixState(std::move(target), in.prefix.soft_rows * config_.layout.action_dim,
-                              config_.layout.action_dim, in.seed);
+                              config_.layout.action_dim, in.seed,
+                              normalizer_->dct() ? &*normalizer_ : nullptr);
       s.prefix_.Impose(scheduler_->alphas_cumprod()[s.timesteps_[0]], s.x_.data());
     }
   }

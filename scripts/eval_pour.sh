@@ -5,7 +5,8 @@
 # and of the commanded targets. JSON per row and seed range in OUT_DIR, the table on stdout.
 #   scripts/eval_pour.sh [OUT_DIR]      (default build/results)
 # Environment: MODEL (models/pour.bin), EPISODES (25), SEEDS ("0 500"), PORT (50071),
-#   ROWS (names from the list below; default all).
+#   ROWS (names from the list below; default all but `default`, the model's own settings,
+#   which is the row of the baselines: ROWS=default).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-build/results}
@@ -24,6 +25,7 @@ trap 'kill -TERM "$server" 2>/dev/null; wait "$server" 2>/dev/null || true' EXIT
 
 declare -A args=(
   [expert]="--expert"
+  [default]=""  # The model's own defaults (BC and VINN have no sampler).
   [ddim10]="--scheduler ddim --steps 10"
   [ddim10_none]="--scheduler ddim --steps 10 --continuation none"
   [ddim10_eta1]="--scheduler ddim --steps 10 --eta 1"
@@ -31,9 +33,9 @@ declare -A args=(
   [ddpm50]="--scheduler ddpm --steps 50"
   [ddim10_exec16]="--scheduler ddim --steps 10 --execute_steps 16"
 )
-order=(expert ddim10 ddim10_none ddim10_eta1 ddim20 ddpm50 ddim10_exec16)
+order=(expert default ddim10 ddim10_none ddim10_eta1 ddim20 ddpm50 ddim10_exec16)
 # shellcheck disable=SC2206
-rows=(${ROWS:-${order[@]}})
+rows=(${ROWS:-${order[@]/default/}})
 for name in "${rows[@]}"; do
   [[ -n ${args[$name]+x} ]] || { echo "eval_pour.sh: no row '$name' (${order[*]})" >&2; exit 2; }
   for seed in $seeds; do

@@ -130,6 +130,75 @@ TEST_F(NormalizerTest, IncrementsAreSummedUpFromTheFirstRow) {
   EXPECT_THAT(back, ::testing::ElementsAre(-1, 0, 0.5, 2));
 }
 
+// Horizon 2: D = [[1, 1], [1, -1]] / sqrt(2), rows = D^T (mean + std * x).
+TEST_F(NormalizerTest, DctCoefficientsAreTransformedBackToRows) {
+  nlohmann::json meta = SmallMetadata("mean_std");
+  meta["layout"]["actions"] = "dct";
+  absl::StatusOr<Normalizer> n = Load(meta, kMeanStd);
+  ASSERT_TRUE(n.ok()) << n.status();
+  ASSERT_TRUE(n->dct());
+  const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
+  float a[8];
+  n->UnnormalizeActions(x, 2, {}, a);
+  // Coefficients (1, 3), (5, 7) and (-1, 1), (3.5, 11).
+  const float r = 1 / std::sqrt(2.0f);
+  const float want[8] = {6 * r, 10 * r, -4 * r, -4 * r, 2.5f * r, 12 * r, -4.5f * r, -10 * r};
+  for (int i = 0; i < 8; ++i) EXPECT_NEAR(a[i], want[i], 1e-5) << i;
+  // The rows' space: targets minus the rows of x = 0 (coefficients (0, 1), (2, 3)).
+  float rows[4];
+  n->NormalizeActions(a + 4, 4, {}, rows);
+  const float zero[4] = {2 * r, 4 * r, -2 * r, -2 * r};
+  for (int i = 0; i < 4; ++i) EXPECT_NEAR(rows[i], a[4 + i] - zero[i], 1e-5) << i;
+  // ... which RowsFromModel gives for the same x; MatchRows on every row gives x back.
+  float from_x[4], back[4] = {0, 0, 0, 0};
+  n->RowsFromModel(x + 4, from_x);
+  const float hard[4] = {1, 1, 1, 1};
+  n->MatchRows(from_x, hard, 4, back);
+  for (int i = 0; i < 4; ++i) {
+    EXPECT_NEAR(from_x[i], rows[i], 1e-5) << i;
+    EXPECT_NEAR(back[i], x[4 + i], 1e-5) << i;
+  }
+  // On the first row only: that row is met, by the least change in the model's space, which
+  // is along A^T (A[0][k] = D[k][0] std_k = std_k / sqrt(2)): the change of each coefficient
+  // divided by its std is the same for both.
+  float moved[4] = {1, 1, 1, 1};
+  const float first[2] = {0.5f, -2};
+  n->MatchRows(first, hard, 2, moved);
+  float got[4];
+  n->RowsFromModel(moved, got);
+  EXPECT_NEAR(got[0], first[0], 1e-5);
+  EXPECT_NEAR(got[1], first[1], 1e-5);
+  const float stds[4] = {1, 2, 3, 4};  // kMeanStd's out_std, coefficient-major.
+  for (int j = 0; j < 2; ++j) {
+    EXPECT_NEAR((moved[j] - 1) / stds[j], (moved[2 + j] - 1) / stds[2 + j], 1e-5) << j;
+    EXPECT_GT(std::abs(moved[j] - 1), 1e-3) << j;
+  }
+  // A soft row of weight w is pulled w of the way (one row alone: as a row-by-row blend).
+  float pulled[4] = {1, 1, 1, 1}, start[4];
+  n->RowsFromModel(pulled, start);
+  const float soft[2] = {0.25f, 0.75f};
+  n->MatchRows(first, soft, 2, pulled);
+  n->RowsFromModel(pulled, got);
+  for (int j = 0; j < 2; ++j) {
+    EXPECT_NEAR(got[j], start[j] + soft[j] * (first[j] - start[j]), 1e-5) << j;
+  }
+  // Other layouts are row by row.
+  absl::StatusOr<Normalizer> absolute = Load(SmallMetadata("mean_std"), kMeanStd);
+  ASSERT_TRUE(absolute.ok()) << absolute.status();
+  EXPECT_FALSE(absolute->dct());
+}
+
+TEST_F(NormalizerTest, DctNeedsStatisticsPerChunkValue) {
+  nlohmann::json meta = SmallMetadata("min_max");
+  meta["layout"]["actions"] = "dct";
+  absl::StatusOr<Normalizer> n = Load(meta, {{"normalizer.obs.scale", {1, 2, 3}},
+                                             {"normalizer.obs.offset", {0, 0, 0}},
+                                             {"normalizer.action.scale", {1, 2}},
+                                             {"normalizer.action.offset", {0, 0}}});
+  EXPECT_THAT(n.status().message(), HasSubstr("layout.actions 'dct'"));
+  EXPECT_THAT(n.status().message(), HasSubstr("'mean_std'"));
+}
+
 TEST_F(NormalizerTest, RelativeActionsNeedAJointPerAction) {
   nlohmann::json meta = SmallMetadata("mean_std");
   meta["layout"]["actions"] = "sideways";

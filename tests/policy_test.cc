@@ -310,8 +310,9 @@ TEST(Policy, SamplesBeginWithTheirPrefix) {
 }
 
 // layout.actions: the same weights and noise give the same model-space sample, which a
-// 'relative' file returns plus the observed joints and an 'increments' file summed up row by
-// row; a prefix (absolute targets) is still where each chunk begins.
+// 'relative' file returns plus the observed joints, an 'increments' file summed up row by
+// row and a 'dct' file transformed from coefficients to rows (D^T, per action dimension); a
+// prefix (absolute targets) is still where each chunk begins.
 TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   const std::string dir = testing::FixtureDir("tiny");
   const std::string bytes = testing::ReadFile(dir + "/model.bin");
@@ -329,8 +330,9 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   absl::StatusOr<std::unique_ptr<Policy>> absolute = Policy::Load(dir + "/model.bin");
   absl::StatusOr<std::unique_ptr<Policy>> relative = load_as("relative");
   absl::StatusOr<std::unique_ptr<Policy>> increments = load_as("increments");
-  ASSERT_TRUE(absolute.ok() && relative.ok() && increments.ok())
-      << relative.status() << increments.status();
+  absl::StatusOr<std::unique_ptr<Policy>> dct = load_as("dct");
+  ASSERT_TRUE(absolute.ok() && relative.ok() && increments.ok() && dct.ok())
+      << relative.status() << increments.status() << dct.status();
   const NpyArray obs = testing::LoadNpy(dir + "/ref/policy_obs.npy");
   const int n = (*absolute)->chunk_size(), dim = (*absolute)->config().layout.action_dim;
   const int rows = n / dim;
@@ -342,16 +344,24 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   };
   const SampleInputs plain{7, {}, {}, {}};
   const std::vector<float> a = sample(**absolute, plain), r = sample(**relative, plain),
-                           c = sample(**increments, plain);
-  std::vector<float> summed(a);
+                           c = sample(**increments, plain), d = sample(**dct, plain);
+  std::vector<float> summed(a), transformed(n, 0.0f);
   for (int i = dim; i < n; ++i) summed[i] += summed[i - dim];
+  for (int row = 0; row < rows; ++row) {
+    for (int k = 0; k < rows; ++k) {
+      const double basis = std::sqrt((k == 0 ? 1.0 : 2.0) / rows) *
+                           std::cos(M_PI * k * (2 * row + 1) / (2.0 * rows));
+      for (int j = 0; j < dim; ++j) transformed[row * dim + j] += basis * a[k * dim + j];
+    }
+  }
   for (int i = 0; i < n; ++i) {
     EXPECT_NEAR(r[i], a[i] + obs.f32[i % dim], 1e-5 * (1 + std::abs(a[i]))) << i;
     EXPECT_NEAR(c[i], summed[i], 1e-5 * rows * (1 + std::abs(summed[i]))) << i;
+    EXPECT_NEAR(d[i], transformed[i], 1e-5 * rows * (1 + std::abs(transformed[i]))) << i;
   }
   // Inpainting: the prefix (absolute targets) comes back as the chunk's first rows.
   constexpr int kRows = 5;
-  for (const auto* policy : {&*relative, &*increments}) {
+  for (const auto* policy : {&*relative, &*increments, &*dct}) {
     const std::vector<float> prefix(a.begin(), a.begin() + kRows * dim);
     const std::vector<float> got = sample(**policy, SampleInputs{7, {}, {}, {prefix, 0}});
     for (int i = 0; i < kRows * dim; ++i) {

@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import encoder_int8  # noqa: E402
 import weights_format  # noqa: E402
 from diffclone_ref import baselines, checkpoints, encoders, infer, run_config, schedulers  # noqa: E402
-from diffclone_ref import unet  # noqa: E402
+from diffclone_ref import pipeline, unet  # noqa: E402
 
 NORMALIZER_KEYS = checkpoints.NORMALIZER_KEYS
 EXPORTER = "model/python/export.py"
@@ -62,7 +62,8 @@ inputs:
                   n_obs_steps: 1
                   execute_steps: 8
                   actions: absolute      # or relative: targets minus the observed joints;
-                                         # or increments: row 0 the target, later rows steps
+                                         # or increments: row 0 the target, later rows steps;
+                                         # or dct: the rows' DCT-II coefficients
                                          # (layout.actions in the file; the server undoes it)
                   unet: {down_dims: [256, 512, 1024], diffusion_step_embed_dim: 256,
                          kernel_size: 5, n_groups: 8, cond_predict_scale: true}
@@ -582,9 +583,9 @@ def build(args):
               "action_dim": action_dim, "execute_steps": int(execute),
               "image_size": args.crop, "n_obs_steps": agent.n_obs}
     actions = run_config.lookup(cfg, "actions", "absolute")
-    if actions not in ("absolute", "relative", "increments"):
-        raise ExportError(f"{args.config}: actions is {actions!r}, not absolute, relative or "
-                          f"increments")
+    if actions not in pipeline.ACTION_LAYOUTS:
+        raise ExportError(f"{args.config}: actions is {actions!r}, not one of "
+                          f"{', '.join(pipeline.ACTION_LAYOUTS)}")
     if actions == "relative":
         if action_dim > joint_dim:
             raise ExportError(f"{args.config}: actions relative to the joints need an action "

@@ -2,9 +2,22 @@
 
 float32 throughout, as PyTorch runs it; call under torch.no_grad() with the U-Net in eval mode.
 """
+import numpy as np
 import torch
 
 from .schedulers import make_scheduler
+
+# layout.actions: what the U-Net's rows are (to_targets turns them into joint targets).
+ACTION_LAYOUTS = ("absolute", "relative", "increments", "dct")
+
+
+def dct_matrix(horizon):
+    """The orthonormal DCT-II along a chunk's rows, [horizon, horizon] float64: coefficients =
+    D @ rows, rows = D.T @ coefficients (layout.actions 'dct'; the C++ Normalizer's)."""
+    r = np.arange(horizon)
+    d = np.cos(np.pi * r[:, None] * (2 * r[None, :] + 1) / (2 * horizon)) * np.sqrt(2 / horizon)
+    d[0] /= np.sqrt(2)
+    return d
 
 
 def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, step_noise=None,
@@ -13,8 +26,9 @@ def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, ste
 
     x_t: initial noise (B, horizon, action_dim). step_noise: (num_steps, B, horizon, action_dim),
     the z of the i-th step (DDPM, or DDIM with eta > 0); unused at t = 0. actions (layout.actions):
-    absolute; relative to the observed joints (obs[:, :action_dim]); or increments (row 0 the
-    target, later rows steps from the row before).
+    absolute; relative to the observed joints (obs[:, :action_dim]); increments (row 0 the
+    target, later rows steps from the row before); or dct (row k the rows' k-th DCT-II
+    coefficient, normalized on its own).
     """
     sched = make_scheduler(scheduler_config, kind)
     sched.set_timesteps(num_steps)
@@ -34,10 +48,13 @@ def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, ste
 
 def to_targets(a, obs, actions):
     """Unnormalized actions (B, horizon, action_dim) -> joint targets, for layout.actions
-    absolute, relative (plus the observed joints obs[:, :action_dim]) or increments (summed
-    over the rows)."""
+    absolute, relative (plus the observed joints obs[:, :action_dim]), increments (summed
+    over the rows) or dct (the inverse DCT of the coefficients)."""
     if actions == "relative":
         return a + obs[:, None, :a.shape[2]]
+    if actions == "dct":
+        d = torch.from_numpy(dct_matrix(a.shape[1])).to(a.dtype)
+        return torch.einsum("kr,bka->bra", d, a)
     return torch.cumsum(a, dim=1) if actions == "increments" else a
 
 

@@ -309,6 +309,38 @@ class TrainingScriptsTest(unittest.TestCase):
             meta, _ = weights_format.read(os.path.join(d, "vinn.bin"))
             self.assertEqual(meta["policy"], {"kind": "vinn", "k": 3, "num_keys": 40})
 
+    def test_train_bc_takes_diffclones_recipe_departures(self):
+        """--normalization minmax and --ema-power: the stats are mid-range / half-range (every
+        training label within [-1, 1], some at the ends), the checkpoint's model is the EMA."""
+        with tempfile.TemporaryDirectory() as d:
+            demos, emb = write_sim_demos(d)
+            common = ["--demos", demos, "--embeddings", emb, "--hidden-dims", "16",
+                      "--epochs", "2", "--batch-size", "8", "--threads", "1", "--warmup-steps",
+                      "2", "--horizon", str(HORIZON), "--execute-steps", "4", "--val-fraction",
+                      "0"]
+            rc, out = self.run_script("train_bc.py", *common, "--out", os.path.join(d, "bc"),
+                                      "--normalization", "minmax", "--ema-power", "0.75")
+            self.assertEqual(rc, 0, out)
+            ck = torch.load(os.path.join(d, "bc", "bc.pth"), weights_only=True)
+            self.assertEqual(ck["training"]["normalization"], "minmax")
+            self.assertEqual(ck["training"]["ema_updates"], ck["training"]["steps"])
+            labels = np.concatenate([
+                np.stack([np.load(os.path.join(demos, t, "joint_targets.npy"))[np.minimum(
+                    np.arange(s, s + HORIZON), 39)].reshape(-1) for s in range(0, 40, 4)])
+                for t in [f"traj_{i:03d}" for i in range(1, 5)]])  # the kept ones
+            st = ck["stats"]
+            z = (labels - st["out_mean"].numpy()) / st["out_std"].numpy()
+            self.assertLessEqual(np.abs(z).max(), 1 + 1e-5)
+            self.assertGreater(z.max(), 1 - 1e-5)
+            rc, out = self.run_script("train_bc.py", *common, "--out", os.path.join(d, "raw"))
+            self.assertEqual(rc, 0, out)
+            raw = torch.load(os.path.join(d, "raw", "bc.pth"), weights_only=True)
+            self.assertEqual(raw["training"]["ema_updates"], 0)
+            self.assertFalse(torch.equal(raw["stats"]["out_std"], st["out_std"]))
+            rc, out = self.run_script("train_bc.py", *common, "--out", d, "--ema-power", "-1")
+            self.assertNotEqual(rc, 0)
+            self.assertIn("--ema-power -1.0 must be >= 0", out)
+
 
 if __name__ == "__main__":
     unittest.main()

@@ -57,10 +57,25 @@ class ActionsTest(unittest.TestCase):
         for actions, learned in (
                 ("absolute", self.labels),
                 ("relative", samples.relative_to_joints(self.labels, self.obs, 4)),
-                ("increments", samples.to_increments(self.labels, 4))):
+                ("increments", samples.to_increments(self.labels, 4)),
+                ("dct", samples.to_dct(self.labels, 4))):
             got = pipeline.to_targets(torch.from_numpy(learned.reshape(6, 4, 7)), obs, actions)
             np.testing.assert_allclose(got.numpy(), want, atol=1e-5, err_msg=actions)
 
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class DctTest(unittest.TestCase):
+    def test_the_basis_is_orthonormal_and_row_zero_is_the_mean(self):
+        d = pipeline.dct_matrix(16)
+        np.testing.assert_allclose(d @ d.T, np.eye(16), atol=1e-12)
+        rows = np.tile(np.linspace(-1, 2, 7), (16, 1)).reshape(1, -1)  # A chunk that stands still
+        c = samples.to_dct(rows, 16).reshape(16, 7)
+        np.testing.assert_allclose(c[0], 4 * rows[0, :7], atol=1e-12)  # sqrt(16) * the row
+        np.testing.assert_allclose(c[1:], 0, atol=1e-12)
+        ramp = np.repeat(np.arange(16.0)[:, None], 7, axis=1).reshape(1, -1)  # Smooth motion
+        c = samples.to_dct(ramp, 16).reshape(16, 7)[:, 0]
+        # ... lives in the slow coefficients: under 1% of its motion past the fourth.
+        self.assertLess((c[4:] ** 2).sum(), 0.01 * (c[1:] ** 2).sum())

@@ -25,6 +25,29 @@ def add_data_args(p):
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: all CPUs)")
 
 
+def add_recipe_args(p):
+    """The recipe departures the DiffClone and BC trainers share: --normalization, --ema-power."""
+    p.add_argument("--normalization", choices=("zscore", "minmax"), default="zscore",
+                   help="zscore: DiffClone's per-dimension mean/std (for diffusion, the x0 clamp "
+                   "at the labels' largest |z|); minmax: Diffusion Policy's per-dimension range "
+                   "onto [-1, 1] (the clamp at 1) (default zscore)")
+    p.add_argument("--ema-power", type=float, default=0.0,
+                   help="keep an EMA of the weights (Diffusion Policy's EMAModel, power 0.75 "
+                   "there), exported instead of the raw weights; 0: none (the original)")
+
+
+def check_recipe_args(p, args):
+    if args.ema_power < 0:
+        p.error(f"--ema-power {args.ema_power} must be >= 0")
+
+
+def label_stats(args, obs, labels):
+    """The normalizer of the training split, by --normalization (mean/std form either way)."""
+    stats_of = (samples_lib.min_max_stats if args.normalization == "minmax"
+                else samples_lib.mean_std_stats)
+    return stats_of(obs, labels)
+
+
 def add_optim_args(p):
     """The paper's optimisation recipe: epochs, batch 128, Adam 1e-4 / 1e-6, 500 warm-up steps."""
     p.add_argument("--epochs", type=int, default=80)

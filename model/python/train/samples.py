@@ -4,6 +4,8 @@ import os
 
 import numpy as np
 
+from diffclone_ref.pipeline import dct_matrix
+
 from .demos import DemoError
 
 
@@ -71,3 +73,12 @@ def relative_to_joints(labels, obs, horizon):
     joint positions (obs[:, :A]): the chunk as motion from where the arm is."""
     a = labels.shape[1] // horizon
     return labels - np.tile(obs[:, :a], (1, horizon))
+
+
+def to_dct(labels, horizon):
+    """Labels [N, horizon * A] of joint targets -> row k the k-th DCT-II coefficient of each
+    action dimension's rows (orthonormal: pipeline.to_targets inverts it). Normalized per
+    coefficient, a fast coefficient's error is then as small as the data's fast motion, where
+    row by row every row's error is as large as the whole motion's range."""
+    chunks = labels.reshape(len(labels), horizon, -1).astype(np.float64)
+    return np.einsum("kr,nra->nka", dct_matrix(horizon), chunks).reshape(len(labels), -1)

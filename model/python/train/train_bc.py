@@ -4,7 +4,8 @@ an MLP from the normalized observation (joints + image embedding at a frame step
 normalized action chunk (actions[s : s + horizon], padded with the last action), ReLU hidden
 layers, MSE. Same data handling as DiffClone: trajectories filtered by final reward, mean/std
 normalization from the training split, Adam with weight decay, a cosine schedule with warm-up,
-an 80/20 random split, seeded.
+an 80/20 random split, seeded; and the same recipe departures where they apply
+(--normalization minmax, --ema-power: the EMA's weights are the checkpoint's model).
 
 Writes a checkpoint that model/python/export.py --bc converts to a .bin:
   OUT/bc.pth          {'kind': 'bc_mlp', 'hidden_dims', 'joint_dim', 'embedding_dim',
@@ -28,7 +29,6 @@ sys.path.insert(0, os.path.dirname(HERE))
 from diffclone_ref import baselines  # noqa: E402
 from train import demos as demos_lib  # noqa: E402
 from train import common  # noqa: E402
-from train import samples as samples_lib  # noqa: E402
 
 
 def parse_args(argv):
@@ -36,8 +36,11 @@ def parse_args(argv):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     common.add_data_args(p)
     common.add_optim_args(p)
+    common.add_recipe_args(p)
     p.add_argument("--hidden-dims", default="512,512", help="hidden layer widths (default 512,512)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    common.check_recipe_args(p, args)
+    return args
 
 
 def main(argv=None):
@@ -64,7 +67,7 @@ def main(argv=None):
     order = rng.permutation(n)
     n_val = int(round(args.val_fraction * n))
     val_idx, train_idx = order[:n_val], order[n_val:]
-    stats = samples_lib.mean_std_stats(obs[train_idx], labels[train_idx])
+    stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward}); "
@@ -95,8 +98,11 @@ def main(argv=None):
               for i in range(0, n_val, 4096)]
         return sum(vl) / n_val
 
+    ema = common.Ema(model, power=args.ema_power) if args.ema_power > 0 else None
     log, epoch, elapsed, _ = common.fit(model, opt, lr_sched, loss_on, train_idx, args, total,
-                                        validate)
+                                        validate, ema=ema)
+    if ema is not None:
+        model = ema.model  # What is validated, measured and exported.
     log.update({"args": vars(args), "parameters": n_params, "seconds": elapsed})
     step = total  # fit runs every step of the schedule.
     if n_val:  # In the robot's units: what the exported model will get wrong.
@@ -118,6 +124,7 @@ def main(argv=None):
         "epoch": epoch,
         "training": {"steps": step, "batch_size": args.batch_size,
                      "warmup_steps": args.warmup_steps, "seed": args.seed,
+                     "normalization": args.normalization, "ema_updates": ema.updates if ema else 0,
                      "trajectories": len(kept), "samples": int(n)},
     }
     torch.save(checkpoint, os.path.join(args.out, "bc.pth"))

@@ -6,7 +6,8 @@ weight decay 1e-6, cosine schedule with warm-up, batch 128, an 80/20 random spli
 
 Departures, each a flag (the original's setting by default): --normalization minmax
 (Diffusion Policy's [-1, 1] range, where the clamp at 1 is exact), --actions relative (targets
-relative to the observed joints) or increments (row 0 the target, later rows steps), --ema-power
+relative to the observed joints), increments (row 0 the target, later rows steps) or dct (the
+rows' DCT-II coefficients, each normalized on its own), --ema-power
 (an EMA of the weights, exported instead of them), --prediction sample (the U-Net predicts
 the clean chunk, x0, instead of the noise).
 
@@ -45,28 +46,23 @@ def parse_args(argv):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     common.add_data_args(p)
     common.add_optim_args(p)
+    common.add_recipe_args(p)
     p.add_argument("--down-dims", default="256,512,1024", help="U-Net widths (DiffClone's default)")
     p.add_argument("--step-embed-dim", type=int, default=256)
     p.add_argument("--kernel-size", type=int, default=5)
     p.add_argument("--n-groups", type=int, default=8)
-    p.add_argument("--normalization", choices=("zscore", "minmax"), default="zscore",
-                   help="zscore: DiffClone's per-dimension mean/std, the x0 clamp at the labels' "
-                   "largest |z|; minmax: Diffusion Policy's per-dimension range onto [-1, 1], the "
-                   "clamp at 1 (default zscore)")
     p.add_argument("--prediction", choices=("epsilon", "sample"), default="epsilon",
                    help="what the U-Net predicts from a noisy chunk: its noise (epsilon, the "
                    "original's) or the clean chunk itself (sample: x0-prediction; the sampler's "
                    "last step returns the network's output, not a noisy sample minus predicted "
                    "noise)")
-    p.add_argument("--actions", choices=("absolute", "relative", "increments"),
+    p.add_argument("--actions", choices=("absolute", "relative", "increments", "dct"),
                    default="absolute",
                    help="what the U-Net learns: absolute joint targets (the original); targets "
-                   "relative to the observed joint positions (the server adds them back); or "
+                   "relative to the observed joint positions (the server adds them back); "
                    "increments: row 0 the target, each later row its step from the one before "
-                   "(the server sums them up)")
-    p.add_argument("--ema-power", type=float, default=0.0,
-                   help="keep an EMA of the weights (Diffusion Policy's EMAModel, power 0.75 "
-                   "there), exported instead of the raw weights; 0: none (the original)")
+                   "(the server sums them up); or dct: the chunk's DCT-II coefficients per "
+                   "joint, each normalized on its own (the server transforms them back)")
     p.add_argument("--checkpoint-every", type=int, default=500,
                    help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
     p.add_argument("--resume", action="store_true",
@@ -74,8 +70,7 @@ def parse_args(argv):
     p.add_argument("--stop-after", type=int, default=0,
                    help="stop after this many steps, keeping the state for --resume (0: run on)")
     args = p.parse_args(argv)
-    if args.ema_power < 0:
-        p.error(f"--ema-power {args.ema_power} must be >= 0")
+    common.check_recipe_args(p, args)
     return args
 
 
@@ -102,9 +97,9 @@ def main(argv=None):
         labels = samples_lib.relative_to_joints(labels, obs, args.horizon)
     elif args.actions == "increments":
         labels = samples_lib.to_increments(labels, args.horizon)
-    stats_of = (samples_lib.min_max_stats if args.normalization == "minmax"
-                else samples_lib.mean_std_stats)
-    stats = stats_of(obs[train_idx], labels[train_idx])
+    elif args.actions == "dct":
+        labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
+    stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
