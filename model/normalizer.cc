@@ -112,17 +112,47 @@ void Normalizer::RowsFromModel(const float* x, float* rows) const {
   FromCoefficients(c.data(), rows);
 }
 
+namespace {
+
+// The Cholesky factor of the symmetric positive definite p x p matrix g (row-major; its lower
+// triangle is read and overwritten), with `ridge` added to the diagonal: a ridge far below any
+// spread keeps it defined when a direction the rows need has none.
+void CholeskyFactor(double* g, int p, double ridge) {
+  for (int i = 0; i < p; ++i) {
+    for (int m = 0; m <= i; ++m) {
+      double sum = g[i * p + m] + (i == m ? ridge : 0.0);
+      for (int q = 0; q < m; ++q) sum -= g[i * p + q] * g[m * p + q];
+      g[i * p + m] = i == m ? std::sqrt(std::max(sum, ridge)) : sum / g[m * p + m];
+    }
+  }
+}
+
+// Solves L L^T y = r in place (l from CholeskyFactor, with stride `stride`).
+void CholeskySolve(const double* l, int p, int stride, double* r) {
+  for (int i = 0; i < p; ++i) {
+    for (int q = 0; q < i; ++q) r[i] -= l[i * stride + q] * r[q];
+    r[i] /= l[i * stride + i];
+  }
+  for (int i = p - 1; i >= 0; --i) {
+    for (int q = i + 1; q < p; ++q) r[i] -= l[q * stride + i] * r[q];
+    r[i] /= l[i * stride + i];
+  }
+}
+
+}  // namespace
+
 void Normalizer::MatchRows(const float* rows, const float* weights, int n, float* x) const {
   const int horizon = action_total_ / action_dim_;
   const int p = n / action_dim_;
   std::vector<float> now(action_total_);
   RowsFromModel(x, now.data());
-  // Per action dimension: A[i][k] = D[k][i] * scale_k maps the model's values to row i < p;
-  // the change is A^T (A A^T + S)^-1 (rows - now), S the soft rows' observation variances, by
-  // Cholesky in double (the spreads span 1e-3 to
-  // several rad: A A^T is well within double's range, not always within float's).
-  std::vector<double> a(size_t(p) * horizon), g(size_t(p) * p), y(p);
+  // Per action dimension: A[i][k] = D[k][i] * scale_k maps the model's values to row i < p,
+  // C = A A^T is the rows' covariance, and the change is A^T (C + S)^-1 (rows - now), S the
+  // soft rows' observation variances. In double: the spreads span 1e-3 to several rad.
+  std::vector<double> a(size_t(p) * horizon), c(size_t(p) * p), g(size_t(p) * p), y(p), z(p);
   for (int j = 0; j < action_dim_; ++j) {
+    int hard = 0;  // The leading rows of weight 1.
+    while (hard < p && weights[hard * action_dim_ + j] >= 1.0f) ++hard;
     for (int i = 0; i < p; ++i) {
       for (int k = 0; k < horizon; ++k) {
         a[size_t(i) * horizon + k] =
@@ -133,37 +163,37 @@ void Normalizer::MatchRows(const float* rows, const float* weights, int n, float
     for (int i = 0; i < p; ++i) {
       for (int m = 0; m <= i; ++m) {
         double sum = 0;
-        for (int k = 0; k < horizon; ++k)
+        for (int k = 0; k < horizon; ++k) {
           sum += a[size_t(i) * horizon + k] * a[size_t(m) * horizon + k];
-        g[size_t(i) * p + m] = sum;
+        }
+        c[size_t(i) * p + m] = c[size_t(m) * p + i] = sum;
       }
-      trace += g[size_t(i) * p + i];
+      trace += c[size_t(i) * p + i];
     }
-    for (int i = 0; i < p; ++i) {
-      const double w = std::clamp(double(weights[i * action_dim_ + j]), 1e-9, 1.0);
-      g[size_t(i) * p + i] *= 1 + (1 - w) / w;
-    }
-    // Cholesky, lower triangle in place; a ridge far below any spread keeps it defined when a
-    // coefficient the rows need has none (a dimension the data never moved).
     const double ridge = 1e-12 * (trace / std::max(p, 1) + 1e-30);
-    for (int i = 0; i < p; ++i) {
-      for (int m = 0; m <= i; ++m) {
-        double sum = g[size_t(i) * p + m] + (i == m ? ridge : 0.0);
-        for (int q = 0; q < m; ++q) sum -= g[size_t(i) * p + q] * g[size_t(m) * p + q];
-        g[size_t(i) * p + m] =
-            i == m ? std::sqrt(std::max(sum, ridge)) : sum / g[size_t(m) * p + m];
+    // A soft row of weight w is an observation whose variance is (1 - w) / w times the row's
+    // own given the hard rows (most of a row's spread is the chunk's offset, which the hard
+    // rows fix): so it pulls the chunk's shape, w of the way for one row alone.
+    std::vector<double> given_hard(p, 0.0);
+    for (int i = hard; i < p; ++i) given_hard[i] = c[size_t(i) * p + i];
+    if (hard > 0 && hard < p) {
+      g = c;
+      CholeskyFactor(g.data(), hard, ridge);  // C_hh, stride p.
+      for (int i = hard; i < p; ++i) {
+        for (int q = 0; q < hard; ++q) z[q] = c[size_t(q) * p + i];
+        CholeskySolve(g.data(), hard, p, z.data());
+        for (int q = 0; q < hard; ++q) given_hard[i] -= c[size_t(i) * p + q] * z[q];
+        given_hard[i] = std::max(given_hard[i], 0.0);
       }
     }
-    for (int i = 0; i < p; ++i) {  // L z = r, then L^T y = z.
-      double sum = double(rows[i * action_dim_ + j]) - now[i * action_dim_ + j];
-      for (int q = 0; q < i; ++q) sum -= g[size_t(i) * p + q] * y[q];
-      y[i] = sum / g[size_t(i) * p + i];
+    g = c;
+    for (int i = hard; i < p; ++i) {
+      const double w = std::clamp(double(weights[i * action_dim_ + j]), 1e-9, 1.0);
+      g[size_t(i) * p + i] += (1 - w) / w * given_hard[i];
     }
-    for (int i = p - 1; i >= 0; --i) {
-      double sum = y[i];
-      for (int q = i + 1; q < p; ++q) sum -= g[size_t(q) * p + i] * y[q];
-      y[i] = sum / g[size_t(i) * p + i];
-    }
+    CholeskyFactor(g.data(), p, ridge);
+    for (int i = 0; i < p; ++i) y[i] = double(rows[i * action_dim_ + j]) - now[i * action_dim_ + j];
+    CholeskySolve(g.data(), p, p, y.data());
     for (int k = 0; k < horizon; ++k) {
       double change = 0;
       for (int i = 0; i < p; ++i) change += a[size_t(i) * horizon + k] * y[i];

@@ -48,9 +48,10 @@ class Normalizer {
   // moves most, the slow ones: the chunk bends smoothly to meet the rows. (Replacing the rows,
   // or blending them row by row, and mapping back would put steps into the chunk, which in
   // the fast coefficients are many times their spread.) It is the posterior mean of a Gaussian
-  // on the coefficients with the data's spreads, around x, given the rows as observations
-  // whose variance is (1 - w) / w times the prior's at that row (a row-by-row blend with
-  // weight w, were the rows independent).
+  // on the coefficients with the data's spreads, around x, given the rows: the hard ones
+  // (weight 1, which come first) exactly, the soft ones as observations whose variance is
+  // (1 - w) / w times the row's variance given the hard rows (one soft row alone is pulled w
+  // of the way, as a row-by-row blend would).
   void MatchRows(const float* rows, const float* weights, int n, float* x) const;
   int chunk_size() const { return action_total_; }
 

@@ -182,6 +182,21 @@ TEST_F(NormalizerTest, DctCoefficientsAreTransformedBackToRows) {
   for (int j = 0; j < 2; ++j) {
     EXPECT_NEAR(got[j], start[j] + soft[j] * (first[j] - start[j]), 1e-5) << j;
   }
+  // After a hard row, a soft row of weight w is pulled w of the way from where the hard row
+  // alone would put it.
+  const float both[4] = {0.5f, -2, 3, 1};
+  float after_hard[4] = {1, 1, 1, 1}, mixed[4] = {1, 1, 1, 1}, hard_rows[4], mixed_rows[4];
+  n->MatchRows(both, hard, 2, after_hard);
+  n->RowsFromModel(after_hard, hard_rows);
+  const float hard_then_soft[4] = {1, 1, 0.25f, 0.5f};
+  n->MatchRows(both, hard_then_soft, 4, mixed);
+  n->RowsFromModel(mixed, mixed_rows);
+  for (int j = 0; j < 2; ++j) {
+    EXPECT_NEAR(mixed_rows[j], both[j], 1e-5) << j;
+    EXPECT_NEAR(mixed_rows[2 + j],
+                hard_rows[2 + j] + hard_then_soft[2 + j] * (both[2 + j] - hard_rows[2 + j]), 1e-5)
+        << j;
+  }
   // Other layouts are row by row.
   absl::StatusOr<Normalizer> absolute = Load(SmallMetadata("mean_std"), kMeanStd);
   ASSERT_TRUE(absolute.ok()) << absolute.status();
