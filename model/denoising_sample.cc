@@ -21,10 +21,17 @@ PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_
   // c (e^c - 1) / (e - 1): near 1 next to the hard rows, near 0 at the far end.
   const int soft_rows = soft_values / action_dim;
   const size_t hard = target_.size() - soft_values;
+  hard_values_ = static_cast<int>(hard);
   for (int j = 0; j < soft_rows; ++j) {
     const double c = double(soft_rows - j) / (soft_rows + 1);
     const float w = static_cast<float>(c * std::expm1(c) / std::expm1(1.0));
     std::fill_n(weight_.begin() + hard + size_t(j) * action_dim, action_dim, w);
+  }
+  if (dct_ != nullptr) {
+    // The hard rows guide as strongly as a soft row next to them would, so the sample's offset
+    // can follow the observation; after the last step the chunk meets them (MeetRows).
+    guide_weight_ = weight_;
+    std::fill_n(guide_weight_.begin(), hard, kDctHardGuide);
   }
 }
 
@@ -43,7 +50,8 @@ void PrefixState::Impose(float alpha_bar, float* x) {
     for (size_t i = 0; i < target_.size(); ++i) {
       noised_[i] = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
     }
-    dct_->MatchRows(noised_.data(), weight_.data(), static_cast<int>(target_.size()), x);
+    dct_->MatchRows(noised_.data(), guide_weight_.data(), static_cast<int>(target_.size()), x);
+    if (b == 0) dct_->MeetRows(target_.data(), hard_values_, x);
     return;
   }
   for (size_t i = 0; i < target_.size(); ++i) {

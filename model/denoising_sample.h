@@ -31,6 +31,8 @@ struct DenoiseOptions {
 // soft ones).
 class PrefixState {
  public:
+  // layout.actions 'dct': how strongly the hard rows guide a noisy sample (a soft row's weight).
+  static constexpr float kDctHardGuide = 0.9f;
   PrefixState() = default;
   // `target`: the prefix's values normalized (Normalizer::NormalizeActions); `seed`: the
   // sample's. `dct`: the normalizer of a layout.actions 'dct' model, whose prefix is imposed
@@ -40,11 +42,14 @@ class PrefixState {
   bool active() const { return !target_.empty(); }
   // x's first rows at the noise level alpha_bar: the prefix noised to it, sqrt(abar) y +
   // sqrt(1 - abar) eps, replacing them (hard rows) or blended in by their weight (soft rows).
-  // alpha_bar = 1 (after the last step) gives the prefix itself. With `dct`, x meets the
-  // noised prefix on its rows (x's noise mapped to rows, as the forward process maps it:
-  // RowsFromModel is linear) by the smallest change of its values, the soft rows as noisy
-  // observations of them (Normalizer::MatchRows): the rows after the prefix bend to continue
-  // it, where a row-by-row blend would put steps into the chunk.
+  // alpha_bar = 1 (after the last step) gives the prefix itself. With `dct`, x moves toward
+  // the noised prefix on its rows (x's noise mapped to rows, as the forward
+  // process maps it: RowsFromModel is linear) by the smallest change of its values, every row
+  // of the prefix an observation of the chunk's shape (Normalizer::MatchRows; the hard rows
+  // with weight kDctHardGuide), and after the last step x meets the hard rows exactly, the
+  // difference faded out over the rows after them (Normalizer::MeetRows): the chunk starts
+  // where the arm is and comes back to the sample's own plan, where a row-by-row replacement
+  // or blend would put steps into it.
   void Impose(float alpha_bar, float* x);
 
  private:
@@ -53,6 +58,8 @@ class PrefixState {
   std::vector<float> eps_;
   const Normalizer* dct_ = nullptr;
   std::vector<float> chunk_eps_, noised_;  // dct_: a chunk; the prefix's values.
+  std::vector<float> guide_weight_;        // dct_: weight_, the hard rows' kDctHardGuide.
+  int hard_values_ = 0;
 };
 
 class DenoisingSample {

@@ -202,6 +202,42 @@ void Normalizer::MatchRows(const float* rows, const float* weights, int n, float
   }
 }
 
+void Normalizer::MeetRows(const float* rows, int n, float* x) const {
+  if (n <= 0) return;
+  const int horizon = action_total_ / action_dim_;
+  const int p = n / action_dim_;
+  std::vector<float> now(action_total_);
+  RowsFromModel(x, now.data());
+  std::vector<double> change(action_total_, 0.0);
+  for (int j = 0; j < action_dim_; ++j) {
+    auto diff = [&](int r) { return double(rows[r * action_dim_ + j]) - now[r * action_dim_ + j]; };
+    // Past the prefix, the t-th row after it gets (d + v t) f(t): d the last prefix row's
+    // difference, v the difference of the prefix's last slope from the chunk's there, f(t) =
+    // 0.5 (1 + cos(pi t / F)) until F; the chunk then leaves the prefix at its position and
+    // with its velocity.
+    const double d = diff(p - 1), v = p >= 2 ? d - diff(p - 2) : 0.0;
+    for (int r = 0; r < horizon; ++r) {
+      const int t = r - p + 1;
+      change[r * action_dim_ + j] =
+          r < p                ? diff(r)
+          : t >= kMeetFadeRows ? 0.0
+                               : (d + v * t) * 0.5 * (1 + std::cos(M_PI * t / kMeetFadeRows));
+    }
+  }
+  // Rows -> the model's values: D change, divided by each coefficient's scale.
+  for (int k = 0; k < horizon; ++k) {
+    for (int j = 0; j < action_dim_; ++j) {
+      const int i = k * action_dim_ + j;
+      if (action_scale_[i] == 0) continue;  // (A coefficient the data never moved.)
+      double sum = 0;
+      for (int r = 0; r < horizon; ++r) {
+        sum += double(dct_[size_t(k) * horizon + r]) * change[r * action_dim_ + j];
+      }
+      x[i] += static_cast<float>(sum / action_scale_[i]);
+    }
+  }
+}
+
 void Normalizer::NormalizeObservation(const float* obs, int batch, float* out) const {
   const int period = static_cast<int>(obs_scale_.size());
   for (int i = 0; i < batch * obs_total_; ++i) {

@@ -53,6 +53,13 @@ class Normalizer {
   // (1 - w) / w times the row's variance given the hard rows (one soft row alone is pulled w
   // of the way, as a row-by-row blend would).
   void MatchRows(const float* rows, const float* weights, int n, float* x) const;
+  // dct(): makes the first n values (whole rows) of RowsFromModel(x) equal `rows` exactly, and
+  // bends the rows after them to leave the last of those rows at its position and slope, the
+  // bend faded out to nothing over kMeetFadeRows rows (a raised cosine), so that the chunk
+  // continues the prefix's motion without a step in position or velocity and returns to its
+  // own plan.
+  void MeetRows(const float* rows, int n, float* x) const;
+  static constexpr int kMeetFadeRows = 16;
   int chunk_size() const { return action_total_; }
 
  private:

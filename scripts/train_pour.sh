@@ -12,7 +12,8 @@
 # WORK_DIR/diffclone/train_state.pth (written every 500 steps and on SIGINT/SIGTERM) to the
 # same result as one sitting.
 # Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 10000),
-#   RECIPE (shipped | original: DiffClone's z-scores, absolute targets, raw weights).
+#   RECIPE (shipped | original: DiffClone's z-scores, absolute targets, raw weights | dct: the
+#   shipped one with the chunk's DCT coefficients as the U-Net's rows, docs/training.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work=${1:-build/train_pour}
@@ -22,7 +23,8 @@ py=/usr/bin/python3
 case ${RECIPE:-shipped} in
   shipped) recipe=(--normalization minmax --actions absolute --ema-power 0.75) ;;
   original) recipe=(--normalization zscore --actions absolute --ema-power 0) ;;
-  *) echo "train_pour.sh: RECIPE=$RECIPE is not shipped or original" >&2; exit 2 ;;
+  dct) recipe=(--normalization minmax --actions dct --ema-power 0.75) ;;
+  *) echo "train_pour.sh: RECIPE=$RECIPE is not shipped, original or dct" >&2; exit 2 ;;
 esac
 scripts/build.sh >/dev/null
 mkdir -p "$work" "$(dirname "$out")"

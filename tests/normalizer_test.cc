@@ -197,6 +197,17 @@ TEST_F(NormalizerTest, DctCoefficientsAreTransformedBackToRows) {
                 hard_rows[2 + j] + hard_then_soft[2 + j] * (both[2 + j] - hard_rows[2 + j]), 1e-5)
         << j;
   }
+  // MeetRows: the hard rows exactly, the difference of the last carried into the rows after
+  // it, faded by 0.5 (1 + cos(pi t / kMeetFadeRows)) for the t-th.
+  float met[4] = {1, 1, 1, 1}, before[4], after[4];
+  n->RowsFromModel(met, before);
+  n->MeetRows(first, 2, met);
+  n->RowsFromModel(met, after);
+  const double fade = 0.5 * (1 + std::cos(M_PI / Normalizer::kMeetFadeRows));
+  for (int j = 0; j < 2; ++j) {
+    EXPECT_NEAR(after[j], first[j], 1e-5) << j;
+    EXPECT_NEAR(after[2 + j], before[2 + j] + fade * (first[j] - before[j]), 1e-5) << j;
+  }
   // Other layouts are row by row.
   absl::StatusOr<Normalizer> absolute = Load(SmallMetadata("mean_std"), kMeanStd);
   ASSERT_TRUE(absolute.ok()) << absolute.status();

@@ -15,7 +15,8 @@ source "$src/tests/smoke_server.sh"
   --out "$work/demos"
 "$py" "$src/model/python/train/train_encoder.py" --demos "$work/demos" --out "$work/encoder" \
   --objective tank --width 8 --keypoints 4 --resize 64 --crop 64 --epochs 2 --batch-size 32
-# The shipped recipe's flags (docs/training.md), on one thread so that runs are repeatable.
+# The shipped recipe's departures (docs/training.md) and targets relative to the joints, on
+# one thread so that runs are repeatable.
 train=("$py" "$src/model/python/train/train_diffclone.py" --demos "$work/demos"
   --embeddings "$work/encoder/embeddings" --down-dims 16,32 --step-embed-dim 16 --n-groups 4
   --max-steps 200 --warmup-steps 20 --batch-size 32 --threads 1 --normalization minmax
@@ -80,7 +81,24 @@ assert moved > 1e-5, f"the EMA equals the raw weights ({moved})"
 print(f"resume: equal; EMA exported exactly, {moved:.3g} at most from the raw weights")
 PY
 
-start_server "$build" --weights "$work/smoke.bin"
+# The frequency representation (--actions dct) through the same hand-offs: a short run,
+# exported, served beside the first (its own task name) and asked with an inpainting prefix.
+"${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 > "$work/dct.log"
+"$py" "$src/model/python/export.py" --agent "$work/dct/Agent.pth" \
+  --stats "$work/dct/policy_stats.pkl" --config "$work/dct/hydra.yaml" \
+  --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 --out "$work/dct.bin" \
+  --dtype f16 --task pour_dct --scheduler ddim --scheduler-steps 4
+"$py" - "$src/model/python" "$work/dct.bin" <<'PY'
+import sys
+sys.path.insert(0, sys.argv[1])
+import weights_format
+meta, _ = weights_format.read(sys.argv[2])
+assert meta["layout"]["actions"] == "dct", meta["layout"]
+PY
+start_server "$build" --weights "$work/smoke.bin" --weights "$work/dct.bin"
+"$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --model pour_dct \
+  --episodes 1 --seed 0 --horizon 24 --json "$work/eval_dct.json"
+grep -q '"act_calls": 3' "$work/eval_dct.json" || { cat "$work/eval_dct.json"; exit 1; }
 "$build/sim_client/diffclone_sim" eval --server "127.0.0.1:$port" --episodes 1 --seed 0 \
   --horizon 48 --json "$work/eval.json"
 "$py" - "$work/eval.json" <<'PY'
