@@ -28,8 +28,9 @@ PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_
     std::fill_n(weight_.begin() + hard + size_t(j) * action_dim, action_dim, w);
   }
   if (dct_ != nullptr) {
-    // The hard rows guide as strongly as a soft row next to them would, so the sample's offset
-    // can follow the observation; after the last step the chunk meets them (MeetRows).
+    // The hard rows only guide (a little more strongly than the soft row next to them, 0.74 of
+    // 8), so the sample's offset can follow the observation; after the last step the chunk
+    // meets them (MeetRows).
     guide_weight_ = weight_;
     std::fill_n(guide_weight_.begin(), hard, kDctHardGuide);
   }

@@ -31,7 +31,8 @@ struct DenoiseOptions {
 // soft ones).
 class PrefixState {
  public:
-  // layout.actions 'dct': how strongly the hard rows guide a noisy sample (a soft row's weight).
+  // layout.actions 'dct': the weight with which the hard rows guide a sample before it meets
+  // them (Normalizer::MatchRows).
   static constexpr float kDctHardGuide = 0.9f;
   PrefixState() = default;
   // `target`: the prefix's values normalized (Normalizer::NormalizeActions); `seed`: the

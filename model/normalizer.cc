@@ -149,7 +149,8 @@ void Normalizer::MatchRows(const float* rows, const float* weights, int n, float
   // Per action dimension: A[i][k] = D[k][i] * scale_k maps the model's values to row i < p,
   // C = A A^T is the rows' covariance, and the change is A^T (C + S)^-1 (rows - now), S the
   // soft rows' observation variances. In double: the spreads span 1e-3 to several rad.
-  std::vector<double> a(size_t(p) * horizon), c(size_t(p) * p), g(size_t(p) * p), y(p), z(p);
+  std::vector<double> a(size_t(p) * horizon), c(size_t(p) * p), g(size_t(p) * p), y(p), z(p),
+      given_hard(p);
   for (int j = 0; j < action_dim_; ++j) {
     int hard = 0;  // The leading rows of weight 1.
     while (hard < p && weights[hard * action_dim_ + j] >= 1.0f) ++hard;
@@ -174,7 +175,6 @@ void Normalizer::MatchRows(const float* rows, const float* weights, int n, float
     // A soft row of weight w is an observation whose variance is (1 - w) / w times the row's
     // own given the hard rows (most of a row's spread is the chunk's offset, which the hard
     // rows fix): so it pulls the chunk's shape, w of the way for one row alone.
-    std::vector<double> given_hard(p, 0.0);
     for (int i = hard; i < p; ++i) given_hard[i] = c[size_t(i) * p + i];
     if (hard > 0 && hard < p) {
       g = c;

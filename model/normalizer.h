@@ -37,7 +37,7 @@ class Normalizer {
 
   // layout.actions 'dct': the model's space is not row by row. A chunk x in it is
   // dct_offset + RowsFromModel(x) in targets, and RowsFromModel is linear: an inpainting
-  // prefix is imposed on RowsFromModel(x) and mapped back with ModelFromRows (PrefixState).
+  // prefix is imposed on RowsFromModel(x) by MatchRows and MeetRows (PrefixState).
   bool dct() const { return !dct_.empty(); }
   // One chunk, [horizon * action_dim]; dct() only. May write over x.
   void RowsFromModel(const float* x, float* rows) const;
