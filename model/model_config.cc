@@ -260,6 +260,22 @@ const char* PolicyKindName(PolicyKind kind) {
   return "diffusion";
 }
 
+const char* LayoutConfig::Name(Actions a) {
+  switch (a) {
+    case Actions::kAbsolute:
+      return "absolute";
+    case Actions::kRelative:
+      return "relative";
+    case Actions::kIncrements:
+      return "increments";
+    case Actions::kDct:
+      return "dct";
+    case Actions::kDctRelative:
+      return "dct_relative";
+  }
+  return "?";
+}
+
 absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   ModelConfig c;
   FieldReader top(metadata, "");
@@ -279,16 +295,20 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
   std::string actions = "absolute";
   DC_RETURN_IF_ERROR(l.String("actions", &actions));
-  DC_RETURN_IF_ERROR(l.OneOf("actions", actions, {"absolute", "relative", "increments", "dct"}));
-  c.layout.actions = actions == "relative"     ? LayoutConfig::Actions::kRelative
-                     : actions == "increments" ? LayoutConfig::Actions::kIncrements
-                     : actions == "dct"        ? LayoutConfig::Actions::kDct
-                                               : LayoutConfig::Actions::kAbsolute;
-  if (c.layout.actions == LayoutConfig::Actions::kRelative &&
+  DC_RETURN_IF_ERROR(
+      l.OneOf("actions", actions, {"absolute", "relative", "increments", "dct", "dct_relative"}));
+  for (const auto a : {LayoutConfig::Actions::kAbsolute, LayoutConfig::Actions::kRelative,
+                       LayoutConfig::Actions::kIncrements, LayoutConfig::Actions::kDct,
+                       LayoutConfig::Actions::kDctRelative}) {
+    if (actions == LayoutConfig::Name(a)) c.layout.actions = a;
+  }
+  if (LayoutConfig::RelativeToJoints(c.layout.actions) &&
       c.layout.action_dim > c.layout.joint_dim) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "layout.actions = 'relative' adds the observed joints to the actions, but action_dim ",
-        c.layout.action_dim, " > joint_dim ", c.layout.joint_dim));
+    return absl::InvalidArgumentError(absl::StrCat("layout.actions = '", actions,
+                                                   "' adds the observed joints to the actions, "
+                                                   "but action_dim ",
+                                                   c.layout.action_dim, " > joint_dim ",
+                                                   c.layout.joint_dim));
   }
 
   DC_ASSIGN_OR_RETURN(const json* encoder, Section(metadata, "encoder", true));

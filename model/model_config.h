@@ -28,8 +28,19 @@ struct LayoutConfig {
     // "dct": the chunk's orthonormal DCT-II along its rows, per action dimension (row k the
     // k-th coefficient), each coefficient normalized by its own statistics, so an error in a
     // fast one is as small as the data's fast motion (docs/training.md).
-    kDct
+    kDct,
+    // "dct_relative": the same of the targets minus the latest observation's joint positions:
+    // the offset coefficient is then the chunk's mean distance from the arm, not its place
+    // in the workspace, and its error shrinks with its range (docs/training.md).
+    kDctRelative
   };
+  // Whether the actions are relative to the latest observation's joints (the server adds
+  // them back), and whether the model's rows are DCT-II coefficients.
+  static bool RelativeToJoints(Actions a) {
+    return a == Actions::kRelative || a == Actions::kDctRelative;
+  }
+  static bool Dct(Actions a) { return a == Actions::kDct || a == Actions::kDctRelative; }
+  static const char* Name(Actions a);  // As layout.actions spells it.
   Actions actions = Actions::kAbsolute;
   int obs_dim() const { return joint_dim + embedding_dim; }
 };

@@ -23,15 +23,15 @@ absl::StatusOr<Normalizer> Normalizer::Load(const WeightsFile& w, const ModelCon
   n.obs_total_ = l.n_obs_steps * l.obs_dim();
   n.action_total_ = l.horizon * l.action_dim;
   n.action_dim_ = l.action_dim;
-  if (l.actions == LayoutConfig::Actions::kRelative) {
+  if (LayoutConfig::RelativeToJoints(l.actions)) {
     n.latest_obs_ = (l.n_obs_steps - 1) * l.obs_dim();
   }
   n.increments_ = l.actions == LayoutConfig::Actions::kIncrements;
-  const bool dct = l.actions == LayoutConfig::Actions::kDct;
+  const bool dct = LayoutConfig::Dct(l.actions);
   if (dct && config.normalizer.type != "mean_std") {
     return absl::InvalidArgumentError(
-        absl::StrCat(w.path(),
-                     ": layout.actions 'dct' normalizes each coefficient on its own, which needs "
+        absl::StrCat(w.path(), ": layout.actions '", LayoutConfig::Name(l.actions),
+                     "' normalizes each coefficient on its own, which needs "
                      "normalizer.type 'mean_std' (statistics per chunk value), not '",
                      config.normalizer.type, "'"));
   }
@@ -259,11 +259,14 @@ std::vector<float> Normalizer::ActionOrigins(const float* obs, int batch) const 
 
 void Normalizer::UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
                                     float* out) const {
-  if (dct()) {  // (Absolute targets: ParseModelConfig has no origins with 'dct'.)
+  if (dct()) {
     for (int b = 0; b < batch; ++b) {
       const int64_t at = int64_t{b} * action_total_;
       RowsFromModel(x + at, out + at);
-      for (int i = 0; i < action_total_; ++i) out[at + i] += dct_offset_[i];
+      for (int i = 0; i < action_total_; ++i) {
+        out[at + i] += dct_offset_[i];
+        if (!origins.empty()) out[at + i] += origins[int64_t{b} * action_dim_ + i % action_dim_];
+      }
     }
     return;
   }
@@ -283,7 +286,9 @@ void Normalizer::UnnormalizeActions(const float* x, int batch, std::span<const f
 void Normalizer::NormalizeActions(const float* actions, int n, std::span<const float> origin,
                                   float* out) const {
   if (dct()) {
-    for (int i = 0; i < n; ++i) out[i] = actions[i] - dct_offset_[i];
+    for (int i = 0; i < n; ++i) {
+      out[i] = actions[i] - dct_offset_[i] - (origin.empty() ? 0.0f : origin[i % action_dim_]);
+    }
     return;
   }
   const int period = static_cast<int>(action_scale_.size());

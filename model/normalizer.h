@@ -19,12 +19,12 @@ class Normalizer {
   // obs: [batch, n_obs_steps * obs_dim], raw -> normalized (the U-Net's global_cond).
   void NormalizeObservation(const float* obs, int batch, float* out) const;
   // What the actions of each of `batch` observations (raw, as for NormalizeObservation) are
-  // relative to: with layout.actions 'relative', the latest step's first action_dim joint
-  // positions, [batch, action_dim]; otherwise empty (absolute targets).
+  // relative to: with layout.actions 'relative' or 'dct_relative', the latest step's first
+  // action_dim joint positions, [batch, action_dim]; otherwise empty (absolute targets).
   std::vector<float> ActionOrigins(const float* obs, int batch) const;
   // x: [batch, horizon * action_dim] in the model's space -> actions (joint targets; with
-  // layout.actions 'increments' the rows are summed up, with 'dct' the coefficients
-  // transformed back to rows). `origins`: what ActionOrigins gave
+  // layout.actions 'increments' the rows are summed up, with 'dct' and 'dct_relative' the
+  // coefficients transformed back to rows). `origins`: what ActionOrigins gave
   // for the batch's observations (ignored when empty).
   void UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
                           float* out) const;

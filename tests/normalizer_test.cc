@@ -12,6 +12,7 @@
 namespace diffclone {
 namespace {
 
+using ::testing::AllOf;
 using ::testing::HasSubstr;
 
 nlohmann::json SmallMetadata(const std::string& type) {
@@ -214,6 +215,30 @@ TEST_F(NormalizerTest, DctCoefficientsAreTransformedBackToRows) {
   EXPECT_FALSE(absolute->dct());
 }
 
+// 'dct_relative': the rows of 'dct', plus the latest observed joints; NormalizeActions takes
+// them off again before the rows' space.
+TEST_F(NormalizerTest, DctRelativeRowsAreAddedToTheLatestObservedJoints) {
+  nlohmann::json meta = SmallMetadata("mean_std");
+  meta["layout"]["actions"] = "dct";
+  absl::StatusOr<Normalizer> dct = Load(meta, kMeanStd);
+  meta["layout"]["actions"] = "dct_relative";
+  absl::StatusOr<Normalizer> n = Load(meta, kMeanStd);
+  ASSERT_TRUE(dct.ok() && n.ok()) << dct.status() << n.status();
+  ASSERT_TRUE(n->dct());
+  const float obs[12] = {3, 6, 4, 1, 2, 3, /**/ 5, 2, 3.5, -1, 10, 2};
+  const std::vector<float> origins = n->ActionOrigins(obs, 2);
+  EXPECT_THAT(origins, ::testing::ElementsAre(1, 2, -1, 10));
+  const float x[8] = {1, 1, 1, 1, -1, 0, 0.5, 2};
+  float a[8], absolute[8];
+  n->UnnormalizeActions(x, 2, origins, a);
+  dct->UnnormalizeActions(x, 2, {}, absolute);
+  for (int i = 0; i < 8; ++i) EXPECT_NEAR(a[i], absolute[i] + origins[(i / 4) * 2 + i % 2], 1e-5);
+  float rows[4], absolute_rows[4];
+  n->NormalizeActions(a + 4, 4, std::span<const float>(origins).subspan(2), rows);
+  dct->NormalizeActions(absolute + 4, 4, {}, absolute_rows);
+  for (int i = 0; i < 4; ++i) EXPECT_NEAR(rows[i], absolute_rows[i], 1e-5) << i;
+}
+
 TEST_F(NormalizerTest, DctNeedsStatisticsPerChunkValue) {
   nlohmann::json meta = SmallMetadata("min_max");
   meta["layout"]["actions"] = "dct";
@@ -233,6 +258,9 @@ TEST_F(NormalizerTest, RelativeActionsNeedAJointPerAction) {
   meta["layout"]["action_dim"] = 3;
   meta["unet"]["input_dim"] = 3;
   EXPECT_THAT(ParseModelConfig(meta).status().message(), HasSubstr("action_dim 3 > joint_dim 2"));
+  meta["layout"]["actions"] = "dct_relative";
+  EXPECT_THAT(ParseModelConfig(meta).status().message(),
+              AllOf(HasSubstr("'dct_relative'"), HasSubstr("action_dim 3 > joint_dim 2")));
 }
 
 TEST_F(NormalizerTest, BadStatisticsAreNamed) {

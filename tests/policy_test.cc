@@ -311,8 +311,9 @@ TEST(Policy, SamplesBeginWithTheirPrefix) {
 
 // layout.actions: the same weights and noise give the same model-space sample, which a
 // 'relative' file returns plus the observed joints, an 'increments' file summed up row by
-// row and a 'dct' file transformed from coefficients to rows (D^T, per action dimension); a
-// prefix (absolute targets) is still where each chunk begins.
+// row, a 'dct' file transformed from coefficients to rows (D^T, per action dimension) and a
+// 'dct_relative' file those rows plus the observed joints; a prefix (absolute targets) is still
+// where each chunk begins.
 TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   const std::string dir = testing::FixtureDir("tiny");
   const std::string bytes = testing::ReadFile(dir + "/model.bin");
@@ -331,8 +332,9 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   absl::StatusOr<std::unique_ptr<Policy>> relative = load_as("relative");
   absl::StatusOr<std::unique_ptr<Policy>> increments = load_as("increments");
   absl::StatusOr<std::unique_ptr<Policy>> dct = load_as("dct");
-  ASSERT_TRUE(absolute.ok() && relative.ok() && increments.ok() && dct.ok())
-      << relative.status() << increments.status() << dct.status();
+  absl::StatusOr<std::unique_ptr<Policy>> dct_relative = load_as("dct_relative");
+  ASSERT_TRUE(absolute.ok() && relative.ok() && increments.ok() && dct.ok() && dct_relative.ok())
+      << relative.status() << increments.status() << dct.status() << dct_relative.status();
   const NpyArray obs = testing::LoadNpy(dir + "/ref/policy_obs.npy");
   const int n = (*absolute)->chunk_size(), dim = (*absolute)->config().layout.action_dim;
   const int rows = n / dim;
@@ -344,7 +346,8 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   };
   const SampleInputs plain{7, {}, {}, {}};
   const std::vector<float> a = sample(**absolute, plain), r = sample(**relative, plain),
-                           c = sample(**increments, plain), d = sample(**dct, plain);
+                           c = sample(**increments, plain), d = sample(**dct, plain),
+                           dr = sample(**dct_relative, plain);
   std::vector<float> summed(a), transformed(n, 0.0f);
   for (int i = dim; i < n; ++i) summed[i] += summed[i - dim];
   for (int row = 0; row < rows; ++row) {
@@ -358,10 +361,13 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
     EXPECT_NEAR(r[i], a[i] + obs.f32[i % dim], 1e-5 * (1 + std::abs(a[i]))) << i;
     EXPECT_NEAR(c[i], summed[i], 1e-5 * rows * (1 + std::abs(summed[i]))) << i;
     EXPECT_NEAR(d[i], transformed[i], 1e-5 * rows * (1 + std::abs(transformed[i]))) << i;
+    EXPECT_NEAR(dr[i], transformed[i] + obs.f32[i % dim],
+                1e-5 * rows * (1 + std::abs(transformed[i])))
+        << i;
   }
   // Inpainting: the prefix (absolute targets) comes back as the chunk's first rows.
   constexpr int kRows = 5;
-  for (const auto* policy : {&*relative, &*increments, &*dct}) {
+  for (const auto* policy : {&*relative, &*increments, &*dct, &*dct_relative}) {
     const std::vector<float> prefix(a.begin(), a.begin() + kRows * dim);
     const std::vector<float> got = sample(**policy, SampleInputs{7, {}, {}, {prefix, 0}});
     for (int i = 0; i < kRows * dim; ++i) {

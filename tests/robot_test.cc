@@ -544,12 +544,19 @@ TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
 
   const std::vector<nlohmann::json> lines = ReadLines((*log)->path());
   ASSERT_FALSE(lines.empty());
-  int ticks = 0, chunks = 0, states = 0;
+  int ticks = 0, chunks = 0, states = 0, rate_limited = 0;
   for (const nlohmann::json& line : lines) {
     ticks += line["type"] == "tick";
     chunks += line["type"] == "chunk";
     if (line["type"] == "tick") {
       ASSERT_EQ(line["target"].size(), size_t{kArmJoints});
+      // Where the filter changed the target, what it was given is there too.
+      const bool changed = line.contains("rate_limited") || line.contains("clamped");
+      rate_limited += line.contains("rate_limited");
+      ASSERT_EQ(line.contains("proposed"), changed) << line;
+      if (changed) {
+        ASSERT_EQ(line["proposed"].size(), size_t{kArmJoints});
+      }
       // A tick whose GetState missed its deadline (a loaded sanitizer build) has no state.
       if (line.contains("q")) {
         ASSERT_EQ(line["q"].size(), size_t{kArmJoints});
@@ -558,6 +565,7 @@ TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
     }
   }
   EXPECT_EQ(ticks, summary->ticks);
+  EXPECT_EQ(rate_limited, summary->rate_limited_ticks);
   EXPECT_EQ(ticks - states, summary->state_failures);
   EXPECT_GT(states, 0);
   EXPECT_EQ(chunks, summary->chunks);

@@ -332,6 +332,9 @@ absl::StatusOr<RobotSessionSummary> RobotLoop::RunSession(const std::atomic<bool
     if (log_ != nullptr) {
       tick_log["work_ms"] = MsSince(tick_start);  // Of the period: state, ask, filter, send.
       tick_log["target"] = last_target;
+      // What the filter was given, where it changed it: the policy's motion and the filter's
+      // share of it can be told apart from the log alone.
+      if (safe.rate_limited || safe.clamped) tick_log["proposed"] = *next.target;
       tick_log["source"] = client::TargetSourceName(next.source);
       if (next.chunk >= 0) {
         tick_log["chunk"] = next.chunk;

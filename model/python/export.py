@@ -64,6 +64,8 @@ inputs:
                   actions: absolute      # or relative: targets minus the observed joints;
                                          # or increments: row 0 the target, later rows steps;
                                          # or dct: the rows' DCT-II coefficients
+                                         # or dct_relative: those of the targets minus
+                                         # the observed joints
                                          # (layout.actions in the file; the server undoes it)
                   unet: {down_dims: [256, 512, 1024], diffusion_step_embed_dim: 256,
                          kernel_size: 5, n_groups: 8, cond_predict_scale: true}
@@ -586,7 +588,7 @@ def build(args):
     if actions not in pipeline.ACTION_LAYOUTS:
         raise ExportError(f"{args.config}: actions is {actions!r}, not one of "
                           f"{', '.join(pipeline.ACTION_LAYOUTS)}")
-    if actions == "relative":
+    if actions in ("relative", "dct_relative"):
         if action_dim > joint_dim:
             raise ExportError(f"{args.config}: actions relative to the joints need an action "
                               f"per joint; action_dim {action_dim} > joint_dim {joint_dim}")

@@ -8,7 +8,7 @@ import torch
 from .schedulers import make_scheduler
 
 # layout.actions: what the U-Net's rows are (to_targets turns them into joint targets).
-ACTION_LAYOUTS = ("absolute", "relative", "increments", "dct")
+ACTION_LAYOUTS = ("absolute", "relative", "increments", "dct", "dct_relative")
 
 
 def dct_matrix(horizon):
@@ -27,8 +27,9 @@ def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, ste
     x_t: initial noise (B, horizon, action_dim). step_noise: (num_steps, B, horizon, action_dim),
     the z of the i-th step (DDPM, or DDIM with eta > 0); unused at t = 0. actions (layout.actions):
     absolute; relative to the observed joints (obs[:, :action_dim]); increments (row 0 the
-    target, later rows steps from the row before); or dct (row k the rows' k-th DCT-II
-    coefficient, normalized on its own).
+    target, later rows steps from the row before); dct (row k the rows' k-th DCT-II
+    coefficient, normalized on its own); or dct_relative (the same of the rows relative to the
+    observed joints).
     """
     sched = make_scheduler(scheduler_config, kind)
     sched.set_timesteps(num_steps)
@@ -49,12 +50,14 @@ def sample_actions(unet, scheduler_config, kind, num_steps, obs, stats, x_t, ste
 def to_targets(a, obs, actions):
     """Unnormalized actions (B, horizon, action_dim) -> joint targets, for layout.actions
     absolute, relative (plus the observed joints obs[:, :action_dim]), increments (summed
-    over the rows) or dct (the inverse DCT of the coefficients)."""
+    over the rows), dct (the inverse DCT of the coefficients) or dct_relative (the inverse DCT,
+    plus the observed joints)."""
     if actions == "relative":
         return a + obs[:, None, :a.shape[2]]
-    if actions == "dct":
+    if actions in ("dct", "dct_relative"):
         d = torch.from_numpy(dct_matrix(a.shape[1])).to(a.dtype)
-        return torch.einsum("kr,bka->bra", d, a)
+        rows = torch.einsum("kr,bka->bra", d, a)
+        return rows + obs[:, None, :a.shape[2]] if actions == "dct_relative" else rows
     return torch.cumsum(a, dim=1) if actions == "increments" else a
 
 

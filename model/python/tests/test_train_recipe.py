@@ -58,7 +58,9 @@ class ActionsTest(unittest.TestCase):
                 ("absolute", self.labels),
                 ("relative", samples.relative_to_joints(self.labels, self.obs, 4)),
                 ("increments", samples.to_increments(self.labels, 4)),
-                ("dct", samples.to_dct(self.labels, 4))):
+                ("dct", samples.to_dct(self.labels, 4)),
+                ("dct_relative", samples.to_dct(
+                    samples.relative_to_joints(self.labels, self.obs, 4), 4))):
             got = pipeline.to_targets(torch.from_numpy(learned.reshape(6, 4, 7)), obs, actions)
             np.testing.assert_allclose(got.numpy(), want, atol=1e-5, err_msg=actions)
 

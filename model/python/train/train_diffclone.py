@@ -6,8 +6,9 @@ weight decay 1e-6, cosine schedule with warm-up, batch 128, an 80/20 random spli
 
 Departures, each a flag (the original's setting by default): --normalization minmax
 (Diffusion Policy's [-1, 1] range, where the clamp at 1 is exact), --actions relative (targets
-relative to the observed joints), increments (row 0 the target, later rows steps) or dct (the
-rows' DCT-II coefficients, each normalized on its own), --ema-power
+relative to the observed joints), increments (row 0 the target, later rows steps), dct (the
+rows' DCT-II coefficients, each normalized on its own) or dct_relative (the same, of the targets
+relative to the observed joints), --ema-power
 (an EMA of the weights, exported instead of them), --prediction sample (the U-Net predicts
 the clean chunk, x0, instead of the noise).
 
@@ -35,7 +36,7 @@ import yaml
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
-from diffclone_ref import schedulers, unet as unet_lib  # noqa: E402
+from diffclone_ref import pipeline, schedulers, unet as unet_lib  # noqa: E402
 from train import common  # noqa: E402
 from train import demos as demos_lib  # noqa: E402
 from train import samples as samples_lib  # noqa: E402
@@ -56,13 +57,15 @@ def parse_args(argv):
                    "original's) or the clean chunk itself (sample: x0-prediction; the sampler's "
                    "last step returns the network's output, not a noisy sample minus predicted "
                    "noise)")
-    p.add_argument("--actions", choices=("absolute", "relative", "increments", "dct"),
+    p.add_argument("--actions", choices=pipeline.ACTION_LAYOUTS,
                    default="absolute",
                    help="what the U-Net learns: absolute joint targets (the original); targets "
                    "relative to the observed joint positions (the server adds them back); "
                    "increments: row 0 the target, each later row its step from the one before "
-                   "(the server sums them up); or dct: the chunk's DCT-II coefficients per "
-                   "joint, each normalized on its own (the server transforms them back)")
+                   "(the server sums them up); dct: the chunk's DCT-II coefficients per "
+                   "joint, each normalized on its own (the server transforms them back); or "
+                   "dct_relative: the same of the targets relative to the observed joints, so "
+                   "a chunk starts where the arm is")
     p.add_argument("--checkpoint-every", type=int, default=500,
                    help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
     p.add_argument("--resume", action="store_true",
@@ -90,14 +93,14 @@ def main(argv=None):
     n_val = int(round(args.val_fraction * n))
     val_idx, train_idx = order[:n_val], order[n_val:]
     action_dim = kept[0].actions.shape[1]
-    if args.actions == "relative":
+    if args.actions in ("relative", "dct_relative"):
         if action_dim > kept[0].joints.shape[1]:
-            sys.exit(f"train_diffclone.py: --actions relative needs an action per joint; the "
-                     f"actions have {action_dim} values, the joints {kept[0].joints.shape[1]}")
+            sys.exit(f"train_diffclone.py: --actions {args.actions} needs an action per joint; "
+                     f"the actions have {action_dim} values, the joints {kept[0].joints.shape[1]}")
         labels = samples_lib.relative_to_joints(labels, obs, args.horizon)
-    elif args.actions == "increments":
+    if args.actions == "increments":
         labels = samples_lib.to_increments(labels, args.horizon)
-    elif args.actions == "dct":
+    elif args.actions in ("dct", "dct_relative"):
         labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
