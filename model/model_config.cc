@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <utility>
 
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
@@ -260,18 +261,22 @@ const char* PolicyKindName(PolicyKind kind) {
   return "diffusion";
 }
 
+namespace {
+
+// layout.actions, as the file spells each.
+constexpr std::pair<LayoutConfig::Actions, const char*> kActionNames[] = {
+    {LayoutConfig::Actions::kAbsolute, "absolute"},
+    {LayoutConfig::Actions::kRelative, "relative"},
+    {LayoutConfig::Actions::kIncrements, "increments"},
+    {LayoutConfig::Actions::kDct, "dct"},
+    {LayoutConfig::Actions::kDctRelative, "dct_relative"},
+};
+
+}  // namespace
+
 const char* LayoutConfig::Name(Actions a) {
-  switch (a) {
-    case Actions::kAbsolute:
-      return "absolute";
-    case Actions::kRelative:
-      return "relative";
-    case Actions::kIncrements:
-      return "increments";
-    case Actions::kDct:
-      return "dct";
-    case Actions::kDctRelative:
-      return "dct_relative";
+  for (const auto& [actions, name] : kActionNames) {
+    if (actions == a) return name;
   }
   return "?";
 }
@@ -297,10 +302,8 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.String("actions", &actions));
   DC_RETURN_IF_ERROR(
       l.OneOf("actions", actions, {"absolute", "relative", "increments", "dct", "dct_relative"}));
-  for (const auto a : {LayoutConfig::Actions::kAbsolute, LayoutConfig::Actions::kRelative,
-                       LayoutConfig::Actions::kIncrements, LayoutConfig::Actions::kDct,
-                       LayoutConfig::Actions::kDctRelative}) {
-    if (actions == LayoutConfig::Name(a)) c.layout.actions = a;
+  for (const auto& [a, name] : kActionNames) {
+    if (actions == name) c.layout.actions = a;
   }
   if (LayoutConfig::RelativeToJoints(c.layout.actions) &&
       c.layout.action_dim > c.layout.joint_dim) {

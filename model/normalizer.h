@@ -29,15 +29,15 @@ class Normalizer {
   void UnnormalizeActions(const float* x, int batch, std::span<const float> origins,
                           float* out) const;
   // The inverse for one chunk: its first n values (whole rows) -> the model's space, relative
-  // to `origin` (one observation's ActionOrigins; ignored when empty). With 'dct', whose
+  // to `origin` (one observation's ActionOrigins; ignored when empty). With dct(), whose
   // coefficients each depend on every row, the rows' space instead: what RowsFromModel gives
   // for the chunk that has these targets.
   void NormalizeActions(const float* actions, int n, std::span<const float> origin,
                         float* out) const;
 
-  // layout.actions 'dct': the model's space is not row by row. A chunk x in it is
-  // dct_offset + RowsFromModel(x) in targets, and RowsFromModel is linear: an inpainting
-  // prefix is imposed on RowsFromModel(x) by MatchRows and MeetRows (PrefixState).
+  // layout.actions 'dct' and 'dct_relative': the model's space is not row by row. A chunk x in it
+  // is dct_offset + RowsFromModel(x) in targets, and RowsFromModel is linear: an inpainting prefix
+  // is imposed on RowsFromModel(x) by MatchRows and MeetRows (PrefixState).
   bool dct() const { return !dct_.empty(); }
   // One chunk, [horizon * action_dim]; dct() only. May write over x.
   void RowsFromModel(const float* x, float* rows) const;
