@@ -59,6 +59,9 @@ class Normalizer {
   // continues the prefix's motion without a step in position or velocity and returns to its
   // own plan.
   void MeetRows(const float* rows, int n, float* x) const;
+  // A longer bend asks less acceleration (its slope term's falls as 1/F, its position term's as
+  // 1/F^2) but keeps the old plan longer: over 24 rows, real-time pours fell from 100% to 70%
+  // all poured (docs/results.md, "The bend's length").
   static constexpr int kMeetFadeRows = 16;
   int chunk_size() const { return action_total_; }
 

@@ -2,7 +2,8 @@
 # The results table of docs/results.md: the expert and models/pour.bin through the server, 25
 # rollouts from each seed range, in several sampler settings, with the smoothness of what the
 # policy returned (the largest joint change between consecutive chunk rows: median, p99, max)
-# and of the commanded targets. JSON per row and seed range in OUT_DIR, the table on stdout.
+# and of the commanded targets, with the share of ticks on which they were beyond a Franka limit
+# (unfiltered). JSON per row and seed range in OUT_DIR, the table on stdout.
 #   scripts/eval_pour.sh [OUT_DIR]      (default build/results)
 # Environment: MODEL (models/pour.bin), EPISODES (25), SEEDS ("0 500"), PORT (50071),
 #   ROWS (names from the list below; default all but `default`, the model's own settings,
@@ -32,8 +33,11 @@ declare -A args=(
   [ddim20]="--scheduler ddim --steps 20"
   [ddpm50]="--scheduler ddpm --steps 50"
   [ddim10_exec16]="--scheduler ddim --steps 10 --execute_steps 16"
+  # The arm runs 3 more rows while each call is computed, as on a robot at ~15 ms a call:
+  # inpainting's hard rows and its bend at every switch, still reproducible.
+  [ddim10_ask3]="--scheduler ddim --steps 10 --ask_early_steps 3"
 )
-order=(expert default ddim10 ddim10_none ddim10_eta1 ddim20 ddpm50 ddim10_exec16)
+order=(expert default ddim10 ddim10_none ddim10_eta1 ddim20 ddpm50 ddim10_exec16 ddim10_ask3)
 # shellcheck disable=SC2206
 rows=(${ROWS:-${order[@]/default/}})
 for name in "${rows[@]}"; do
@@ -60,9 +64,15 @@ def steps(r, key):
     return "-" if not z["count"] else f"{z['p50']:.4f} / {z['p99']:.4f} / {z['max']:.4f}"
 
 
+def over_limits(r):
+    m = r.get("commanded_motion")  # The unfiltered targets (sim_client/eval_report.h).
+    return "-" if not m or not m["ticks"] else f"{100 * m['limit_exceeded_ticks'] / m['ticks']:.2f}%"
+
+
 print("| row | seeds | mean reward | success | all poured | Act p50 / p95 ms "
-      "| chunk row step p50 / p99 / max rad | target step p50 / p99 / max rad |")
-print("|---|---|---|---|---|---|---|---|")
+      "| chunk row step p50 / p99 / max rad | target step p50 / p99 / max rad "
+      "| ticks over Franka limits |")
+print("|---|---|---|---|---|---|---|---|---|")
 for name in rows:
     paths = glob.glob(f"{out}/{name}_s*.json")
     for path in sorted(paths, key=lambda p: int(p.rsplit("_s", 1)[1][:-len(".json")])):
@@ -72,5 +82,6 @@ for name in rows:
         latency = f"{lat['p50']:.1f} / {lat['p95']:.1f}" if r["act_calls"] else "-"
         print(f"| {name} | {first}-{first + r['rollouts'] - 1} | {r['mean_reward']:.2f} "
               f"| {100 * r['success_rate']:.0f}% | {100 * r['full_rate']:.0f}% | {latency} "
-              f"| {steps(r, 'chunk_row_step')} | {steps(r, 'target_step')} |")
+              f"| {steps(r, 'chunk_row_step')} | {steps(r, 'target_step')} "
+              f"| {over_limits(r)} |")
 PY

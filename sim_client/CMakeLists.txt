@@ -9,7 +9,7 @@ target_compile_definitions(diffclone_sim_core PRIVATE
 
 # Recording, evaluation and the closed loop through the server (client/'s library).
 add_library(diffclone_sim_tools STATIC server_driver.cc demo_recorder.cc
-            eval_report.cc rollout_video.cc)
+            eval_report.cc motion_stats.cc rollout_video.cc)
 target_link_libraries(diffclone_sim_tools PUBLIC diffclone_sim_core diffclone_client_lib
                       nlohmann_json::nlohmann_json opencv_core opencv_imgproc opencv_imgcodecs
                       opencv_videoio PRIVATE diffclone_common)
@@ -22,7 +22,7 @@ target_link_libraries(diffclone_sim_bridge PUBLIC diffclone_sim_core diffclone_p
 
 # The fleet harness: N simulated robots in real time, each driven as diffclone_robot drives one
 # (client/'s ChunkExecutor and client/robot/'s SafetyFilter).
-add_library(diffclone_sim_fleet STATIC fleet.cc motion_stats.cc)
+add_library(diffclone_sim_fleet STATIC fleet.cc)
 target_link_libraries(diffclone_sim_fleet PUBLIC diffclone_sim_tools diffclone_robot_core
                       nlohmann_json::nlohmann_json
                       PRIVATE diffclone_robot_safety_flags diffclone_common absl::str_format

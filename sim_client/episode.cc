@@ -11,12 +11,14 @@ absl::StatusOr<EpisodeResult> RunEpisode(PourEnv& env, Driver& driver, uint64_t 
   EpisodeResult result;
   result.seed = seed;
   env.Reset(seed);
+  result.start = env.Observe().joint_positions;
   DC_RETURN_IF_ERROR(driver.Begin(env));
   std::optional<ArmPose> last;
   while (!env.done() && (max_steps <= 0 || env.steps() < max_steps)) {
     DC_ASSIGN_OR_RETURN(ArmPose targets, driver.Act(env));
     if (last.has_value()) result.target_steps.push_back(LargestJointChange(targets, *last));
     last = targets;
+    result.targets.push_back(targets);
     if (observer != nullptr) {
       DC_RETURN_IF_ERROR(observer->BeforeStep(env, targets));
     }

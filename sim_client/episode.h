@@ -63,6 +63,10 @@ struct EpisodeResult {
   std::vector<double> latencies_ms;  // The driver's policy calls.
   // The largest joint change of the commanded target from each step to the next (rad).
   std::vector<double> target_steps;
+  // The joints at the start and every step's commanded target, unfiltered: the policy's own
+  // motion, which Summarize judges against the Franka limits.
+  ArmPose start{};
+  std::vector<ArmPose> targets;
   std::vector<double> chunk_row_steps;  // Driver::TakeChunkRowSteps.
 };
 

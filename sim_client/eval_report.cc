@@ -36,6 +36,7 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
   s.rollouts = static_cast<int>(results.size());
   if (results.empty()) return s;
   std::vector<double> latencies, row_steps, target_steps;
+  MotionStats commanded;
   s.min_length = results.front().length;
   for (const EpisodeResult& r : results) {
     s.mean_reward += r.final_reward;
@@ -48,7 +49,12 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
     latencies.insert(latencies.end(), r.latencies_ms.begin(), r.latencies_ms.end());
     row_steps.insert(row_steps.end(), r.chunk_row_steps.begin(), r.chunk_row_steps.end());
     target_steps.insert(target_steps.end(), r.target_steps.begin(), r.target_steps.end());
+    MotionStats episode;
+    episode.Start(r.start);
+    for (const ArmPose& target : r.targets) episode.Add(target);
+    commanded.Merge(episode);
   }
+  s.commanded = commanded.Summarize();
   s.chunk_row_step = SizesOf(row_steps);
   s.target_step = SizesOf(target_steps);
   s.mean_reward /= s.rollouts;
@@ -65,8 +71,8 @@ std::string FormatTable(const std::string& policy, const EvalSummary& s) {
   std::string table =
       "| policy | rollouts | mean reward | success rate | all poured | max reward | "
       "length mean (min-max) | Act calls | Act p50 ms | Act p95 ms | chunk row step p50 / p99 / "
-      "max rad | target step p50 / p99 / max rad |\n"
-      "|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+      "max rad | target step p50 / p99 / max rad | ticks over Franka limits |\n"
+      "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
   const std::string latency =
       s.calls > 0 ? absl::StrFormat("| %.1f | %.1f |", s.latency_p50_ms, s.latency_p95_ms)
                   : std::string("| - | - |");
@@ -74,10 +80,13 @@ std::string FormatTable(const std::string& policy, const EvalSummary& s) {
     return z.count > 0 ? absl::StrFormat(" %.4f / %.4f / %.4f |", z.p50, z.p99, z.max)
                        : std::string(" - |");
   };
+  const MotionSummary& m = s.commanded;
   table += absl::StrFormat(
-      "| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s%s%s\n", policy, s.rollouts,
-      s.mean_reward, 100 * s.success_rate, 100 * s.full_rate, s.max_reward, s.mean_length,
-      s.min_length, s.max_length, s.calls, latency, steps(s.chunk_row_step), steps(s.target_step));
+      "| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s%s%s %d (%.2f%%) |\n",
+      policy, s.rollouts, s.mean_reward, 100 * s.success_rate, 100 * s.full_rate, s.max_reward,
+      s.mean_length, s.min_length, s.max_length, s.calls, latency, steps(s.chunk_row_step),
+      steps(s.target_step), m.exceeded_ticks,
+      100.0 * double(m.exceeded_ticks) / double(std::max<int64_t>(1, m.ticks)));
   return table;
 }
 
@@ -104,6 +113,8 @@ nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSumma
   json["act_latency_ms"] = {{"p50", s.latency_p50_ms}, {"p95", s.latency_p95_ms}};
   json["chunk_row_step"] = ToJson(s.chunk_row_step);
   json["target_step"] = ToJson(s.target_step);
+  json["commanded_motion"] = ToJson(s.commanded);
+  json["commanded_motion"]["ticks"] = s.commanded.ticks;
   return json;
 }
 

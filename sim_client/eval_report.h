@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "sim_client/episode.h"
+#include "sim_client/motion_stats.h"
 
 namespace diffclone::sim {
 
@@ -32,6 +33,9 @@ struct EvalSummary {
   // Smoothness: the largest joint change between consecutive rows of the chunks as the server
   // returned them (none for a local driver), and of the commanded targets tick to tick.
   StepSizes chunk_row_step, target_step;
+  // The commanded targets, unfiltered, against the Franka Panda's limits: what a safety filter
+  // would have to change (the first chunk's jump from the start pose included).
+  MotionSummary commanded;
 };
 
 EvalSummary Summarize(const std::vector<EpisodeResult>& results);

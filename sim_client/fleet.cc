@@ -473,7 +473,7 @@ std::string FormatFleetReport(const FleetReport& report) {
 namespace {
 
 nlohmann::json FiguresJson(const FleetFigures& f) {
-  return {
+  nlohmann::json json = {
       {"mean_reward", f.eval.mean_reward},
       {"success_rate", f.eval.success_rate},
       {"full_rate", f.eval.full_rate},
@@ -488,16 +488,6 @@ nlohmann::json FiguresJson(const FleetFigures& f) {
       {"filter_changed_ticks", f.filter_changed_ticks},
       {"filter_rejected_ticks", f.filter_rejected_ticks},
       {"filter_changed_fraction", f.filter_changed_fraction},
-      {"p99_velocity", f.motion.velocity_p99},
-      {"max_velocity", f.motion.velocity_max},
-      {"p99_acceleration", f.motion.acceleration_p99},
-      {"max_acceleration", f.motion.acceleration_max},
-      {"p99_jerk", f.motion.jerk_p99},
-      {"max_jerk", f.motion.jerk_max},
-      {"limit_exceeded_ticks", f.motion.exceeded_ticks},
-      {"velocity_exceeded_ticks", f.motion.velocity_exceeded_ticks},
-      {"acceleration_exceeded_ticks", f.motion.acceleration_exceeded_ticks},
-      {"jerk_exceeded_ticks", f.motion.jerk_exceeded_ticks},
       {"switches", f.switches},
       {"switch_step_p99", f.switch_step_p99},
       {"switch_step_max", f.switch_step_max},
@@ -509,6 +499,8 @@ nlohmann::json FiguresJson(const FleetFigures& f) {
       {"cpu_ms_per_tick", f.cpu_ms_per_tick},
       {"mean_rate", f.mean_rate},
   };
+  json.update(ToJson(f.motion));
+  return json;
 }
 
 }  // namespace

@@ -88,4 +88,17 @@ MotionSummary MotionStats::Summarize() const {
   return s;
 }
 
+nlohmann::json ToJson(const MotionSummary& m) {
+  return {{"p99_velocity", m.velocity_p99},
+          {"max_velocity", m.velocity_max},
+          {"p99_acceleration", m.acceleration_p99},
+          {"max_acceleration", m.acceleration_max},
+          {"p99_jerk", m.jerk_p99},
+          {"max_jerk", m.jerk_max},
+          {"limit_exceeded_ticks", m.exceeded_ticks},
+          {"velocity_exceeded_ticks", m.velocity_exceeded_ticks},
+          {"acceleration_exceeded_ticks", m.acceleration_exceeded_ticks},
+          {"jerk_exceeded_ticks", m.jerk_exceeded_ticks}};
+}
+
 }  // namespace diffclone::sim

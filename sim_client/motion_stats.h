@@ -12,6 +12,8 @@
 #include <span>
 #include <vector>
 
+#include <nlohmann/json.hpp>
+
 namespace diffclone::sim {
 
 struct MotionLimits {
@@ -31,6 +33,10 @@ struct MotionSummary {
   int64_t exceeded_ticks = 0;
   int64_t velocity_exceeded_ticks = 0, acceleration_exceeded_ticks = 0, jerk_exceeded_ticks = 0;
 };
+
+// p99_velocity .. max_jerk (per joint), limit_exceeded_ticks and the exceeded ticks per
+// quantity: the keys the fleet's and eval's --json use.
+nlohmann::json ToJson(const MotionSummary& summary);
 
 class MotionStats {
  public:

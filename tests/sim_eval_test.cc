@@ -219,6 +219,37 @@ TEST(EvalReport, SummarizesAsThePaperCounts) {
   EXPECT_EQ(json["chunk_row_step"]["max"], 0.5);
   EXPECT_EQ(json["target_step"]["count"], 2);
   EXPECT_THAT(FormatTable("test", s), HasSubstr("| test | 4 | 43.75 | 75% | 25% | 100.0 |"));
+  EXPECT_EQ(json["commanded_motion"]["limit_exceeded_ticks"], 0);  // No targets: no motion.
+}
+
+// The commanded targets, unfiltered, judged against the Franka limits from the start pose on:
+// a jump from the start counts, and the episodes' motions are not joined end to start.
+TEST(EvalReport, JudgesTheCommandedMotionAgainstTheFrankaLimits) {
+  std::vector<EpisodeResult> results(2);
+  for (EpisodeResult& r : results) {
+    r.start.fill(0.5);
+    for (int t = 1; t <= 20; ++t) {  // 0.05 rad/s on every joint from rest: 5 rad/s^2, 500
+      ArmPose target;                // rad/s^3 on the first tick, inside every limit.
+      target.fill(0.5 + 0.0005 * t);
+      r.targets.push_back(target);
+    }
+  }
+  // The second episode's 11th target is 0.05 rad off on joint 2 (5 rad/s there and back):
+  // velocity beyond the limit on 2 ticks, acceleration (500, -1000, 500 rad/s^2) on 3 and
+  // jerk on 4. The first episode's end is not joined to the second's start.
+  results[1].targets[10][1] += 0.05;
+  const EvalSummary s = Summarize(results);
+  EXPECT_EQ(s.commanded.ticks, 40);
+  EXPECT_EQ(s.commanded.velocity_exceeded_ticks, 2);
+  EXPECT_EQ(s.commanded.acceleration_exceeded_ticks, 3);
+  EXPECT_EQ(s.commanded.jerk_exceeded_ticks, 4);
+  EXPECT_EQ(s.commanded.exceeded_ticks, 4);
+  EXPECT_NEAR(s.commanded.velocity_max[1], 5.05, 1e-9);
+  EXPECT_NEAR(s.commanded.velocity_max[0], 0.05, 1e-9);
+  const nlohmann::json json = ToJson(results, s, {});
+  EXPECT_EQ(json["commanded_motion"]["ticks"], 40);
+  EXPECT_EQ(json["commanded_motion"]["acceleration_exceeded_ticks"], 3);
+  EXPECT_THAT(FormatTable("test", s), HasSubstr(" | 4 (10.00%) |\n"));
 }
 
 TEST(DemoRecorder, WritesTheTrajectoriesTheExpertDrove) {

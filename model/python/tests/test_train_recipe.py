@@ -65,10 +65,6 @@ class ActionsTest(unittest.TestCase):
             np.testing.assert_allclose(got.numpy(), want, atol=1e-5, err_msg=actions)
 
 
-if __name__ == "__main__":
-    unittest.main()
-
-
 class DctTest(unittest.TestCase):
     def test_the_basis_is_orthonormal_and_row_zero_is_the_mean(self):
         d = pipeline.dct_matrix(16)
@@ -81,3 +77,26 @@ class DctTest(unittest.TestCase):
         c = samples.to_dct(ramp, 16).reshape(16, 7)[:, 0]
         # ... lives in the slow coefficients: under 1% of its motion past the fourth.
         self.assertLess((c[4:] ** 2).sum(), 0.01 * (c[1:] ** 2).sum())
+
+
+class StartsTest(unittest.TestCase):
+    class Traj:
+        def __init__(self, frames):
+            self.frame_steps = list(range(0, 4 * frames, 4))
+
+    def test_a_trajectorys_first_frames_are_drawn_weight_times(self):
+        trajs = [self.Traj(5), self.Traj(3)]
+        rows = samples.frame_rows(trajs)
+        np.testing.assert_array_equal(rows, [0, 1, 2, 3, 4, 0, 1, 2])
+        train_idx = np.array([7, 0, 3, 5, 1])  # 0, 1, 5 start frames at start_frames=2
+        got = samples.with_starts_repeated(train_idx, rows, start_frames=2, weight=3)
+        counts = np.bincount(got, minlength=8)
+        np.testing.assert_array_equal(counts, [3, 3, 0, 1, 0, 3, 0, 1])
+        np.testing.assert_array_equal(got[:5], train_idx)  # The split's own samples first.
+        # Off by default: the same array, nothing added.
+        self.assertIs(samples.with_starts_repeated(train_idx, rows, 0, 3), train_idx)
+        self.assertIs(samples.with_starts_repeated(train_idx, rows, 2, 1), train_idx)
+
+
+if __name__ == "__main__":
+    unittest.main()

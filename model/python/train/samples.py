@@ -39,6 +39,22 @@ def build_samples(trajs, horizon):
     return np.stack(obs).astype(np.float32), np.stack(labels).astype(np.float32)
 
 
+def frame_rows(trajs):
+    """Each sample's frame number within its trajectory, in build_samples' order."""
+    return np.concatenate([np.arange(len(t.frame_steps)) for t in trajs])
+
+
+def with_starts_repeated(train_idx, rows, start_frames, weight):
+    """train_idx with every sample among a trajectory's first `start_frames` frames listed
+    `weight` times: an episode's start (the arm still, at its random pose, the chunk's first
+    rows at the arm) is one frame in ~185 of a demonstration, and a policy trained on each
+    frame once places its first chunk up to 0.47 rad from the arm there."""
+    if start_frames <= 0 or weight <= 1:
+        return train_idx
+    starts = train_idx[rows[train_idx] < start_frames]
+    return np.concatenate([train_idx] + [starts] * (weight - 1))
+
+
 def mean_std_stats(obs, labels, min_std=1e-3):
     """The normalizer: per-dimension mean and std, std floored so constant inputs stay finite."""
     return {"inp_mean": obs.mean(0), "inp_std": np.maximum(obs.std(0), min_std),

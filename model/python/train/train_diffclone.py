@@ -10,7 +10,8 @@ relative to the observed joints), increments (row 0 the target, later rows steps
 rows' DCT-II coefficients, each normalized on its own) or dct_relative (the same, of the targets
 relative to the observed joints), --ema-power
 (an EMA of the weights, exported instead of them), --prediction sample (the U-Net predicts
-the clean chunk, x0, instead of the noise).
+the clean chunk, x0, instead of the noise), --start-frames/--start-weight (each trajectory's
+first frames drawn more often).
 
 Writes the original's checkpoint layout, which model/python/export.py converts to a .bin:
   OUT/Agent.pth         {'epoch', 'optimizer', 'decoder': {inp_mean, inp_std, out_mean, out_std,
@@ -66,6 +67,12 @@ def parse_args(argv):
                    "joint, each normalized on its own (the server transforms them back); or "
                    "dct_relative: the same of the targets relative to the observed joints, so "
                    "a chunk starts where the arm is")
+    p.add_argument("--start-frames", type=int, default=0,
+                   help="with --start-weight: how many of each trajectory's first frames count "
+                   "as its start (0: none)")
+    p.add_argument("--start-weight", type=int, default=1,
+                   help="draw each training sample among a trajectory's first --start-frames "
+                   "frames this many times as often as the others (1: all alike)")
     p.add_argument("--checkpoint-every", type=int, default=500,
                    help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
     p.add_argument("--resume", action="store_true",
@@ -103,6 +110,9 @@ def main(argv=None):
     elif args.actions in ("dct", "dct_relative"):
         labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
+    # (After the stats: repeating samples draws them more often, not onto another range.)
+    train_idx = samples_lib.with_starts_repeated(
+        train_idx, samples_lib.frame_rows(kept), args.start_frames, args.start_weight)
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
@@ -189,6 +199,8 @@ def main(argv=None):
     if args.prediction != "epsilon":  # (States saved before the flag existed stay resumable.)
         fingerprint["prediction"] = args.prediction
     fingerprint["samples"] = n
+    if args.start_weight > 1 and args.start_frames > 0:  # (Older states stay resumable.)
+        fingerprint["start_frames"], fingerprint["start_weight"] = args.start_frames, args.start_weight
     try:
         log, epoch, elapsed, stopped = common.fit(
             model, opt, lr_sched, loss_on, train_idx, args, total, validate, ema=ema,
