@@ -66,7 +66,9 @@ def steps(r, key):
 
 def over_limits(r):
     m = r.get("commanded_motion")  # The unfiltered targets (sim_client/eval_report.h).
-    return "-" if not m or not m["ticks"] else f"{100 * m['limit_exceeded_ticks'] / m['ticks']:.2f}%"
+    if not m or not m["ticks"]:
+        return "-"
+    return f"{100 * m['limit_exceeded_ticks'] / m['ticks']:.2f}%"
 
 
 print("| row | seeds | mean reward | success | all poured | Act p50 / p95 ms "

@@ -7,7 +7,8 @@ target_link_libraries(diffclone_sim_core PUBLIC mujoco::mujoco absl::status absl
 target_compile_definitions(diffclone_sim_core PRIVATE
                            DIFFCLONE_SIM_ASSETS="${CMAKE_CURRENT_SOURCE_DIR}/assets")
 
-# Recording, evaluation and the closed loop through the server (client/'s library).
+# Recording, evaluation and the closed loop through the server (client/'s library). MotionStats
+# reads the Franka limits from client/robot/safety_filter.h, constants only: nothing to link.
 add_library(diffclone_sim_tools STATIC server_driver.cc demo_recorder.cc
             eval_report.cc motion_stats.cc rollout_video.cc)
 target_link_libraries(diffclone_sim_tools PUBLIC diffclone_sim_core diffclone_client_lib

@@ -49,10 +49,10 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
     latencies.insert(latencies.end(), r.latencies_ms.begin(), r.latencies_ms.end());
     row_steps.insert(row_steps.end(), r.chunk_row_steps.begin(), r.chunk_row_steps.end());
     target_steps.insert(target_steps.end(), r.target_steps.begin(), r.target_steps.end());
-    MotionStats episode;
-    episode.Start(r.start);
-    for (const ArmPose& target : r.targets) episode.Add(target);
-    commanded.Merge(episode);
+    // Start (a motion at rest at the episode's start pose) cuts the motion, so one episode's
+    // end is not differentiated into the next one's start.
+    commanded.Start(r.start);
+    for (const ArmPose& target : r.targets) commanded.Add(target);
   }
   s.commanded = commanded.Summarize();
   s.chunk_row_step = SizesOf(row_steps);
@@ -81,12 +81,15 @@ std::string FormatTable(const std::string& policy, const EvalSummary& s) {
                        : std::string(" - |");
   };
   const MotionSummary& m = s.commanded;
-  table += absl::StrFormat(
-      "| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s%s%s %d (%.2f%%) |\n",
-      policy, s.rollouts, s.mean_reward, 100 * s.success_rate, 100 * s.full_rate, s.max_reward,
-      s.mean_length, s.min_length, s.max_length, s.calls, latency, steps(s.chunk_row_step),
-      steps(s.target_step), m.exceeded_ticks,
-      100.0 * double(m.exceeded_ticks) / double(std::max<int64_t>(1, m.ticks)));
+  const std::string over_limits =
+      m.ticks > 0 ? absl::StrFormat(" %d (%.2f%%) |", m.exceeded_ticks,
+                                    100.0 * double(m.exceeded_ticks) / double(m.ticks))
+                  : std::string(" - |");  // No targets recorded (a robot's summary).
+  table +=
+      absl::StrFormat("| %s | %d | %.2f | %.0f%% | %.0f%% | %.1f | %.0f (%d-%d) | %d %s%s%s%s\n",
+                      policy, s.rollouts, s.mean_reward, 100 * s.success_rate, 100 * s.full_rate,
+                      s.max_reward, s.mean_length, s.min_length, s.max_length, s.calls, latency,
+                      steps(s.chunk_row_step), steps(s.target_step), over_limits);
   return table;
 }
 
@@ -114,6 +117,7 @@ nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSumma
   json["chunk_row_step"] = ToJson(s.chunk_row_step);
   json["target_step"] = ToJson(s.target_step);
   json["commanded_motion"] = ToJson(s.commanded);
+  // (The fleet's JSON has ticks of its own; here they are the motion's.)
   json["commanded_motion"]["ticks"] = s.commanded.ticks;
   return json;
 }

@@ -3,7 +3,8 @@
 // control rate) into each joint's velocity, acceleration and jerk, whose distribution (p99,
 // max of the magnitudes) and excursions beyond the limits (by default the Franka Panda's,
 // client/robot/safety_filter.h) it keeps. The fleet harness (sim_client/fleet.h) feeds it the
-// targets after the safety filter: what the arm would be sent.
+// targets after the safety filter, what the arm would be sent; eval's summary
+// (sim_client/eval_report.h) the policy's targets unfiltered, what a filter would have to change.
 #ifndef DIFFCLONE_SIM_CLIENT_MOTION_STATS_H_
 #define DIFFCLONE_SIM_CLIENT_MOTION_STATS_H_
 
@@ -35,7 +36,7 @@ struct MotionSummary {
 };
 
 // p99_velocity .. max_jerk (per joint), limit_exceeded_ticks and the exceeded ticks per
-// quantity: the keys the fleet's and eval's --json use.
+// quantity: the keys the fleet's and eval's --json use (eval's adds the summary's ticks).
 nlohmann::json ToJson(const MotionSummary& summary);
 
 class MotionStats {

@@ -238,18 +238,25 @@ TEST(EvalReport, JudgesTheCommandedMotionAgainstTheFrankaLimits) {
   // velocity beyond the limit on 2 ticks, acceleration (500, -1000, 500 rad/s^2) on 3 and
   // jerk on 4. The first episode's end is not joined to the second's start.
   results[1].targets[10][1] += 0.05;
+  // The first episode starts 0.05 rad away on joint 3: its first target is a jump from the
+  // start pose (5.05 rad/s, then back to 0.05): velocity beyond on 1 tick, acceleration
+  // (505, -500) on 2, jerk on 3.
+  results[0].start[2] -= 0.05;
   const EvalSummary s = Summarize(results);
   EXPECT_EQ(s.commanded.ticks, 40);
-  EXPECT_EQ(s.commanded.velocity_exceeded_ticks, 2);
-  EXPECT_EQ(s.commanded.acceleration_exceeded_ticks, 3);
-  EXPECT_EQ(s.commanded.jerk_exceeded_ticks, 4);
-  EXPECT_EQ(s.commanded.exceeded_ticks, 4);
+  EXPECT_EQ(s.commanded.velocity_exceeded_ticks, 2 + 1);
+  EXPECT_EQ(s.commanded.acceleration_exceeded_ticks, 3 + 2);
+  EXPECT_EQ(s.commanded.jerk_exceeded_ticks, 4 + 3);
+  EXPECT_EQ(s.commanded.exceeded_ticks, 4 + 3);
   EXPECT_NEAR(s.commanded.velocity_max[1], 5.05, 1e-9);
+  EXPECT_NEAR(s.commanded.velocity_max[2], 5.05, 1e-9);
   EXPECT_NEAR(s.commanded.velocity_max[0], 0.05, 1e-9);
   const nlohmann::json json = ToJson(results, s, {});
   EXPECT_EQ(json["commanded_motion"]["ticks"], 40);
-  EXPECT_EQ(json["commanded_motion"]["acceleration_exceeded_ticks"], 3);
-  EXPECT_THAT(FormatTable("test", s), HasSubstr(" | 4 (10.00%) |\n"));
+  EXPECT_EQ(json["commanded_motion"]["acceleration_exceeded_ticks"], 5);
+  EXPECT_THAT(FormatTable("test", s), HasSubstr(" | 7 (17.50%) |\n"));
+  // Nothing recorded (a robot's summary): no figure, not a clean one.
+  EXPECT_THAT(FormatTable("test", Summarize({EpisodeResult{}})), HasSubstr(" | - |\n"));
 }
 
 TEST(DemoRecorder, WritesTheTrajectoriesTheExpertDrove) {

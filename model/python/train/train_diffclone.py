@@ -72,7 +72,8 @@ def parse_args(argv):
                    "as its start (0: none)")
     p.add_argument("--start-weight", type=int, default=1,
                    help="draw each training sample among a trajectory's first --start-frames "
-                   "frames this many times as often as the others (1: all alike)")
+                   "frames this many times as often as the others (1: all alike); an epoch "
+                   "then has more steps, so a run bounded by --epochs runs longer")
     p.add_argument("--checkpoint-every", type=int, default=500,
                    help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
     p.add_argument("--resume", action="store_true",
@@ -81,6 +82,9 @@ def parse_args(argv):
                    help="stop after this many steps, keeping the state for --resume (0: run on)")
     args = p.parse_args(argv)
     common.check_recipe_args(p, args)
+    if args.start_frames < 0 or args.start_weight < 1:
+        p.error(f"--start-frames {args.start_frames} must be >= 0 and --start-weight "
+                f"{args.start_weight} >= 1")
     return args
 
 
@@ -111,13 +115,17 @@ def main(argv=None):
         labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     # (After the stats: repeating samples draws them more often, not onto another range.)
-    train_idx = samples_lib.with_starts_repeated(
-        train_idx, samples_lib.frame_rows(kept), args.start_frames, args.start_weight)
+    distinct = len(train_idx)
+    starts_drawn_more = args.start_frames > 0 and args.start_weight > 1
+    if starts_drawn_more:
+        train_idx = samples_lib.with_starts_repeated(
+            train_idx, samples_lib.frame_rows(kept), args.start_frames, args.start_weight)
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward}); "
-          f"{len(train_idx)} training and {n_val} validation samples; obs dim {obs.shape[1]}",
+          f"{distinct} training ({len(train_idx)} drawn an epoch) and {n_val} validation "
+          f"samples; obs dim {obs.shape[1]}",
           flush=True)
 
     down_dims = [int(d) for d in args.down_dims.split(",")]
@@ -180,7 +188,8 @@ def main(argv=None):
             "training": {"epochs": epochs, "steps": steps, "batch_size": args.batch_size,
                          "lr": args.lr, "weight_decay": args.weight_decay,
                          "warmup_steps": args.warmup_steps, "seed": args.seed,
-                         "ema_power": args.ema_power,
+                         "ema_power": args.ema_power, "start_frames": args.start_frames,
+                         "start_weight": args.start_weight,
                          "trajectories": len(kept), "samples": n, "seconds": round(seconds, 1)}}
         with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
             yaml.safe_dump(config, f, sort_keys=False)
@@ -199,7 +208,7 @@ def main(argv=None):
     if args.prediction != "epsilon":  # (States saved before the flag existed stay resumable.)
         fingerprint["prediction"] = args.prediction
     fingerprint["samples"] = n
-    if args.start_weight > 1 and args.start_frames > 0:  # (Older states stay resumable.)
+    if starts_drawn_more:  # (Only then: older states stay resumable.)
         fingerprint["start_frames"], fingerprint["start_weight"] = args.start_frames, args.start_weight
     try:
         log, epoch, elapsed, stopped = common.fit(
