@@ -97,6 +97,10 @@ class FieldReader {
   }
   absl::Status OneOf(const char* key, const std::string& value,
                      std::initializer_list<const char*> allowed) {
+    return OneOf(key, value, std::vector<const char*>(allowed));
+  }
+  absl::Status OneOf(const char* key, const std::string& value,
+                     const std::vector<const char*>& allowed) {
     for (const char* a : allowed) {
       if (value == a) return absl::OkStatus();
     }
@@ -300,11 +304,12 @@ absl::StatusOr<ModelConfig> ParseModelConfig(const json& metadata) {
   DC_RETURN_IF_ERROR(l.Int("n_obs_steps", &c.layout.n_obs_steps, 1, 64));
   std::string actions = "absolute";
   DC_RETURN_IF_ERROR(l.String("actions", &actions));
-  DC_RETURN_IF_ERROR(
-      l.OneOf("actions", actions, {"absolute", "relative", "increments", "dct", "dct_relative"}));
+  std::vector<const char*> action_names;
   for (const auto& [a, name] : kActionNames) {
+    action_names.push_back(name);
     if (actions == name) c.layout.actions = a;
   }
+  DC_RETURN_IF_ERROR(l.OneOf("actions", actions, action_names));
   if (LayoutConfig::RelativeToJoints(c.layout.actions) &&
       c.layout.action_dim > c.layout.joint_dim) {
     return absl::InvalidArgumentError(absl::StrCat("layout.actions = '", actions,

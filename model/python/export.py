@@ -588,7 +588,7 @@ def build(args):
     if actions not in pipeline.ACTION_LAYOUTS:
         raise ExportError(f"{args.config}: actions is {actions!r}, not one of "
                           f"{', '.join(pipeline.ACTION_LAYOUTS)}")
-    if actions in ("relative", "dct_relative"):
+    if actions in pipeline.RELATIVE_LAYOUTS:
         if action_dim > joint_dim:
             raise ExportError(f"{args.config}: actions relative to the joints need an action "
                               f"per joint; action_dim {action_dim} > joint_dim {joint_dim}")

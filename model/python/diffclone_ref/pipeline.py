@@ -9,6 +9,10 @@ from .schedulers import make_scheduler
 
 # layout.actions: what the U-Net's rows are (to_targets turns them into joint targets).
 ACTION_LAYOUTS = ("absolute", "relative", "increments", "dct", "dct_relative")
+# Those relative to the observed joints (added back), and those whose rows are DCT-II
+# coefficients (transformed back): the server's LayoutConfig::RelativeToJoints and ::Dct.
+RELATIVE_LAYOUTS = ("relative", "dct_relative")
+DCT_LAYOUTS = ("dct", "dct_relative")
 
 
 def dct_matrix(horizon):
@@ -52,13 +56,12 @@ def to_targets(a, obs, actions):
     absolute, relative (plus the observed joints obs[:, :action_dim]), increments (summed
     over the rows), dct (the inverse DCT of the coefficients) or dct_relative (the inverse DCT,
     plus the observed joints)."""
-    if actions == "relative":
-        return a + obs[:, None, :a.shape[2]]
-    if actions in ("dct", "dct_relative"):
+    if actions in DCT_LAYOUTS:
         d = torch.from_numpy(dct_matrix(a.shape[1])).to(a.dtype)
         rows = torch.einsum("kr,bka->bra", d, a)
-        return rows + obs[:, None, :a.shape[2]] if actions == "dct_relative" else rows
-    return torch.cumsum(a, dim=1) if actions == "increments" else a
+    else:
+        rows = torch.cumsum(a, dim=1) if actions == "increments" else a
+    return rows + obs[:, None, :a.shape[2]] if actions in RELATIVE_LAYOUTS else rows
 
 
 def unet_outputs(unet, x, cond, timesteps):

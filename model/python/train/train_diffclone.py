@@ -104,14 +104,14 @@ def main(argv=None):
     n_val = int(round(args.val_fraction * n))
     val_idx, train_idx = order[:n_val], order[n_val:]
     action_dim = kept[0].actions.shape[1]
-    if args.actions in ("relative", "dct_relative"):
+    if args.actions in pipeline.RELATIVE_LAYOUTS:
         if action_dim > kept[0].joints.shape[1]:
             sys.exit(f"train_diffclone.py: --actions {args.actions} needs an action per joint; "
                      f"the actions have {action_dim} values, the joints {kept[0].joints.shape[1]}")
         labels = samples_lib.relative_to_joints(labels, obs, args.horizon)
     if args.actions == "increments":
         labels = samples_lib.to_increments(labels, args.horizon)
-    elif args.actions in ("dct", "dct_relative"):
+    elif args.actions in pipeline.DCT_LAYOUTS:
         labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     # (After the stats: repeating samples draws them more often, not onto another range.)
