@@ -4,6 +4,8 @@
 #include <cmath>
 #include <utility>
 
+#include "absl/strings/str_cat.h"
+
 namespace diffclone {
 
 PrefixState::PrefixState(std::vector<float> target, int soft_values, int action_dim, uint64_t seed,
@@ -59,6 +61,36 @@ void PrefixState::Impose(float alpha_bar, float* x) {
     const float noised = b > 0 ? a * target_[i] + b * eps_[i] : target_[i];
     x[i] = weight_[i] == 1.0f ? noised : weight_[i] * noised + (1.0f - weight_[i]) * x[i];
   }
+}
+
+int DenoisingSample::prev_timestep(const Scheduler& scheduler) const {
+  if (done()) return -1;
+  if (!shortened_) return scheduler.PrevTimestep(timesteps_[step_], options_.num_inference_steps);
+  return step_ + 1 < static_cast<int>(timesteps_.size()) ? timesteps_[step_ + 1] : -1;
+}
+
+absl::Status DenoisingSample::Shorten(int steps_left) {
+  const int left = this->steps_left();
+  if (steps_left < 1 || steps_left > left) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("a sample with ", left, " steps left cannot finish in ", steps_left));
+  }
+  if (steps_left == left) return absl::OkStatus();
+  // Distinct timesteps: the rest spans at least left - 1 >= steps_left - 1 of them.
+  const int first = timesteps_[step_], last = timesteps_.back();
+  timesteps_.resize(step_ + steps_left);
+  for (int j = 0; j < steps_left; ++j) {
+    timesteps_[step_ + j] =
+        steps_left == 1
+            ? first
+            : last + static_cast<int>(std::lround(double(first - last) * (steps_left - 1 - j) /
+                                                  (steps_left - 1)));
+  }
+  if (options_.kind == SchedulerKind::kDdpm) options_.eta = 0.0;
+  options_.kind = SchedulerKind::kDdim;
+  options_.num_inference_steps = step_ + steps_left;
+  shortened_ = true;
+  return absl::OkStatus();
 }
 
 }  // namespace diffclone

@@ -13,6 +13,7 @@
 #include <span>
 #include <vector>
 
+#include "absl/status/status.h"
 #include "model/noise.h"
 #include "model/normalizer.h"
 #include "model/scheduler.h"
@@ -72,6 +73,18 @@ class DenoisingSample {
   bool done() const { return steps_left() == 0; }
   // The timestep its next step denoises at (done(): none, -1).
   int next_timestep() const { return done() ? -1 : timesteps_[step_]; }
+  // The level its next step takes it to: the following timestep of its schedule, -1 after the
+  // last: `scheduler`'s PrevTimestep for a schedule as set (diffusers' t - N / n), the next
+  // timestep of a shortened one.
+  int prev_timestep(const Scheduler& scheduler) const;
+
+  // Finishes in `steps_left` more steps instead of steps_left() (1 <= steps_left <=
+  // steps_left()), for a deadline that the rest of its schedule would miss: the rest respaced
+  // evenly from its next timestep to its schedule's last (the end every schedule of the model
+  // has), deterministic DDIM from here (a DDPM sample's eta-1 noise would need every step it
+  // skipped; a DDIM one keeps its eta). options() then says the kind and the steps it will
+  // have taken in all. Idempotent at steps_left().
+  absl::Status Shorten(int steps_left);
 
  private:
   friend class Policy;
@@ -79,7 +92,8 @@ class DenoisingSample {
   uint64_t seed_ = 0;
   std::vector<int> timesteps_;  // Its schedule, options_.num_inference_steps of them.
   int step_ = 0;
-  std::vector<float> x_;  // horizon * action_dim, in the model's space.
+  bool shortened_ = false;  // Shorten(): each step goes to the next of timesteps_.
+  std::vector<float> x_;    // horizon * action_dim, in the model's space.
   // What the actions are relative to (Normalizer::ActionOrigins); empty for absolute ones.
   std::vector<float> action_origin_;
   GaussianNoise rng_{0};  // x_T's draws, then each step's z, in order.

@@ -428,7 +428,7 @@ absl::Status Policy::Step(std::span<DenoisingSample* const> samples,
   for (int b = 0; b < batch; ++b) {
     DenoisingSample& s = *samples[b];
     const DenoiseOptions& o = s.options_;
-    const int t = timesteps[b], steps = o.num_inference_steps;
+    const int t = timesteps[b];
     const float* zb = nullptr;
     if (Scheduler::NeedsNoise(o.kind, t, o.eta)) {
       if (s.step_noise_.empty()) {
@@ -439,12 +439,12 @@ absl::Status Policy::Step(std::span<DenoisingSample* const> samples,
       }
     }
     float* xs = s.x_.data();
+    const int prev = s.prev_timestep(*scheduler_);
     DC_RETURN_IF_ERROR(
-        scheduler_->Step(o.kind, t, steps, eps.data() + int64_t{b} * n, xs, zb, o.eta, n, xs));
+        scheduler_->StepTo(o.kind, t, prev, eps.data() + int64_t{b} * n, xs, zb, o.eta, n, xs));
     ++s.step_;
     if (s.prefix_.active()) {
       // x is now at the previous timestep's level; after the last step, at none.
-      const int prev = scheduler_->PrevTimestep(t, steps);
       s.prefix_.Impose(!s.done() && prev >= 0 ? scheduler_->alphas_cumprod()[prev] : 1.0f, xs);
     }
   }

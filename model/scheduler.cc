@@ -189,7 +189,10 @@ absl::Status Scheduler::CheckStep(int t, int num_inference_steps) const {
 
 absl::StatusOr<Scheduler::DdpmCoefficients> Scheduler::Ddpm(int t, int num_inference_steps) const {
   DC_RETURN_IF_ERROR(CheckStep(t, num_inference_steps));
-  const int prev_t = PrevTimestep(t, num_inference_steps);
+  return DdpmTo(t, PrevTimestep(t, num_inference_steps));
+}
+
+Scheduler::DdpmCoefficients Scheduler::DdpmTo(int t, int prev_t) const {
   DdpmCoefficients c;
   c.alpha_prod_t = alphas_cumprod_[t];
   c.alpha_prod_t_prev = prev_t >= 0 ? alphas_cumprod_[prev_t] : 1.0f;
@@ -210,6 +213,17 @@ absl::Status Scheduler::Step(SchedulerKind kind, int t, int num_inference_steps,
                              const float* model_output, const float* sample, const float* noise,
                              double eta, int64_t n, float* prev_sample) const {
   DC_RETURN_IF_ERROR(CheckStep(t, num_inference_steps));
+  return StepTo(kind, t, PrevTimestep(t, num_inference_steps), model_output, sample, noise, eta, n,
+                prev_sample);
+}
+
+absl::Status Scheduler::StepTo(SchedulerKind kind, int t, int prev_t, const float* model_output,
+                               const float* sample, const float* noise, double eta, int64_t n,
+                               float* prev_sample) const {
+  if (t < 0 || t >= config_.num_train_timesteps) {
+    return Invalid("timestep ", t, " is outside [0, ", config_.num_train_timesteps, ")");
+  }
+  if (prev_t >= t) return Invalid("previous timestep ", prev_t, " is not below timestep ", t);
   if (n < 0) return Invalid("element count must be >= 0, got ", n);
   if (!(eta >= 0) || !std::isfinite(eta)) return Invalid("eta must be >= 0, got ", eta);
   if (NeedsNoise(kind, t, eta) && noise == nullptr) {
@@ -221,7 +235,7 @@ absl::Status Scheduler::Step(SchedulerKind kind, int t, int num_inference_steps,
   const bool epsilon = config_.prediction_type == "epsilon";  // Else "sample".
 
   if (kind == SchedulerKind::kDdpm) {
-    DC_ASSIGN_OR_RETURN(DdpmCoefficients c, Ddpm(t, num_inference_steps));
+    const DdpmCoefficients c = DdpmTo(t, prev_t);
     const float sqrt_a = std::sqrt(c.alpha_prod_t);
     const float sqrt_b = std::sqrt(1.0f - c.alpha_prod_t);
     const bool add_noise = t > 0;
@@ -237,7 +251,6 @@ absl::Status Scheduler::Step(SchedulerKind kind, int t, int num_inference_steps,
   }
 
   // DDIM.
-  const int prev_t = PrevTimestep(t, num_inference_steps);
   const float alpha_prod_t = alphas_cumprod_[t];
   const float final_alpha = config_.set_alpha_to_one ? 1.0f : alphas_cumprod_[0];
   const float alpha_prod_t_prev = prev_t >= 0 ? alphas_cumprod_[prev_t] : final_alpha;

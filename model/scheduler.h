@@ -43,6 +43,12 @@ class Scheduler {
   absl::Status Step(SchedulerKind kind, int t, int num_inference_steps, const float* model_output,
                     const float* sample, const float* noise, double eta, int64_t n,
                     float* prev_sample) const;
+  // The same step from x_t to x_prev_t for a schedule of the caller's own (Step is StepTo with
+  // prev_t = PrevTimestep(t, num_inference_steps)); prev_t < 0 is the end of the chain, as in
+  // diffusers' last step. Fails unless 0 <= t < N and prev_t < t.
+  absl::Status StepTo(SchedulerKind kind, int t, int prev_t, const float* model_output,
+                      const float* sample, const float* noise, double eta, int64_t n,
+                      float* prev_sample) const;
 
   // DDPM's scalar coefficients at t (diffusers' float32 values), for tests and diagnostics:
   // prev = c_x0 * clip(x0) + c_xt * x_t + sigma * z.
@@ -54,6 +60,7 @@ class Scheduler {
  private:
   Scheduler() = default;
   absl::Status CheckStep(int t, int num_inference_steps) const;
+  DdpmCoefficients DdpmTo(int t, int prev_t) const;
 
   SchedulerConfig config_;
   std::vector<float> betas_, alphas_, alphas_cumprod_;

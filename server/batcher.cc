@@ -133,6 +133,12 @@ absl::Status ModelBatcher::Warmup() {
       std::vector<float> embeddings(size_t(b) * layout.embedding_dim);
       DC_RETURN_IF_ERROR(policy_->Encode(views, embeddings.data(), &encoder_workspace_));
     }
+    // Once more, its kernel built, for the planner's first estimate of an image's encoding.
+    const RgbImageView one(image);
+    std::vector<float> embedding(layout.embedding_dim);
+    const Clock::time_point t0 = Clock::now();
+    DC_RETURN_IF_ERROR(policy_->Encode({&one, 1}, embedding.data(), &encoder_workspace_));
+    planner_.ObserveEncode(1, MsBetween(t0, Clock::now()));
   }
   // One whole default loop at batch 1, and one step at the largest batch for its buffers.
   // (Two steps at the largest batch, so that step mode's planner sees one pass past the

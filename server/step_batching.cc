@@ -1,5 +1,6 @@
 // ModelBatcher's step mode (server/batcher.h): iteration-level batching over denoising steps.
 #include <algorithm>
+#include <cmath>
 #include <limits>
 #include <utility>
 
@@ -53,8 +54,56 @@ absl::Status ModelBatcher::RefuseIfLate(const InferenceRequest& request) const {
                    " ms; refused before any compute"));
 }
 
-bool ModelBatcher::MayJoin(const InferenceRequest& request,
-                           const std::vector<RunningRow>& running) const {
+int ModelBatcher::ImagesAllowed(const std::vector<RunningRow>& running,
+                                Clock::time_point finish_by) const {
+  const double image_ms = StepPlanner::kMargin * planner_.EncodeMs(1);
+  const double step_ms =
+      StepPlanner::kMargin * planner_.PassMs(static_cast<int>(running.size()) + 1);
+  if (image_ms <= 0) return std::numeric_limits<int>::max();
+  const Clock::time_point now = Clock::now();
+  double slack = std::numeric_limits<double>::infinity();
+  for (const RunningRow& row : running) {
+    const InferenceRequest& r = *row.request;
+    const double budget_ms = BudgetMs(std::min(r.deadline, finish_by), now);
+    if (!std::isfinite(budget_ms)) continue;
+    const int floor_left =
+        std::clamp(MinSteps(r) - row.state.steps_done(), 1, std::max(row.state.steps_left(), 1));
+    slack = std::min(slack, budget_ms - floor_left * step_ms);
+  }
+  if (!std::isfinite(slack)) return std::numeric_limits<int>::max();
+  return std::max(0, static_cast<int>(std::floor(slack / image_ms)));
+}
+
+Clock::time_point ModelBatcher::SetFinish(const std::vector<RunningRow>& running) const {
+  int longest = 0;
+  for (const RunningRow& row : running) longest = std::max(longest, row.state.steps_left());
+  const double ms =
+      StepPlanner::kMargin * longest * planner_.PassMs(static_cast<int>(running.size()));
+  return Clock::now() + std::chrono::microseconds(static_cast<int64_t>(ms * 1e3));
+}
+
+Clock::time_point ModelBatcher::FinishByForQueue() const {
+  Clock::time_point finish_by = Clock::time_point::max();
+  int rows = 0, images = 0;
+  for (const auto& queued : queue_) {
+    const InferenceRequest& r = *queued;
+    rows += r.num_samples - r.next_sample;
+    images += !r.prepared && r.embedding.empty();
+    if (rows > options_.max_batch_size) break;  // The set after next.
+    if (r.deadline == Clock::time_point::max()) continue;
+    const double own_ms =
+        StepPlanner::kMargin * (planner_.EncodeMs(images) + MinSteps(r) * planner_.PassMs(rows));
+    const Clock::time_point done_by =
+        r.arrival + std::chrono::duration_cast<Clock::duration>((r.deadline - r.arrival) *
+                                                                StepPlanner::kQueueHeadroom);
+    finish_by = std::min(finish_by,
+                         done_by - std::chrono::microseconds(static_cast<int64_t>(own_ms * 1e3)));
+  }
+  return finish_by;
+}
+
+bool ModelBatcher::MayJoin(const InferenceRequest& request, const std::vector<RunningRow>& running,
+                           int images_ahead) const {
   if (running.empty() || request.next_sample > 0) return true;
   int longest = 0, top_priority = 0;
   for (const RunningRow& row : running) {
@@ -71,8 +120,10 @@ bool ModelBatcher::MayJoin(const InferenceRequest& request,
     const int rows = static_cast<int>(running.size());
     const double step_ms = StepPlanner::kMargin * planner_.PassMs(rows);
     const double wait_ms = longest * step_ms;
-    const double own_ms = MinSteps(request) * StepPlanner::kMargin *
-                          planner_.PassMs(static_cast<int>(running.size()) + 1);
+    // The next set starts with the images queued ahead of it, encoded with its own.
+    const double own_ms =
+        StepPlanner::kMargin * (planner_.EncodeMs(images_ahead + (request.prepared ? 0 : 1)) +
+                                MinSteps(request) * planner_.PassMs(images_ahead + 1));
     if (BudgetMs(request.deadline, Clock::now()) < wait_ms + own_ms) return true;
   }
   return false;
@@ -83,43 +134,73 @@ void ModelBatcher::StepLoop() {
   while (true) {
     std::vector<Failure> failures;
     std::vector<Row> rows;
-    int queued_rows = 0;  // Left in the queue after this iteration's take.
+    std::vector<Row> early;  // Queued, not joining: to encode now (prepared, not started).
+    int queued_rows = 0;     // Left in the queue after this iteration's take.
+    Clock::time_point finish_by;
     {
       std::unique_lock<std::mutex> lock(mu_);
       // An idle executor waits for work (and for company, up to max_queue_delay); a busy one
       // takes what has queued since its last pass, without waiting.
       const int space = options_.max_batch_size - static_cast<int>(running.size());
+      const Clock::time_point queue_finish_by = FinishByForQueue();
+      const int images_allowed = ImagesAllowed(running, queue_finish_by);
+      int images = 0;        // To encode before this pass.
+      int images_ahead = 0;  // Of the requests looked at so far, taken or not.
       rows = TakeRows(lock, &failures, space, /*wait=*/running.empty(),
-                      [&](const InferenceRequest& r) { return MayJoin(r, running); });
+                      [&](const InferenceRequest& r) {
+                        const bool needs_image = !r.prepared && r.embedding.empty();
+                        const bool join = MayJoin(r, running, images_ahead);
+                        images_ahead += needs_image;
+                        if (!join) return false;
+                        return !needs_image || (images < images_allowed && ++images > 0);
+                      });
       if (stopping_ && running.empty() && rows.empty() && failures.empty()) return;
       for (const auto& r : queue_) queued_rows += r->num_samples - r->next_sample;
-    }
-    // What one step costs a running row is the whole iteration: the pass, and the decoding
-    // and encoding of the rows that join before it (they stall the set). The planner learns
-    // that, not the pass alone.
-    const Clock::time_point begin = Clock::now();
-    Fail(failures);
-    if (!rows.empty()) Admit(std::move(rows), queued_rows, &running);
-    if (!running.empty()) {
-      if (const int passed = RunPass(&running); passed > 0) {
-        planner_.ObservePass(passed, MsBetween(begin, Clock::now()));
+      // When the queue presses the running set (it must finish before it would, for a queued
+      // request's deadline), requests with deadlines that wait for the next set are encoded
+      // now, as far as the running rows' deadlines leave room: their wait then covers their
+      // encoding, where the next set would start with all of its images to encode. Not
+      // otherwise: encoding early stalls the running rows for no one's deadline (with 64
+      // open-loop clients and only the calls' 20 s deadlines, p50 211 against 180 ms).
+      if (!running.empty() && queue_finish_by < SetFinish(running)) {
+        int next_set_rows = 0;
+        for (const auto& queued : queue_) {
+          next_set_rows += queued->num_samples - queued->next_sample;
+          if (images >= images_allowed || next_set_rows > options_.max_batch_size) break;
+          if (queued->deadline == Clock::time_point::max() || queued->prepared ||
+              !queued->embedding.empty() || queued->cancelled.load()) {
+            continue;
+          }
+          early.push_back({queued, queued->next_sample});
+          ++images;
+        }
       }
+      finish_by = FinishByForQueue();
     }
+    Fail(failures);
+    if (!rows.empty() || !early.empty()) {
+      Admit(std::move(rows), std::move(early), queued_rows, &running);
+    }
+    if (!running.empty()) RunPass(finish_by, &running);
   }
 }
 
-void ModelBatcher::Admit(std::vector<Row> rows, int queued_rows, std::vector<RunningRow>* running) {
+void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queued_rows,
+                         std::vector<RunningRow>* running) {
   const Clock::time_point taken = Clock::now();
   std::vector<Failure> failures;
   double encode_ms = 0;
+  std::vector<Row> to_prepare = rows;  // One encoder batch for both.
+  to_prepare.insert(to_prepare.end(), early.begin(), early.end());
   int images = 0;  // Requests (not rows: a request's samples share one image) to encode.
-  for (size_t i = 0; i < rows.size(); ++i) {
-    const InferenceRequest& r = *rows[i].request;
-    if ((i == 0 || rows[i].request != rows[i - 1].request) && !r.prepared && r.embedding.empty()) {
+  for (size_t i = 0; i < to_prepare.size(); ++i) {
+    const InferenceRequest& r = *to_prepare[i].request;
+    if ((i == 0 || to_prepare[i].request != to_prepare[i - 1].request) && !r.prepared &&
+        r.embedding.empty()) {
       ++images;
     }
   }
-  Prepare(rows, &failures, &encode_ms);
+  Prepare(to_prepare, &failures, &encode_ms);
   if (images > 0) planner_.ObserveEncode(images, encode_ms);
   Fail(failures);
   const Clock::time_point now = Clock::now();
@@ -183,11 +264,32 @@ void ModelBatcher::Admit(std::vector<Row> rows, int queued_rows, std::vector<Run
                                   .state = std::move((*started)[i]),
                                   .queue_ms = MsBetween(rows[i].request->arrival, taken),
                                   .denoise_start = now,
-                                  .max_rows = 0});
+                                  .max_rows = 0,
+                                  .shortened = rows[i].request->run_options.num_inference_steps <
+                                               rows[i].request->options.num_inference_steps});
   }
 }
 
-int ModelBatcher::RunPass(std::vector<RunningRow>* running) {
+void ModelBatcher::Replan(int rows, Clock::time_point now, Clock::time_point finish_by,
+                          std::vector<RunningRow>* running) {
+  const double step_ms = StepPlanner::kMargin * planner_.PassMs(rows);
+  if (step_ms <= 0) return;
+  for (RunningRow& row : *running) {
+    const InferenceRequest& r = *row.request;
+    const double budget_ms = BudgetMs(std::min(r.deadline, finish_by), now);
+    if (!std::isfinite(budget_ms)) continue;
+    const int left = row.state.steps_left();
+    const int floor_left = std::max(MinSteps(r) - row.state.steps_done(), 1);
+    const int fit = static_cast<int>(std::floor(budget_ms / step_ms));
+    const int steps = std::clamp(fit, std::min(floor_left, left), left);
+    if (steps == left) continue;
+    if (!row.state.Shorten(steps).ok()) continue;  // Within [1, left]: cannot fail.
+    if (!row.shortened) model_metrics_.shortened->Increment();
+    row.shortened = true;
+  }
+}
+
+int ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* running) {
   // Rows of requests that were cancelled or failed leave; so do rows whose deadline passed (the
   // call is over: its chunk would reach nobody).
   const Clock::time_point start = Clock::now();
@@ -206,6 +308,7 @@ int ModelBatcher::RunPass(std::vector<RunningRow>* running) {
     return 0;
   }
   const int rows = static_cast<int>(running->size());
+  Replan(rows, start, finish_by, running);
   std::vector<DenoisingSample*> states(rows);
   int steps_left = 0;
   for (int i = 0; i < rows; ++i) {
@@ -215,9 +318,11 @@ int ModelBatcher::RunPass(std::vector<RunningRow>* running) {
     steps_left += row.state.steps_left();
   }
   planner_.ObserveRunning(rows, steps_left);
+  const Clock::time_point pass_start = Clock::now();
   const absl::Status status = policy_->Step(states);
   const Clock::time_point done = Clock::now();
-  model_metrics_.pass_seconds->Observe(MsBetween(start, done) / 1e3);
+  planner_.ObservePass(rows, MsBetween(pass_start, done));
+  model_metrics_.pass_seconds->Observe(MsBetween(pass_start, done) / 1e3);
   model_metrics_.batch_size->Observe(rows);
   if (!status.ok()) {
     const absl::Status internal =

@@ -44,12 +44,16 @@ double StepPlanner::PassMs(int rows) const {
   std::lock_guard<std::mutex> lock(mu_);
   rows = std::clamp(rows, 1, max_rows_);
   if (pass_ms_[rows] > 0) return pass_ms_[rows];
-  for (int smaller = rows - 1; smaller >= 1; --smaller) {
-    if (pass_ms_[smaller] > 0) return pass_ms_[smaller] * rows / smaller;
+  int smaller = rows - 1, larger = rows + 1;
+  while (smaller >= 1 && pass_ms_[smaller] == 0) --smaller;
+  while (larger <= max_rows_ && pass_ms_[larger] == 0) ++larger;
+  const bool below = smaller >= 1, above = larger <= max_rows_;
+  if (below && above) {  // A pass costs a fixed part and a part per row: the line between.
+    return pass_ms_[smaller] +
+           (pass_ms_[larger] - pass_ms_[smaller]) * (rows - smaller) / (larger - smaller);
   }
-  for (int larger = rows + 1; larger <= max_rows_; ++larger) {
-    if (pass_ms_[larger] > 0) return pass_ms_[larger];
-  }
+  if (below) return pass_ms_[smaller] * rows / smaller;
+  if (above) return pass_ms_[larger];
   return 0;
 }
 

@@ -12,20 +12,26 @@ namespace diffclone::server {
 
 class StepPlanner {
  public:
-  // Estimates are multiplied by this before they are held against a deadline: iterations
-  // vary (rows that join stall the set while they are encoded), and a chunk that is late is no
-  // use to the robot while one with a step fewer is. Measured with 64 open-loop clients
-  // (docs/benchmarks.md): at 1.2, 9% of the requests it planned were late anyway; at 1.5,
-  // under 1%.
-  static constexpr double kMargin = 1.5;
+  // Estimates are multiplied by this before they are held against a deadline: passes vary,
+  // and a chunk that is late is no use to the robot while one with a step fewer is. The
+  // batcher plans every row again before each pass, so an estimate that was short costs steps
+  // later, not the deadline (docs/benchmarks.md: with 64 open-loop clients, 1.2 and 1.5 gave
+  // the same 97.3-97.5% on time, before kQueueHeadroom).
+  static constexpr double kMargin = 1.2;
+  // A request queued behind the running set is planned to be done within this share of its
+  // budget (the set is shortened for it when it would not be): arrivals are bursty, and the
+  // requests that arrive behind it need the rest. Measured with 64 open-loop clients at 250
+  // ms (docs/benchmarks.md): on time 97% at 1 (planning each to its deadline), 99% at 0.7,
+  // 99.5-100% at 0.6 (kept: fewer steps cut than 0.5, which was as good).
+  static constexpr double kQueueHeadroom = 0.6;
 
   // Estimates are made for passes of 1..max_rows rows.
   explicit StepPlanner(int max_rows);
 
-  // A step of a running set of `rows` rows took `ms` (its U-Net pass, and whatever the
-  // executor did between passes: the encoding of rows that joined); an encoder pass over
-  // `images` images took `ms`; the running set now holds `rows` rows with `steps_left` steps
-  // to go in all.
+  // A U-Net pass over `rows` rows took `ms`; an encoder pass over `images` images took `ms`
+  // (the rows that join stall the set while they are encoded: a request's plan counts its own
+  // encoding, and the batcher plans again before every pass for the others'); the running set
+  // now holds `rows` rows with `steps_left` steps to go in all.
   void ObservePass(int rows, double ms);
   void ObserveEncode(int images, double ms);
   void ObserveRunning(int rows, int steps_left);
@@ -33,8 +39,9 @@ class StepPlanner {
   int running_rows() const;
 
   // Estimated ms of one pass over `rows` rows: the average of the passes seen at that size,
-  // else scaled from the nearest smaller size seen (linearly: an overestimate, since a pass's
-  // cost grows more slowly than its rows), else the nearest larger; 0 before any pass.
+  // else interpolated between the nearest sizes seen on either side (a pass costs a fixed part,
+  // its weights' reading, and a part per row), else scaled from the nearest smaller one
+  // (proportionally: an overestimate), else the nearest larger; 0 before any pass.
   double PassMs(int rows) const;
   // Estimated ms of encoding `images` more images (0 for none, or before any encoder pass).
   double EncodeMs(int images) const;

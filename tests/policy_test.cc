@@ -681,6 +681,73 @@ TEST(StepBatching, ASampleGetsTheSameChunkHoweverItWasBatched) {
               GemmUsesAvx512() ? "AVX-512" : "portable", worst_target, worst_other);
 }
 
+// A deadline's shortened rest (DenoisingSample::Shorten): the steps left respaced evenly from
+// the next timestep to the schedule's last, deterministic DDIM, and the options say what the
+// chunk was computed with. Shortening to the steps it has left changes nothing; a shortened
+// chunk is the same denoising, coarser: nearer its full-schedule chunk than another seed's.
+TEST(StepBatching, AShortenedSampleFinishesOnTheRestRespaced) {
+  absl::StatusOr<std::unique_ptr<Policy>> loaded =
+      Policy::Load(testing::FixtureDir("tiny") + "/model.bin");
+  ASSERT_TRUE(loaded.ok()) << loaded.status();
+  const Policy& policy = **loaded;
+  ASSERT_EQ(policy.num_train_timesteps(), 100);
+  const NpyArray obs = testing::LoadNpy(testing::FixtureDir("tiny") + "/ref/policy_obs.npy");
+  const int n = policy.chunk_size();
+  const Scheduler& scheduler = policy.scheduler();
+  // Runs `options` from `seed`, shortened to `shorten_to` steps left after `after` steps
+  // (none: shorten_to 0), recording the timesteps it denoised at.
+  auto run = [&](DenoiseOptions options, uint64_t seed, int after, int shorten_to,
+                 std::vector<int>* visited, DenoiseOptions* used) {
+    const SampleInputs inputs{seed, {}, {}, {}};
+    absl::StatusOr<std::vector<DenoisingSample>> started =
+        policy.StartSamples(obs.f32.data(), {&options, 1}, {&inputs, 1});
+    EXPECT_TRUE(started.ok()) << started.status();
+    DenoisingSample* row = &(*started)[0];
+    while (!row->done()) {
+      if (row->steps_done() == after && shorten_to > 0) {
+        EXPECT_TRUE(row->Shorten(shorten_to).ok());
+      }
+      if (visited != nullptr) visited->push_back(row->next_timestep());
+      EXPECT_LT(row->prev_timestep(scheduler), row->next_timestep());
+      EXPECT_TRUE(policy.Step({&row, 1}).ok());
+    }
+    if (used != nullptr) *used = row->options();
+    std::vector<float> chunk(n);
+    EXPECT_TRUE(policy.FinishSample(*row, chunk.data()).ok());
+    return chunk;
+  };
+  const DenoiseOptions ddim10{SchedulerKind::kDdim, 10, 0.0};
+  const std::vector<float> full = run(ddim10, 7, 0, 0, nullptr, nullptr);
+  // As many steps as it has left: the same chunk, to the bit.
+  EXPECT_EQ(run(ddim10, 7, 4, 6, nullptr, nullptr), full);
+  // After 90 and 80, three steps instead of eight: 70, 35, 0.
+  std::vector<int> visited;
+  DenoiseOptions used;
+  const std::vector<float> shortened = run(ddim10, 7, 2, 3, &visited, &used);
+  EXPECT_EQ(visited, (std::vector<int>{90, 80, 70, 35, 0}));
+  EXPECT_EQ(used.kind, SchedulerKind::kDdim);
+  EXPECT_EQ(used.num_inference_steps, 5);
+  const double off = testing::MaxRelativeError(shortened, full);
+  const double other_seed = testing::MaxRelativeError(run(ddim10, 8, 0, 0, nullptr, nullptr), full);
+  EXPECT_LT(off, other_seed / 2) << "shortened " << off << ", another seed " << other_seed;
+  // A DDPM sample goes on deterministically (eta 0): its noise needs every step it skips.
+  visited.clear();
+  const std::vector<float> ddpm = run({SchedulerKind::kDdpm, 100, 0.0}, 9, 10, 1, &visited, &used);
+  EXPECT_EQ(used.kind, SchedulerKind::kDdim);
+  EXPECT_EQ(used.eta, 0.0);
+  EXPECT_EQ(used.num_inference_steps, 11);
+  EXPECT_EQ(visited.back(), 89);  // The rest in one step, from where it was, to x0.
+  for (float v : ddpm) EXPECT_TRUE(std::isfinite(v));
+  // Outside [1, steps left]: refused.
+  const SampleInputs inputs{1, {}, {}, {}};
+  absl::StatusOr<std::vector<DenoisingSample>> s =
+      policy.StartSamples(obs.f32.data(), {&ddim10, 1}, {&inputs, 1});
+  ASSERT_TRUE(s.ok());
+  EXPECT_EQ((*s)[0].Shorten(0).code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ((*s)[0].Shorten(11).code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ((*s)[0].options().num_inference_steps, 10);
+}
+
 TEST(StepBatching, MisuseIsAnError) {
   absl::StatusOr<std::unique_ptr<Policy>> loaded =
       Policy::Load(testing::FixtureDir("tiny") + "/model.bin");

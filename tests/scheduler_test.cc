@@ -176,6 +176,51 @@ TEST(SchedulerTest, DdimStepByHand) {
   }
 }
 
+// StepTo is Step for a schedule of the caller's own (a deadline's shortened rest,
+// DenoisingSample::Shorten): the same arithmetic to any earlier level, bit for bit Step's at
+// PrevTimestep, and refused when it would not go down.
+TEST(SchedulerTest, StepToGoesToAnyEarlierLevel) {
+  SchedulerConfig config;
+  config.clip_sample = false;
+  const Scheduler s = MakeScheduler(config);
+  const std::vector<float> x = {0.5f, -2.0f, 3.0f};
+  const std::vector<float> eps = {0.1f, -0.3f, 2.0f};
+  const std::vector<float> z = {1.0f, -0.5f, 0.25f};
+  std::vector<float> step(3), step_to(3);
+  for (SchedulerKind kind : {SchedulerKind::kDdpm, SchedulerKind::kDdim}) {
+    ASSERT_TRUE(s.Step(kind, 50, 10, eps.data(), x.data(), z.data(), 0.5, 3, step.data()).ok());
+    ASSERT_TRUE(s.StepTo(kind, 50, s.PrevTimestep(50, 10), eps.data(), x.data(), z.data(), 0.5, 3,
+                         step_to.data())
+                    .ok());
+    EXPECT_EQ(step, step_to);
+  }
+  // DDIM from t = 70 straight to t = 35, as a shortened schedule takes it.
+  ASSERT_TRUE(
+      s.StepTo(SchedulerKind::kDdim, 70, 35, eps.data(), x.data(), nullptr, 0.0, 3, step_to.data())
+          .ok());
+  const double a = s.alphas_cumprod()[70], ap = s.alphas_cumprod()[35];
+  for (int i = 0; i < 3; ++i) {
+    const double x0 = (x[i] - std::sqrt(1 - a) * eps[i]) / std::sqrt(a);
+    EXPECT_NEAR(step_to[i], std::sqrt(ap) * x0 + std::sqrt(1 - ap) * eps[i], 2e-5) << i;
+  }
+  // To the end of the chain (prev_t < 0): x0 itself, from any level.
+  ASSERT_TRUE(
+      s.StepTo(SchedulerKind::kDdim, 70, -1, eps.data(), x.data(), nullptr, 0.0, 3, step_to.data())
+          .ok());
+  for (int i = 0; i < 3; ++i) {
+    EXPECT_NEAR(step_to[i], (x[i] - std::sqrt(1 - a) * eps[i]) / std::sqrt(a), 1e-5) << i;
+  }
+  for (int prev : {70, 71}) {
+    const absl::Status up = s.StepTo(SchedulerKind::kDdim, 70, prev, eps.data(), x.data(), nullptr,
+                                     0.0, 3, step_to.data());
+    EXPECT_EQ(up.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_THAT(up.message(), ::testing::HasSubstr("not below timestep 70"));
+  }
+  EXPECT_FALSE(
+      s.StepTo(SchedulerKind::kDdim, 100, 50, eps.data(), x.data(), nullptr, 0.0, 3, step.data())
+          .ok());
+}
+
 TEST(SchedulerTest, DdimClipDoesNotRecomputeEps) {
   const Scheduler s = MakeScheduler(SchedulerConfig{});  // clip_sample = true
   const float x = 3.0f, eps = -0.2f;

@@ -887,6 +887,52 @@ TEST_P(StepServerTest, ARequestIsGivenFewerStepsToMeetItsDeadline) {
               r.num_inference_steps());
 }
 
+// Deadlines planned again before every pass: a request queued behind a full running set, with
+// a budget it would miss if the set ran its 100 steps, is given room by the set itself, which
+// finishes in fewer steps (its own deadline is far off, but its min_inference_steps allows it),
+// and both are answered. Budgets come from the server's own measured pass time, as above.
+TEST_P(StepServerTest, ARunningSetIsShortenedForARequestQueuedBehindIt) {
+  StartTiny(/*max_batch_size=*/64, /*delay_us=*/0);
+  ActRequest wide = EmbeddingRequest(1);
+  wide.set_num_samples(64);  // The whole set: the next request cannot join it.
+  wide.set_num_inference_steps(20);
+  ASSERT_TRUE(CallAct(*stub_, wide).status.ok());
+  const double pass_ms = 1e3 * Metric("diffclone_unet_pass_seconds_sum{model=\"pour\"}") /
+                         Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}");
+  ASSERT_GT(pass_ms, 0);
+  ActRequest long_request = wide;
+  long_request.set_scheduler(v1::SCHEDULER_DDPM);
+  long_request.set_num_inference_steps(100);
+  long_request.set_min_inference_steps(2);
+  long_request.set_latency_budget_ms(60000);  // Its own deadline never binds.
+  ActRequest queued = EmbeddingRequest(2);
+  queued.set_num_samples(64);
+  queued.set_num_inference_steps(10);
+  queued.set_min_inference_steps(2);
+  // Behind the long set's 100 passes it would be late; after 20 of them it has room.
+  const int budget_ms = std::max(50, static_cast<int>(60 * pass_ms));
+  queued.set_latency_budget_ms(budget_ms);
+  ActResult long_result, queued_result;
+  for (int attempt = 0; attempt < 3; ++attempt) {
+    std::thread long_call([&] { long_result = CallAct(*stub_, long_request); });
+    ASSERT_TRUE(WaitFor([&] { return Batcher().running_rows() == 64; }));
+    queued_result = CallAct(*stub_, queued);
+    long_call.join();
+    if (queued_result.status.ok()) break;
+  }
+  ASSERT_TRUE(long_result.status.ok()) << long_result.status.error_message();
+  ASSERT_TRUE(queued_result.status.ok()) << queued_result.status.error_message() << " (budget "
+                                         << budget_ms << " ms, pass " << pass_ms << " ms)";
+  const ActResponse& long_response = long_result.responses.at(0);
+  EXPECT_EQ(long_response.scheduler(), v1::SCHEDULER_DDIM);
+  EXPECT_GE(long_response.num_inference_steps(), 2u);
+  EXPECT_LT(long_response.num_inference_steps(), 100u);
+  EXPECT_GE(queued_result.responses.at(0).num_inference_steps(), 2u);
+  std::printf("budget %d ms, pass %.2f ms at 64 rows: the set ran %u steps, the queued one %u\n",
+              budget_ms, pass_ms, long_response.num_inference_steps(),
+              queued_result.responses.at(0).num_inference_steps());
+}
+
 // The load generator's open loop against the real server: Poisson arrivals at a small rate,
 // the deadline and priority fields accepted, every response's steps reported and the budget
 // counted.

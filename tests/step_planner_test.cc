@@ -11,7 +11,7 @@ namespace {
 
 constexpr double kNoBudget = std::numeric_limits<double>::infinity();
 
-TEST(StepPlanner, PassEstimatesComeFromTheNearestSizeMeasured) {
+TEST(StepPlanner, PassEstimatesComeFromTheNearestSizesMeasured) {
   StepPlanner planner(16);
   EXPECT_EQ(planner.PassMs(4), 0);  // Nothing measured yet.
   planner.ObservePass(4, 10);
@@ -19,6 +19,11 @@ TEST(StepPlanner, PassEstimatesComeFromTheNearestSizeMeasured) {
   EXPECT_DOUBLE_EQ(planner.PassMs(8), 20);  // Scaled from 4 rows: an overestimate.
   EXPECT_DOUBLE_EQ(planner.PassMs(2), 10);  // Only a larger size seen: its time.
   EXPECT_DOUBLE_EQ(planner.PassMs(100), planner.PassMs(16));  // Clamped to max_rows.
+  // Sizes on both sides seen: on the line between (a fixed part and a part per row).
+  planner.ObservePass(16, 34);
+  EXPECT_DOUBLE_EQ(planner.PassMs(8), 18);
+  EXPECT_DOUBLE_EQ(planner.PassMs(15), 32);
+  EXPECT_DOUBLE_EQ(planner.PassMs(2), 10);
   // Averages that follow the machine: a slower pass moves the estimate a tenth of the way.
   planner.ObservePass(4, 20);
   EXPECT_NEAR(planner.PassMs(4), 11, 1e-9);
