@@ -80,10 +80,10 @@ class DenoisingSample {
 
   // Finishes in `steps_left` more steps instead of steps_left() (1 <= steps_left <=
   // steps_left()), for a deadline that the rest of its schedule would miss: the rest respaced
-  // evenly from its next timestep to its schedule's last (the end every schedule of the model
-  // has), deterministic DDIM from here (a DDPM sample's eta-1 noise would need every step it
-  // skipped; a DDIM one keeps its eta). options() then says the kind and the steps it will
-  // have taken in all. Idempotent at steps_left().
+  // evenly from its next timestep to the last of its own schedule, then the usual final step,
+  // and DDIM from here (eta 0 for a DDPM sample, whose noise would need every step it skips; a
+  // DDIM one keeps its eta). options() then says the kind and the steps it will have taken in
+  // all. Idempotent at steps_left().
   absl::Status Shorten(int steps_left);
 
  private:

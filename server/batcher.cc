@@ -277,7 +277,8 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
   std::vector<std::shared_ptr<InferenceRequest>> owners;
   for (const Row& row : rows) {
     InferenceRequest* r = row.request.get();
-    if (r->prepared || (!pending.empty() && pending.back() == r)) continue;
+    // Each once, wherever its rows are (a request can be both taken and encoded ahead).
+    if (r->prepared || std::find(pending.begin(), pending.end(), r) != pending.end()) continue;
     pending.push_back(r);
     owners.push_back(row.request);
   }

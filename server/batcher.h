@@ -96,7 +96,6 @@ class ModelBatcher {
     double queue_ms = 0;              // Arrival to leaving the queue.
     Clock::time_point denoise_start;  // After its encoder pass.
     int max_rows = 0;                 // The most rows of any of its passes.
-    bool shortened = false;           // Given fewer steps than asked (counted once).
   };
 
   // Request mode.
@@ -110,10 +109,11 @@ class ModelBatcher {
   // p50 146 against 202 ms at 18 rps, docs/benchmarks.md). A request joins when the set is
   // empty, when it would finish no later than the set's longest row (a short request overtakes
   // a long loop), when it outranks every running row, or when waiting for the set to finish
-  // would make it miss its deadline at its min_inference_steps (after the set, and the
-  // encoding of the `images_ahead` images queued ahead of it, which the next set starts with).
+  // would make it miss its deadline at its min_inference_steps (after the set, in a next set
+  // that starts with the `rows_ahead` rows queued ahead of it and not taken now, and their
+  // `images_ahead` images to encode).
   bool MayJoin(const InferenceRequest& request, const std::vector<RunningRow>& running,
-               int images_ahead) const;
+               int rows_ahead, int images_ahead) const;
   // How many images may be encoded before the next pass, after vLLM's chunked prefill:
   // encoding the rows that join stalls every running row, so no more than the running rows'
   // deadlines, and `finish_by` (FinishByForQueue), leave room for at their
@@ -126,22 +126,28 @@ class ModelBatcher {
   void Admit(std::vector<Row> rows, std::vector<Row> early, int queued_rows,
              std::vector<RunningRow>* running);
   // Under mu_: the latest the running set may finish for the requests queued behind it (that
-  // the next set will hold) to meet their deadlines at their min_inference_steps, after the
-  // encoding of their images; max() when none has a deadline.
+  // the next set will hold) to be done within kQueueHeadroom of their budgets at their
+  // min_inference_steps, after the encoding of their images (by its deadline for one past
+  // that already; none for one past even that); max() when none has a deadline. Priorities are
+  // not weighed: a queued request may shorten rows of a higher one, within their minimums.
   Clock::time_point FinishByForQueue() const;
   // When the running set is expected to finish, its rows run as planned (their steps left).
   Clock::time_point SetFinish(const std::vector<RunningRow>& running) const;
+  // Under mu_: up to `images` queued requests with deadlines, in queue order and within the
+  // next set, whose images to encode now, ahead of their set (not ones partly taken: their
+  // rows are being prepared already). The caller does so only while the queue presses the
+  // running set (FinishByForQueue before SetFinish).
+  std::vector<Row> EncodeAhead(int images) const;
   // Deadlines, planned again before every pass: the set's pace changes as rows join and leave
   // after a request's schedule was set, and requests queue behind it. A row whose steps left
   // would not fit before its deadline, or before `finish_by`, at the estimated pace of a pass
-  // over `rows` rows finishes in as many as fit (DenoisingSample::Shorten), never in fewer
+  // over `set_rows` rows finishes in as many as fit (DenoisingSample::Shorten), never in fewer
   // than its request's min_inference_steps allow (a request without one is never shortened).
-  void Replan(int rows, Clock::time_point now, Clock::time_point finish_by,
+  void Replan(int set_rows, Clock::time_point now, Clock::time_point finish_by,
               std::vector<RunningRow>* running);
   // Drops the rows of abandoned and late requests, plans the rest again (Replan, for
-  // `finish_by`), runs one U-Net pass over them, and answers the rows that finished. Returns
-  // the rows of the pass (0: none ran).
-  int RunPass(Clock::time_point finish_by, std::vector<RunningRow>* running);
+  // `finish_by`), runs one U-Net pass over them, and answers the rows that finished.
+  void RunPass(Clock::time_point finish_by, std::vector<RunningRow>* running);
 
   // Step mode, under mu_, as `request` arrives: DEADLINE_EXCEEDED when the planner expects it
   // to be late even at its min_inference_steps; OK otherwise (and in request mode).

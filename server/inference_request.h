@@ -81,15 +81,22 @@ struct InferenceRequest {
   // batch are dropped. Sinks may still see one late OnSample or OnFailure racing with it.
   std::atomic<bool> cancelled{false};
 
-  // The batcher's own state (its thread only, or under its mutex while queued).
+  // The batcher's own state (its thread only, or under its mutex while queued). Step mode's
+  // executor also prepares requests that are still queued (encoding ahead of their set):
+  // prepared, observation, image and the timings are the executor's alone, whatever the
+  // queue holds.
   int next_sample = 0;  // Samples handed to batches so far.
   // Step mode: what its samples run (options, or a shorter schedule that meets the deadline),
   // chosen when its first sample joins the running set.
   bool planned = false;
   DenoiseOptions run_options;
+  bool shortened = false;          // Given fewer steps than asked, as planned or later.
   bool prepared = false;           // observation is built (the image decoded and encoded).
   std::vector<float> observation;  // joints, then the embedding: the model's input.
   double decode_ms = 0, encode_ms = 0;
+
+  int rows_left() const { return num_samples - next_sample; }  // Samples not handed out yet.
+  bool needs_image() const { return !prepared && embedding.empty(); }  // An encoder pass.
 };
 
 }  // namespace diffclone::server

@@ -30,6 +30,17 @@ int MinSteps(const InferenceRequest& r) {
   return r.min_inference_steps > 0 ? r.min_inference_steps : r.options.num_inference_steps;
 }
 
+// The fewest steps a running sample of `r` may still finish in: what its min_inference_steps
+// leaves, at least one, at most what it has left (then it cannot be shortened).
+int FewestStepsLeft(const InferenceRequest& r, const DenoisingSample& state) {
+  return std::clamp(MinSteps(r) - state.steps_done(), 1, std::max(state.steps_left(), 1));
+}
+
+// A point `ms` milliseconds after (negative: before) `t`.
+Clock::time_point After(Clock::time_point t, double ms) {
+  return t + std::chrono::microseconds(static_cast<int64_t>(ms * 1e3));
+}
+
 }  // namespace
 
 absl::Status ModelBatcher::RefuseIfLate(const InferenceRequest& request) const {
@@ -39,12 +50,12 @@ absl::Status ModelBatcher::RefuseIfLate(const InferenceRequest& request) const {
   // Under mu_: the rows queued ahead of it (its priority or higher: they join first).
   int ahead = 0;
   for (const auto& queued : queue_) {
-    if (queued->priority >= request.priority) ahead += queued->num_samples - queued->next_sample;
+    if (queued->priority >= request.priority) ahead += queued->rows_left();
   }
   const int rows = std::min(options_.max_batch_size, planner_.running_rows() + ahead + 1);
   const StepPlanner::Plan plan = planner_.PlanSteps(
       request.options.num_inference_steps, MinSteps(request),
-      BudgetMs(request.deadline, Clock::now()), rows, ahead, request.embedding.empty() ? 1 : 0);
+      BudgetMs(request.deadline, Clock::now()), rows, ahead, request.needs_image() ? 1 : 0);
   if (plan.on_time) return absl::OkStatus();
   model_metrics_.deadline_refusals->Increment();
   return absl::DeadlineExceededError(
@@ -64,46 +75,51 @@ int ModelBatcher::ImagesAllowed(const std::vector<RunningRow>& running,
   double slack = std::numeric_limits<double>::infinity();
   for (const RunningRow& row : running) {
     const InferenceRequest& r = *row.request;
-    const double budget_ms = BudgetMs(std::min(r.deadline, finish_by), now);
+    const int fewest = FewestStepsLeft(r, row.state);
+    // The queue's finish_by only binds rows that can be shortened for it.
+    const bool shortenable = fewest < row.state.steps_left();
+    const double budget_ms =
+        BudgetMs(shortenable ? std::min(r.deadline, finish_by) : r.deadline, now);
     if (!std::isfinite(budget_ms)) continue;
-    const int floor_left =
-        std::clamp(MinSteps(r) - row.state.steps_done(), 1, std::max(row.state.steps_left(), 1));
-    slack = std::min(slack, budget_ms - floor_left * step_ms);
+    slack = std::min(slack, budget_ms - fewest * step_ms);
   }
-  if (!std::isfinite(slack)) return std::numeric_limits<int>::max();
-  return std::max(0, static_cast<int>(std::floor(slack / image_ms)));
+  return std::max(0, StepPlanner::StepsThatFit(slack, image_ms));
 }
 
 Clock::time_point ModelBatcher::SetFinish(const std::vector<RunningRow>& running) const {
   int longest = 0;
   for (const RunningRow& row : running) longest = std::max(longest, row.state.steps_left());
-  const double ms =
-      StepPlanner::kMargin * longest * planner_.PassMs(static_cast<int>(running.size()));
-  return Clock::now() + std::chrono::microseconds(static_cast<int64_t>(ms * 1e3));
+  return After(Clock::now(),
+               StepPlanner::kMargin * longest * planner_.PassMs(static_cast<int>(running.size())));
 }
 
 Clock::time_point ModelBatcher::FinishByForQueue() const {
+  const Clock::time_point now = Clock::now();
   Clock::time_point finish_by = Clock::time_point::max();
   int rows = 0, images = 0;
   for (const auto& queued : queue_) {
     const InferenceRequest& r = *queued;
-    rows += r.num_samples - r.next_sample;
-    images += !r.prepared && r.embedding.empty();
+    if (r.cancelled.load()) continue;
+    rows += r.rows_left();
+    images += r.needs_image();
     if (rows > options_.max_batch_size) break;  // The set after next.
     if (r.deadline == Clock::time_point::max()) continue;
     const double own_ms =
         StepPlanner::kMargin * (planner_.EncodeMs(images) + MinSteps(r) * planner_.PassMs(rows));
-    const Clock::time_point done_by =
-        r.arrival + std::chrono::duration_cast<Clock::duration>((r.deadline - r.arrival) *
-                                                                StepPlanner::kQueueHeadroom);
-    finish_by = std::min(finish_by,
-                         done_by - std::chrono::microseconds(static_cast<int64_t>(own_ms * 1e3)));
+    // Done within kQueueHeadroom of its budget; where that is past already, by its deadline;
+    // where even that is, the set is not cut for it (it will be refused as it is planned).
+    Clock::time_point by =
+        After(r.arrival + std::chrono::duration_cast<Clock::duration>((r.deadline - r.arrival) *
+                                                                      StepPlanner::kQueueHeadroom),
+              -own_ms);
+    if (by < now) by = After(r.deadline, -own_ms);
+    if (by >= now) finish_by = std::min(finish_by, by);
   }
   return finish_by;
 }
 
 bool ModelBatcher::MayJoin(const InferenceRequest& request, const std::vector<RunningRow>& running,
-                           int images_ahead) const {
+                           int rows_ahead, int images_ahead) const {
   if (running.empty() || request.next_sample > 0) return true;
   int longest = 0, top_priority = 0;
   for (const RunningRow& row : running) {
@@ -120,10 +136,10 @@ bool ModelBatcher::MayJoin(const InferenceRequest& request, const std::vector<Ru
     const int rows = static_cast<int>(running.size());
     const double step_ms = StepPlanner::kMargin * planner_.PassMs(rows);
     const double wait_ms = longest * step_ms;
-    // The next set starts with the images queued ahead of it, encoded with its own.
-    const double own_ms =
-        StepPlanner::kMargin * (planner_.EncodeMs(images_ahead + (request.prepared ? 0 : 1)) +
-                                MinSteps(request) * planner_.PassMs(images_ahead + 1));
+    // The next set starts with the rows queued ahead of it, their images encoded with its own.
+    const double own_ms = StepPlanner::kMargin *
+                          (planner_.EncodeMs(images_ahead + request.needs_image()) +
+                           MinSteps(request) * planner_.PassMs(rows_ahead + request.rows_left()));
     if (BudgetMs(request.deadline, Clock::now()) < wait_ms + own_ms) return true;
   }
   return false;
@@ -142,38 +158,28 @@ void ModelBatcher::StepLoop() {
       // An idle executor waits for work (and for company, up to max_queue_delay); a busy one
       // takes what has queued since its last pass, without waiting.
       const int space = options_.max_batch_size - static_cast<int>(running.size());
-      const Clock::time_point queue_finish_by = FinishByForQueue();
-      const int images_allowed = ImagesAllowed(running, queue_finish_by);
-      int images = 0;        // To encode before this pass.
-      int images_ahead = 0;  // Of the requests looked at so far, taken or not.
+      const Clock::time_point finish_by_before = FinishByForQueue();
+      const int images_allowed = ImagesAllowed(running, finish_by_before);
+      int images = 0;                        // To encode before this pass.
+      int rows_ahead = 0, images_ahead = 0;  // Of the requests passed over so far.
       rows = TakeRows(lock, &failures, space, /*wait=*/running.empty(),
                       [&](const InferenceRequest& r) {
-                        const bool needs_image = !r.prepared && r.embedding.empty();
-                        const bool join = MayJoin(r, running, images_ahead);
-                        images_ahead += needs_image;
-                        if (!join) return false;
-                        return !needs_image || (images < images_allowed && ++images > 0);
+                        const bool join = MayJoin(r, running, rows_ahead, images_ahead) &&
+                                          (!r.needs_image() || images < images_allowed);
+                        if (join) {
+                          images += r.needs_image();
+                        } else {
+                          rows_ahead += r.rows_left();
+                          images_ahead += r.needs_image();
+                        }
+                        return join;
                       });
       if (stopping_ && running.empty() && rows.empty() && failures.empty()) return;
-      for (const auto& r : queue_) queued_rows += r->num_samples - r->next_sample;
-      // When the queue presses the running set (it must finish before it would, for a queued
-      // request's deadline), requests with deadlines that wait for the next set are encoded
-      // now, as far as the running rows' deadlines leave room: their wait then covers their
-      // encoding, where the next set would start with all of its images to encode. Not
-      // otherwise: encoding early stalls the running rows for no one's deadline (with 64
+      for (const auto& r : queue_) queued_rows += r->rows_left();
+      // Not otherwise: encoding ahead stalls the running rows for no one's deadline (with 64
       // open-loop clients and only the calls' 20 s deadlines, p50 211 against 180 ms).
-      if (!running.empty() && queue_finish_by < SetFinish(running)) {
-        int next_set_rows = 0;
-        for (const auto& queued : queue_) {
-          next_set_rows += queued->num_samples - queued->next_sample;
-          if (images >= images_allowed || next_set_rows > options_.max_batch_size) break;
-          if (queued->deadline == Clock::time_point::max() || queued->prepared ||
-              !queued->embedding.empty() || queued->cancelled.load()) {
-            continue;
-          }
-          early.push_back({queued, queued->next_sample});
-          ++images;
-        }
+      if (!running.empty() && finish_by_before < SetFinish(running)) {
+        early = EncodeAhead(images_allowed - images);
       }
       finish_by = FinishByForQueue();
     }
@@ -183,6 +189,23 @@ void ModelBatcher::StepLoop() {
     }
     if (!running.empty()) RunPass(finish_by, &running);
   }
+}
+
+std::vector<ModelBatcher::Row> ModelBatcher::EncodeAhead(int images) const {
+  std::vector<Row> early;
+  int next_set_rows = 0;
+  for (const auto& queued : queue_) {
+    next_set_rows += queued->rows_left();
+    if (images <= 0 || next_set_rows > options_.max_batch_size) break;
+    // Not one partly taken (its rows are being prepared now), nor one without a deadline.
+    if (queued->deadline == Clock::time_point::max() || queued->next_sample > 0 ||
+        !queued->needs_image() || queued->cancelled.load()) {
+      continue;
+    }
+    early.push_back({queued, 0});
+    --images;
+  }
+  return early;
 }
 
 void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queued_rows,
@@ -195,8 +218,7 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
   int images = 0;  // Requests (not rows: a request's samples share one image) to encode.
   for (size_t i = 0; i < to_prepare.size(); ++i) {
     const InferenceRequest& r = *to_prepare[i].request;
-    if ((i == 0 || to_prepare[i].request != to_prepare[i - 1].request) && !r.prepared &&
-        r.embedding.empty()) {
+    if ((i == 0 || to_prepare[i].request != to_prepare[i - 1].request) && r.needs_image()) {
       ++images;
     }
   }
@@ -204,8 +226,8 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
   if (images > 0) planner_.ObserveEncode(images, encode_ms);
   Fail(failures);
   const Clock::time_point now = Clock::now();
-  // Each request's schedule, once: the longest that its deadline allows, with the set as
-  // full as the queue will make it.
+  // Each request's first schedule (Replan revises it before every pass): the longest that its
+  // deadline allows, with the set as full as the queue will make it.
   const int set_size = std::min(options_.max_batch_size,
                                 static_cast<int>(running->size() + rows.size()) + queued_rows);
   for (const Row& row : rows) {
@@ -227,6 +249,7 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
     }
     if (plan.steps < r.options.num_inference_steps) {
       r.run_options = Shortened(r.options, plan.steps);
+      r.shortened = true;
       model_metrics_.shortened->Increment();
     }
   }
@@ -264,32 +287,29 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
                                   .state = std::move((*started)[i]),
                                   .queue_ms = MsBetween(rows[i].request->arrival, taken),
                                   .denoise_start = now,
-                                  .max_rows = 0,
-                                  .shortened = rows[i].request->run_options.num_inference_steps <
-                                               rows[i].request->options.num_inference_steps});
+                                  .max_rows = 0});
   }
 }
 
-void ModelBatcher::Replan(int rows, Clock::time_point now, Clock::time_point finish_by,
+void ModelBatcher::Replan(int set_rows, Clock::time_point now, Clock::time_point finish_by,
                           std::vector<RunningRow>* running) {
-  const double step_ms = StepPlanner::kMargin * planner_.PassMs(rows);
+  const double step_ms = StepPlanner::kMargin * planner_.PassMs(set_rows);
   if (step_ms <= 0) return;
   for (RunningRow& row : *running) {
-    const InferenceRequest& r = *row.request;
-    const double budget_ms = BudgetMs(std::min(r.deadline, finish_by), now);
-    if (!std::isfinite(budget_ms)) continue;
+    InferenceRequest& r = *row.request;
     const int left = row.state.steps_left();
-    const int floor_left = std::max(MinSteps(r) - row.state.steps_done(), 1);
-    const int fit = static_cast<int>(std::floor(budget_ms / step_ms));
-    const int steps = std::clamp(fit, std::min(floor_left, left), left);
+    const int fewest = FewestStepsLeft(r, row.state);
+    if (fewest >= left) continue;  // Its min_inference_steps leave no step to cut.
+    const double budget_ms = BudgetMs(std::min(r.deadline, finish_by), now);
+    const int steps = std::clamp(StepPlanner::StepsThatFit(budget_ms, step_ms), fewest, left);
     if (steps == left) continue;
     if (!row.state.Shorten(steps).ok()) continue;  // Within [1, left]: cannot fail.
-    if (!row.shortened) model_metrics_.shortened->Increment();
-    row.shortened = true;
+    if (!r.shortened) model_metrics_.shortened->Increment();
+    r.shortened = true;
   }
 }
 
-int ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* running) {
+void ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* running) {
   // Rows of requests that were cancelled or failed leave; so do rows whose deadline passed (the
   // call is over: its chunk would reach nobody).
   const Clock::time_point start = Clock::now();
@@ -305,7 +325,7 @@ int ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* 
   });
   if (running->empty()) {
     planner_.ObserveRunning(0, 0);
-    return 0;
+    return;
   }
   const int rows = static_cast<int>(running->size());
   Replan(rows, start, finish_by, running);
@@ -330,7 +350,7 @@ int ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* 
     for (const RunningRow& row : *running) Fail({{row.request, internal}});
     running->clear();
     planner_.ObserveRunning(0, 0);
-    return 0;
+    return;
   }
   // Finished rows are answered now, in the set's order (a request's samples in theirs).
   const int action_dim = policy_->config().layout.action_dim;
@@ -372,7 +392,6 @@ int ModelBatcher::RunPass(Clock::time_point finish_by, std::vector<RunningRow>* 
   int left = 0;
   for (const RunningRow& row : *running) left += row.state.steps_left();
   planner_.ObserveRunning(static_cast<int>(running->size()), left);
-  return rows;
 }
 
 }  // namespace diffclone::server

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 namespace diffclone::server {
 namespace {
@@ -13,6 +14,11 @@ void Average(double* average, double value) {
 }
 
 }  // namespace
+
+int StepPlanner::StepsThatFit(double budget_ms, double step_ms) {
+  if (!(step_ms > 0)) return std::numeric_limits<int>::max();
+  return static_cast<int>(std::clamp(std::floor(budget_ms / step_ms), -1.0, 1e9));
+}
 
 StepPlanner::StepPlanner(int max_rows)
     : max_rows_(std::max(max_rows, 1)), pass_ms_(max_rows_ + 1) {}
@@ -80,7 +86,7 @@ StepPlanner::Plan StepPlanner::PlanSteps(int steps, int min_steps, double budget
   const double fixed = kMargin * (WaitPasses(wait_rows) * pass + EncodeMs(images));
   const double per_step = kMargin * pass;
   // The most steps that fit, within [min_steps, steps].
-  const int fit = static_cast<int>(std::floor((budget_ms - fixed) / per_step));
+  const int fit = StepsThatFit(budget_ms - fixed, per_step);
   plan.steps = std::clamp(fit, std::max(min_steps, 1), steps);
   plan.on_time = fit >= std::max(min_steps, 1);
   plan.finish_ms = fixed + plan.steps * per_step;

@@ -16,7 +16,7 @@ class StepPlanner {
   // and a chunk that is late is no use to the robot while one with a step fewer is. The
   // batcher plans every row again before each pass, so an estimate that was short costs steps
   // later, not the deadline (docs/benchmarks.md: with 64 open-loop clients, 1.2 and 1.5 gave
-  // the same 97.3-97.5% on time, before kQueueHeadroom).
+  // the same 97.3-97.5% on time, measured before the queue could shorten the running set).
   static constexpr double kMargin = 1.2;
   // A request queued behind the running set is planned to be done within this share of its
   // budget (the set is shortened for it when it would not be): arrivals are bursty, and the
@@ -24,6 +24,11 @@ class StepPlanner {
   // ms (docs/benchmarks.md): on time 97% at 1 (planning each to its deadline), 99% at 0.7,
   // 99.5-100% at 0.6 (kept: fewer steps cut than 0.5, which was as good).
   static constexpr double kQueueHeadroom = 0.6;
+
+  // floor(budget_ms / step_ms), the steps of step_ms each that fit in budget_ms, computed in
+  // double and clamped before it becomes an int (a deadline weeks away fits more steps than an
+  // int holds; any count above every schedule's length means the same). -1 when none fit.
+  static int StepsThatFit(double budget_ms, double step_ms);
 
   // Estimates are made for passes of 1..max_rows rows.
   explicit StepPlanner(int max_rows);

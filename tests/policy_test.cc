@@ -701,7 +701,10 @@ TEST(StepBatching, AShortenedSampleFinishesOnTheRestRespaced) {
     const SampleInputs inputs{seed, {}, {}, {}};
     absl::StatusOr<std::vector<DenoisingSample>> started =
         policy.StartSamples(obs.f32.data(), {&options, 1}, {&inputs, 1});
-    EXPECT_TRUE(started.ok()) << started.status();
+    if (!started.ok()) {
+      ADD_FAILURE() << started.status();
+      return std::vector<float>(n);
+    }
     DenoisingSample* row = &(*started)[0];
     while (!row->done()) {
       if (row->steps_done() == after && shorten_to > 0) {

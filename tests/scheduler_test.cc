@@ -210,6 +210,20 @@ TEST(SchedulerTest, StepToGoesToAnyEarlierLevel) {
   for (int i = 0; i < 3; ++i) {
     EXPECT_NEAR(step_to[i], (x[i] - std::sqrt(1 - a) * eps[i]) / std::sqrt(a), 1e-5) << i;
   }
+  // DDPM to a level of the caller's own: diffusers' posterior from t to prev_t.
+  ASSERT_TRUE(
+      s.StepTo(SchedulerKind::kDdpm, 70, 35, eps.data(), x.data(), z.data(), 0.0, 3, step_to.data())
+          .ok());
+  {
+    const double beta_t = 1 - a / ap;  // current_beta_t
+    const double c_x0 = std::sqrt(ap) * beta_t / (1 - a);
+    const double c_xt = std::sqrt(a / ap) * (1 - ap) / (1 - a);
+    const double sigma = std::sqrt((1 - ap) / (1 - a) * beta_t);
+    for (int i = 0; i < 3; ++i) {
+      const double x0 = (x[i] - std::sqrt(1 - a) * eps[i]) / std::sqrt(a);
+      EXPECT_NEAR(step_to[i], c_x0 * x0 + c_xt * x[i] + sigma * z[i], 2e-5) << i;
+    }
+  }
   for (int prev : {70, 71}) {
     const absl::Status up = s.StepTo(SchedulerKind::kDdim, 70, prev, eps.data(), x.data(), nullptr,
                                      0.0, 3, step_to.data());

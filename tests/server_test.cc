@@ -913,12 +913,19 @@ TEST_P(StepServerTest, ARunningSetIsShortenedForARequestQueuedBehindIt) {
   const int budget_ms = std::max(50, static_cast<int>(60 * pass_ms));
   queued.set_latency_budget_ms(budget_ms);
   ActResult long_result, queued_result;
+  double shortened = 0;  // Requests, not rows: the 64-sample set counts once.
   for (int attempt = 0; attempt < 3; ++attempt) {
+    const double shortened_before = Metric("diffclone_shortened_requests_total{model=\"pour\"}");
     std::thread long_call([&] { long_result = CallAct(*stub_, long_request); });
-    ASSERT_TRUE(WaitFor([&] { return Batcher().running_rows() == 64; }));
-    queued_result = CallAct(*stub_, queued);
+    const bool running = WaitFor([&] { return Batcher().running_rows() == 64; });
+    if (running) queued_result = CallAct(*stub_, queued);
     long_call.join();
-    if (queued_result.status.ok()) break;
+    ASSERT_TRUE(running);
+    shortened = Metric("diffclone_shortened_requests_total{model=\"pour\"}") - shortened_before;
+    if (queued_result.status.ok() && long_result.status.ok() &&
+        long_result.responses.at(0).num_inference_steps() < 100) {
+      break;
+    }
   }
   ASSERT_TRUE(long_result.status.ok()) << long_result.status.error_message();
   ASSERT_TRUE(queued_result.status.ok()) << queued_result.status.error_message() << " (budget "
@@ -927,7 +934,9 @@ TEST_P(StepServerTest, ARunningSetIsShortenedForARequestQueuedBehindIt) {
   EXPECT_EQ(long_response.scheduler(), v1::SCHEDULER_DDIM);
   EXPECT_GE(long_response.num_inference_steps(), 2u);
   EXPECT_LT(long_response.num_inference_steps(), 100u);
-  EXPECT_GE(queued_result.responses.at(0).num_inference_steps(), 2u);
+  const uint32_t queued_steps = queued_result.responses.at(0).num_inference_steps();
+  EXPECT_GE(queued_steps, 2u);
+  EXPECT_EQ(shortened, queued_steps < 10 ? 2 : 1);
   std::printf("budget %d ms, pass %.2f ms at 64 rows: the set ran %u steps, the queued one %u\n",
               budget_ms, pass_ms, long_response.num_inference_steps(),
               queued_result.responses.at(0).num_inference_steps());
