@@ -63,6 +63,13 @@ void PrefixState::Impose(float alpha_bar, float* x) {
   }
 }
 
+DenoiseOptions ShortenedOptions(const DenoiseOptions& asked, int steps) {
+  if (steps >= asked.num_inference_steps) return asked;
+  return DenoiseOptions{.kind = SchedulerKind::kDdim,
+                        .num_inference_steps = steps,
+                        .eta = asked.kind == SchedulerKind::kDdim ? asked.eta : 0.0};
+}
+
 int DenoisingSample::prev_timestep(const Scheduler& scheduler) const {
   if (done()) return -1;
   if (!shortened_) return scheduler.PrevTimestep(timesteps_[step_], options_.num_inference_steps);
@@ -86,9 +93,7 @@ absl::Status DenoisingSample::Shorten(int steps_left) {
             : last + static_cast<int>(std::lround(double(first - last) * (steps_left - 1 - j) /
                                                   (steps_left - 1)));
   }
-  if (options_.kind == SchedulerKind::kDdpm) options_.eta = 0.0;
-  options_.kind = SchedulerKind::kDdim;
-  options_.num_inference_steps = step_ + steps_left;
+  options_ = ShortenedOptions(options_, step_ + steps_left);
   shortened_ = true;
   return absl::OkStatus();
 }

@@ -27,6 +27,11 @@ struct DenoiseOptions {
   double eta = 0.0;              // DDIM only.
 };
 
+// What a sample asked to run with `asked` runs when a deadline allows it only `steps` steps in
+// all (asked itself when steps >= its own): DDIM, with its eta for a DDIM request and 0 for a
+// DDPM one, whose noise would need every step it skips.
+DenoiseOptions ShortenedOptions(const DenoiseOptions& asked, int steps);
+
 // Keeps one sample consistent with its ActionPrefix (model/policy.h): the prefix in the
 // model's space, and the weight each of its values has (1 for the hard rows, decaying over the
 // soft ones).
@@ -81,9 +86,8 @@ class DenoisingSample {
   // Finishes in `steps_left` more steps instead of steps_left() (1 <= steps_left <=
   // steps_left()), for a deadline that the rest of its schedule would miss: the rest respaced
   // evenly from its next timestep to the last of its own schedule, then the usual final step,
-  // and DDIM from here (eta 0 for a DDPM sample, whose noise would need every step it skips; a
-  // DDIM one keeps its eta). options() then says the kind and the steps it will have taken in
-  // all. Idempotent at steps_left().
+  // with ShortenedOptions from here. options() then says the kind and the steps it will have
+  // taken in all. Idempotent at steps_left().
   absl::Status Shorten(int steps_left);
 
  private:

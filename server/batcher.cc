@@ -269,8 +269,7 @@ std::vector<ModelBatcher::Row> ModelBatcher::TakeRows(
   return rows;
 }
 
-void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures,
-                           double* encode_ms) {
+void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures) {
   const LayoutConfig& layout = policy_->config().layout;
   // The batch's requests that still need their observation, each once.
   std::vector<InferenceRequest*> pending;
@@ -338,8 +337,9 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
     }
     first += piece;
   }
-  *encode_ms = MsBetween(t0, Clock::now());
-  model_metrics_.encode_seconds->Observe(*encode_ms / 1e3);
+  const double encode_ms = MsBetween(t0, Clock::now());
+  model_metrics_.encode_seconds->Observe(encode_ms / 1e3);
+  planner_.ObserveEncode(static_cast<int>(to_encode.size()), encode_ms);
   for (size_t slot = 0; slot < to_encode.size(); ++slot) {
     InferenceRequest* r = pending[to_encode[slot]];
     if (!errors[slot].ok()) {
@@ -354,7 +354,7 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
     model_metrics_.decode_seconds->Observe(r->decode_ms / 1e3);
     const float* e = embeddings.data() + slot * layout.embedding_dim;
     r->observation.insert(r->observation.end(), e, e + layout.embedding_dim);
-    r->encode_ms = *encode_ms;
+    r->encode_ms = encode_ms;
     r->prepared = true;
     r->image.clear();  // Later batches of its samples need only the embedding.
     r->image.shrink_to_fit();
@@ -364,8 +364,7 @@ void ModelBatcher::Prepare(const std::vector<Row>& rows, std::vector<Failure>* f
 void ModelBatcher::RunBatch(std::vector<Row> rows) {
   const Clock::time_point start = Clock::now();
   std::vector<Failure> failures;
-  double encode_ms = 0;
-  Prepare(rows, &failures, &encode_ms);
+  Prepare(rows, &failures);
   Fail(failures);
   // Requests that failed to prepare, were cancelled or ran out of time leave the batch.
   const Clock::time_point now = Clock::now();

@@ -163,8 +163,9 @@ class ModelBatcher {
       absl::FunctionRef<bool(const InferenceRequest&)> may_join = [](const InferenceRequest&) {
         return true;
       });
-  // Decodes and encodes the requests of `rows` not prepared yet; failed ones go to `failures`.
-  void Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures, double* encode_ms);
+  // Decodes and encodes the requests of `rows` not prepared yet (each once, wherever its rows
+  // are), and tells the planner what the encoding took; failed ones go to `failures`.
+  void Prepare(const std::vector<Row>& rows, std::vector<Failure>* failures);
   // Marks each request abandoned and tells its sink.
   static void Fail(const std::vector<Failure>& failures);
   // OK, or INTERNAL naming the first value of the chunk (row by row, action_dim per row) that

@@ -17,15 +17,6 @@ double BudgetMs(Clock::time_point deadline, Clock::time_point now) {
   return MsBetween(now, deadline);
 }
 
-// The schedule a request gets when its deadline allows `steps` of the steps it asked for:
-// DDIM (deterministic for DDPM requests, whose eta-1 noise would need the full schedule).
-DenoiseOptions Shortened(const DenoiseOptions& asked, int steps) {
-  if (steps >= asked.num_inference_steps) return asked;
-  return DenoiseOptions{.kind = SchedulerKind::kDdim,
-                        .num_inference_steps = steps,
-                        .eta = asked.kind == SchedulerKind::kDdim ? asked.eta : 0.0};
-}
-
 int MinSteps(const InferenceRequest& r) {
   return r.min_inference_steps > 0 ? r.min_inference_steps : r.options.num_inference_steps;
 }
@@ -177,7 +168,7 @@ void ModelBatcher::StepLoop() {
       if (stopping_ && running.empty() && rows.empty() && failures.empty()) return;
       for (const auto& r : queue_) queued_rows += r->rows_left();
       // Not otherwise: encoding ahead stalls the running rows for no one's deadline (with 64
-      // open-loop clients and only the calls' 20 s deadlines, p50 211 against 180 ms).
+      // open-loop clients and only the calls' 20 s deadlines, p50 211-319 against 167-251 ms).
       if (!running.empty() && finish_by_before < SetFinish(running)) {
         early = EncodeAhead(images_allowed - images);
       }
@@ -212,18 +203,9 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
                          std::vector<RunningRow>* running) {
   const Clock::time_point taken = Clock::now();
   std::vector<Failure> failures;
-  double encode_ms = 0;
   std::vector<Row> to_prepare = rows;  // One encoder batch for both.
   to_prepare.insert(to_prepare.end(), early.begin(), early.end());
-  int images = 0;  // Requests (not rows: a request's samples share one image) to encode.
-  for (size_t i = 0; i < to_prepare.size(); ++i) {
-    const InferenceRequest& r = *to_prepare[i].request;
-    if ((i == 0 || to_prepare[i].request != to_prepare[i - 1].request) && r.needs_image()) {
-      ++images;
-    }
-  }
-  Prepare(to_prepare, &failures, &encode_ms);
-  if (images > 0) planner_.ObserveEncode(images, encode_ms);
+  Prepare(to_prepare, &failures);
   Fail(failures);
   const Clock::time_point now = Clock::now();
   // Each request's first schedule (Replan revises it before every pass): the longest that its
@@ -248,7 +230,7 @@ void ModelBatcher::Admit(std::vector<Row> rows, std::vector<Row> early, int queu
       continue;
     }
     if (plan.steps < r.options.num_inference_steps) {
-      r.run_options = Shortened(r.options, plan.steps);
+      r.run_options = ShortenedOptions(r.options, plan.steps);
       r.shortened = true;
       model_metrics_.shortened->Increment();
     }

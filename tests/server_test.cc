@@ -114,6 +114,18 @@ class ServerTest : public ::testing::TestWithParam<BatchingMode> {
     StartServer(options);
   }
   ModelBatcher& Batcher() { return *server_->registry().models().front()->batcher; }
+  // Serves `*wide`, 64 samples of DDIM-20 (the whole set at max_batch_size 64), and returns
+  // the server's mean U-Net pass so far in ms, as /metrics has it (0 if the call failed).
+  double MeasurePassAt64Rows(ActRequest* wide) {
+    *wide = EmbeddingRequest(1);
+    wide->set_num_samples(64);
+    wide->set_num_inference_steps(20);
+    const ActResult result = CallAct(*stub_, *wide);
+    EXPECT_TRUE(result.status.ok()) << result.status.error_message();
+    if (!result.status.ok()) return 0;
+    return 1e3 * Metric("diffclone_unet_pass_seconds_sum{model=\"pour\"}") /
+           Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}");
+  }
   std::string Metrics() {
     httplib::Client http("127.0.0.1", server_->metrics_port());
     httplib::Result res = http.Get("/metrics");
@@ -855,13 +867,8 @@ TEST_P(ServerTest, ARequestThatCannotBeOnTimeIsRefusedBeforeCompute) {
 // margin by other work on the machine can still make it late, so it has three tries.
 TEST_P(StepServerTest, ARequestIsGivenFewerStepsToMeetItsDeadline) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/0);
-  // Passes at 64 rows, to measure.
-  ActRequest wide = EmbeddingRequest(1);
-  wide.set_num_samples(64);
-  wide.set_num_inference_steps(20);
-  ASSERT_TRUE(CallAct(*stub_, wide).status.ok());
-  const double pass_ms = 1e3 * Metric("diffclone_unet_pass_seconds_sum{model=\"pour\"}") /
-                         Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}");
+  ActRequest wide;
+  const double pass_ms = MeasurePassAt64Rows(&wide);
   ASSERT_GT(pass_ms, 0);
   ActRequest request = wide;
   request.set_scheduler(v1::SCHEDULER_DDPM);
@@ -893,12 +900,8 @@ TEST_P(StepServerTest, ARequestIsGivenFewerStepsToMeetItsDeadline) {
 // and both are answered. Budgets come from the server's own measured pass time, as above.
 TEST_P(StepServerTest, ARunningSetIsShortenedForARequestQueuedBehindIt) {
   StartTiny(/*max_batch_size=*/64, /*delay_us=*/0);
-  ActRequest wide = EmbeddingRequest(1);
-  wide.set_num_samples(64);  // The whole set: the next request cannot join it.
-  wide.set_num_inference_steps(20);
-  ASSERT_TRUE(CallAct(*stub_, wide).status.ok());
-  const double pass_ms = 1e3 * Metric("diffclone_unet_pass_seconds_sum{model=\"pour\"}") /
-                         Metric("diffclone_unet_pass_seconds_count{model=\"pour\"}");
+  ActRequest wide;  // The whole set: the next request cannot join it.
+  const double pass_ms = MeasurePassAt64Rows(&wide);
   ASSERT_GT(pass_ms, 0);
   ActRequest long_request = wide;
   long_request.set_scheduler(v1::SCHEDULER_DDPM);
