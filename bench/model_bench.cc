@@ -11,6 +11,7 @@
 #include <thread>
 #include <vector>
 
+#include <immintrin.h>
 #include <nlohmann/json.hpp>
 
 #include "absl/flags/flag.h"
@@ -29,7 +30,8 @@ ABSL_FLAG(std::string, weights, "", "Weights file (.bin) to measure.");
 ABSL_FLAG(double, min_seconds, 1.0, "Minimum time spent on each measurement.");
 ABSL_FLAG(int, min_iters, 3, "Minimum repetitions of each measurement.");
 ABSL_FLAG(std::string, only, "",
-          "Comma-separated subset: encoder,unet,chunk,decode (default all).");
+          "Comma-separated subset: encoder,unet,chunk,decode (default all), or peak (the "
+          "machine's arithmetic peak per precision, never in the default).");
 ABSL_FLAG(std::string, decode_images, "",
           "Comma-separated JPEG/PNG files to time DecodeImage on (the decode rows).");
 ABSL_FLAG(bool, json, false, "Print one JSON object instead of a table.");
@@ -58,6 +60,56 @@ double MedianMs(Fn&& fn) {
   }
   std::nth_element(times.begin(), times.begin() + times.size() / 2, times.end());
   return times[times.size() / 2];
+}
+
+// The arithmetic peak the roofline figures are counted against: register-only loops of 24
+// independent accumulators on every thread at once (the instructions the kernels use: FMA for
+// f32, VDPBF16PS for bf16, VPDPBUSD for int8; asm, because GCC 12 keeps an intrinsic
+// VPDPBUSD's accumulators in memory), GFLOP/s at 2 per multiply-add.
+constexpr int kPeakChains = 24;
+constexpr long kPeakIterations = 20'000'000;
+
+__attribute__((target("avx512f"))) void PeakF32() {
+  __m512 acc[kPeakChains];
+  for (__m512& a : acc) a = _mm512_set1_ps(1.0f);
+  const __m512 x = _mm512_set1_ps(1.0f), y = _mm512_set1_ps(0.0f);
+  for (long i = 0; i < kPeakIterations; ++i) {
+#pragma GCC unroll 24
+    for (__m512& a : acc) asm("vfmadd231ps %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+  }
+  for (__m512& a : acc) asm volatile("" : : "v"(a));
+}
+
+__attribute__((target("avx512f,avx512bf16"))) void PeakBf16() {
+  __m512 acc[kPeakChains];
+  for (__m512& a : acc) a = _mm512_setzero_ps();
+  const __m512i x = _mm512_set1_epi16(0x3f80), y = _mm512_setzero_si512();
+  for (long i = 0; i < kPeakIterations; ++i) {
+#pragma GCC unroll 24
+    for (__m512& a : acc) asm("vdpbf16ps %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+  }
+  for (__m512& a : acc) asm volatile("" : : "v"(a));
+}
+
+__attribute__((target("avx512f,avx512vnni"))) void PeakInt8() {
+  __m512i acc[kPeakChains];
+  for (__m512i& a : acc) a = _mm512_setzero_si512();
+  const __m512i x = _mm512_set1_epi8(1), y = _mm512_setzero_si512();
+  for (long i = 0; i < kPeakIterations; ++i) {
+#pragma GCC unroll 24
+    for (__m512i& a : acc) asm("vpdpbusd %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+  }
+  for (__m512i& a : acc) asm volatile("" : : "v"(a));
+}
+
+// GFLOP/s of `loop` run on `threads` threads at once, `macs` multiply-adds per instruction.
+double PeakGflops(void (*loop)(), int threads, double macs) {
+  const Clock::time_point t0 = Clock::now();
+  std::vector<std::thread> running;
+  for (int t = 0; t < threads; ++t) running.emplace_back(loop);
+  for (std::thread& t : running) t.join();
+  const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+  return 2.0 * macs * kPeakChains * double(kPeakIterations) * threads / seconds * 1e-9;
 }
 
 // Multiply-adds of one U-Net step for one sample as the original computes it (every FiLM
@@ -140,6 +192,32 @@ int main(int argc, char** argv) {
              1, ms, 0);
     }
     if (only == "decode") {
+      if (absl::GetFlag(FLAGS_json)) std::cout << rows.dump(1) << "\n";
+      return 0;
+    }
+  }
+  if (absl::StrContains(only, "peak")) {  // Only when asked: it needs no weights.
+    const int threads = absl::GetFlag(FLAGS_threads) > 0
+                            ? absl::GetFlag(FLAGS_threads)
+                            : std::max(1, int(std::thread::hardware_concurrency()));
+    struct Peak {
+      const char* name;
+      bool supported;
+      void (*loop)();
+      double macs;  // Per instruction.
+    };
+    for (const Peak& p :
+         {Peak{"peak f32 (FMA)", __builtin_cpu_supports("avx512f") != 0, PeakF32, 16},
+          Peak{"peak bf16 (VDPBF16PS)", __builtin_cpu_supports("avx512bf16") != 0, PeakBf16, 32},
+          Peak{"peak int8 (VPDPBUSD)", __builtin_cpu_supports("avx512vnni") != 0, PeakInt8, 64}}) {
+      if (!p.supported) continue;
+      const double gflops = PeakGflops(p.loop, threads, p.macs);
+      nlohmann::json row = {{"name", p.name}, {"threads", threads}, {"gflops", gflops}};
+      rows.push_back(row);
+      if (!absl::GetFlag(FLAGS_json))
+        std::printf("%-28s T=%-3d %7.1f GFLOP/s\n", p.name, threads, gflops);
+    }
+    if (only == "peak") {
       if (absl::GetFlag(FLAGS_json)) std::cout << rows.dump(1) << "\n";
       return 0;
     }

@@ -24,6 +24,8 @@ constexpr int64_t kDotMaxColumns = 16;
 constexpr int64_t kMinParallelMacs = 1 << 17;
 // Tasks per thread: the pool hands them out dynamically, which evens out a busy sibling.
 constexpr int kTasksPerThread = 4;
+// The fewest row pairs a thread packs into a bf16 panel (a few thousand values at N = 16).
+constexpr int64_t kMinPanelPairsPerThread = 64;
 // Floats' bytes the portable path widens at a time (a block of rows, at least one).
 constexpr int64_t kWidenBytes = 1 << 20;
 
@@ -167,6 +169,18 @@ bool GemmQuantizesInt8Activations() {
   return int8_dot;
 }
 
+namespace {
+
+// QuantizeActivationRow's code for values over [lo, hi] (lo <= 0 <= hi): the scale, its
+// inverse (what values are multiplied by) and the zero point.
+void ActivationCode(float lo, float hi, float* scale, float* inverse, float* zero) {
+  *scale = hi > lo ? (hi - lo) / 255.0f : 1.0f;
+  *inverse = 1.0f / *scale;
+  *zero = std::clamp(std::nearbyint(-lo * *inverse), 0.0f, 255.0f);
+}
+
+}  // namespace
+
 void QuantizeActivationRow(const float* values, int64_t k, uint8_t* u8, float* scale,
                            int32_t* zero) {
   float lo = 0, hi = 0;
@@ -174,9 +188,8 @@ void QuantizeActivationRow(const float* values, int64_t k, uint8_t* u8, float* s
     lo = std::min(lo, values[i]);
     hi = std::max(hi, values[i]);
   }
-  *scale = hi > lo ? (hi - lo) / 255.0f : 1.0f;
-  const float inverse = 1.0f / *scale;
-  const float z = std::clamp(std::nearbyint(-lo * inverse), 0.0f, 255.0f);
+  float inverse, z;
+  ActivationCode(lo, hi, scale, &inverse, &z);
   *zero = static_cast<int32_t>(z);
   for (int64_t i = 0; i < k; ++i) {
     const float q = std::clamp(std::nearbyint(values[i] * inverse) + z, 0.0f, 255.0f);
@@ -289,6 +302,151 @@ void GemmAccumulateTransposed(const WeightMatrix& a, const TransposedB& bt, floa
   }
 }
 
+namespace {
+
+// bf16 weights meet a bf16 panel wherever VDPBF16PS runs: the dot kernel's rounding of the
+// activations, at every width, so a row's numerics do not depend on how wide its batch is.
+bool UsesBf16Panel(const WeightMatrix& a) {
+  return a.dtype == DType::kBF16 && GemmRoundsBf16Activations();
+}
+
+// The calling thread's panel storage for k x n, 64-byte aligned (kept across calls).
+uint16_t* Bf16Panel(int64_t k, int64_t n) {
+  thread_local std::vector<uint16_t> storage;
+  storage.resize(size_t(gemm_avx512::PackedPanelBf16Elements(k, n) + 32));
+  uint16_t* pb = storage.data();
+  while (reinterpret_cast<uintptr_t>(pb) % 64 != 0) ++pb;
+  return pb;
+}
+
+void MultiplyBf16Panel(const WeightMatrix& a, const uint16_t* pb, int64_t n, float* out,
+                       const ParallelFor* parallel) {
+  const int64_t m = a.rows, k = a.cols;
+  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+    gemm_avx512::BroadcastRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, pb, n,
+                                   out);
+  });
+}
+
+// int8 weights meet an int8 panel wherever VPDPBUSD runs and the int32 sums stay exact.
+bool UsesI8Panel(const WeightMatrix& a) {
+  return a.dtype == DType::kI8 && a.cols <= kGemmInt8DotMaxK && GemmQuantizesInt8Activations();
+}
+
+// The int8 panel's storage and its columns' codes (the calling thread's, kept across calls).
+struct I8Panel {
+  uint8_t* bytes;
+  float *lo, *hi, *scale, *inverse;
+  int32_t* zero;
+};
+
+I8Panel MakeI8Panel(int64_t k, int64_t n) {
+  const int64_t npad = (n + 63) / 64 * 64;
+  thread_local std::vector<uint8_t> bytes;
+  thread_local std::vector<float> floats;
+  thread_local std::vector<int32_t> zeros;
+  bytes.resize(size_t(gemm_avx512::PackedPanelI8Bytes(k, n) + 64));
+  floats.resize(size_t(4 * npad + 16));
+  zeros.resize(size_t(npad + 16));
+  auto align = [](auto* p) {
+    while (reinterpret_cast<uintptr_t>(p) % 64 != 0) ++p;
+    return p;
+  };
+  float* f = align(floats.data());
+  return I8Panel{align(bytes.data()), f, f + npad, f + 2 * npad, f + 3 * npad, align(zeros.data())};
+}
+
+// Each column's code from its range (lo/hi over [0, n)); past n: scale 1, zero 0.
+void CodeColumns(const I8Panel& panel, int64_t n) {
+  const int64_t npad = (n + 63) / 64 * 64;
+  for (int64_t j = 0; j < npad; ++j) {
+    float z = 0;
+    if (j < n) {
+      ActivationCode(panel.lo[j], panel.hi[j], &panel.scale[j], &panel.inverse[j], &z);
+    } else {
+      panel.scale[j] = panel.inverse[j] = 1.0f;
+    }
+    panel.zero[j] = static_cast<int32_t>(z);
+  }
+}
+
+void MultiplyI8Panel(const WeightMatrix& a, const I8Panel& panel, int64_t n, float* out,
+                     const ParallelFor* parallel) {
+  const int64_t m = a.rows, k = a.cols;
+  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
+    gemm_avx512::BroadcastRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale, k, m0, m1,
+                                 panel.bytes, panel.scale, panel.zero, n, out);
+  });
+}
+
+// The fewest 16-column groups a thread takes the ranges of.
+constexpr int64_t kMinRangeGroupsPerThread = 2;
+
+// lo/hi of b[rows, n]'s columns, split over the threads by 16-column groups.
+void RangesOfColumns(const float* b, int64_t rows, int64_t n, float* lo, float* hi,
+                     const ParallelFor* parallel) {
+  ParallelRanges(parallel, (n + 15) / 16, kMinRangeGroupsPerThread, [&](int64_t g0, int64_t g1) {
+    gemm_avx512::ColumnRanges(b, rows, n, 16 * g0, std::min(n, 16 * g1), lo, hi);
+  });
+}
+
+}  // namespace
+
+bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns, float* out,
+                               const ParallelFor* parallel) {
+  const int64_t n = columns.n, k = columns.channels * columns.kernel;
+  if (!GemmUsesAvx512()) return false;
+  const bool bf16 = UsesBf16Panel(a) && n > kGemmBf16DotMaxColumns;
+  const bool i8 = UsesI8Panel(a) && n > kGemmInt8DotMaxColumns;
+  if (!bf16 && !i8) return false;
+  if (a.rows == 0 || n == 0 || k == 0) return true;
+  // valid[tap][group]: which of the group's 16 columns the tap reads inside its batch item.
+  const int64_t npad = (n + 63) / 64 * 64, groups = npad / 16;
+  thread_local std::vector<uint16_t> valid;
+  valid.assign(size_t(columns.kernel * groups), 0);
+  for (int tap = 0; tap < columns.kernel; ++tap) {
+    for (int64_t j = 0; j < n; ++j) {
+      const int64_t step = j % columns.t + tap - columns.pad;
+      if (step >= 0 && step < columns.t) valid[tap * groups + j / 16] |= uint16_t(1u << (j % 16));
+    }
+  }
+  const uint16_t* masks = valid.data();  // Tasks run on other threads: not the thread_local.
+  if (i8) {
+    // A column's range is over its receptive field: the ranges of the positions its valid taps
+    // read (and 0, which every range holds).
+    const I8Panel panel = MakeI8Panel(k, n);
+    thread_local std::vector<float> position_ranges;
+    position_ranges.resize(size_t(2 * n));
+    float* pos_lo = position_ranges.data();
+    float* pos_hi = pos_lo + n;
+    RangesOfColumns(columns.x, columns.channels, n, pos_lo, pos_hi, parallel);
+    for (int64_t j = 0; j < n; ++j) {
+      float lo = 0, hi = 0;
+      for (int tap = 0; tap < columns.kernel; ++tap) {
+        if (masks[tap * groups + j / 16] >> (j % 16) & 1) {
+          lo = std::min(lo, pos_lo[j + tap - columns.pad]);
+          hi = std::max(hi, pos_hi[j + tap - columns.pad]);
+        }
+      }
+      panel.lo[j] = lo;
+      panel.hi[j] = hi;
+    }
+    CodeColumns(panel, n);
+    ParallelRanges(parallel, (k + 3) / 4, kMinPanelPairsPerThread / 2, [&](int64_t q0, int64_t q1) {
+      gemm_avx512::PackConvPanelI8(columns.x, n, columns.kernel, columns.pad, k, masks,
+                                   panel.inverse, panel.zero, q0, q1, panel.bytes);
+    });
+    MultiplyI8Panel(a, panel, n, out, parallel);
+    return true;
+  }
+  uint16_t* pb = Bf16Panel(k, n);
+  ParallelRanges(parallel, (k + 1) / 2, kMinPanelPairsPerThread, [&](int64_t p0, int64_t p1) {
+    gemm_avx512::PackConvPanelBf16(columns.x, n, columns.kernel, columns.pad, k, masks, p0, p1, pb);
+  });
+  MultiplyBf16Panel(a, pb, n, out, parallel);
+  return true;
+}
+
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
                     const ParallelFor* parallel, GemmKernel kernel) {
   const int64_t m = a.rows, k = a.cols;
@@ -308,6 +466,24 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
     return;
   }
   const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
+  if (avx512 && UsesI8Panel(a)) {
+    const I8Panel panel = MakeI8Panel(k, n);
+    RangesOfColumns(b, k, n, panel.lo, panel.hi, parallel);
+    CodeColumns(panel, n);
+    ParallelRanges(parallel, (k + 3) / 4, kMinPanelPairsPerThread / 2, [&](int64_t q0, int64_t q1) {
+      gemm_avx512::PackPanelI8(b, k, n, panel.inverse, panel.zero, q0, q1, panel.bytes);
+    });
+    MultiplyI8Panel(a, panel, n, out, parallel);
+    return;
+  }
+  if (avx512 && UsesBf16Panel(a)) {
+    uint16_t* pb = Bf16Panel(k, n);
+    ParallelRanges(parallel, (k + 1) / 2, kMinPanelPairsPerThread, [&](int64_t p0, int64_t p1) {
+      gemm_avx512::PackPanelBf16(b, k, n, p0, p1, pb);
+    });
+    MultiplyBf16Panel(a, pb, n, out, parallel);
+    return;
+  }
   // The broadcast kernel's packed B panel, shared by every task (64-byte aligned for its loads).
   thread_local std::vector<float> panel_buffer;
   const float* panel = nullptr;

@@ -54,9 +54,8 @@ bool GemmUsesAvx512();
 // True when the CPU has avx512_bf16 (VDPBF16PS), whatever the environment variables say.
 bool CpuHasAvx512Bf16();
 
-// True when kAuto multiplies bf16 weights by b rounded to bf16 (VDPBF16PS) for products of
-// up to kGemmBf16DotMaxColumns columns, as on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0;
-// accumulation stays fp32.
+// True when kAuto multiplies bf16 weights by b rounded to bf16 (VDPBF16PS) at every width, as
+// on CPUs with avx512_bf16 unless DIFFCLONE_BF16_DOT=0; accumulation stays fp32.
 bool GemmRoundsBf16Activations();
 // True when the CPU has avx512_vnni (VPDPBUSD), whatever the environment variables say.
 bool CpuHasAvx512Vnni();
@@ -68,19 +67,37 @@ bool CpuHasAvx512Vnni();
 // and no activation outlier elsewhere in the batch coarsens it. Sums are exact in int32; the
 // scales are applied in fp32. Elsewhere int8 weights are widened (int8/f32).
 bool GemmQuantizesInt8Activations();
-inline constexpr int64_t kGemmInt8DotMaxColumns = 512;
+inline constexpr int64_t kGemmInt8DotMaxColumns = 16;
 // The int8 dot kernel's int32 sums hold 255 * 127 * K: K is bounded to keep them exact.
 inline constexpr int64_t kGemmInt8DotMaxK = 1 << 16;
 
-// VDPBF16PS does two multiply-adds per lane per instruction, so its dot kernel stays ahead of
-// the fp32 broadcast kernel up to this width (measured at U-Net B=16: 214 against 106
-// GFLOP/s); its rounded B^T (n x K bf16) is then a few MB at most.
-inline constexpr int64_t kGemmBf16DotMaxColumns = 512;
+// Up to this width bf16 weights run on the VDPBF16PS dot kernel (B^T rows, a weight stream);
+// wider, on the VDPBF16PS panel kernel (register tiles of 6 rows x 64 columns over a packed
+// panel of column pairs). Measured on the full-size U-Net (2026-12-25, AMD EPYC Zen 5): the
+// panel from 32 columns on made a step at B=4 8% faster and at B=8 28%, at B=2 4% slower.
+inline constexpr int64_t kGemmBf16DotMaxColumns = 16;
 
 // out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
 // (may be null) splits the rows of out. out must not overlap b.
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
                     const ParallelFor* parallel = nullptr, GemmKernel kernel = GemmKernel::kAuto);
+
+// A stride-1 convolution's im2col matrix, described instead of stored: row c * kernel + j,
+// column col is x[c, col + j - pad] when 0 <= col % t + j - pad < t, else 0. x is [channels, n]
+// row-major, n = batch * t (batch items of t steps side by side).
+struct ConvColumns {
+  const float* x = nullptr;
+  int64_t channels = 0, n = 0;
+  int t = 1, kernel = 1, pad = 0;
+};
+
+// out[M, n] += a * columns (a.cols == channels * kernel) where the bf16 panel kernel runs (bf16
+// a on avx512_bf16, more than
+// kGemmBf16DotMaxColumns columns, kAuto): the panel is packed straight from x, skipping im2col's
+// pass over memory. Returns false, having done nothing, elsewhere: the caller multiplies another
+// way (an explicit im2col into GemmAccumulate, or TransposedB).
+bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns, float* out,
+                               const ParallelFor* parallel = nullptr);
 
 // The dot kernels read B transposed: n rows of K values, float or rounded to bf16. A producer
 // that can write those rows directly (a convolution's receptive fields) fills a TransposedB

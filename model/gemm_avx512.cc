@@ -199,6 +199,15 @@ DIFFCLONE_BF16_TARGET void DpTile(const uint16_t* a, int64_t lda, int64_t k, con
 // against 25.9 ms, and recomputing sum_k w in every tile cost 15%.)
 #define DIFFCLONE_VNNI_TARGET __attribute__((target("avx512f,avx512bw,avx512vl,avx512vnni")))
 
+// acc + the u8 x s8 products of each lane's four bytes (VPDPBUSD). Through asm because GCC 12,
+// given _mm512_dpbusd_epi32, keeps a 3 x 8 tile's accumulators in memory (a stack store and a
+// register copy per instruction; the bf16 tile's VDPBF16PS stays in registers): measured on a
+// full-size U-Net step at B=16, 27.7 ms with the intrinsic.
+DIFFCLONE_VNNI_TARGET inline __m512i DpBusd(__m512i acc, __m512i u8, __m512i s8) {
+  asm("vpdpbusd %2, %1, %0" : "+v"(acc) : "v"(u8), "v"(s8));
+  return acc;
+}
+
 inline __mmask64 ByteMask(int64_t count) {
   return count >= 64 ? ~__mmask64{0} : (__mmask64{1} << count) - 1;
 }
@@ -220,8 +229,7 @@ DIFFCLONE_VNNI_TARGET void I8Tile(const int8_t* a, int64_t lda, const float* a_s
         _mm512_loadu_si512(a + r * lda + i);
     _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
       const __m512i b = _mm512_loadu_si512(bt + c * ldb + i);
-      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
-          _mm512_dpbusd_epi32(acc[r][c], b, av[r]);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] = DpBusd(acc[r][c], b, av[r]);
     }
   }
   if (i < k) {  // Both sides masked: padding contributes nothing.
@@ -231,8 +239,7 @@ DIFFCLONE_VNNI_TARGET void I8Tile(const int8_t* a, int64_t lda, const float* a_s
         _mm512_maskz_loadu_epi8(m, a + r * lda + i);
     _Pragma("GCC unroll 32") for (int c = 0; c < NR; ++c) {
       const __m512i b = _mm512_maskz_loadu_epi8(m, bt + c * ldb + i);
-      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] =
-          _mm512_dpbusd_epi32(acc[r][c], b, av[r]);
+      _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) acc[r][c] = DpBusd(acc[r][c], b, av[r]);
     }
   }
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
@@ -418,6 +425,300 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
   }
 }
 
+// ---------------------------------------------------------------------------------------------
+// bf16 panel kernel (wide panels of bf16 weights). The broadcast kernel's register blocking with
+// VDPBF16PS: the packed panel holds, for each pair of K rows, each column's two values side by
+// side (the instruction's operand layout), so one 32-bit broadcast of a weight row's pair meets
+// 16 columns' pairs per vector. No horizontal sums and no B^T per column: the dot kernel's
+// 3 x 8 tiles read 11 vectors per 24 instructions from a B^T of a few MB, past L2 at batch 16.
+
+constexpr int64_t kBfKc = 512;  // K block: 128 pairs x 64 columns of bf16 pairs is 32 KB.
+
+// acc[r][v] += the pair of weight row r (two bf16 in an int32) times pair row pbp's vector v.
+template <int MR, int NV>
+DIFFCLONE_BF16_TARGET inline __attribute__((always_inline)) void PanelStepBf16(
+    __m512 (&acc)[MR][NV], const int32_t (&pair)[MR], const uint16_t* pbp) {
+  __m512i bv[NV];
+  _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] = _mm512_load_si512(pbp + 32 * v);
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    const __m512i av = _mm512_set1_epi32(pair[r]);
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
+        _mm512_dpbf16_ps(acc[r][v], (__m512bh)av, (__m512bh)bv[v]);
+  }
+}
+
+// pb: `pairs` rows of 64 columns' pairs (128 bf16 each); a: MR weight rows at its pair 0.
+// `odd`: the block's last pair has only its first K row (a's second is past the block).
+template <int MR, int NV>
+DIFFCLONE_BF16_TARGET void PanelTileBf16(const uint16_t* a, int64_t lda, int64_t pairs, bool odd,
+                                         const uint16_t* pb, float* c, int64_t ldc,
+                                         __mmask16 last) {
+  __m512 acc[MR][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v) acc[r][v] =
+        _mm512_loadu_ps(c + r * ldc + 16 * v);
+    acc[r][NV - 1] = _mm512_maskz_loadu_ps(last, c + r * ldc + 16 * (NV - 1));
+  }
+  const int64_t full = odd ? pairs - 1 : pairs;
+  int32_t pair[MR];
+  for (int64_t p = 0; p < full; ++p) {
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+        __builtin_memcpy(&pair[r], a + r * lda + 2 * p, sizeof(int32_t));
+    PanelStepBf16<MR, NV>(acc, pair, pb + p * 128);
+  }
+  if (odd) {  // The pair's second value is 0 on both sides.
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) pair[r] = a[r * lda + 2 * full];
+    PanelStepBf16<MR, NV>(acc, pair, pb + full * 128);
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v)
+        _mm512_storeu_ps(c + r * ldc + 16 * v, acc[r][v]);
+    _mm512_mask_storeu_ps(c + r * ldc + 16 * (NV - 1), last, acc[r][NV - 1]);
+  }
+}
+
+using PanelTileBf16Fn = void (*)(const uint16_t*, int64_t, int64_t, bool, const uint16_t*, float*,
+                                 int64_t, __mmask16);
+
+template <int MR>
+PanelTileBf16Fn PanelTileBf16For(int nv) {
+  switch (nv) {
+    case 1:
+      return PanelTileBf16<MR, 1>;
+    case 2:
+      return PanelTileBf16<MR, 2>;
+    case 3:
+      return PanelTileBf16<MR, 3>;
+    default:
+      return PanelTileBf16<MR, 4>;
+  }
+}
+
+PanelTileBf16Fn PanelTileBf16For(int mr, int nv) {
+  switch (mr) {
+    case 1:
+      return PanelTileBf16For<1>(nv);
+    case 2:
+      return PanelTileBf16For<2>(nv);
+    case 3:
+      return PanelTileBf16For<3>(nv);
+    case 4:
+      return PanelTileBf16For<4>(nv);
+    case 5:
+      return PanelTileBf16For<5>(nv);
+    default:
+      return PanelTileBf16For<6>(nv);
+  }
+}
+
+// 16 floats rounded to bf16 as FloatToBf16 (model/gemm.cc) does, in the low half of each lane.
+DIFFCLONE_BF16_TARGET inline __m512i RoundToBf16(__m512 x) {
+  const __m512i u = _mm512_castps_si512(x);
+  const __m512i odd = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
+  return _mm512_srli_epi32(_mm512_add_epi32(_mm512_add_epi32(u, _mm512_set1_epi32(0x7fff)), odd),
+                           16);
+}
+
+// Row blocks of kMr as the broadcast kernel's, 64-column strips, per K block.
+DIFFCLONE_BF16_TARGET void PanelRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0,
+                                         int64_t m1, const uint16_t* pb, int64_t n, float* out) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
+  for (int64_t k0 = 0; k0 < k; k0 += kBfKc) {
+    const int64_t kc = Min(kBfKc, k - k0), pairs = (kc + 1) / 2;
+    const uint16_t* block = pb + k0 * npad;
+    for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
+      const int mr = static_cast<int>(Min(kMr, m1 - r0));
+      for (int64_t j = 0; j < n; j += kStrip) {
+        const int64_t cols = Min(kStrip, n - j);
+        const int nv = static_cast<int>((cols + 15) / 16);
+        const __mmask16 last = TailMask(cols - 16 * (nv - 1));
+        PanelTileBf16For(mr, nv)(a + r0 * lda + k0, lda, pairs, kc % 2 == 1,
+                                 block + j / kStrip * pairs * 2 * kStrip, out + r0 * n + j, n,
+                                 last);
+      }
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------
+// int8 panel kernel (wide panels of int8 weights): the bf16 panel's tiles with VPDPBUSD. The
+// panel holds each column's activations quantized to uint8 (its own scale and zero point over
+// its whole receptive field, as the dot kernel's B^T rows), four K rows side by side per
+// column. A tile sums the whole of K in int32 (exact), so a strip (K x 64 bytes, at most a few
+// hundred KB) is read from L2 once per row block; the scales are applied once at the end.
+
+// acc[r][v] += weight row r's four bytes (an int32) times quad row pbp's vector v.
+template <int MR, int NV>
+DIFFCLONE_VNNI_TARGET inline __attribute__((always_inline)) void PanelStepI8(
+    __m512i (&acc)[MR][NV], const int32_t (&quad)[MR], const uint8_t* pbp) {
+  __m512i bv[NV];
+  _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] = _mm512_load_si512(pbp + 64 * v);
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    const __m512i av = _mm512_set1_epi32(quad[r]);
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = DpBusd(acc[r][v], bv[v], av);
+  }
+}
+
+// pb: `quads` rows of 64 columns' quads (256 bytes each); a: MR weight rows; `tail`: K's bytes
+// in the last quad when K is not a multiple of 4 (0: every quad full). out += a_scale[r] *
+// col_scale[c] * (sum - col_zero[c] * wsum[r]), as the dot kernel's tiles.
+// `next` (or null): kMr weight rows to bring into cache meanwhile, a line of each every 16
+// quads (the next row block's, read first by its row sums: fetched from memory there, not
+// overlapped with any arithmetic, they took a tenth of a B=16 step).
+template <int MR, int NV>
+DIFFCLONE_VNNI_TARGET void PanelTileI8(const int8_t* a, int64_t lda, const float* a_scale,
+                                       const int32_t* wsum, int64_t quads, int tail,
+                                       const uint8_t* pb, const float* col_scale,
+                                       const int32_t* col_zero, float* c, int64_t ldc,
+                                       __mmask16 last, const int8_t* next) {
+  __m512i acc[MR][NV];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+      _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_si512();
+  const int64_t full = tail ? quads - 1 : quads;
+  int32_t quad[MR];
+  for (int64_t q = 0; q < full; ++q) {
+    if (next != nullptr && q % 16 == 0) {
+      for (int r = 0; r < kMr; ++r) {
+        _mm_prefetch(reinterpret_cast<const char*>(next + r * lda + 4 * q), _MM_HINT_T1);
+      }
+    }
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
+        __builtin_memcpy(&quad[r], a + r * lda + 4 * q, sizeof(int32_t));
+    PanelStepI8<MR, NV>(acc, quad, pb + q * 256);
+  }
+  if (tail) {  // Bytes past K are 0 on the weights' side: the activations there do not count.
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+      uint32_t w = 0;
+      for (int i = 0; i < tail; ++i) w |= uint32_t(uint8_t(a[r * lda + 4 * full + i])) << (8 * i);
+      quad[r] = int32_t(w);
+    }
+    PanelStepI8<MR, NV>(acc, quad, pb + full * 256);
+  }
+  _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) {
+    const __mmask16 m = v == NV - 1 ? last : __mmask16(0xffff);
+    const __m512i zero = _mm512_maskz_loadu_epi32(m, col_zero + 16 * v);
+    const __m512 scale = _mm512_maskz_loadu_ps(m, col_scale + 16 * v);
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+      const __m512i sum =
+          _mm512_sub_epi32(acc[r][v], _mm512_mullo_epi32(zero, _mm512_set1_epi32(wsum[r])));
+      const __m512 product =
+          _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(a_scale[r]), scale), _mm512_cvtepi32_ps(sum));
+      float* dst = c + r * ldc + 16 * v;
+      _mm512_mask_storeu_ps(dst, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, dst), product));
+    }
+  }
+}
+
+using PanelTileI8Fn = void (*)(const int8_t*, int64_t, const float*, const int32_t*, int64_t, int,
+                               const uint8_t*, const float*, const int32_t*, float*, int64_t,
+                               __mmask16, const int8_t*);
+
+template <int MR>
+PanelTileI8Fn PanelTileI8For(int nv) {
+  switch (nv) {
+    case 1:
+      return PanelTileI8<MR, 1>;
+    case 2:
+      return PanelTileI8<MR, 2>;
+    case 3:
+      return PanelTileI8<MR, 3>;
+    default:
+      return PanelTileI8<MR, 4>;
+  }
+}
+
+PanelTileI8Fn PanelTileI8For(int mr, int nv) {
+  switch (mr) {
+    case 1:
+      return PanelTileI8For<1>(nv);
+    case 2:
+      return PanelTileI8For<2>(nv);
+    case 3:
+      return PanelTileI8For<3>(nv);
+    case 4:
+      return PanelTileI8For<4>(nv);
+    case 5:
+      return PanelTileI8For<5>(nv);
+    default:
+      return PanelTileI8For<6>(nv);
+  }
+}
+
+// sum_k a[r, k] for each of MR rows (VPDPBUSD against ones, masked past k). The rows' sums
+// advance together: one chain of dependent VPDPBUSDs at a time left the core waiting on their
+// latency, a tenth of an int8 U-Net step at B=16 where a product is one strip wide.
+template <int MR>
+DIFFCLONE_VNNI_TARGET void WeightRowSums(const int8_t* a, int64_t lda, int64_t k, int32_t* wsum) {
+  const __m512i ones = _mm512_set1_epi8(1);
+  __m512i w[MR];
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) w[r] = _mm512_setzero_si512();
+  for (int64_t i = 0; i < k; i += 64) {
+    const __mmask64 m = ByteMask(k - i);
+    _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) w[r] =
+        DpBusd(w[r], ones, _mm512_maskz_loadu_epi8(m, a + r * lda + i));
+  }
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) wsum[r] = _mm512_reduce_add_epi32(w[r]);
+}
+
+DIFFCLONE_VNNI_TARGET void PanelRowsI8(const int8_t* a, int64_t lda, const float* a_scale,
+                                       int64_t k, int64_t m0, int64_t m1, const uint8_t* pb,
+                                       const float* col_scale, const int32_t* col_zero, int64_t n,
+                                       float* out) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t quads = (k + 3) / 4;
+  const int tail = static_cast<int>(k % 4);
+  for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
+    const int mr = static_cast<int>(Min(kMr, m1 - r0));
+    int32_t wsum[kMr];
+    if (mr == kMr) {
+      WeightRowSums<kMr>(a + r0 * lda, lda, k, wsum);
+    } else {
+      for (int r = 0; r < mr; ++r) WeightRowSums<1>(a + (r0 + r) * lda, lda, k, wsum + r);
+    }
+    for (int64_t j = 0; j < n; j += kStrip) {
+      const int64_t cols = Min(kStrip, n - j);
+      const int nv = static_cast<int>((cols + 15) / 16);
+      const __mmask16 last = TailMask(cols - 16 * (nv - 1));
+      // The first strip brings the next full row block in (a partial one is left alone: its
+      // rows may end the matrix).
+      const int8_t* next = j == 0 && r0 + 2 * kMr <= m1 ? a + (r0 + kMr) * lda : nullptr;
+      PanelTileI8For(mr, nv)(a + r0 * lda, lda, a_scale + r0, wsum, quads, tail, pb + j * 4 * quads,
+                             col_scale + j, col_zero + j, out + r0 * n + j, n, last, next);
+    }
+  }
+}
+
+// 16 values quantized as QuantizeRowU8 does, in the low byte of each int32 lane.
+DIFFCLONE_VNNI_TARGET inline __m512i QuantizeU8Lanes(__m512 v, __m512 inverse, __m512 zero) {
+  const __m512 q =
+      _mm512_add_ps(_mm512_roundscale_ps(_mm512_mul_ps(v, inverse),
+                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC),
+                    zero);
+  return _mm512_cvtps_epi32(
+      _mm512_min_ps(_mm512_max_ps(q, _mm512_setzero_ps()), _mm512_set1_ps(255.0f)));
+}
+
+// Row r's 16 values from column j of b (0 past k or past n) and of the conv's x.
+DIFFCLONE_VNNI_TARGET inline __m512 PlainRow(const float* b, int64_t k, int64_t n, int64_t r,
+                                             int64_t j) {
+  if (r >= k) return _mm512_setzero_ps();
+  const int64_t left = n - j;
+  const __mmask16 m = left >= 16 ? __mmask16(0xffff) : left > 0 ? TailMask(left) : 0;
+  return _mm512_maskz_loadu_ps(m, b + r * n + j);
+}
+
+// Quad q's 64 bytes for columns [j, j + 16) from four rows' values.
+DIFFCLONE_VNNI_TARGET inline __m512i QuadLanes(const __m512 (&rows)[4], const float* inverse,
+                                               const int32_t* zero, int64_t j) {
+  const __m512 inv = _mm512_load_ps(inverse + j);
+  const __m512 z = _mm512_cvtepi32_ps(_mm512_load_si512(zero + j));
+  __m512i packed = _mm512_setzero_si512();
+  _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i) packed =
+      _mm512_or_si512(packed, _mm512_slli_epi32(QuantizeU8Lanes(rows[i], inv, z), 8 * i));
+  return packed;
+}
+
 // Row blocks as in DotRowsT: 3 rows x 8 columns (24 accumulators), else 5 x 4.
 DIFFCLONE_BF16_TARGET void DpRows(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
                                   const uint16_t* bt, int64_t ldb, int64_t n, float* out) {
@@ -495,6 +796,130 @@ void DotRows(const void* a, int type, int64_t lda, const float* scale, int64_t k
 void DotRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
                  const uint16_t* bt, int64_t ldb, int64_t n, float* out) {
   DpRows(a, lda, k, m0, m1, bt, ldb, n, out);
+}
+
+int64_t PackedPanelBf16Elements(int64_t k, int64_t n) {
+  constexpr int64_t kStrip = 16 * kNv;
+  return (k + 1) / 2 * 2 * ((n + kStrip - 1) / kStrip * kStrip);
+}
+
+DIFFCLONE_BF16_TARGET void PackPanelBf16(const float* b, int64_t k, int64_t n, int64_t p0,
+                                         int64_t p1, uint16_t* pb) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
+  for (int64_t p = p0; p < p1; ++p) {
+    const int64_t k0 = 2 * p / kBfKc * kBfKc, pairs = (Min(kBfKc, k - k0) + 1) / 2;
+    const float* even = b + 2 * p * n;
+    const float* odd = 2 * p + 1 < k ? even + n : nullptr;  // Past K: zeros.
+    for (int64_t j = 0; j < npad; j += 16) {
+      const int64_t left = n - j;
+      const __mmask16 m = left >= 16 ? __mmask16(0xffff) : left > 0 ? TailMask(left) : 0;
+      const __m512i lo = RoundToBf16(_mm512_maskz_loadu_ps(m, even + j));
+      const __m512i hi =
+          odd ? RoundToBf16(_mm512_maskz_loadu_ps(m, odd + j)) : _mm512_setzero_si512();
+      uint16_t* dst = pb + k0 * npad + j / kStrip * pairs * 2 * kStrip + (p - k0 / 2) * 2 * kStrip +
+                      2 * (j % kStrip);
+      _mm512_store_si512(dst, _mm512_or_si512(lo, _mm512_slli_epi32(hi, 16)));
+    }
+  }
+}
+
+DIFFCLONE_BF16_TARGET void PackConvPanelBf16(const float* x, int64_t n, int kernel, int pad,
+                                             int64_t k, const uint16_t* valid, int64_t p0,
+                                             int64_t p1, uint16_t* pb) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip, groups = npad / 16;
+  for (int64_t p = p0; p < p1; ++p) {
+    const int64_t k0 = 2 * p / kBfKc * kBfKc, pairs = (Min(kBfKc, k - k0) + 1) / 2;
+    uint16_t* dst = pb + k0 * npad + (p - k0 / 2) * 2 * kStrip;
+    // Rows 2p and 2p + 1: channel r / kernel at tap r % kernel, x's row shifted by tap - pad
+    // (lanes off the batch item's steps are masked off, never read). Past k: zeros.
+    const int64_t c0 = 2 * p / kernel, tap0 = 2 * p % kernel;
+    const int64_t c1 = (2 * p + 1) / kernel, tap1 = (2 * p + 1) % kernel;
+    const bool has1 = 2 * p + 1 < k;
+    const float* x0 = x + c0 * n + (tap0 - pad);
+    const float* x1 = has1 ? x + c1 * n + (tap1 - pad) : x0;
+    const uint16_t* v0 = valid + tap0 * groups;
+    const uint16_t* v1 = valid + tap1 * groups;
+    for (int64_t j = 0; j < npad; j += 16) {
+      const __m512i lo = RoundToBf16(_mm512_maskz_loadu_ps(v0[j / 16], x0 + j));
+      const __m512i hi =
+          has1 ? RoundToBf16(_mm512_maskz_loadu_ps(v1[j / 16], x1 + j)) : _mm512_setzero_si512();
+      _mm512_store_si512(dst + j / kStrip * pairs * 2 * kStrip + 2 * (j % kStrip),
+                         _mm512_or_si512(lo, _mm512_slli_epi32(hi, 16)));
+    }
+  }
+}
+
+DIFFCLONE_VNNI_TARGET void ColumnRanges(const float* b, int64_t rows, int64_t n, int64_t j0,
+                                        int64_t j1, float* lo, float* hi) {
+  for (int64_t j = j0; j < j1; j += 16) {
+    const __mmask16 m = j1 - j >= 16 ? __mmask16(0xffff) : TailMask(j1 - j);
+    __m512 l = _mm512_setzero_ps(), h = _mm512_setzero_ps();
+    for (int64_t r = 0; r < rows; ++r) {
+      const __m512 v = _mm512_maskz_loadu_ps(m, b + r * n + j);
+      l = _mm512_min_ps(l, v);
+      h = _mm512_max_ps(h, v);
+    }
+    _mm512_mask_storeu_ps(lo + j, m, l);
+    _mm512_mask_storeu_ps(hi + j, m, h);
+  }
+}
+
+int64_t PackedPanelI8Bytes(int64_t k, int64_t n) {
+  constexpr int64_t kStrip = 16 * kNv;
+  return (k + 3) / 4 * 4 * ((n + kStrip - 1) / kStrip * kStrip);
+}
+
+DIFFCLONE_VNNI_TARGET void PackPanelI8(const float* b, int64_t k, int64_t n, const float* inverse,
+                                       const int32_t* zero, int64_t q0, int64_t q1, uint8_t* pb) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip, quads = (k + 3) / 4;
+  for (int64_t q = q0; q < q1; ++q) {
+    for (int64_t j = 0; j < npad; j += 16) {
+      const __m512 rows[4] = {PlainRow(b, k, n, 4 * q, j), PlainRow(b, k, n, 4 * q + 1, j),
+                              PlainRow(b, k, n, 4 * q + 2, j), PlainRow(b, k, n, 4 * q + 3, j)};
+      _mm512_store_si512(pb + (j / kStrip * quads + q) * 4 * kStrip + 4 * (j % kStrip),
+                         QuadLanes(rows, inverse, zero, j));
+    }
+  }
+}
+
+DIFFCLONE_VNNI_TARGET void PackConvPanelI8(const float* x, int64_t n, int kernel, int pad,
+                                           int64_t k, const uint16_t* valid, const float* inverse,
+                                           const int32_t* zero, int64_t q0, int64_t q1,
+                                           uint8_t* pb) {
+  constexpr int64_t kStrip = 16 * kNv;
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip, groups = npad / 16;
+  const int64_t quads = (k + 3) / 4;
+  for (int64_t q = q0; q < q1; ++q) {
+    // Rows 4q..4q+3: channel r / kernel at tap r % kernel (as PackConvPanelBf16); past k: 0.
+    const float* src[4];
+    const uint16_t* mask[4];
+    for (int i = 0; i < 4; ++i) {
+      const int64_t r = 4 * q + i, tap = r % kernel;
+      src[i] = r < k ? x + (r / kernel) * n + (tap - pad) : nullptr;
+      mask[i] = valid + tap * groups;
+    }
+    for (int64_t j = 0; j < npad; j += 16) {
+      __m512 rows[4];
+      _Pragma("GCC unroll 4") for (int i = 0; i < 4; ++i) rows[i] =
+          src[i] ? _mm512_maskz_loadu_ps(mask[i][j / 16], src[i] + j) : _mm512_setzero_ps();
+      _mm512_store_si512(pb + (j / kStrip * quads + q) * 4 * kStrip + 4 * (j % kStrip),
+                         QuadLanes(rows, inverse, zero, j));
+    }
+  }
+}
+
+void BroadcastRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, int64_t m0,
+                     int64_t m1, const uint8_t* pb, const float* col_scale, const int32_t* col_zero,
+                     int64_t n, float* out) {
+  PanelRowsI8(a, lda, a_scale, k, m0, m1, pb, col_scale, col_zero, n, out);
+}
+
+void BroadcastRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
+                       const uint16_t* pb, int64_t n, float* out) {
+  PanelRowsBf16(a, lda, k, m0, m1, pb, n, out);
 }
 
 void DotRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, int64_t m0,

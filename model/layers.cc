@@ -44,30 +44,33 @@ absl::Status CheckConvDims(const std::string& prefix, int in_channels, int out_c
 
 // col[(c*K + j), b*Tout + o] = in[c, b*T + o*stride + j - pad], zero outside [0, T).
 void Im2Col(const float* in, int cin, int batch, int t, int k, int stride, int pad, int tout,
-            float* col) {
+            float* col, const ParallelFor* parallel) {
   const int64_t nin = int64_t(batch) * t;
   const int64_t nout = int64_t(batch) * tout;
-  for (int c = 0; c < cin; ++c) {
-    for (int j = 0; j < k; ++j) {
-      float* dst = col + (int64_t(c) * k + j) * nout;
-      const float* src = in + int64_t(c) * nin;
-      for (int b = 0; b < batch; ++b, dst += tout, src += t) {
-        if (stride == 1) {
-          const int shift = j - pad;  // dst[o] = src[o + shift]
-          const int lo = std::clamp(-shift, 0, tout);
-          const int hi = std::clamp(t - shift, lo, tout);
-          std::fill(dst, dst + lo, 0.0f);
-          std::copy(src + lo + shift, src + hi + shift, dst + lo);
-          std::fill(dst + hi, dst + tout, 0.0f);
-        } else {
-          for (int o = 0; o < tout; ++o) {
-            const int s = o * stride + j - pad;
-            dst[o] = (s >= 0 && s < t) ? src[s] : 0.0f;
-          }
-        }
-      }
-    }
-  }
+  ParallelRanges(parallel, cin, kMinValuesPerThread / std::max<int64_t>(k * nout, 1),
+                 [&](int64_t c0, int64_t c1) {
+                   for (int c = static_cast<int>(c0); c < c1; ++c) {
+                     for (int j = 0; j < k; ++j) {
+                       float* dst = col + (int64_t(c) * k + j) * nout;
+                       const float* src = in + int64_t(c) * nin;
+                       for (int b = 0; b < batch; ++b, dst += tout, src += t) {
+                         if (stride == 1) {
+                           const int shift = j - pad;  // dst[o] = src[o + shift]
+                           const int lo = std::clamp(-shift, 0, tout);
+                           const int hi = std::clamp(t - shift, lo, tout);
+                           std::fill(dst, dst + lo, 0.0f);
+                           std::copy(src + lo + shift, src + hi + shift, dst + lo);
+                           std::fill(dst + hi, dst + tout, 0.0f);
+                         } else {
+                           for (int o = 0; o < tout; ++o) {
+                             const int s = o * stride + j - pad;
+                             dst[o] = (s >= 0 && s < t) ? src[s] : 0.0f;
+                           }
+                         }
+                       }
+                     }
+                   }
+                 });
 }
 
 #ifdef DIFFCLONE_SMALL_N_GEMM
@@ -179,12 +182,20 @@ void Gemm(const float* a, bool trans_a, int64_t m, int64_t k, const float* b, in
   }
 }
 
-void FillRows(const float* bias, int64_t m, int64_t n, float* out) {
-  for (int64_t r = 0; r < m; ++r) std::fill(out + r * n, out + (r + 1) * n, bias ? bias[r] : 0.f);
+void FillRows(const float* bias, int64_t m, int64_t n, float* out, const ParallelFor* parallel) {
+  ParallelRanges(parallel, m, kMinValuesPerThread / std::max<int64_t>(n, 1),
+                 [&](int64_t r0, int64_t r1) {
+                   for (int64_t r = r0; r < r1; ++r) {
+                     std::fill(out + r * n, out + (r + 1) * n, bias ? bias[r] : 0.f);
+                   }
+                 });
 }
 
-void AddRows(const float* bias, int64_t m, int64_t n, float* out) {
-  for (int64_t r = 0; r < m; ++r) ArrayMap(out + r * n, n) += bias[r];
+void AddRows(const float* bias, int64_t m, int64_t n, float* out, const ParallelFor* parallel) {
+  ParallelRanges(parallel, m, kMinValuesPerThread / std::max<int64_t>(n, 1),
+                 [&](int64_t r0, int64_t r1) {
+                   for (int64_t r = r0; r < r1; ++r) ArrayMap(out + r * n, n) += bias[r];
+                 });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -217,9 +228,13 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
   const int tout = OutputLength(t);
   const int64_t n = int64_t(batch) * tout;
   if (accumulate) {
-    AddRows(bias_.data, cout_, n, out);
+    AddRows(bias_.data, cout_, n, out, parallel);
   } else {
-    FillRows(bias_.data, cout_, n, out);
+    FillRows(bias_.data, cout_, n, out, parallel);
+  }
+  if (stride_ == 1 &&
+      GemmAccumulateConvColumns(weight_, ConvColumns{in, cin_, n, t, k_, pad_}, out, parallel)) {
+    return;
   }
   const TransposedB::Layout layout = TransposedB::For(weight_, n);
   if (layout != TransposedB::Layout::kNone) {
@@ -263,7 +278,7 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
   }
   const float* cols = in;
   if (!(k_ == 1 && stride_ == 1 && pad_ == 0)) {
-    Im2Col(in, cin_, batch, t, k_, stride_, pad_, tout, scratch);
+    Im2Col(in, cin_, batch, t, k_, stride_, pad_, tout, scratch, parallel);
     cols = scratch;
   }
   GemmAccumulate(weight_, cols, n, out, parallel);
@@ -324,27 +339,30 @@ void ConvTranspose1d::Forward(const float* in, int batch, int t, float* scratch,
   const int64_t nin = int64_t(batch) * t;
   const int64_t nout = int64_t(batch) * tout;
   // Z[(co*K + j), b*T + i] = sum_ci W[ci, co, j] x[ci, b*T + i].
-  std::fill(scratch, scratch + int64_t(cout_) * k_ * nin, 0.0f);
+  FillRows(nullptr, int64_t(cout_) * k_, nin, scratch, parallel);
   GemmAccumulate(weight_, in, nin, scratch, parallel);
-  FillRows(bias_.data, cout_, nout, out);
+  FillRows(bias_.data, cout_, nout, out, parallel);
   // col2im: input step i with tap j lands on output step i*stride - pad + j.
-  for (int co = 0; co < cout_; ++co) {
-    float* orow = out + int64_t(co) * nout;
-    for (int j = 0; j < k_; ++j) {
-      const float* zrow = scratch + (int64_t(co) * k_ + j) * nin;
-      // Valid i: 0 <= i*stride - pad + j < tout.
-      const int lo_num = pad_ - j;
-      const int hi_num = tout - 1 + pad_ - j;
-      if (hi_num < 0) continue;
-      const int i_lo = lo_num <= 0 ? 0 : (lo_num + stride_ - 1) / stride_;
-      const int i_hi = std::min(t, hi_num / stride_ + 1);  // Exclusive.
-      for (int b = 0; b < batch; ++b) {
-        float* ob = orow + int64_t(b) * tout;
-        const float* zb = zrow + int64_t(b) * t;
-        for (int i = i_lo; i < i_hi; ++i) ob[i * stride_ + j - pad_] += zb[i];
-      }
-    }
-  }
+  ParallelRanges(parallel, cout_, kMinValuesPerThread / std::max<int64_t>(int64_t(k_) * nin, 1),
+                 [&](int64_t co0, int64_t co1) {
+                   for (int co = static_cast<int>(co0); co < co1; ++co) {
+                     float* orow = out + int64_t(co) * nout;
+                     for (int j = 0; j < k_; ++j) {
+                       const float* zrow = scratch + (int64_t(co) * k_ + j) * nin;
+                       // Valid i: 0 <= i*stride - pad + j < tout.
+                       const int lo_num = pad_ - j;
+                       const int hi_num = tout - 1 + pad_ - j;
+                       if (hi_num < 0) continue;
+                       const int i_lo = lo_num <= 0 ? 0 : (lo_num + stride_ - 1) / stride_;
+                       const int i_hi = std::min(t, hi_num / stride_ + 1);  // Exclusive.
+                       for (int b = 0; b < batch; ++b) {
+                         float* ob = orow + int64_t(b) * tout;
+                         const float* zb = zrow + int64_t(b) * t;
+                         for (int i = i_lo; i < i_hi; ++i) ob[i * stride_ + j - pad_] += zb[i];
+                       }
+                     }
+                   }
+                 });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -369,33 +387,51 @@ absl::StatusOr<GroupNorm> GroupNorm::Load(const WeightsFile& weights, const std:
   return gn;
 }
 
-void GroupNorm::Forward(float* x, int batch, int t, bool mish) const {
+void GroupNorm::Forward(float* x, int batch, int t, bool mish, const ParallelFor* parallel) const {
   const int cpg = channels_ / groups_;
   const int64_t ncols = int64_t(batch) * t;
   const double count = double(cpg) * t;
   const float* gamma = weight_.data;
   const float* beta = bias_.data;
-  for (int b = 0; b < batch; ++b) {
-    for (int g = 0; g < groups_; ++g) {
-      float* base = x + int64_t(g) * cpg * ncols + int64_t(b) * t;
-      double sum = 0;
-      for (int c = 0; c < cpg; ++c) sum += ConstArrayMap(base + c * ncols, t).sum();
-      const float mean = static_cast<float>(sum / count);
-      double sq = 0;
-      for (int c = 0; c < cpg; ++c) {
-        sq += (ConstArrayMap(base + c * ncols, t) - mean).square().sum();
+  // A group's statistics for every batch item at once, along its rows of B*T columns: per
+  // (item, group) over rows of t values, the deep levels' t = 2..4 made each row a call of its
+  // own, a seventh of a batched int8 step. Column sums are float over the group's rows; each
+  // item's sum of its t columns is double, as its mean and variance (two passes, as before).
+  auto group_range = [&](int64_t g0, int64_t g1) {
+    thread_local std::vector<float> buffer;
+    buffer.resize(size_t(3 * ncols));
+    ArrayMap sums(buffer.data(), ncols), mean(buffer.data() + ncols, ncols),
+        rstd(buffer.data() + 2 * ncols, ncols);
+    auto per_item = [&](auto&& finish, ArrayMap& out) {
+      for (int b = 0; b < batch; ++b) {
+        double total = 0;
+        for (int i = 0; i < t; ++i) total += sums[int64_t(b) * t + i];
+        out.segment(int64_t(b) * t, t).setConstant(finish(total / count));
       }
-      const float rstd = static_cast<float>(1.0 / std::sqrt(sq / count + eps_));
+    };
+    for (int64_t g = g0; g < g1; ++g) {
+      float* rows = x + g * cpg * ncols;
+      sums.setZero();
+      for (int c = 0; c < cpg; ++c) sums += ConstArrayMap(rows + c * ncols, ncols);
+      per_item([](double m) { return static_cast<float>(m); }, mean);
+      sums.setZero();
       for (int c = 0; c < cpg; ++c) {
-        const int ch = g * cpg + c;
-        const float scale = rstd * gamma[ch];
-        const float shift = beta[ch] - mean * scale;
-        ArrayMap row(base + c * ncols, t);
-        row = row * scale + shift;
+        sums += (ConstArrayMap(rows + c * ncols, ncols) - mean).square();
+      }
+      per_item([&](double var) { return static_cast<float>(1.0 / std::sqrt(var + eps_)); }, rstd);
+      for (int c = 0; c < cpg; ++c) {
+        const int64_t ch = g * cpg + c;
+        ArrayMap row(rows + c * ncols, ncols);
+        row = (row - mean) * (rstd * gamma[ch]) + beta[ch];
       }
     }
+  };
+  ParallelRanges(parallel, groups_, kMinValuesPerThread / std::max<int64_t>(cpg * ncols, 1),
+                 group_range);
+  if (mish) {
+    ParallelRanges(parallel, channels_, kMinValuesPerThread / std::max<int64_t>(ncols, 1),
+                   [&](int64_t c0, int64_t c1) { MishInPlace(x + c0 * ncols, (c1 - c0) * ncols); });
   }
-  if (mish) MishInPlace(x, channels_ * ncols);
 }
 
 // ---------------------------------------------------------------------------------------------

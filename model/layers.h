@@ -29,9 +29,16 @@ void MishInPlace(float* x, int64_t n);
 // layer's maths goes through this one product so a tuned kernel can replace it in one place.
 void Gemm(const float* a, bool trans_a, int64_t m, int64_t k, const float* b, int64_t n, float* out,
           bool accumulate);
-// Sets every row r of out[M, N] to bias[r]; AddRows adds it instead.
-void FillRows(const float* bias, int64_t m, int64_t n, float* out);
-void AddRows(const float* bias, int64_t m, int64_t n, float* out);
+// Sets every row r of out[M, N] to bias[r] (0 where bias is null); AddRows adds it instead.
+// Rows are split over `parallel` when there are enough values.
+void FillRows(const float* bias, int64_t m, int64_t n, float* out,
+              const ParallelFor* parallel = nullptr);
+void AddRows(const float* bias, int64_t m, int64_t n, float* out,
+             const ParallelFor* parallel = nullptr);
+
+// The fewest values an element-wise pass hands a thread (ParallelRanges' min_items, counted in
+// values): below it, waking the other core costs more than the pass.
+inline constexpr int64_t kMinValuesPerThread = 1 << 13;
 
 // torch.nn.Conv1d(in, out, kernel_size, stride, padding) with zero padding per batch item.
 // weight [out, in, K] is used as the row-major matrix [out, in*K], in its stored dtype.
@@ -93,8 +100,9 @@ class GroupNorm {
   static absl::StatusOr<GroupNorm> Load(const WeightsFile& weights, const std::string& prefix,
                                         int groups, int channels, float eps = 1e-5f);
 
-  // In place on x [C, B*T]; with `mish`, Mish follows (the Conv1dBlock tail).
-  void Forward(float* x, int batch, int t, bool mish) const;
+  // In place on x [C, B*T]; with `mish`, Mish follows (the Conv1dBlock tail). The (batch
+  // item, group) pairs are split over `parallel`; each is computed as on one thread.
+  void Forward(float* x, int batch, int t, bool mish, const ParallelFor* parallel = nullptr) const;
 
  private:
   TensorRef weight_, bias_;

@@ -4,8 +4,10 @@
 #ifndef DIFFCLONE_MODEL_PARALLEL_H_
 #define DIFFCLONE_MODEL_PARALLEL_H_
 
+#include <algorithm>
 #include <atomic>
 #include <condition_variable>
+#include <cstdint>
 #include <functional>
 #include <mutex>
 #include <thread>
@@ -32,6 +34,25 @@ struct ParallelFor {
 // Threads available to a ParallelFor (null or empty means 1).
 inline int ParallelThreads(const ParallelFor* parallel) {
   return parallel != nullptr && parallel->run ? std::max(1, parallel->num_threads) : 1;
+}
+
+// Calls range(i0, i1) on contiguous parts of [0, n) that together cover it once, possibly
+// concurrently: a few parts per thread, sizes within one item of each other, none smaller than
+// min_items (so work too small to be worth a worker's wake-up runs inline, as one part).
+// For the element-wise passes between the GEMMs (normalization, FiLM, bias rows, im2col): run
+// on the calling thread alone, they left the other core idle for a fifth of a batched step.
+template <typename Range>
+void ParallelRanges(const ParallelFor* parallel, int64_t n, int64_t min_items, const Range& range) {
+  constexpr int64_t kPartsPerThread = 4;
+  const int threads = ParallelThreads(parallel);
+  const int64_t parts = threads <= 1 ? 1
+                                     : std::min<int64_t>(int64_t(threads) * kPartsPerThread,
+                                                         n / std::max<int64_t>(min_items, 1));
+  if (parts <= 1) {
+    if (n > 0) range(int64_t{0}, n);
+    return;
+  }
+  (*parallel)(static_cast<int>(parts), [&](int p) { range(n * p / parts, n * (p + 1) / parts); });
 }
 
 // A fixed pool: num_threads - 1 workers plus the calling thread. One Run at a time (callers

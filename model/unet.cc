@@ -243,26 +243,32 @@ void ConditionalUnet1D::RunBlock(const ResBlock& rb, const float* x, int batch, 
   const int64_t n = int64_t(batch) * t;
   const int cout = rb.cout;
   rb.conv0.Forward(x, batch, t, scratch, a, /*accumulate=*/false, parallel);
-  rb.norm0.Forward(a, batch, t, /*mish=*/true);
+  rb.norm0.Forward(a, batch, t, /*mish=*/true, parallel);
   // FiLM: embed = time term + cond term; scale = embed[:cout], bias = embed[cout:].
-  for (int b = 0; b < batch; ++b) {
-    const float* te = time_rows[b] + rb.offset;
-    const float* ce = cond_rows[b] + rb.offset;
-    for (int c = 0; c < cout; ++c) {
-      Eigen::Map<Eigen::ArrayXf> seg(a + c * n + int64_t(b) * t, t);
-      if (config_.cond_predict_scale) {
-        seg = seg * (te[c] + ce[c]) + (te[cout + c] + ce[cout + c]);
-      } else {
-        seg += te[c] + ce[c];
+  const int64_t min_channels = kMinValuesPerThread / std::max<int64_t>(n, 1);
+  ParallelRanges(parallel, cout, min_channels, [&](int64_t c0, int64_t c1) {
+    for (int b = 0; b < batch; ++b) {
+      const float* te = time_rows[b] + rb.offset;
+      const float* ce = cond_rows[b] + rb.offset;
+      for (int64_t c = c0; c < c1; ++c) {
+        Eigen::Map<Eigen::ArrayXf> seg(a + c * n + int64_t(b) * t, t);
+        if (config_.cond_predict_scale) {
+          seg = seg * (te[c] + ce[c]) + (te[cout + c] + ce[cout + c]);
+        } else {
+          seg += te[c] + ce[c];
+        }
       }
     }
-  }
+  });
   rb.conv1.Forward(a, batch, t, scratch, out, /*accumulate=*/false, parallel);
-  rb.norm1.Forward(out, batch, t, /*mish=*/true);
+  rb.norm1.Forward(out, batch, t, /*mish=*/true, parallel);
   if (rb.has_residual) {
     rb.residual.Forward(x, batch, t, scratch, out, /*accumulate=*/true, parallel);
   } else {
-    Eigen::Map<Eigen::ArrayXf>(out, cout * n) += Eigen::Map<const Eigen::ArrayXf>(x, cout * n);
+    ParallelRanges(parallel, cout, min_channels, [&](int64_t c0, int64_t c1) {
+      Eigen::Map<Eigen::ArrayXf>(out + c0 * n, (c1 - c0) * n) +=
+          Eigen::Map<const Eigen::ArrayXf>(x + c0 * n, (c1 - c0) * n);
+    });
   }
 }
 
@@ -387,7 +393,7 @@ void ConditionalUnet1D::ForwardRows(const float* sample, int batch, int horizon,
 
   const float* final_in = levels > 1 ? r : mid_out;
   final_conv_.Forward(final_in, batch, horizon, scratch, p, /*accumulate=*/false, parallel);
-  final_norm_.Forward(p, batch, horizon, /*mish=*/true);
+  final_norm_.Forward(p, batch, horizon, /*mish=*/true, parallel);
   final_out_.Forward(p, batch, horizon, scratch, x_io, /*accumulate=*/false, parallel);
   MatrixMapRM(out, bt(0), in_dim) = ConstMatrixMapRM(x_io, in_dim, bt(0)).transpose();
 }

@@ -79,8 +79,7 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
   // Where the kernel multiplies bf16 weights by bf16-rounded activations (gemm.h), the
   // reference uses the same rounded b: this checks the kernel's sums, not the rounding.
   std::vector<float> bref = b;
-  if (dtype == DType::kBF16 && kernel == GemmKernel::kAuto && n <= kGemmBf16DotMaxColumns &&
-      GemmRoundsBf16Activations()) {
+  if (dtype == DType::kBF16 && kernel == GemmKernel::kAuto && GemmRoundsBf16Activations()) {
     for (float& v : bref) {
       uint32_t u;
       std::memcpy(&u, &v, sizeof(u));
@@ -89,7 +88,7 @@ void ExpectMatches(DType dtype, int64_t m, int64_t k, int64_t n, int64_t pad, Ge
     }
   }
   // Likewise int8 weights against activations quantized per column (QuantizeActivationRow).
-  if (dtype == DType::kI8 && kernel == GemmKernel::kAuto && n <= kGemmInt8DotMaxColumns &&
+  if (dtype == DType::kI8 && kernel == GemmKernel::kAuto && k <= kGemmInt8DotMaxK &&
       GemmQuantizesInt8Activations()) {
     std::vector<float> column(static_cast<size_t>(k));
     std::vector<uint8_t> q(static_cast<size_t>(k));
@@ -126,6 +125,68 @@ TEST(GemmTest, Bf16OnBothSidesOfTheDotKernelWidth) {
   for (int64_t n : {kGemmBf16DotMaxColumns, kGemmBf16DotMaxColumns + 1}) {
     ExpectMatches(DType::kBF16, /*m=*/7, /*k=*/33, n, /*pad=*/1, GemmKernel::kAuto, nullptr);
   }
+}
+
+// The bf16 panel kernel (wider products): K across its blocks and odd (a pair's second row
+// zero), N across its 16-column vectors and 64-column strips, M across its 6-row tiles.
+TEST(GemmTest, Bf16PanelAcrossItsBlocksStripsAndTiles) {
+  for (int64_t k : {511, 512, 513, 1025}) {
+    for (int64_t n : {17, 63, 64, 65, 200}) {
+      for (int64_t m : {6, 7, 13}) {
+        ExpectMatches(DType::kBF16, m, k, n, /*pad=*/1, GemmKernel::kAuto, nullptr);
+      }
+    }
+  }
+}
+
+// A convolution's columns packed straight from its input are its im2col matrix's, to the bit,
+// for both panels (the int8 one's codes over each receptive field included): taps off either
+// end of every batch item read zero, at step counts below, at and above one 16-column vector,
+// and over the bf16 panel's K blocks (5 x 110 rows).
+TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
+  std::mt19937 rng(11);
+  std::normal_distribution<float> d;
+  struct Case {
+    int channels, batch, t, kernel, pad;
+  };
+  for (DType dtype : {DType::kBF16, DType::kI8}) {
+    for (const Case& c : {Case{110, 4, 16, 5, 2}, Case{7, 9, 8, 5, 2}, Case{33, 8, 4, 3, 1},
+                          Case{20, 17, 2, 3, 1}, Case{64, 2, 32, 5, 2}, Case{16, 5, 16, 1, 0}}) {
+      const int64_t n = int64_t(c.batch) * c.t, k = int64_t(c.channels) * c.kernel, m = 13;
+      std::vector<float> x(size_t(c.channels * n)), cols(size_t(k * n), 0.0f);
+      for (float& v : x) v = d(rng);
+      for (int ch = 0; ch < c.channels; ++ch) {
+        for (int tap = 0; tap < c.kernel; ++tap) {
+          for (int64_t j = 0; j < n; ++j) {
+            const int64_t step = j % c.t + tap - c.pad;
+            if (step >= 0 && step < c.t)
+              cols[(ch * c.kernel + tap) * n + j] = x[ch * n + j + tap - c.pad];
+          }
+        }
+      }
+      const Stored stored = MakeStored(dtype, size_t(m * k), rng, m);
+      const WeightMatrix a = stored.View(dtype, m, k, k);
+      std::vector<float> want(size_t(m * n), 0.25f), got = want;
+      GemmAccumulate(a, cols.data(), n, want.data());
+      const ConvColumns columns{x.data(), c.channels, n, c.t, c.kernel, c.pad};
+      if (!GemmAccumulateConvColumns(a, columns, got.data())) {
+        EXPECT_FALSE(GemmUsesAvx512() && (dtype == DType::kBF16 ? GemmRoundsBf16Activations()
+                                                                : GemmQuantizesInt8Activations()));
+        continue;
+      }
+      EXPECT_EQ(got, want) << DTypeName(dtype) << " channels " << c.channels << " batch " << c.batch
+                           << " t " << c.t << " kernel " << c.kernel;
+    }
+  }
+  // Other weights, and widths the dot kernel takes, are left to the caller.
+  const Stored f32 = MakeStored(DType::kF32, 16 * 5, rng, 16);
+  std::vector<float> x(5 * 64, 1.0f), out(16 * 64, 0.0f);
+  EXPECT_FALSE(GemmAccumulateConvColumns(f32.View(DType::kF32, 16, 5, 5),
+                                         ConvColumns{x.data(), 1, 64, 16, 5, 2}, out.data()));
+  const Stored bf16 = MakeStored(DType::kBF16, 16 * 5, rng, 16);
+  EXPECT_FALSE(GemmAccumulateConvColumns(bf16.View(DType::kBF16, 16, 5, 5),
+                                         ConvColumns{x.data(), 1, kGemmBf16DotMaxColumns, 16, 5, 2},
+                                         out.data()));
 }
 
 // The int8 dot kernel (VPDPBUSD) and the widening kernels either side of its width, and K

@@ -1,6 +1,8 @@
 #include "model/parallel.h"
 
+#include <algorithm>
 #include <atomic>
+#include <mutex>
 #include <thread>
 #include <vector>
 
@@ -56,6 +58,37 @@ TEST(ParallelFor, EmptyRunsInline) {
   std::atomic<int> s{0};
   p(4, [&](int i) { s.fetch_add(i); });
   EXPECT_EQ(s.load(), 6);
+}
+
+// ParallelRanges covers [0, n) once in parts within one item of each other, a few per thread,
+// none under min_items, and runs inline as one part without a pool or below min_items.
+TEST(ParallelRanges, CoverEveryItemOnceInBalancedParts) {
+  ThreadPool pool(2);
+  const ParallelFor parallel = pool.AsParallelFor();
+  struct Case {
+    const ParallelFor* parallel;
+    int64_t n, min_items, parts;
+  };
+  for (const Case& c :
+       {Case{nullptr, 1000, 1, 1}, Case{&parallel, 1000, 1, 8}, Case{&parallel, 1000, 300, 3},
+        Case{&parallel, 1000, 2000, 1}, Case{&parallel, 7, 1, 7}, Case{&parallel, 0, 1, 0}}) {
+    std::vector<std::atomic<int>> hits(size_t(c.n));
+    std::mutex mu;
+    std::vector<int64_t> sizes;
+    ParallelRanges(c.parallel, c.n, c.min_items, [&](int64_t i0, int64_t i1) {
+      for (int64_t i = i0; i < i1; ++i) hits[size_t(i)].fetch_add(1);
+      std::lock_guard<std::mutex> lock(mu);
+      sizes.push_back(i1 - i0);
+    });
+    for (int64_t i = 0; i < c.n; ++i) ASSERT_EQ(hits[size_t(i)].load(), 1) << "n " << c.n;
+    EXPECT_EQ(int64_t(sizes.size()), c.parts) << "n " << c.n << " min_items " << c.min_items;
+    if (sizes.empty()) continue;
+    const auto [lo, hi] = std::minmax_element(sizes.begin(), sizes.end());
+    EXPECT_LE(*hi - *lo, 1) << "n " << c.n;
+    if (sizes.size() > 1) {
+      EXPECT_GE(*lo, c.min_items);
+    }
+  }
 }
 
 }  // namespace
