@@ -1,7 +1,7 @@
 // model_bench: the inference core's speed on a weights file (scripts/bench.sh runs it next to
 // PyTorch on the same weights and prints both with the ratios), and DecodeImage on given JPEG
-// and PNG files (--decode_images, no weights needed with --only decode). Prints figures, asserts
-// nothing.
+// and PNG files (--decode_images, no weights needed with --only decode), and with --only peak
+// the machine's arithmetic peak per precision (no weights). Prints figures, asserts nothing.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -69,37 +69,56 @@ double MedianMs(Fn&& fn) {
 constexpr int kPeakChains = 24;
 constexpr long kPeakIterations = 20'000'000;
 
+// One instruction on an accumulator, as asm so that it is neither folded nor spilled.
+__attribute__((target("avx512f"), always_inline)) inline __m512 Fma(__m512 acc, __m512 x) {
+  asm("vfmadd231ps %1, %1, %0" : "+v"(acc) : "v"(x));
+  return acc;
+}
+__attribute__((target("avx512f,avx512bf16"), always_inline)) inline __m512 Dpbf16(__m512 acc,
+                                                                                  __m512i x) {
+  asm("vdpbf16ps %1, %1, %0" : "+v"(acc) : "v"(x));
+  return acc;
+}
+__attribute__((target("avx512f,avx512vnni"), always_inline)) inline __m512i Dpbusd(__m512i acc,
+                                                                                   __m512i x) {
+  asm("vpdpbusd %1, %1, %0" : "+v"(acc) : "v"(x));
+  return acc;
+}
+
 __attribute__((target("avx512f"))) void PeakF32() {
   __m512 acc[kPeakChains];
-  for (__m512& a : acc) a = _mm512_set1_ps(1.0f);
-  const __m512 x = _mm512_set1_ps(1.0f), y = _mm512_set1_ps(0.0f);
+  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_ps();
+  __m512 x = _mm512_setzero_ps();
   for (long i = 0; i < kPeakIterations; ++i) {
 #pragma GCC unroll 24
-    for (__m512& a : acc) asm("vfmadd231ps %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+    for (int c = 0; c < kPeakChains; ++c) acc[c] = Fma(acc[c], x);
+    asm volatile("" : "+v"(x));
   }
-  for (__m512& a : acc) asm volatile("" : : "v"(a));
+  for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
 }
 
 __attribute__((target("avx512f,avx512bf16"))) void PeakBf16() {
   __m512 acc[kPeakChains];
-  for (__m512& a : acc) a = _mm512_setzero_ps();
-  const __m512i x = _mm512_set1_epi16(0x3f80), y = _mm512_setzero_si512();
+  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_ps();
+  __m512i x = _mm512_setzero_si512();
   for (long i = 0; i < kPeakIterations; ++i) {
 #pragma GCC unroll 24
-    for (__m512& a : acc) asm("vdpbf16ps %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+    for (int c = 0; c < kPeakChains; ++c) acc[c] = Dpbf16(acc[c], x);
+    asm volatile("" : "+v"(x));
   }
-  for (__m512& a : acc) asm volatile("" : : "v"(a));
+  for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
 }
 
 __attribute__((target("avx512f,avx512vnni"))) void PeakInt8() {
   __m512i acc[kPeakChains];
-  for (__m512i& a : acc) a = _mm512_setzero_si512();
-  const __m512i x = _mm512_set1_epi8(1), y = _mm512_setzero_si512();
+  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_si512();
+  __m512i x = _mm512_setzero_si512();
   for (long i = 0; i < kPeakIterations; ++i) {
 #pragma GCC unroll 24
-    for (__m512i& a : acc) asm("vpdpbusd %2, %1, %0" : "+v"(a) : "v"(x), "v"(y));
+    for (int c = 0; c < kPeakChains; ++c) acc[c] = Dpbusd(acc[c], x);
+    asm volatile("" : "+v"(x));
   }
-  for (__m512i& a : acc) asm volatile("" : : "v"(a));
+  for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
 }
 
 // GFLOP/s of `loop` run on `threads` threads at once, `macs` multiply-adds per instruction.
@@ -148,10 +167,11 @@ double UnetMacsPerSample(const diffclone::WeightsFile& weights, const diffclone:
 
 int main(int argc, char** argv) {
   absl::SetProgramUsageMessage(
-      "Measures the encoder, one U-Net step and whole action chunks on a weights file, and\n"
-      "image decoding on given files:\n"
+      "Measures the encoder, one U-Net step and whole action chunks on a weights file, image\n"
+      "decoding on given files, and the machine's peak:\n"
       "  model_bench --weights full.bin [--only encoder,unet,chunk] [--json]\n"
-      "  model_bench --only decode --decode_images frame.jpg,frame.png");
+      "  model_bench --only decode --decode_images frame.jpg,frame.png\n"
+      "  model_bench --only peak    (the machine's arithmetic peak per precision)");
   absl::ParseCommandLine(argc, argv);
   const std::string only = absl::GetFlag(FLAGS_only);
   auto wanted = [&](const char* what) { return only.empty() || absl::StrContains(only, what); };

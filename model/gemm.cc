@@ -51,7 +51,7 @@ bool DetectAvx512() {
          __builtin_cpu_supports("avx512vl");
 }
 
-// bf16 weights at few columns multiply bf16-rounded activations (VDPBF16PS, twice the fp32 FMA
+// bf16 weights multiply bf16-rounded activations (VDPBF16PS, twice the fp32 FMA
 // rate) unless DIFFCLONE_BF16_DOT=0: bf16 files are a speed mode, whose weights already carry
 // bf16's 2^-9 rounding; fp32 and f16 weights never take this path.
 bool DetectBf16Dot() {
@@ -398,7 +398,7 @@ bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns
   if (!GemmUsesAvx512()) return false;
   const bool bf16 = UsesBf16Panel(a) && n > kGemmBf16DotMaxColumns;
   const bool i8 = UsesI8Panel(a) && n > kGemmInt8DotMaxColumns;
-  if (!bf16 && !i8) return false;
+  if ((!bf16 && !i8) || a.cols != k) return false;
   if (a.rows == 0 || n == 0 || k == 0) return true;
   // valid[tap][group]: which of the group's 16 columns the tap reads inside its batch item.
   const int64_t npad = (n + 63) / 64 * 64, groups = npad / 16;

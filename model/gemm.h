@@ -61,12 +61,14 @@ bool GemmRoundsBf16Activations();
 bool CpuHasAvx512Vnni();
 
 // True when kAuto multiplies int8 weights by activations quantized to 8 bits (VPDPBUSD, four
-// multiply-adds per lane per instruction) for products of up to kGemmInt8DotMaxColumns
-// columns, as on CPUs with avx512_vnni unless DIFFCLONE_INT8_DOT=0. Each column of B (a
-// receptive field) gets its own range at run time (QuantizeActivationRow): no calibration set,
-// and no activation outlier elsewhere in the batch coarsens it. Sums are exact in int32; the
-// scales are applied in fp32. Elsewhere int8 weights are widened (int8/f32).
+// multiply-adds per lane per instruction) at every width (K up to kGemmInt8DotMaxK), as on
+// CPUs with avx512_vnni unless DIFFCLONE_INT8_DOT=0. Each column of B (a receptive field) gets
+// its own range at run time (QuantizeActivationRow): no calibration set, and no activation
+// outlier elsewhere in the batch coarsens it. Sums are exact in int32; the scales are applied
+// in fp32. Elsewhere int8 weights are widened (int8/f32).
 bool GemmQuantizesInt8Activations();
+// Up to this width int8 weights run on the VPDPBUSD dot kernel (B^T rows), wider on the
+// VPDPBUSD panel kernel (as kGemmBf16DotMaxColumns for bf16).
 inline constexpr int64_t kGemmInt8DotMaxColumns = 16;
 // The int8 dot kernel's int32 sums hold 255 * 127 * K: K is bounded to keep them exact.
 inline constexpr int64_t kGemmInt8DotMaxK = 1 << 16;
@@ -74,7 +76,7 @@ inline constexpr int64_t kGemmInt8DotMaxK = 1 << 16;
 // Up to this width bf16 weights run on the VDPBF16PS dot kernel (B^T rows, a weight stream);
 // wider, on the VDPBF16PS panel kernel (register tiles of 6 rows x 64 columns over a packed
 // panel of column pairs). Measured on the full-size U-Net (2026-12-25, AMD EPYC Zen 5): the
-// panel from 32 columns on made a step at B=4 8% faster and at B=8 28%, at B=2 4% slower.
+// panel past 16 columns made a step at B=4 8% faster and at B=8 28%, at B=2 4% slower.
 inline constexpr int64_t kGemmBf16DotMaxColumns = 16;
 
 // out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
@@ -91,11 +93,11 @@ struct ConvColumns {
   int t = 1, kernel = 1, pad = 0;
 };
 
-// out[M, n] += a * columns (a.cols == channels * kernel) where the bf16 panel kernel runs (bf16
-// a on avx512_bf16, more than
-// kGemmBf16DotMaxColumns columns, kAuto): the panel is packed straight from x, skipping im2col's
-// pass over memory. Returns false, having done nothing, elsewhere: the caller multiplies another
-// way (an explicit im2col into GemmAccumulate, or TransposedB).
+// out[M, n] += a * columns where a panel kernel runs (bf16 a on avx512_bf16 past
+// kGemmBf16DotMaxColumns columns, int8 a on avx512_vnni past kGemmInt8DotMaxColumns): the
+// panel is packed straight from x, skipping im2col's pass over memory. Returns false, having
+// done nothing, elsewhere (and where a.cols != channels * kernel): the caller multiplies
+// another way (an explicit im2col into GemmAccumulate, or TransposedB).
 bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns, float* out,
                                const ParallelFor* parallel = nullptr);
 

@@ -432,7 +432,9 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
 // 16 columns' pairs per vector. No horizontal sums and no B^T per column: the dot kernel's
 // 3 x 8 tiles read 11 vectors per 24 instructions from a B^T of a few MB, past L2 at batch 16.
 
-constexpr int64_t kBfKc = 512;  // K block: 128 pairs x 64 columns of bf16 pairs is 32 KB.
+// K block: 256 pairs x 64 columns of bf16 pairs is 64 KB of a strip, read from L2 by every row
+// block (measured at B=16 and 64: 128 rows slower, 256 to 4096 alike).
+constexpr int64_t kBfKc = 512;
 
 // acc[r][v] += the pair of weight row r (two bf16 in an int32) times pair row pbp's vector v.
 template <int MR, int NV>

@@ -61,10 +61,11 @@ void BroadcastRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, in
 
 // The int8 panel: columns of activations quantized to uint8 (column j's value = scale[j] *
 // (u8 - zero[j]), its range over the whole column as QuantizeRowU8's over a B^T row), four K
-// rows side by side per column (VPDPBUSD's operand), per 64-column strip the whole of K; zero
-// past n and past k. inverse[j] = 1 / scale[j]; inverse and zero hold PanelColumns(n) values
-// (64-byte aligned; past n: inverse 1, zero 0). PackPanelI8 writes quads [q0, q1) of rows
-// (4q .. 4q + 3); disjoint ranges may be packed concurrently.
+// rows side by side per column (VPDPBUSD's operand), per 64-column strip the whole of K. Past
+// k the bytes hold the zero point and past n zeros: the kernel reads 0 for the weights past k,
+// and stores nothing past n. inverse[j] = 1 / scale[j]; inverse and zero hold n rounded up to
+// 64 values, 64-byte aligned (past n: inverse 1, zero 0). PackPanelI8 writes quads [q0, q1) of
+// rows (4q .. 4q + 3); disjoint ranges may be packed concurrently.
 int64_t PackedPanelI8Bytes(int64_t k, int64_t n);
 void PackPanelI8(const float* b, int64_t k, int64_t n, const float* inverse, const int32_t* zero,
                  int64_t q0, int64_t q1, uint8_t* pb);

@@ -232,7 +232,8 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
   } else {
     FillRows(bias_.data, cout_, n, out, parallel);
   }
-  if (stride_ == 1 &&
+  // ConvColumns reads x with the output's row stride: only where the output is as long.
+  if (stride_ == 1 && tout == t &&
       GemmAccumulateConvColumns(weight_, ConvColumns{in, cin_, n, t, k_, pad_}, out, parallel)) {
     return;
   }

@@ -100,8 +100,8 @@ class GroupNorm {
   static absl::StatusOr<GroupNorm> Load(const WeightsFile& weights, const std::string& prefix,
                                         int groups, int channels, float eps = 1e-5f);
 
-  // In place on x [C, B*T]; with `mish`, Mish follows (the Conv1dBlock tail). The (batch
-  // item, group) pairs are split over `parallel`; each is computed as on one thread.
+  // In place on x [C, B*T]; with `mish`, Mish follows (the Conv1dBlock tail). Whole groups
+  // are split over `parallel`; each is computed as on one thread.
   void Forward(float* x, int batch, int t, bool mish, const ParallelFor* parallel = nullptr) const;
 
  private:

@@ -115,9 +115,9 @@ class Policy {
     return encoder_bf16_ ? "bf16" : "f32";
   }
   // What the U-Net's (bc_mlp's) products multiply, "weights/activations" (ModelInfo's
-  // unet_precision): f32/f32, f16/f32, bf16/f32, bf16/bf16, int8/f32, int8/int8 (up to
-  // kGemmInt8DotMaxColumns columns; wider products widen the weights), joined by "+" when the
-  // layers differ (export.py --int8-keep); "none" for vinn.
+  // unet_precision): f32/f32, f16/f32, bf16/f32, bf16/bf16, int8/f32, int8/int8 (K up to
+  // kGemmInt8DotMaxK; longer products widen the weights), joined by "+" when the layers differ
+  // (export.py --int8-keep); "none" for vinn.
   std::string unet_precision() const;
   const ResNetEncoder* encoder() const { return encoder_.get(); }
   // Diffusion policies only.
