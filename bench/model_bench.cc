@@ -75,7 +75,7 @@ __attribute__((target("avx512f"), always_inline)) inline __m512 Fma(__m512 acc, 
   return acc;
 }
 __attribute__((target("avx512f,avx512bf16"), always_inline)) inline __m512 Dpbf16(__m512 acc,
-                                                                                  __m512i x) {
+                                                                                  __m512 x) {
   asm("vdpbf16ps %1, %1, %0" : "+v"(acc) : "v"(x));
   return acc;
 }
@@ -85,37 +85,15 @@ __attribute__((target("avx512f,avx512vnni"), always_inline)) inline __m512i Dpbu
   return acc;
 }
 
-__attribute__((target("avx512f"))) void PeakF32() {
-  __m512 acc[kPeakChains];
-  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_ps();
-  __m512 x = _mm512_setzero_ps();
+// kPeakIterations of Step on kPeakChains accumulators of type V (Step's own target applies
+// where it is inlined; only called where the CPU has its instruction).
+template <class V, V (*Step)(V, V)>
+__attribute__((target("avx512f,avx512bf16,avx512vnni"))) void PeakLoop() {
+  V acc[kPeakChains] = {};
+  V x = {};
   for (long i = 0; i < kPeakIterations; ++i) {
 #pragma GCC unroll 24
-    for (int c = 0; c < kPeakChains; ++c) acc[c] = Fma(acc[c], x);
-    asm volatile("" : "+v"(x));
-  }
-  for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
-}
-
-__attribute__((target("avx512f,avx512bf16"))) void PeakBf16() {
-  __m512 acc[kPeakChains];
-  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_ps();
-  __m512i x = _mm512_setzero_si512();
-  for (long i = 0; i < kPeakIterations; ++i) {
-#pragma GCC unroll 24
-    for (int c = 0; c < kPeakChains; ++c) acc[c] = Dpbf16(acc[c], x);
-    asm volatile("" : "+v"(x));
-  }
-  for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
-}
-
-__attribute__((target("avx512f,avx512vnni"))) void PeakInt8() {
-  __m512i acc[kPeakChains];
-  for (int c = 0; c < kPeakChains; ++c) acc[c] = _mm512_setzero_si512();
-  __m512i x = _mm512_setzero_si512();
-  for (long i = 0; i < kPeakIterations; ++i) {
-#pragma GCC unroll 24
-    for (int c = 0; c < kPeakChains; ++c) acc[c] = Dpbusd(acc[c], x);
+    for (int c = 0; c < kPeakChains; ++c) acc[c] = Step(acc[c], x);
     asm volatile("" : "+v"(x));
   }
   for (int c = 0; c < kPeakChains; ++c) asm volatile("" : : "v"(acc[c]));
@@ -227,9 +205,11 @@ int main(int argc, char** argv) {
       double macs;  // Per instruction.
     };
     for (const Peak& p :
-         {Peak{"peak f32 (FMA)", __builtin_cpu_supports("avx512f") != 0, PeakF32, 16},
-          Peak{"peak bf16 (VDPBF16PS)", __builtin_cpu_supports("avx512bf16") != 0, PeakBf16, 32},
-          Peak{"peak int8 (VPDPBUSD)", __builtin_cpu_supports("avx512vnni") != 0, PeakInt8, 64}}) {
+         {Peak{"peak f32 (FMA)", __builtin_cpu_supports("avx512f") != 0, PeakLoop<__m512, Fma>, 16},
+          Peak{"peak bf16 (VDPBF16PS)", __builtin_cpu_supports("avx512bf16") != 0,
+               PeakLoop<__m512, Dpbf16>, 32},
+          Peak{"peak int8 (VPDPBUSD)", __builtin_cpu_supports("avx512vnni") != 0,
+               PeakLoop<__m512i, Dpbusd>, 64}}) {
       if (!p.supported) continue;
       const double gflops = PeakGflops(p.loop, threads, p.macs);
       nlohmann::json row = {{"name", p.name}, {"threads", threads}, {"gflops", gflops}};

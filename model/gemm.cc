@@ -4,6 +4,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -466,22 +467,10 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
     return;
   }
   const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
-  if (avx512 && UsesI8Panel(a)) {
-    const I8Panel panel = MakeI8Panel(k, n);
-    RangesOfColumns(b, k, n, panel.lo, panel.hi, parallel);
-    CodeColumns(panel, n);
-    ParallelRanges(parallel, (k + 3) / 4, kMinPanelPairsPerThread / 2, [&](int64_t q0, int64_t q1) {
-      gemm_avx512::PackPanelI8(b, k, n, panel.inverse, panel.zero, q0, q1, panel.bytes);
-    });
-    MultiplyI8Panel(a, panel, n, out, parallel);
-    return;
-  }
-  if (avx512 && UsesBf16Panel(a)) {
-    uint16_t* pb = Bf16Panel(k, n);
-    ParallelRanges(parallel, (k + 1) / 2, kMinPanelPairsPerThread, [&](int64_t p0, int64_t p1) {
-      gemm_avx512::PackPanelBf16(b, k, n, p0, p1, pb);
-    });
-    MultiplyBf16Panel(a, pb, n, out, parallel);
+  // The panel kernels: b is the im2col matrix of a convolution with one tap and one item.
+  if (avx512 && n <= std::numeric_limits<int>::max() &&
+      GemmAccumulateConvColumns(a, ConvColumns{b, k, n, static_cast<int>(n), 1, 0}, out,
+                                parallel)) {
     return;
   }
   // The broadcast kernel's packed B panel, shared by every task (64-byte aligned for its loads).

@@ -332,39 +332,46 @@ void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const fl
   }
 }
 
-using TileFn = void (*)(const float*, int64_t, int64_t, int64_t, const float*, float*, int64_t,
-                        __mmask16);
-
-template <int MR>
-TileFn TileFor(int nv) {
+// The tile function for mr rows (1..kMr) and nv vectors (1..kNv) of a tile template: Tiles is
+// a struct whose `template <int MR, int NV> static constexpr Fn kTile` names it.
+template <class Tiles, int MR>
+typename Tiles::Fn TileWithRows(int nv) {
   switch (nv) {
     case 1:
-      return BroadcastTile<MR, 1>;
+      return Tiles::template kTile<MR, 1>;
     case 2:
-      return BroadcastTile<MR, 2>;
+      return Tiles::template kTile<MR, 2>;
     case 3:
-      return BroadcastTile<MR, 3>;
+      return Tiles::template kTile<MR, 3>;
     default:
-      return BroadcastTile<MR, 4>;
+      return Tiles::template kTile<MR, 4>;
   }
 }
 
-TileFn TileFor(int mr, int nv) {
+template <class Tiles>
+typename Tiles::Fn TileFor(int mr, int nv) {
   switch (mr) {
     case 1:
-      return TileFor<1>(nv);
+      return TileWithRows<Tiles, 1>(nv);
     case 2:
-      return TileFor<2>(nv);
+      return TileWithRows<Tiles, 2>(nv);
     case 3:
-      return TileFor<3>(nv);
+      return TileWithRows<Tiles, 3>(nv);
     case 4:
-      return TileFor<4>(nv);
+      return TileWithRows<Tiles, 4>(nv);
     case 5:
-      return TileFor<5>(nv);
+      return TileWithRows<Tiles, 5>(nv);
     default:
-      return TileFor<6>(nv);
+      return TileWithRows<Tiles, 6>(nv);
   }
 }
+
+struct BroadcastTiles {
+  using Fn = void (*)(const float*, int64_t, int64_t, int64_t, const float*, float*, int64_t,
+                      __mmask16);
+  template <int MR, int NV>
+  static constexpr Fn kTile = BroadcastTile<MR, NV>;
+};
 
 // pack[kk * mr + r] = a[r, kk] for r < mr, kk < kc, widened to float (times scale[r] for
 // kScaled types: the pack holds the dequantized values), a scatter per 16.
@@ -419,7 +426,7 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
         const int64_t cols = Min(kStrip, n - j);
         const int nv = static_cast<int>((cols + 15) / 16);
         const __mmask16 last = TailMask(cols - 16 * (nv - 1));
-        TileFor(mr, nv)(pa, sr, sk, kc, panel + j * kc, out + r0 * n + j, n, last);
+        TileFor<BroadcastTiles>(mr, nv)(pa, sr, sk, kc, panel + j * kc, out + r0 * n + j, n, last);
       }
     }
   }
@@ -479,39 +486,12 @@ DIFFCLONE_BF16_TARGET void PanelTileBf16(const uint16_t* a, int64_t lda, int64_t
   }
 }
 
-using PanelTileBf16Fn = void (*)(const uint16_t*, int64_t, int64_t, bool, const uint16_t*, float*,
-                                 int64_t, __mmask16);
-
-template <int MR>
-PanelTileBf16Fn PanelTileBf16For(int nv) {
-  switch (nv) {
-    case 1:
-      return PanelTileBf16<MR, 1>;
-    case 2:
-      return PanelTileBf16<MR, 2>;
-    case 3:
-      return PanelTileBf16<MR, 3>;
-    default:
-      return PanelTileBf16<MR, 4>;
-  }
-}
-
-PanelTileBf16Fn PanelTileBf16For(int mr, int nv) {
-  switch (mr) {
-    case 1:
-      return PanelTileBf16For<1>(nv);
-    case 2:
-      return PanelTileBf16For<2>(nv);
-    case 3:
-      return PanelTileBf16For<3>(nv);
-    case 4:
-      return PanelTileBf16For<4>(nv);
-    case 5:
-      return PanelTileBf16For<5>(nv);
-    default:
-      return PanelTileBf16For<6>(nv);
-  }
-}
+struct PanelTilesBf16 {
+  using Fn = void (*)(const uint16_t*, int64_t, int64_t, bool, const uint16_t*, float*, int64_t,
+                      __mmask16);
+  template <int MR, int NV>
+  static constexpr Fn kTile = PanelTileBf16<MR, NV>;
+};
 
 // 16 floats rounded to bf16 as FloatToBf16 (model/gemm.cc) does, in the low half of each lane.
 DIFFCLONE_BF16_TARGET inline __m512i RoundToBf16(__m512 x) {
@@ -535,9 +515,9 @@ DIFFCLONE_BF16_TARGET void PanelRowsBf16(const uint16_t* a, int64_t lda, int64_t
         const int64_t cols = Min(kStrip, n - j);
         const int nv = static_cast<int>((cols + 15) / 16);
         const __mmask16 last = TailMask(cols - 16 * (nv - 1));
-        PanelTileBf16For(mr, nv)(a + r0 * lda + k0, lda, pairs, kc % 2 == 1,
-                                 block + j / kStrip * pairs * 2 * kStrip, out + r0 * n + j, n,
-                                 last);
+        TileFor<PanelTilesBf16>(mr, nv)(a + r0 * lda + k0, lda, pairs, kc % 2 == 1,
+                                        block + j / kStrip * pairs * 2 * kStrip, out + r0 * n + j,
+                                        n, last);
       }
     }
   }
@@ -612,40 +592,13 @@ DIFFCLONE_VNNI_TARGET void PanelTileI8(const int8_t* a, int64_t lda, const float
   }
 }
 
-using PanelTileI8Fn = void (*)(const int8_t*, int64_t, const float*, const int32_t*, int64_t, int,
-                               const uint8_t*, const float*, const int32_t*, float*, int64_t,
-                               __mmask16, const int8_t*);
-
-template <int MR>
-PanelTileI8Fn PanelTileI8For(int nv) {
-  switch (nv) {
-    case 1:
-      return PanelTileI8<MR, 1>;
-    case 2:
-      return PanelTileI8<MR, 2>;
-    case 3:
-      return PanelTileI8<MR, 3>;
-    default:
-      return PanelTileI8<MR, 4>;
-  }
-}
-
-PanelTileI8Fn PanelTileI8For(int mr, int nv) {
-  switch (mr) {
-    case 1:
-      return PanelTileI8For<1>(nv);
-    case 2:
-      return PanelTileI8For<2>(nv);
-    case 3:
-      return PanelTileI8For<3>(nv);
-    case 4:
-      return PanelTileI8For<4>(nv);
-    case 5:
-      return PanelTileI8For<5>(nv);
-    default:
-      return PanelTileI8For<6>(nv);
-  }
-}
+struct PanelTilesI8 {
+  using Fn = void (*)(const int8_t*, int64_t, const float*, const int32_t*, int64_t, int,
+                      const uint8_t*, const float*, const int32_t*, float*, int64_t, __mmask16,
+                      const int8_t*);
+  template <int MR, int NV>
+  static constexpr Fn kTile = PanelTileI8<MR, NV>;
+};
 
 // sum_k a[r, k] for each of MR rows (VPDPBUSD against ones, masked past k). The rows' sums
 // advance together: one chain of dependent VPDPBUSDs at a time left the core waiting on their
@@ -685,8 +638,9 @@ DIFFCLONE_VNNI_TARGET void PanelRowsI8(const int8_t* a, int64_t lda, const float
       // The first strip brings the next full row block in (a partial one is left alone: its
       // rows may end the matrix).
       const int8_t* next = j == 0 && r0 + 2 * kMr <= m1 ? a + (r0 + kMr) * lda : nullptr;
-      PanelTileI8For(mr, nv)(a + r0 * lda, lda, a_scale + r0, wsum, quads, tail, pb + j * 4 * quads,
-                             col_scale + j, col_zero + j, out + r0 * n + j, n, last, next);
+      TileFor<PanelTilesI8>(mr, nv)(a + r0 * lda, lda, a_scale + r0, wsum, quads, tail,
+                                    pb + j * 4 * quads, col_scale + j, col_zero + j,
+                                    out + r0 * n + j, n, last, next);
     }
   }
 }
@@ -699,15 +653,6 @@ DIFFCLONE_VNNI_TARGET inline __m512i QuantizeU8Lanes(__m512 v, __m512 inverse, _
                     zero);
   return _mm512_cvtps_epi32(
       _mm512_min_ps(_mm512_max_ps(q, _mm512_setzero_ps()), _mm512_set1_ps(255.0f)));
-}
-
-// Row r's 16 values from column j of b (0 past k or past n) and of the conv's x.
-DIFFCLONE_VNNI_TARGET inline __m512 PlainRow(const float* b, int64_t k, int64_t n, int64_t r,
-                                             int64_t j) {
-  if (r >= k) return _mm512_setzero_ps();
-  const int64_t left = n - j;
-  const __mmask16 m = left >= 16 ? __mmask16(0xffff) : left > 0 ? TailMask(left) : 0;
-  return _mm512_maskz_loadu_ps(m, b + r * n + j);
 }
 
 // Quad q's 64 bytes for columns [j, j + 16) from four rows' values.
@@ -805,27 +750,6 @@ int64_t PackedPanelBf16Elements(int64_t k, int64_t n) {
   return (k + 1) / 2 * 2 * ((n + kStrip - 1) / kStrip * kStrip);
 }
 
-DIFFCLONE_BF16_TARGET void PackPanelBf16(const float* b, int64_t k, int64_t n, int64_t p0,
-                                         int64_t p1, uint16_t* pb) {
-  constexpr int64_t kStrip = 16 * kNv;
-  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
-  for (int64_t p = p0; p < p1; ++p) {
-    const int64_t k0 = 2 * p / kBfKc * kBfKc, pairs = (Min(kBfKc, k - k0) + 1) / 2;
-    const float* even = b + 2 * p * n;
-    const float* odd = 2 * p + 1 < k ? even + n : nullptr;  // Past K: zeros.
-    for (int64_t j = 0; j < npad; j += 16) {
-      const int64_t left = n - j;
-      const __mmask16 m = left >= 16 ? __mmask16(0xffff) : left > 0 ? TailMask(left) : 0;
-      const __m512i lo = RoundToBf16(_mm512_maskz_loadu_ps(m, even + j));
-      const __m512i hi =
-          odd ? RoundToBf16(_mm512_maskz_loadu_ps(m, odd + j)) : _mm512_setzero_si512();
-      uint16_t* dst = pb + k0 * npad + j / kStrip * pairs * 2 * kStrip + (p - k0 / 2) * 2 * kStrip +
-                      2 * (j % kStrip);
-      _mm512_store_si512(dst, _mm512_or_si512(lo, _mm512_slli_epi32(hi, 16)));
-    }
-  }
-}
-
 DIFFCLONE_BF16_TARGET void PackConvPanelBf16(const float* x, int64_t n, int kernel, int pad,
                                              int64_t k, const uint16_t* valid, int64_t p0,
                                              int64_t p1, uint16_t* pb) {
@@ -871,20 +795,6 @@ DIFFCLONE_VNNI_TARGET void ColumnRanges(const float* b, int64_t rows, int64_t n,
 int64_t PackedPanelI8Bytes(int64_t k, int64_t n) {
   constexpr int64_t kStrip = 16 * kNv;
   return (k + 3) / 4 * 4 * ((n + kStrip - 1) / kStrip * kStrip);
-}
-
-DIFFCLONE_VNNI_TARGET void PackPanelI8(const float* b, int64_t k, int64_t n, const float* inverse,
-                                       const int32_t* zero, int64_t q0, int64_t q1, uint8_t* pb) {
-  constexpr int64_t kStrip = 16 * kNv;
-  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip, quads = (k + 3) / 4;
-  for (int64_t q = q0; q < q1; ++q) {
-    for (int64_t j = 0; j < npad; j += 16) {
-      const __m512 rows[4] = {PlainRow(b, k, n, 4 * q, j), PlainRow(b, k, n, 4 * q + 1, j),
-                              PlainRow(b, k, n, 4 * q + 2, j), PlainRow(b, k, n, 4 * q + 3, j)};
-      _mm512_store_si512(pb + (j / kStrip * quads + q) * 4 * kStrip + 4 * (j % kStrip),
-                         QuadLanes(rows, inverse, zero, j));
-    }
-  }
 }
 
 DIFFCLONE_VNNI_TARGET void PackConvPanelI8(const float* x, int64_t n, int kernel, int pad,

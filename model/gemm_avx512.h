@@ -41,17 +41,17 @@ void BroadcastRows(const void* a, int type, int64_t lda, const float* scale, int
 int64_t PackedPanelFloats(int64_t k, int64_t n);
 void PackPanel(const float* b, int64_t k, int64_t n, float* pb);
 
-// The bf16 panel: b[k, n] (row stride n) rounded to bf16 (as DotRowsBf16's B^T is) and packed
-// for BroadcastRowsBf16 into pb, which must hold PackedPanelBf16Elements(k, n) values and be
-// 64-byte aligned: per block of K, 64-column strips of row pairs, each column's two values of a
-// pair side by side (VDPBF16PS's operand), zero past n and past an odd k. PackPanelBf16 writes
-// the pairs [p0, p1) of rows (2p, 2p + 1): disjoint ranges may be packed concurrently.
+// The bf16 panel of B[k, n], a stride-1 convolution's im2col matrix read from its input x
+// [channels, n] (row stride n, n = batch * t) without writing the matrix out: row r = c *
+// kernel + tap, column j is x[c, j + tap - pad] where valid[tap * (npad / 16) + j / 16] has j's
+// bit (npad is n rounded up to 64; a set bit promises 0 <= j % t + tap - pad < t and j < n),
+// else 0. (A plain B[k, n] is the case kernel 1, pad 0.) Rounded to bf16 (as DotRowsBf16's B^T
+// is) and packed for BroadcastRowsBf16 into pb, which must hold PackedPanelBf16Elements(k, n)
+// values and be 64-byte aligned: per block of K, 64-column strips of row pairs, each column's
+// two values of a pair side by side (VDPBF16PS's operand), zero past n and past an odd k.
+// PackConvPanelBf16 writes the pairs [p0, p1) of rows (2p, 2p + 1): disjoint ranges may be
+// packed concurrently.
 int64_t PackedPanelBf16Elements(int64_t k, int64_t n);
-void PackPanelBf16(const float* b, int64_t k, int64_t n, int64_t p0, int64_t p1, uint16_t* pb);
-// PackPanelBf16 of a stride-1 convolution's im2col matrix, read from its input x [channels,
-// n] (row stride n, n = batch * t) without writing the matrix out: row r = c * kernel + tap,
-// column j is x[c, j + tap - pad] where valid[tap * (npad / 16) + j / 16] has j's bit (npad is
-// n rounded up to 64; a set bit promises 0 <= j % t + tap - pad < t and j < n), else 0.
 void PackConvPanelBf16(const float* x, int64_t n, int kernel, int pad, int64_t k,
                        const uint16_t* valid, int64_t p0, int64_t p1, uint16_t* pb);
 // Rows [m0, m1) of out[M, n] += a[M, k] (bf16, row stride lda) * the packed panel, on
@@ -64,12 +64,10 @@ void BroadcastRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, in
 // rows side by side per column (VPDPBUSD's operand), per 64-column strip the whole of K. Past
 // k the bytes hold the zero point and past n zeros: the kernel reads 0 for the weights past k,
 // and stores nothing past n. inverse[j] = 1 / scale[j]; inverse and zero hold n rounded up to
-// 64 values, 64-byte aligned (past n: inverse 1, zero 0). PackPanelI8 writes quads [q0, q1) of
-// rows (4q .. 4q + 3); disjoint ranges may be packed concurrently.
+// 64 values, 64-byte aligned (past n: inverse 1, zero 0). PackConvPanelI8 packs it from a
+// convolution's input as PackConvPanelBf16 does, quads [q0, q1) of rows (4q .. 4q + 3);
+// disjoint ranges may be packed concurrently.
 int64_t PackedPanelI8Bytes(int64_t k, int64_t n);
-void PackPanelI8(const float* b, int64_t k, int64_t n, const float* inverse, const int32_t* zero,
-                 int64_t q0, int64_t q1, uint8_t* pb);
-// PackPanelI8 of a stride-1 convolution's im2col matrix read from x, as PackConvPanelBf16.
 void PackConvPanelI8(const float* x, int64_t n, int kernel, int pad, int64_t k,
                      const uint16_t* valid, const float* inverse, const int32_t* zero, int64_t q0,
                      int64_t q1, uint8_t* pb);
