@@ -123,7 +123,20 @@ WeightMatrix WeightMatrix::Cols(int64_t first, int64_t count) const {
   WeightMatrix sub = *this;
   sub.data = static_cast<const std::byte*>(data) + first * DTypeSize(dtype);
   sub.cols = count;
+  sub.row_sums.reset();
   return sub;
+}
+
+void WeightMatrix::SumRows() {
+  if (dtype != DType::kI8) return;
+  auto sums = std::make_shared<std::vector<int32_t>>(size_t(rows));
+  for (int64_t r = 0; r < rows; ++r) {
+    const int8_t* row = static_cast<const int8_t*>(data) + r * ld;
+    int32_t total = 0;
+    for (int64_t c = 0; c < cols; ++c) total += row[c];
+    (*sums)[r] = total;
+  }
+  row_sums = std::move(sums);
 }
 
 float WeightMatrix::At(int64_t r, int64_t c) const {
@@ -151,8 +164,10 @@ absl::StatusOr<WeightMatrix> LoadWeightMatrix(const WeightsFile& weights, const 
   }
   int64_t cols = 1;
   for (size_t d = 1; d < shape.size(); ++d) cols *= shape[d];
-  return WeightMatrix{weights.RawData(*info), info->dtype, shape[0], cols, cols,
+  WeightMatrix matrix{weights.RawData(*info), info->dtype, shape[0], cols, cols,
                       weights.Scales(*info)};
+  matrix.SumRows();
+  return matrix;
 }
 
 bool CpuHasAvx512Bf16() {
@@ -320,12 +335,12 @@ uint16_t* Bf16Panel(int64_t k, int64_t n) {
   return pb;
 }
 
-void MultiplyBf16Panel(const WeightMatrix& a, const uint16_t* pb, int64_t n, float* out,
+void MultiplyBf16Panel(const WeightMatrix& a, const uint16_t* pb, int64_t n, const GemmOut& out,
                        const ParallelFor* parallel) {
   const int64_t m = a.rows, k = a.cols;
   SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
     gemm_avx512::BroadcastRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, pb, n,
-                                   out);
+                                   out.data, out.bias, out.accumulate);
   });
 }
 
@@ -371,12 +386,14 @@ void CodeColumns(const I8Panel& panel, int64_t n) {
   }
 }
 
-void MultiplyI8Panel(const WeightMatrix& a, const I8Panel& panel, int64_t n, float* out,
+void MultiplyI8Panel(const WeightMatrix& a, const I8Panel& panel, int64_t n, const GemmOut& out,
                      const ParallelFor* parallel) {
   const int64_t m = a.rows, k = a.cols;
+  const int32_t* row_sums = a.row_sums != nullptr ? a.row_sums->data() : nullptr;
   SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-    gemm_avx512::BroadcastRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale, k, m0, m1,
-                                 panel.bytes, panel.scale, panel.zero, n, out);
+    gemm_avx512::BroadcastRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale, row_sums, k,
+                                 m0, m1, panel.bytes, panel.scale, panel.zero, n, out.data,
+                                 out.bias, out.accumulate);
   });
 }
 
@@ -393,14 +410,14 @@ void RangesOfColumns(const float* b, int64_t rows, int64_t n, float* lo, float* 
 
 }  // namespace
 
-bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns, float* out,
-                               const ParallelFor* parallel) {
+bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const GemmOut& out,
+                     const ParallelFor* parallel) {
   const int64_t n = columns.n, k = columns.channels * columns.kernel;
   if (!GemmUsesAvx512()) return false;
   const bool bf16 = UsesBf16Panel(a) && n > kGemmBf16DotMaxColumns;
   const bool i8 = UsesI8Panel(a) && n > kGemmInt8DotMaxColumns;
-  if ((!bf16 && !i8) || a.cols != k) return false;
-  if (a.rows == 0 || n == 0 || k == 0) return true;
+  if ((!bf16 && !i8) || a.cols != k || k == 0) return false;
+  if (a.rows == 0 || n == 0) return true;
   // valid[tap][group]: which of the group's 16 columns the tap reads inside its batch item.
   const int64_t npad = (n + 63) / 64 * 64, groups = npad / 16;
   thread_local std::vector<uint16_t> valid;
@@ -469,8 +486,7 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
   const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
   // The panel kernels: b is the im2col matrix of a convolution with one tap and one item.
   if (avx512 && n <= std::numeric_limits<int>::max() &&
-      GemmAccumulateConvColumns(a, ConvColumns{b, k, n, static_cast<int>(n), 1, 0}, out,
-                                parallel)) {
+      GemmConvColumns(a, ConvColumns{b, k, n, static_cast<int>(n), 1, 0}, GemmOut{out}, parallel)) {
     return;
   }
   // The broadcast kernel's packed B panel, shared by every task (64-byte aligned for its loads).

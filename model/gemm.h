@@ -16,6 +16,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -31,9 +32,14 @@ struct WeightMatrix {
   DType dtype = DType::kF32;
   int64_t rows = 0, cols = 0, ld = 0;
   const float* row_scale = nullptr;  // kI8 only: `rows` values.
+  // kI8, when known: each row's sum of its `cols` codes, which the int8 panel kernel subtracts
+  // times a column's zero point (summed per product otherwise: a fortieth of an int8 step).
+  std::shared_ptr<const std::vector<int32_t>> row_sums = nullptr;
 
-  // Columns [first, first + count) of this matrix (same rows and ld).
+  // Columns [first, first + count) of this matrix (same rows and ld; no row sums).
   WeightMatrix Cols(int64_t first, int64_t count) const;
+  // Fills row_sums (kI8; other types are left as they are). LoadWeightMatrix does.
+  void SumRows();
   float At(int64_t r, int64_t c) const;  // Slow: for tests and references.
 };
 
@@ -79,6 +85,16 @@ inline constexpr int64_t kGemmInt8DotMaxK = 1 << 16;
 // panel past 16 columns made a step at B=4 8% faster and at B=8 28%, at B=2 4% slower.
 inline constexpr int64_t kGemmBf16DotMaxColumns = 16;
 
+// Where a product's result goes, out[M, N] (row stride N): data = [data +] bias + product, with
+// one bias value per row (when bias is not null) and data's prior contents added only when
+// `accumulate` (never read otherwise). A layer's bias goes in with its product: a pass of its
+// own over out (FillRows) was a twentieth of a batched int8 step.
+struct GemmOut {
+  float* data = nullptr;
+  const float* bias = nullptr;
+  bool accumulate = true;
+};
+
 // out[M, N] += a[M, K] * b[K, N]; b and out are row-major float with row strides n. `parallel`
 // (may be null) splits the rows of out. out must not overlap b.
 void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out,
@@ -93,13 +109,14 @@ struct ConvColumns {
   int t = 1, kernel = 1, pad = 0;
 };
 
-// out[M, n] += a * columns where a panel kernel runs (bf16 a on avx512_bf16 past
-// kGemmBf16DotMaxColumns columns, int8 a on avx512_vnni past kGemmInt8DotMaxColumns): the
-// panel is packed straight from x, skipping im2col's pass over memory. Returns false, having
-// done nothing, elsewhere (and where a.cols != channels * kernel): the caller multiplies
-// another way (an explicit im2col into GemmAccumulate, or TransposedB).
-bool GemmAccumulateConvColumns(const WeightMatrix& a, const ConvColumns& columns, float* out,
-                               const ParallelFor* parallel = nullptr);
+// out (M x n) gets a * columns, as GemmOut says, where a panel kernel runs (bf16 a on
+// avx512_bf16 past kGemmBf16DotMaxColumns columns, int8 a on avx512_vnni past
+// kGemmInt8DotMaxColumns): the panel is packed straight from x, skipping im2col's pass over
+// memory. Returns false, having done nothing, elsewhere (and where a.cols is 0 or not channels
+// * kernel): the caller multiplies another way (an explicit im2col into GemmAccumulate, or
+// TransposedB).
+bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const GemmOut& out,
+                     const ParallelFor* parallel = nullptr);
 
 // The dot kernels read B transposed: n rows of K values, float or rounded to bf16. A producer
 // that can write those rows directly (a convolution's receptive fields) fills a TransposedB

@@ -292,18 +292,17 @@ DIFFCLONE_BF16_TARGET void DpRowBlock(const uint16_t* a, int64_t lda, int64_t k,
 
 // ---------------------------------------------------------------------------------------------
 // Broadcast kernel (wide panels). For a block of kKc steps of K, MR rows of A are read in place
-// (f32) or widened and packed k-major (pack[kk * MR + r]; measured, the scatter that packs f32
-// rows cost a third of the B=16 step); each MR x (16*NV) tile of out is then kept in registers
-// while every k broadcasts MR values of A against NV vectors of a B row. B's kKc x N panel is
-// reused by every row block from L2 (the two SMT threads share it).
+// (f32) or widened row by row into a pack (PackRows); each MR x (16*NV) tile of out is then kept in
+// registers while every k broadcasts MR values of A against NV vectors of a B row. B's kKc x N
+// panel is reused by every row block from L2 (the two SMT threads share it).
 
 constexpr int kMr = 6;        // Rows per tile: 6 x 4 accumulators + 4 B vectors + 1 broadcast.
 constexpr int kNv = 4;        // 16-float vectors per tile row (64 columns).
 constexpr int64_t kKc = 256;  // K block: a 256 x 256-column B panel is 256 KB.
 
 // pb: kc rows of 64 floats (one 64-column strip of the packed B panel, zero-padded past n).
-// A's value for row r and step kk is pa[r * sr + kk * sk]: the packed layout (sr = 1, sk = MR)
-// or f32 weights in place (sr = lda, sk = 1), which broadcasts straight from the weight rows.
+// A's value for row r and step kk is pa[r * sr + kk * sk]: the pack (sr = kc, sk = 1) or f32
+// weights in place (sr = lda, sk = 1), which broadcasts straight from the weight rows.
 template <int MR, int NV>
 void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const float* pb, float* c,
                    int64_t ldc, __mmask16 last) {
@@ -373,26 +372,26 @@ struct BroadcastTiles {
   static constexpr Fn kTile = BroadcastTile<MR, NV>;
 };
 
-// pack[kk * mr + r] = a[r, kk] for r < mr, kk < kc, widened to float (times scale[r] for
-// kScaled types: the pack holds the dequantized values), a scatter per 16.
+// pack[r * kc + kk] = a[r, kk] for r < mr, kk < kc, widened to float (times scale[r] for
+// kScaled types: the pack holds the dequantized values). Row by row, as the rows are stored: the
+// tile broadcasts from the pack as from f32 rows in place. (Packed k-major, pack[kk * mr + r],
+// the widening was a scatter per 16 values, a fifth of an f16 product at B=16.)
 template <class E>
 void PackRows(const typename E::T* a, int64_t lda, const float* scale, int mr, int64_t kc,
               float* pack) {
-  const __m512i index =
-      _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-                         _mm512_set1_epi32(mr));
   for (int r = 0; r < mr; ++r) {
     const typename E::T* row = a + r * lda;
+    float* dst = pack + r * kc;
     const __m512 s = _mm512_set1_ps(E::kScaled ? scale[r] : 1.0f);
-    auto load = [&](const typename E::T* p) {
-      return E::kScaled ? _mm512_mul_ps(E::Load(p), s) : E::Load(p);
-    };
     int64_t i = 0;
-    for (; i + 16 <= kc; i += 16) _mm512_i32scatter_ps(pack + i * mr + r, index, load(row + i), 4);
+    for (; i + 16 <= kc; i += 16) {
+      const __m512 v = E::Load(row + i);
+      _mm512_storeu_ps(dst + i, E::kScaled ? _mm512_mul_ps(v, s) : v);
+    }
     if (i < kc) {
       const __mmask16 m = TailMask(kc - i);
-      const __m512 v = E::kScaled ? _mm512_mul_ps(E::Load(row + i, m), s) : E::Load(row + i, m);
-      _mm512_mask_i32scatter_ps(pack + i * mr + r, m, index, v, 4);
+      const __m512 v = E::Load(row + i, m);
+      _mm512_mask_storeu_ps(dst + i, m, E::kScaled ? _mm512_mul_ps(v, s) : v);
     }
   }
 }
@@ -409,7 +408,7 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
     const float* panel = pb + k0 * npad;
     for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
       const int mr = static_cast<int>(Min(kMr, m1 - r0));
-      // f32 rows are broadcast in place; half rows are widened into the pack first.
+      // f32 rows are broadcast in place; other rows are widened into the pack first.
       const float* pa;
       int64_t sr, sk;
       if constexpr (E::kInPlace) {
@@ -419,8 +418,8 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
       } else {
         PackRows<E>(a + r0 * lda + k0, lda, E::kScaled ? scale + r0 : nullptr, mr, kc, pack);
         pa = pack;
-        sr = 1;
-        sk = mr;
+        sr = kc;
+        sk = 1;
       }
       for (int64_t j = 0; j < n; j += kStrip) {
         const int64_t cols = Min(kStrip, n - j);
@@ -456,17 +455,28 @@ DIFFCLONE_BF16_TARGET inline __attribute__((always_inline)) void PanelStepBf16(
   }
 }
 
+// The value a tile's row r starts from (adds its product to): out's (when accumulate), plus
+// bias[r] (when bias is not null), else 0. The sum is formed in the order the separate bias pass
+// (FillRows / AddRows) had formed it, so fusing the bias changed no result.
+inline __attribute__((always_inline)) __m512 TileBase(const float* c, __mmask16 m,
+                                                      const float* bias, int r, bool accumulate) {
+  const __m512 b = bias != nullptr ? _mm512_set1_ps(bias[r]) : _mm512_setzero_ps();
+  return accumulate ? (bias != nullptr ? _mm512_add_ps(_mm512_maskz_loadu_ps(m, c), b)
+                                       : _mm512_maskz_loadu_ps(m, c))
+                    : b;
+}
+
 // pb: `pairs` rows of 64 columns' pairs (128 bf16 each); a: MR weight rows at its pair 0.
 // `odd`: the block's last pair has only its first K row (a's second is past the block).
+// c's rows start from TileBase(bias, accumulate).
 template <int MR, int NV>
 DIFFCLONE_BF16_TARGET void PanelTileBf16(const uint16_t* a, int64_t lda, int64_t pairs, bool odd,
-                                         const uint16_t* pb, float* c, int64_t ldc,
-                                         __mmask16 last) {
+                                         const uint16_t* pb, float* c, int64_t ldc, __mmask16 last,
+                                         const float* bias, bool accumulate) {
   __m512 acc[MR][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v) acc[r][v] =
-        _mm512_loadu_ps(c + r * ldc + 16 * v);
-    acc[r][NV - 1] = _mm512_maskz_loadu_ps(last, c + r * ldc + 16 * (NV - 1));
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
+        TileBase(c + r * ldc + 16 * v, v == NV - 1 ? last : __mmask16(0xffff), bias, r, accumulate);
   }
   const int64_t full = odd ? pairs - 1 : pairs;
   int32_t pair[MR];
@@ -488,7 +498,7 @@ DIFFCLONE_BF16_TARGET void PanelTileBf16(const uint16_t* a, int64_t lda, int64_t
 
 struct PanelTilesBf16 {
   using Fn = void (*)(const uint16_t*, int64_t, int64_t, bool, const uint16_t*, float*, int64_t,
-                      __mmask16);
+                      __mmask16, const float*, bool);
   template <int MR, int NV>
   static constexpr Fn kTile = PanelTileBf16<MR, NV>;
 };
@@ -501,9 +511,11 @@ DIFFCLONE_BF16_TARGET inline __m512i RoundToBf16(__m512 x) {
                            16);
 }
 
-// Row blocks of kMr as the broadcast kernel's, 64-column strips, per K block.
+// Row blocks of kMr as the broadcast kernel's, 64-column strips, per K block; the first block
+// starts from TileBase(bias, accumulate), the others from its sums.
 DIFFCLONE_BF16_TARGET void PanelRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0,
-                                         int64_t m1, const uint16_t* pb, int64_t n, float* out) {
+                                         int64_t m1, const uint16_t* pb, int64_t n, float* out,
+                                         const float* bias, bool accumulate) {
   constexpr int64_t kStrip = 16 * kNv;
   const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
   for (int64_t k0 = 0; k0 < k; k0 += kBfKc) {
@@ -517,7 +529,8 @@ DIFFCLONE_BF16_TARGET void PanelRowsBf16(const uint16_t* a, int64_t lda, int64_t
         const __mmask16 last = TailMask(cols - 16 * (nv - 1));
         TileFor<PanelTilesBf16>(mr, nv)(a + r0 * lda + k0, lda, pairs, kc % 2 == 1,
                                         block + j / kStrip * pairs * 2 * kStrip, out + r0 * n + j,
-                                        n, last);
+                                        n, last, k0 == 0 && bias != nullptr ? bias + r0 : nullptr,
+                                        k0 > 0 || accumulate);
       }
     }
   }
@@ -543,8 +556,9 @@ DIFFCLONE_VNNI_TARGET inline __attribute__((always_inline)) void PanelStepI8(
 }
 
 // pb: `quads` rows of 64 columns' quads (256 bytes each); a: MR weight rows; `tail`: K's bytes
-// in the last quad when K is not a multiple of 4 (0: every quad full). out += a_scale[r] *
-// col_scale[c] * (sum - col_zero[c] * wsum[r]), as the dot kernel's tiles.
+// in the last quad when K is not a multiple of 4 (0: every quad full). out = TileBase(bias,
+// accumulate) + a_scale[r] * col_scale[c] * (sum - col_zero[c] * wsum[r]), as the dot kernel's
+// tiles.
 // `next` (or null): kMr weight rows to bring into cache meanwhile, a line of each every 16
 // quads (the next row block's, read first by its row sums: fetched from memory there, not
 // overlapped with any arithmetic, they took a tenth of a B=16 step).
@@ -553,7 +567,8 @@ DIFFCLONE_VNNI_TARGET void PanelTileI8(const int8_t* a, int64_t lda, const float
                                        const int32_t* wsum, int64_t quads, int tail,
                                        const uint8_t* pb, const float* col_scale,
                                        const int32_t* col_zero, float* c, int64_t ldc,
-                                       __mmask16 last, const int8_t* next) {
+                                       __mmask16 last, const int8_t* next, const float* bias,
+                                       bool accumulate) {
   __m512i acc[MR][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r)
       _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_si512();
@@ -587,7 +602,7 @@ DIFFCLONE_VNNI_TARGET void PanelTileI8(const int8_t* a, int64_t lda, const float
       const __m512 product =
           _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(a_scale[r]), scale), _mm512_cvtepi32_ps(sum));
       float* dst = c + r * ldc + 16 * v;
-      _mm512_mask_storeu_ps(dst, m, _mm512_add_ps(_mm512_maskz_loadu_ps(m, dst), product));
+      _mm512_mask_storeu_ps(dst, m, _mm512_add_ps(TileBase(dst, m, bias, r, accumulate), product));
     }
   }
 }
@@ -595,7 +610,7 @@ DIFFCLONE_VNNI_TARGET void PanelTileI8(const int8_t* a, int64_t lda, const float
 struct PanelTilesI8 {
   using Fn = void (*)(const int8_t*, int64_t, const float*, const int32_t*, int64_t, int,
                       const uint8_t*, const float*, const int32_t*, float*, int64_t, __mmask16,
-                      const int8_t*);
+                      const int8_t*, const float*, bool);
   template <int MR, int NV>
   static constexpr Fn kTile = PanelTileI8<MR, NV>;
 };
@@ -617,16 +632,19 @@ DIFFCLONE_VNNI_TARGET void WeightRowSums(const int8_t* a, int64_t lda, int64_t k
 }
 
 DIFFCLONE_VNNI_TARGET void PanelRowsI8(const int8_t* a, int64_t lda, const float* a_scale,
-                                       int64_t k, int64_t m0, int64_t m1, const uint8_t* pb,
-                                       const float* col_scale, const int32_t* col_zero, int64_t n,
-                                       float* out) {
+                                       const int32_t* row_sums, int64_t k, int64_t m0, int64_t m1,
+                                       const uint8_t* pb, const float* col_scale,
+                                       const int32_t* col_zero, int64_t n, float* out,
+                                       const float* bias, bool accumulate) {
   constexpr int64_t kStrip = 16 * kNv;
   const int64_t quads = (k + 3) / 4;
   const int tail = static_cast<int>(k % 4);
   for (int64_t r0 = m0; r0 < m1; r0 += kMr) {
     const int mr = static_cast<int>(Min(kMr, m1 - r0));
     int32_t wsum[kMr];
-    if (mr == kMr) {
+    if (row_sums != nullptr) {
+      for (int r = 0; r < mr; ++r) wsum[r] = row_sums[r0 + r];
+    } else if (mr == kMr) {
       WeightRowSums<kMr>(a + r0 * lda, lda, k, wsum);
     } else {
       for (int r = 0; r < mr; ++r) WeightRowSums<1>(a + (r0 + r) * lda, lda, k, wsum + r);
@@ -640,7 +658,8 @@ DIFFCLONE_VNNI_TARGET void PanelRowsI8(const int8_t* a, int64_t lda, const float
       const int8_t* next = j == 0 && r0 + 2 * kMr <= m1 ? a + (r0 + kMr) * lda : nullptr;
       TileFor<PanelTilesI8>(mr, nv)(a + r0 * lda, lda, a_scale + r0, wsum, quads, tail,
                                     pb + j * 4 * quads, col_scale + j, col_zero + j,
-                                    out + r0 * n + j, n, last, next);
+                                    out + r0 * n + j, n, last, next,
+                                    bias != nullptr ? bias + r0 : nullptr, accumulate);
     }
   }
 }
@@ -823,15 +842,18 @@ DIFFCLONE_VNNI_TARGET void PackConvPanelI8(const float* x, int64_t n, int kernel
   }
 }
 
-void BroadcastRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, int64_t m0,
-                     int64_t m1, const uint8_t* pb, const float* col_scale, const int32_t* col_zero,
-                     int64_t n, float* out) {
-  PanelRowsI8(a, lda, a_scale, k, m0, m1, pb, col_scale, col_zero, n, out);
+void BroadcastRowsI8(const int8_t* a, int64_t lda, const float* a_scale, const int32_t* row_sums,
+                     int64_t k, int64_t m0, int64_t m1, const uint8_t* pb, const float* col_scale,
+                     const int32_t* col_zero, int64_t n, float* out, const float* bias,
+                     bool accumulate) {
+  PanelRowsI8(a, lda, a_scale, row_sums, k, m0, m1, pb, col_scale, col_zero, n, out, bias,
+              accumulate);
 }
 
 void BroadcastRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
-                       const uint16_t* pb, int64_t n, float* out) {
-  PanelRowsBf16(a, lda, k, m0, m1, pb, n, out);
+                       const uint16_t* pb, int64_t n, float* out, const float* bias,
+                       bool accumulate) {
+  PanelRowsBf16(a, lda, k, m0, m1, pb, n, out, bias, accumulate);
 }
 
 void DotRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, int64_t m0,

@@ -54,10 +54,12 @@ void PackPanel(const float* b, int64_t k, int64_t n, float* pb);
 int64_t PackedPanelBf16Elements(int64_t k, int64_t n);
 void PackConvPanelBf16(const float* x, int64_t n, int kernel, int pad, int64_t k,
                        const uint16_t* valid, int64_t p0, int64_t p1, uint16_t* pb);
-// Rows [m0, m1) of out[M, n] += a[M, k] (bf16, row stride lda) * the packed panel, on
-// VDPBF16PS: only where the CPU has avx512_bf16.
+// Rows [m0, m1) of out[M, n] = (accumulate ? out : 0) + bias[r] (when bias is not null; one
+// value per row of out) + a[M, k] (bf16, row stride lda) * the packed panel, on VDPBF16PS: only
+// where the CPU has avx512_bf16. Without accumulate, out's prior contents are never read.
 void BroadcastRowsBf16(const uint16_t* a, int64_t lda, int64_t k, int64_t m0, int64_t m1,
-                       const uint16_t* pb, int64_t n, float* out);
+                       const uint16_t* pb, int64_t n, float* out, const float* bias,
+                       bool accumulate);
 
 // The int8 panel: columns of activations quantized to uint8 (column j's value = scale[j] *
 // (u8 - zero[j]), its range over the whole column as QuantizeRowU8's over a B^T row), four K
@@ -75,11 +77,14 @@ void PackConvPanelI8(const float* x, int64_t n, int kernel, int pad, int64_t k,
 // b[rows, n], for columns [j0, j1).
 void ColumnRanges(const float* b, int64_t rows, int64_t n, int64_t j0, int64_t j1, float* lo,
                   float* hi);
-// Rows [m0, m1) of out[M, n] += a[M, k] (int8, row scales a_scale, row stride lda) * the int8
-// panel, on VPDPBUSD: only where the CPU has avx512_vnni. Exact int32 sums for k <= 2^16.
-void BroadcastRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, int64_t m0,
-                     int64_t m1, const uint8_t* pb, const float* col_scale, const int32_t* col_zero,
-                     int64_t n, float* out);
+// Rows [m0, m1) of out[M, n] = (accumulate ? out : 0) + bias (as BroadcastRowsBf16) + a[M, k]
+// (int8, row scales a_scale, row stride lda) * the int8 panel, on VPDPBUSD: only where the CPU
+// has avx512_vnni. Exact int32 sums for k <= 2^16. row_sums: each row's sum of its k codes
+// (WeightMatrix::row_sums), or null to sum them here.
+void BroadcastRowsI8(const int8_t* a, int64_t lda, const float* a_scale, const int32_t* row_sums,
+                     int64_t k, int64_t m0, int64_t m1, const uint8_t* pb, const float* col_scale,
+                     const int32_t* col_zero, int64_t n, float* out, const float* bias,
+                     bool accumulate);
 
 }  // namespace diffclone::gemm_avx512
 

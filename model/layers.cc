@@ -227,15 +227,17 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
                      const ParallelFor* parallel) const {
   const int tout = OutputLength(t);
   const int64_t n = int64_t(batch) * tout;
+  // ConvColumns reads x with the output's row stride: only where the output is as long. The
+  // panel kernels add the bias as they write out.
+  if (stride_ == 1 && tout == t &&
+      GemmConvColumns(weight_, ConvColumns{in, cin_, n, t, k_, pad_},
+                      GemmOut{out, bias_.data, accumulate}, parallel)) {
+    return;
+  }
   if (accumulate) {
     AddRows(bias_.data, cout_, n, out, parallel);
   } else {
     FillRows(bias_.data, cout_, n, out, parallel);
-  }
-  // ConvColumns reads x with the output's row stride: only where the output is as long.
-  if (stride_ == 1 && tout == t &&
-      GemmAccumulateConvColumns(weight_, ConvColumns{in, cin_, n, t, k_, pad_}, out, parallel)) {
-    return;
   }
   const TransposedB::Layout layout = TransposedB::For(weight_, n);
   if (layout != TransposedB::Layout::kNone) {

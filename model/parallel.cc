@@ -8,6 +8,16 @@ namespace {
 // the GEMMs of one U-Net step, far shorter than the gap between requests.
 constexpr int kSpinIterations = 20000;
 inline void CpuRelax() { __builtin_ia32_pause(); }
+
+// Spins until done() or kSpinIterations; returns done().
+template <typename Done>
+bool SpinFor(const Done& done) {
+  for (int spins = 0; spins < kSpinIterations; ++spins) {
+    if (done()) return true;
+    CpuRelax();
+  }
+  return done();
+}
 }  // namespace
 
 ThreadPool::ThreadPool(int num_threads) {
@@ -18,45 +28,56 @@ ThreadPool::ThreadPool(int num_threads) {
 ThreadPool::~ThreadPool() {
   {
     std::lock_guard<std::mutex> lock(mu_);
-    stop_ = true;
+    stop_.store(true);
     epoch_.fetch_add(1);
   }
   wake_.notify_all();
   for (std::thread& t : workers_) t.join();
 }
 
+void ThreadPool::NotifyCaller() {
+  // Run sets caller_asleep_ under mu_ before it tests its condition and sleeps; this thread
+  // changed the condition before reading the flag. Either Run's test sees the change, or this
+  // read sees the flag and the lock orders the notify after Run is waiting.
+  if (caller_asleep_.load()) {
+    std::lock_guard<std::mutex> lock(mu_);
+    done_.notify_all();
+  }
+}
+
+template <typename Done>
+void ThreadPool::CallerWaitFor(const Done& done) {
+  if (SpinFor(done)) return;
+  std::unique_lock<std::mutex> lock(mu_);
+  caller_asleep_.store(true);
+  done_.wait(lock, done);
+  caller_asleep_.store(false);
+}
+
 void ThreadPool::Drain(Job& job) {
   for (int i = job.next.fetch_add(1); i < job.n; i = job.next.fetch_add(1)) {
     (*job.fn)(i);
-    if (job.remaining.fetch_sub(1, std::memory_order_acq_rel) == 1) {
-      std::lock_guard<std::mutex> lock(mu_);
-      done_.notify_all();
-    }
+    job.remaining.fetch_sub(1, std::memory_order_acq_rel);
   }
 }
 
 void ThreadPool::WorkerLoop() {
   uint64_t seen = 0;
   while (true) {
-    for (int spins = 0; epoch_.load(std::memory_order_acquire) == seen && spins < kSpinIterations;
-         ++spins) {
-      CpuRelax();
-    }
-    Job* job = nullptr;
-    {
+    auto fresh = [&] { return epoch_.load() != seen; };
+    if (!SpinFor(fresh)) {
+      // As NotifyCaller, the other way round: Run bumps the epoch, then reads sleepers_.
       std::unique_lock<std::mutex> lock(mu_);
-      wake_.wait(lock, [&] { return epoch_.load() != seen; });
-      seen = epoch_.load();
-      if (stop_) return;
-      job = job_;
-      if (job != nullptr) attached_.fetch_add(1);
+      sleepers_.fetch_add(1);
+      wake_.wait(lock, fresh);
+      sleepers_.fetch_sub(1);
     }
-    if (job == nullptr) continue;  // That job finished before this worker got to it.
-    Drain(*job);
-    if (attached_.fetch_sub(1, std::memory_order_acq_rel) == 1) {
-      std::lock_guard<std::mutex> lock(mu_);
-      done_.notify_all();
-    }
+    seen = epoch_.load();
+    if (stop_.load()) return;
+    attached_.fetch_add(1);
+    if (Job* job = job_.load()) Drain(*job);  // Null: that job finished before this worker came.
+    attached_.fetch_sub(1);
+    NotifyCaller();
   }
 }
 
@@ -71,21 +92,17 @@ void ThreadPool::Run(int n, const std::function<void(int)>& fn) {
   job.fn = &fn;
   job.n = n;
   job.remaining.store(n);
-  {
+  job_.store(&job);
+  epoch_.fetch_add(1);
+  if (sleepers_.load() > 0) {
     std::lock_guard<std::mutex> lock(mu_);
-    job_ = &job;
-    epoch_.fetch_add(1, std::memory_order_release);
+    wake_.notify_all();
   }
-  wake_.notify_all();
   Drain(job);
-  for (int spins = 0; job.remaining.load(std::memory_order_acquire) > 0 && spins < kSpinIterations;
-       ++spins) {
-    CpuRelax();
-  }
-  std::unique_lock<std::mutex> lock(mu_);
-  done_.wait(lock, [&] { return job.remaining.load() == 0; });
-  job_ = nullptr;  // No worker attaches from here on; wait for those still inside Drain.
-  done_.wait(lock, [&] { return attached_.load() == 0; });
+  // The last task may still run on a worker; it signals by attached_, not remaining.
+  CallerWaitFor([&] { return job.remaining.load() == 0; });
+  job_.store(nullptr);  // No worker attaches to this job from here on.
+  CallerWaitFor([&] { return attached_.load() == 0; });
 }
 
 ParallelFor ThreadPool::AsParallelFor() {

@@ -56,7 +56,13 @@ void ParallelRanges(const ParallelFor* parallel, int64_t n, int64_t min_items, c
 }
 
 // A fixed pool: num_threads - 1 workers plus the calling thread. One Run at a time (callers
-// serialize through the pool's mutex); fn must not call Run on the same pool.
+// serialize through run_mu_); fn must not call Run on the same pool.
+//
+// A U-Net step forks a few hundred times, so the fork and the join are atomics only: a worker
+// spins on the epoch, the caller on the job's counters, and either sleeps (on a condition
+// variable) only after kSpinIterations. A mutex-and-notify per fork and join, as before, put the
+// caller to sleep on most joins (the worker had finished its tasks but not yet detached): a
+// futex round trip per fork, 0.9 s of system time a million forks.
 class ThreadPool {
  public:
   explicit ThreadPool(int num_threads);
@@ -80,15 +86,24 @@ class ThreadPool {
   };
   void WorkerLoop();
   void Drain(Job& job);
+  // Returns once done() holds: spins, then sleeps on done_ (a worker wakes it, NotifyCaller).
+  template <typename Done>
+  void CallerWaitFor(const Done& done);
+  void NotifyCaller();
 
   std::vector<std::thread> workers_;
   std::mutex run_mu_;  // Serializes Run calls.
-  std::mutex mu_;      // Guards job_, attached_ changes and stop_.
+  std::mutex mu_;      // Held around sleeping and waking only.
   std::condition_variable wake_, done_;
   std::atomic<uint64_t> epoch_{0};  // Bumped for each new job (and at shutdown).
-  Job* job_ = nullptr;
-  std::atomic<int> attached_{0};  // Workers currently holding job_.
-  bool stop_ = false;
+  // The job workers may attach to. A worker counts itself in attached_ before it reads job_,
+  // and Run clears job_ before it waits for attached_ to reach 0 (both sequentially
+  // consistent): no worker touches a Job after its Run returned.
+  std::atomic<Job*> job_{nullptr};
+  std::atomic<int> attached_{0};
+  std::atomic<int> sleepers_{0};            // Workers asleep on wake_ (or about to be, under mu_).
+  std::atomic<bool> caller_asleep_{false};  // Run asleep on done_ (or about to be, under mu_).
+  std::atomic<bool> stop_{false};
 };
 
 }  // namespace diffclone

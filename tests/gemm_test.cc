@@ -6,9 +6,12 @@
 #include <cmath>
 #include <cstring>
 #include <random>
+#include <string>
 #include <vector>
 
 #include <gtest/gtest.h>
+
+#include "absl/strings/str_cat.h"
 
 #include "model/parallel.h"
 
@@ -142,7 +145,7 @@ TEST(GemmTest, Bf16PanelAcrossItsBlocksStripsAndTiles) {
 // A convolution's columns packed straight from its input are its im2col matrix's, to the bit,
 // for both panels (the int8 one's codes over each receptive field included): taps off either
 // end of every batch item read zero, at step counts below, at and above one 16-column vector,
-// and over the bf16 panel's K blocks (5 x 110 rows).
+// and over the bf16 panel's K blocks (5 x 110 rows); and the bias their tiles add as they write.
 TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
   std::mt19937 rng(11);
   std::normal_distribution<float> d;
@@ -169,24 +172,49 @@ TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
       std::vector<float> want(size_t(m * n), 0.25f), got = want;
       GemmAccumulate(a, cols.data(), n, want.data());
       const ConvColumns columns{x.data(), c.channels, n, c.t, c.kernel, c.pad};
-      if (!GemmAccumulateConvColumns(a, columns, got.data())) {
+      if (!GemmConvColumns(a, columns, GemmOut{got.data()})) {
         EXPECT_FALSE(GemmUsesAvx512() && (dtype == DType::kBF16 ? GemmRoundsBf16Activations()
                                                                 : GemmQuantizesInt8Activations()));
         continue;
       }
-      EXPECT_EQ(got, want) << DTypeName(dtype) << " channels " << c.channels << " batch " << c.batch
-                           << " t " << c.t << " kernel " << c.kernel;
+      const std::string where = absl::StrCat(DTypeName(dtype), " channels ", c.channels, " batch ",
+                                             c.batch, " t ", c.t, " kernel ", c.kernel);
+      EXPECT_EQ(got, want) << where;
+      // The bias goes in with the product, as a separate pass before it had put it in: over
+      // out's contents (accumulate) or instead of them (never read: NaN there stays out), with
+      // the int8 rows' sums summed per product or precomputed (SumRows), to the bit.
+      std::vector<float> bias(static_cast<size_t>(m));
+      for (float& v : bias) v = d(rng);
+      WeightMatrix with_sums = a;
+      with_sums.SumRows();
+      const WeightMatrix& summed = with_sums;
+      EXPECT_EQ(summed.row_sums != nullptr, dtype == DType::kI8);
+      for (const WeightMatrix* weights : {&a, &summed}) {
+        for (bool accumulate : {false, true}) {
+          std::vector<float> want_b(size_t(m * n));
+          for (int64_t r = 0; r < m; ++r) {
+            for (int64_t j = 0; j < n; ++j)
+              want_b[r * n + j] = (accumulate ? 0.25f : 0.0f) + bias[r];
+          }
+          GemmAccumulate(a, cols.data(), n, want_b.data());
+          std::vector<float> got_b(size_t(m * n), accumulate ? 0.25f : std::nanf(""));
+          ASSERT_TRUE(
+              GemmConvColumns(*weights, columns, GemmOut{got_b.data(), bias.data(), accumulate}));
+          EXPECT_EQ(got_b, want_b) << where << " accumulate " << accumulate << " row sums "
+                                   << (weights->row_sums != nullptr);
+        }
+      }
     }
   }
   // Other weights, and widths the dot kernel takes, are left to the caller.
   const Stored f32 = MakeStored(DType::kF32, 16 * 5, rng, 16);
   std::vector<float> x(5 * 64, 1.0f), out(16 * 64, 0.0f);
-  EXPECT_FALSE(GemmAccumulateConvColumns(f32.View(DType::kF32, 16, 5, 5),
-                                         ConvColumns{x.data(), 1, 64, 16, 5, 2}, out.data()));
+  EXPECT_FALSE(GemmConvColumns(f32.View(DType::kF32, 16, 5, 5),
+                               ConvColumns{x.data(), 1, 64, 16, 5, 2}, GemmOut{out.data()}));
   const Stored bf16 = MakeStored(DType::kBF16, 16 * 5, rng, 16);
-  EXPECT_FALSE(GemmAccumulateConvColumns(bf16.View(DType::kBF16, 16, 5, 5),
-                                         ConvColumns{x.data(), 1, kGemmBf16DotMaxColumns, 16, 5, 2},
-                                         out.data()));
+  EXPECT_FALSE(GemmConvColumns(bf16.View(DType::kBF16, 16, 5, 5),
+                               ConvColumns{x.data(), 1, kGemmBf16DotMaxColumns, 16, 5, 2},
+                               GemmOut{out.data()}));
 }
 
 // The int8 dot kernel (VPDPBUSD) and the widening kernels either side of its width, and K
