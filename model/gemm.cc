@@ -270,22 +270,27 @@ void TransposedB::SetRow(int64_t j, const float* values) {
 
 namespace {
 
-// Splits the rows of out over `parallel` and runs rows(m0, m1) on each part.
+// Task boundaries on multiples of 30 rows keep every kernel's row blocks (3, 5, 6) whole; the
+// panel and broadcast kernels' blocks are 6 rows.
+constexpr int64_t kDotRowGrain = 30;
+constexpr int64_t kPanelRowGrain = 6;
+
+// Splits the rows of out over `parallel`, in tasks of whole grains whose sizes are within one
+// grain of each other, and runs rows(m0, m1) on each. (Tasks of a fixed ceil-rounded size left
+// 1024 rows in 6 x 150 + 124, one thread running 4 of the 7 tasks: a sixth longer than an even
+// split, on the layers holding most of the U-Net's arithmetic.)
 template <typename Rows>
-void SplitRows(int64_t m, int64_t k, int64_t n, const ParallelFor* parallel, const Rows& rows) {
+void SplitRows(int64_t m, int64_t k, int64_t n, const ParallelFor* parallel, const Rows& rows,
+               int64_t grain = kDotRowGrain) {
   const int threads = ParallelThreads(parallel);
   if (threads <= 1 || m * k * n < kMinParallelMacs) {
     rows(0, m);
     return;
   }
-  // Task boundaries on multiples of 30 rows keep every kernel's row blocks (3, 5, 6) whole.
-  constexpr int64_t kGrain = 30;
-  const int64_t grains = (m + kGrain - 1) / kGrain;
+  const int64_t grains = (m + grain - 1) / grain;
   const int64_t tasks = std::min<int64_t>(grains, int64_t(threads) * kTasksPerThread);
-  const int64_t per_task = (grains + tasks - 1) / tasks * kGrain;
-  (*parallel)(static_cast<int>((m + per_task - 1) / per_task), [&](int t) {
-    const int64_t m0 = t * per_task;
-    rows(m0, std::min(m, m0 + per_task));
+  (*parallel)(static_cast<int>(tasks), [&](int t) {
+    rows(std::min(m, t * grains / tasks * grain), std::min(m, (t + 1) * grains / tasks * grain));
   });
 }
 
@@ -338,10 +343,13 @@ uint16_t* Bf16Panel(int64_t k, int64_t n) {
 void MultiplyBf16Panel(const WeightMatrix& a, const uint16_t* pb, int64_t n, const GemmOut& out,
                        const ParallelFor* parallel) {
   const int64_t m = a.rows, k = a.cols;
-  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-    gemm_avx512::BroadcastRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, pb, n,
-                                   out.data, out.bias, out.accumulate);
-  });
+  SplitRows(
+      m, k, n, parallel,
+      [&](int64_t m0, int64_t m1) {
+        gemm_avx512::BroadcastRowsBf16(static_cast<const uint16_t*>(a.data), a.ld, k, m0, m1, pb, n,
+                                       out.data, out.bias, out.accumulate);
+      },
+      kPanelRowGrain);
 }
 
 // int8 weights meet an int8 panel wherever VPDPBUSD runs and the int32 sums stay exact.
@@ -390,11 +398,14 @@ void MultiplyI8Panel(const WeightMatrix& a, const I8Panel& panel, int64_t n, con
                      const ParallelFor* parallel) {
   const int64_t m = a.rows, k = a.cols;
   const int32_t* row_sums = a.row_sums != nullptr ? a.row_sums->data() : nullptr;
-  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-    gemm_avx512::BroadcastRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale, row_sums, k,
-                                 m0, m1, panel.bytes, panel.scale, panel.zero, n, out.data,
-                                 out.bias, out.accumulate);
-  });
+  SplitRows(
+      m, k, n, parallel,
+      [&](int64_t m0, int64_t m1) {
+        gemm_avx512::BroadcastRowsI8(static_cast<const int8_t*>(a.data), a.ld, a.row_scale,
+                                     row_sums, k, m0, m1, panel.bytes, panel.scale, panel.zero, n,
+                                     out.data, out.bias, out.accumulate);
+      },
+      kPanelRowGrain);
 }
 
 // The fewest 16-column groups a thread takes the ranges of.
@@ -499,14 +510,17 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
     gemm_avx512::PackPanel(b, k, n, aligned);
     panel = aligned;
   }
-  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) {
-    if (avx512) {
-      gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1, panel,
-                                 n, out);
-    } else {
-      PortableRows(a, m0, m1, b, n, out);
-    }
-  });
+  SplitRows(
+      m, k, n, parallel,
+      [&](int64_t m0, int64_t m1) {
+        if (avx512) {
+          gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1,
+                                     panel, n, out);
+        } else {
+          PortableRows(a, m0, m1, b, n, out);
+        }
+      },
+      avx512 ? kPanelRowGrain : kDotRowGrain);
 }
 
 }  // namespace diffclone
