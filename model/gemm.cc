@@ -427,7 +427,9 @@ bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const Ge
   if (!GemmUsesAvx512()) return false;
   const bool bf16 = UsesBf16Panel(a) && n > kGemmBf16DotMaxColumns;
   const bool i8 = UsesI8Panel(a) && n > kGemmInt8DotMaxColumns;
-  if ((!bf16 && !i8) || a.cols != k || k == 0) return false;
+  // Other weights past the dot kernel's width: the broadcast kernel, on a float panel.
+  const bool broadcast = !bf16 && !i8 && TransposedB::For(a, n) == TransposedB::Layout::kNone;
+  if ((!bf16 && !i8 && !broadcast) || a.cols != k || k == 0) return false;
   if (a.rows == 0 || n == 0) return true;
   // valid[tap][group]: which of the group's 16 columns the tap reads inside its batch item.
   const int64_t npad = (n + 63) / 64 * 64, groups = npad / 16;
@@ -440,6 +442,23 @@ bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const Ge
     }
   }
   const uint16_t* masks = valid.data();  // Tasks run on other threads: not the thread_local.
+  if (broadcast) {
+    thread_local std::vector<float> storage;
+    storage.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
+    float* pb = storage.data();
+    while (reinterpret_cast<uintptr_t>(pb) % 64 != 0) ++pb;
+    ParallelRanges(parallel, k, 2 * kMinPanelPairsPerThread, [&](int64_t r0, int64_t r1) {
+      gemm_avx512::PackConvPanel(columns.x, n, columns.kernel, columns.pad, k, masks, r0, r1, pb);
+    });
+    SplitRows(
+        a.rows, k, n, parallel,
+        [&](int64_t m0, int64_t m1) {
+          gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1, pb,
+                                     n, out.data, out.bias, out.accumulate);
+        },
+        kPanelRowGrain);
+    return true;
+  }
   if (i8) {
     // A column's range is over its receptive field: the ranges of the positions its valid taps
     // read (and 0, which every range holds).
@@ -494,33 +513,13 @@ void GemmAccumulate(const WeightMatrix& a, const float* b, int64_t n, float* out
     GemmAccumulateTransposed(a, bt, out, parallel);
     return;
   }
-  const bool avx512 = kernel == GemmKernel::kAuto && GemmUsesAvx512();
-  // The panel kernels: b is the im2col matrix of a convolution with one tap and one item.
-  if (avx512 && n <= std::numeric_limits<int>::max() &&
+  // Past the dot kernels' widths the panel kernels run (AVX-512): b is the im2col matrix of a
+  // convolution with one tap and one item.
+  if (kernel == GemmKernel::kAuto && GemmUsesAvx512() && n <= std::numeric_limits<int>::max() &&
       GemmConvColumns(a, ConvColumns{b, k, n, static_cast<int>(n), 1, 0}, GemmOut{out}, parallel)) {
     return;
   }
-  // The broadcast kernel's packed B panel, shared by every task (64-byte aligned for its loads).
-  thread_local std::vector<float> panel_buffer;
-  const float* panel = nullptr;
-  if (avx512) {
-    panel_buffer.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
-    float* aligned = panel_buffer.data();
-    while (reinterpret_cast<uintptr_t>(aligned) % 64 != 0) ++aligned;
-    gemm_avx512::PackPanel(b, k, n, aligned);
-    panel = aligned;
-  }
-  SplitRows(
-      m, k, n, parallel,
-      [&](int64_t m0, int64_t m1) {
-        if (avx512) {
-          gemm_avx512::BroadcastRows(a.data, ElemTypeOf(a.dtype), a.ld, a.row_scale, k, m0, m1,
-                                     panel, n, out);
-        } else {
-          PortableRows(a, m0, m1, b, n, out);
-        }
-      },
-      avx512 ? kPanelRowGrain : kDotRowGrain);
+  SplitRows(m, k, n, parallel, [&](int64_t m0, int64_t m1) { PortableRows(a, m0, m1, b, n, out); });
 }
 
 }  // namespace diffclone

@@ -109,11 +109,13 @@ struct ConvColumns {
   int t = 1, kernel = 1, pad = 0;
 };
 
-// out (M x n) gets a * columns, as GemmOut says, where a panel kernel runs (bf16 a on
-// avx512_bf16 past kGemmBf16DotMaxColumns columns, int8 a on avx512_vnni past
-// kGemmInt8DotMaxColumns): the panel is packed straight from x, skipping im2col's pass over
-// memory. Returns false, having done nothing, elsewhere (and where a.cols is 0 or not channels
-// * kernel): the caller multiplies another way (an explicit im2col into GemmAccumulate, or
+// out (M x n) gets a * columns, as GemmOut says, where the AVX-512 kernels run past the dot
+// kernels' widths (TransposedB::For is kNone): on the bf16 panel (bf16 a on avx512_bf16), the
+// int8 panel (int8 a on avx512_vnni) or the broadcast kernel's float panel (the rest). The
+// panel is packed straight from x, skipping im2col's pass over memory (for f16 weights, as the
+// int8 files' outer level keeps, that pass and the plain packing were a tenth of a B=16 step).
+// Returns false, having done nothing, elsewhere (and where a.cols is 0 or not channels *
+// kernel): the caller multiplies another way (an explicit im2col into GemmAccumulate, or
 // TransposedB).
 bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const GemmOut& out,
                      const ParallelFor* parallel = nullptr);

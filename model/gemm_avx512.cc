@@ -300,19 +300,30 @@ constexpr int kMr = 6;        // Rows per tile: 6 x 4 accumulators + 4 B vectors
 constexpr int kNv = 4;        // 16-float vectors per tile row (64 columns).
 constexpr int64_t kKc = 256;  // K block: a 256 x 256-column B panel is 256 KB.
 
+// The value a tile's row r starts from (adds its product to): out's (when accumulate), plus
+// bias[r] (when bias is not null), else 0. The sum is formed in the order the separate bias pass
+// (FillRows / AddRows) had formed it, so fusing the bias changed no result.
+inline __attribute__((always_inline)) __m512 TileBase(const float* c, __mmask16 m,
+                                                      const float* bias, int r, bool accumulate) {
+  const __m512 b = bias != nullptr ? _mm512_set1_ps(bias[r]) : _mm512_setzero_ps();
+  return accumulate ? (bias != nullptr ? _mm512_add_ps(_mm512_maskz_loadu_ps(m, c), b)
+                                       : _mm512_maskz_loadu_ps(m, c))
+                    : b;
+}
+
 // pb: kc rows of 64 floats (one 64-column strip of the packed B panel, zero-padded past n).
 // A's value for row r and step kk is pa[r * sr + kk * sk]: the pack (sr = kc, sk = 1) or f32
 // weights in place (sr = lda, sk = 1), which broadcasts straight from the weight rows.
+// c's rows start from TileBase(bias, accumulate).
 template <int MR, int NV>
 void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const float* pb, float* c,
-                   int64_t ldc, __mmask16 last) {
+                   int64_t ldc, __mmask16 last, const float* bias, bool accumulate) {
   const float* rows[MR];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) rows[r] = pa + r * sr;
   __m512 acc[MR][NV];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV - 1; ++v) acc[r][v] =
-        _mm512_loadu_ps(c + r * ldc + 16 * v);
-    acc[r][NV - 1] = _mm512_maskz_loadu_ps(last, c + r * ldc + 16 * (NV - 1));
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
+        TileBase(c + r * ldc + 16 * v, v == NV - 1 ? last : __mmask16(0xffff), bias, r, accumulate);
   }
   for (int64_t kk = 0; kk < kc; ++kk) {
     __m512 bv[NV];
@@ -367,7 +378,7 @@ typename Tiles::Fn TileFor(int mr, int nv) {
 
 struct BroadcastTiles {
   using Fn = void (*)(const float*, int64_t, int64_t, int64_t, const float*, float*, int64_t,
-                      __mmask16);
+                      __mmask16, const float*, bool);
   template <int MR, int NV>
   static constexpr Fn kTile = BroadcastTile<MR, NV>;
 };
@@ -398,7 +409,8 @@ void PackRows(const typename E::T* a, int64_t lda, const float* scale, int mr, i
 
 template <class E>
 void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, int64_t m0,
-                    int64_t m1, const float* pb, int64_t n, float* out) {
+                    int64_t m1, const float* pb, int64_t n, float* out, const float* bias,
+                    bool accumulate) {
   const typename E::T* a = static_cast<const typename E::T*>(av);
   alignas(64) float pack[kKc * kMr];
   constexpr int64_t kStrip = 16 * kNv;
@@ -425,7 +437,9 @@ void BroadcastRowsT(const void* av, int64_t lda, const float* scale, int64_t k, 
         const int64_t cols = Min(kStrip, n - j);
         const int nv = static_cast<int>((cols + 15) / 16);
         const __mmask16 last = TailMask(cols - 16 * (nv - 1));
-        TileFor<BroadcastTiles>(mr, nv)(pa, sr, sk, kc, panel + j * kc, out + r0 * n + j, n, last);
+        TileFor<BroadcastTiles>(mr, nv)(pa, sr, sk, kc, panel + j * kc, out + r0 * n + j, n, last,
+                                        k0 == 0 && bias != nullptr ? bias + r0 : nullptr,
+                                        k0 > 0 || accumulate);
       }
     }
   }
@@ -453,17 +467,6 @@ DIFFCLONE_BF16_TARGET inline __attribute__((always_inline)) void PanelStepBf16(
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
         _mm512_dpbf16_ps(acc[r][v], (__m512bh)av, (__m512bh)bv[v]);
   }
-}
-
-// The value a tile's row r starts from (adds its product to): out's (when accumulate), plus
-// bias[r] (when bias is not null), else 0. The sum is formed in the order the separate bias pass
-// (FillRows / AddRows) had formed it, so fusing the bias changed no result.
-inline __attribute__((always_inline)) __m512 TileBase(const float* c, __mmask16 m,
-                                                      const float* bias, int r, bool accumulate) {
-  const __m512 b = bias != nullptr ? _mm512_set1_ps(bias[r]) : _mm512_setzero_ps();
-  return accumulate ? (bias != nullptr ? _mm512_add_ps(_mm512_maskz_loadu_ps(m, c), b)
-                                       : _mm512_maskz_loadu_ps(m, c))
-                    : b;
 }
 
 // pb: `pairs` rows of 64 columns' pairs (128 bf16 each); a: MR weight rows at its pair 0.
@@ -723,24 +726,19 @@ int64_t PackedPanelFloats(int64_t k, int64_t n) {
   return k * ((n + 16 * kNv - 1) / (16 * kNv)) * 16 * kNv;
 }
 
-void PackPanel(const float* b, int64_t k, int64_t n, float* pb) {
+void PackConvPanel(const float* x, int64_t n, int kernel, int pad, int64_t k, const uint16_t* valid,
+                   int64_t r0, int64_t r1, float* pb) {
   constexpr int64_t kStrip = 16 * kNv;
-  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip;
-  for (int64_t k0 = 0; k0 < k; k0 += kKc) {
-    const int64_t kc = Min(kKc, k - k0);
-    float* panel = pb + k0 * npad;
-    for (int64_t j = 0; j < npad; j += kStrip) {
-      float* strip = panel + j * kc;
-      for (int64_t kk = 0; kk < kc; ++kk) {
-        const float* src = b + (k0 + kk) * n + j;
-        for (int64_t v = 0; v < kStrip; v += 16) {
-          const int64_t left = n - j - v;
-          const __m512 x = left >= 16 ? _mm512_loadu_ps(src + v)
-                           : left > 0 ? _mm512_maskz_loadu_ps(TailMask(left), src + v)
-                                      : _mm512_setzero_ps();
-          _mm512_store_ps(strip + kk * kStrip + v, x);
-        }
-      }
+  const int64_t npad = (n + kStrip - 1) / kStrip * kStrip, groups = npad / 16;
+  for (int64_t r = r0; r < r1; ++r) {
+    // Row r: channel r / kernel at tap r % kernel, in its K block's strips.
+    const int64_t tap = r % kernel, k0 = r / kKc * kKc, kc = Min(kKc, k - k0);
+    const float* src = x + (r / kernel) * n + (tap - pad);
+    const uint16_t* mask = valid + tap * groups;
+    float* row = pb + k0 * npad + (r - k0) * kStrip;
+    for (int64_t j = 0; j < npad; j += 16) {
+      _mm512_store_ps(row + j / kStrip * kc * kStrip + j % kStrip,
+                      _mm512_maskz_loadu_ps(mask[j / 16], src + j));
     }
   }
 }
@@ -901,16 +899,17 @@ void QuantizeRowU8(const float* values, int64_t k, uint8_t* u8, float* scale, in
 }
 
 void BroadcastRows(const void* a, int type, int64_t lda, const float* scale, int64_t k, int64_t m0,
-                   int64_t m1, const float* pb, int64_t n, float* out) {
+                   int64_t m1, const float* pb, int64_t n, float* out, const float* bias,
+                   bool accumulate) {
   switch (type) {
     case kF16:
-      return BroadcastRowsT<F16>(a, lda, scale, k, m0, m1, pb, n, out);
+      return BroadcastRowsT<F16>(a, lda, scale, k, m0, m1, pb, n, out, bias, accumulate);
     case kBF16:
-      return BroadcastRowsT<BF16>(a, lda, scale, k, m0, m1, pb, n, out);
+      return BroadcastRowsT<BF16>(a, lda, scale, k, m0, m1, pb, n, out, bias, accumulate);
     case kI8:
-      return BroadcastRowsT<I8>(a, lda, scale, k, m0, m1, pb, n, out);
+      return BroadcastRowsT<I8>(a, lda, scale, k, m0, m1, pb, n, out, bias, accumulate);
     default:
-      return BroadcastRowsT<F32>(a, lda, scale, k, m0, m1, pb, n, out);
+      return BroadcastRowsT<F32>(a, lda, scale, k, m0, m1, pb, n, out, bias, accumulate);
   }
 }
 

@@ -15,7 +15,7 @@ enum ElemType : int { kF32 = 0, kF16 = 1, kBF16 = 2, kI8 = 3 };
 
 // Rows [m0, m1) of out[M, n] += a[M, k] * b, where a has row stride lda (elements) and:
 // DotRows takes b transposed, bt[n, k] (row stride ldb): for few columns (n <= ~16);
-// BroadcastRows takes b[k, n] as PackPanel made it: for wide panels.
+// BroadcastRows takes b[k, n] as PackConvPanel made it: for wide panels.
 // `scale` (kI8 only, else ignored) holds one value per row of a.
 void DotRows(const void* a, int type, int64_t lda, const float* scale, int64_t k, int64_t m0,
              int64_t m1, const float* bt, int64_t ldb, int64_t n, float* out);
@@ -31,15 +31,20 @@ void DotRowsI8(const int8_t* a, int64_t lda, const float* a_scale, int64_t k, in
                const int32_t* bt_zero, int64_t n, float* out);
 // QuantizeActivationRow (model/gemm.h) in AVX-512, bit for bit the same.
 void QuantizeRowU8(const float* values, int64_t k, uint8_t* u8, float* scale, int32_t* zero);
+// BroadcastRows' out gets bias and accumulate as BroadcastRowsBf16's.
 void BroadcastRows(const void* a, int type, int64_t lda, const float* scale, int64_t k, int64_t m0,
-                   int64_t m1, const float* pb, int64_t n, float* out);
+                   int64_t m1, const float* pb, int64_t n, float* out, const float* bias,
+                   bool accumulate);
 
-// b[k, n] (row stride n) repacked for BroadcastRows into pb, which must hold
-// PackedPanelFloats(k, n) floats and be 64-byte aligned: per block of K, 64-column strips of
-// contiguous rows, zero-padded past n. Contiguous strips avoid the L1 set conflicts of reading
-// B rows a power-of-two stride apart.
+// The float panel of B[k, n] for BroadcastRows, a stride-1 convolution's im2col matrix read
+// from its input x as PackConvPanelBf16 reads it (same x, valid, kernel and pad; a plain B[k, n]
+// is kernel 1, pad 0), into pb, which must hold PackedPanelFloats(k, n) floats and be 64-byte
+// aligned: per block of K, 64-column strips of contiguous rows, zero-padded past n. Contiguous
+// strips avoid the L1 set conflicts of reading B rows a power-of-two stride apart. Writes rows
+// [r0, r1): disjoint ranges may be packed concurrently.
 int64_t PackedPanelFloats(int64_t k, int64_t n);
-void PackPanel(const float* b, int64_t k, int64_t n, float* pb);
+void PackConvPanel(const float* x, int64_t n, int kernel, int pad, int64_t k, const uint16_t* valid,
+                   int64_t r0, int64_t r1, float* pb);
 
 // The bf16 panel of B[k, n], a stride-1 convolution's im2col matrix read from its input x
 // [channels, n] (row stride n, n = batch * t) without writing the matrix out: row r = c *

@@ -143,16 +143,17 @@ TEST(GemmTest, Bf16PanelAcrossItsBlocksStripsAndTiles) {
 }
 
 // A convolution's columns packed straight from its input are its im2col matrix's, to the bit,
-// for both panels (the int8 one's codes over each receptive field included): taps off either
-// end of every batch item read zero, at step counts below, at and above one 16-column vector,
-// and over the bf16 panel's K blocks (5 x 110 rows); and the bias their tiles add as they write.
+// for every panel (bf16, int8 with its codes over each receptive field, and the broadcast
+// kernel's float panel for f32 and f16 weights): taps off either end of every batch item read
+// zero, at step counts below, at and above one 16-column vector, and over the bf16 and float
+// panels' K blocks (5 x 110 rows); and the bias their tiles add as they write.
 TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
   std::mt19937 rng(11);
   std::normal_distribution<float> d;
   struct Case {
     int channels, batch, t, kernel, pad;
   };
-  for (DType dtype : {DType::kBF16, DType::kI8}) {
+  for (DType dtype : {DType::kF32, DType::kF16, DType::kBF16, DType::kI8}) {
     for (const Case& c : {Case{110, 4, 16, 5, 2}, Case{7, 9, 8, 5, 2}, Case{33, 8, 4, 3, 1},
                           Case{20, 17, 2, 3, 1}, Case{64, 2, 32, 5, 2}, Case{16, 5, 16, 1, 0}}) {
       const int64_t n = int64_t(c.batch) * c.t, k = int64_t(c.channels) * c.kernel, m = 13;
@@ -173,8 +174,7 @@ TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
       GemmAccumulate(a, cols.data(), n, want.data());
       const ConvColumns columns{x.data(), c.channels, n, c.t, c.kernel, c.pad};
       if (!GemmConvColumns(a, columns, GemmOut{got.data()})) {
-        EXPECT_FALSE(GemmUsesAvx512() && (dtype == DType::kBF16 ? GemmRoundsBf16Activations()
-                                                                : GemmQuantizesInt8Activations()));
+        EXPECT_FALSE(GemmUsesAvx512());
         continue;
       }
       const std::string where = absl::StrCat(DTypeName(dtype), " channels ", c.channels, " batch ",
@@ -206,11 +206,11 @@ TEST(GemmTest, ConvolutionColumnsAreTheirIm2col) {
       }
     }
   }
-  // Other weights, and widths the dot kernel takes, are left to the caller.
+  // Widths the dot kernels take are left to the caller.
   const Stored f32 = MakeStored(DType::kF32, 16 * 5, rng, 16);
   std::vector<float> x(5 * 64, 1.0f), out(16 * 64, 0.0f);
   EXPECT_FALSE(GemmConvColumns(f32.View(DType::kF32, 16, 5, 5),
-                               ConvColumns{x.data(), 1, 64, 16, 5, 2}, GemmOut{out.data()}));
+                               ConvColumns{x.data(), 1, 16, 16, 5, 2}, GemmOut{out.data()}));
   const Stored bf16 = MakeStored(DType::kBF16, 16 * 5, rng, 16);
   EXPECT_FALSE(GemmConvColumns(bf16.View(DType::kBF16, 16, 5, 5),
                                ConvColumns{x.data(), 1, kGemmBf16DotMaxColumns, 16, 5, 2},
