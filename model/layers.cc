@@ -268,14 +268,7 @@ void Conv1d::Forward(const float* in, int batch, int t, float* scratch, float* o
       }
     };
     constexpr int64_t kMinParallelValues = 1 << 16;
-    const int threads = ParallelThreads(parallel);
-    if (threads <= 1 || n * kdim < kMinParallelValues || n < 2) {
-      build(0, n);
-    } else {
-      const int64_t tasks = std::min<int64_t>(n, 2 * threads);
-      (*parallel)(static_cast<int>(tasks),
-                  [&](int task) { build(n * task / tasks, n * (task + 1) / tasks); });
-    }
+    ParallelRanges(parallel, n, std::max<int64_t>(1, kMinParallelValues / kdim), build);
     GemmAccumulateTransposed(weight_, bt, out, parallel);
     return;
   }
