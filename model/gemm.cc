@@ -276,9 +276,9 @@ constexpr int64_t kDotRowGrain = 30;
 constexpr int64_t kPanelRowGrain = 6;
 
 // Splits the rows of out over `parallel`, in tasks of whole grains whose sizes are within one
-// grain of each other, and runs rows(m0, m1) on each. (Tasks of a fixed ceil-rounded size left
-// 1024 rows in 6 x 150 + 124, one thread running 4 of the 7 tasks: a sixth longer than an even
-// split, on the layers holding most of the U-Net's arithmetic.)
+// grain of each other (but the last, cut at m), and runs rows(m0, m1) on each. (Tasks of a fixed
+// ceil-rounded size left 1024 rows in 6 x 150 + 124, one thread running 4 of the 7 tasks: a sixth
+// longer than an even split, on the layers holding most of the U-Net's arithmetic.)
 template <typename Rows>
 void SplitRows(int64_t m, int64_t k, int64_t n, const ParallelFor* parallel, const Rows& rows,
                int64_t grain = kDotRowGrain) {

@@ -13,9 +13,10 @@ namespace diffclone::gemm_avx512 {
 // kI8 rows are scaled: element (r, c) is a[r, c] * scale[r].
 enum ElemType : int { kF32 = 0, kF16 = 1, kBF16 = 2, kI8 = 3 };
 
-// Rows [m0, m1) of out[M, n] += a[M, k] * b, where a has row stride lda (elements) and:
-// DotRows takes b transposed, bt[n, k] (row stride ldb): for few columns (n <= ~16);
-// BroadcastRows takes b[k, n] as PackConvPanel made it: for wide panels.
+// Rows [m0, m1) of out[M, n] += a[M, k] * b (BroadcastRows: as its bias and accumulate say),
+// where a has row stride lda (elements) and: DotRows takes b transposed, bt[n, k] (row stride
+// ldb): for few columns (n <= ~16); BroadcastRows takes b[k, n] as PackConvPanel made it: for
+// wide panels.
 // `scale` (kI8 only, else ignored) holds one value per row of a.
 void DotRows(const void* a, int type, int64_t lda, const float* scale, int64_t k, int64_t m0,
              int64_t m1, const float* bt, int64_t ldb, int64_t n, float* out);

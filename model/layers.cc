@@ -324,6 +324,7 @@ absl::StatusOr<ConvTranspose1d> ConvTranspose1d::Load(const WeightsFile& weights
     for (int64_t r = 0; r < rows; ++r) (*row_scale)[r] = scales[r / kernel_size];
     conv.weight_.row_scale = row_scale->data();
     conv.row_scale_ = std::move(row_scale);
+    conv.weight_.SumRows();
   }
   conv.bias_ = std::move(b);
   return conv;

@@ -4,8 +4,9 @@
 
 namespace diffclone {
 namespace {
-// Spin iterations before a thread sleeps: tens of microseconds, longer than the gap between
-// the GEMMs of one U-Net step, far shorter than the gap between requests.
+// Spin iterations before a thread sleeps: a fraction of a millisecond (PAUSE takes tens to
+// ~140 cycles, by CPU), longer than the gap between the GEMMs of one U-Net step, far shorter
+// than the gap between requests.
 constexpr int kSpinIterations = 20000;
 inline void CpuRelax() { __builtin_ia32_pause(); }
 
@@ -57,7 +58,7 @@ void ThreadPool::CallerWaitFor(const Done& done) {
 void ThreadPool::Drain(Job& job) {
   for (int i = job.next.fetch_add(1); i < job.n; i = job.next.fetch_add(1)) {
     (*job.fn)(i);
-    job.remaining.fetch_sub(1, std::memory_order_acq_rel);
+    job.remaining.fetch_sub(1);  // Sequentially consistent: NotifyCaller's argument needs it.
   }
 }
 

@@ -303,7 +303,7 @@ TEST(GemmTest, ParallelIsBitIdenticalToSerial) {
   ThreadPool pool(2);
   const ParallelFor parallel = pool.AsParallelFor();
   std::mt19937 rng(7);
-  for (DType dtype : {DType::kBF16, DType::kI8}) {
+  for (DType dtype : {DType::kF32, DType::kF16, DType::kBF16, DType::kI8}) {
     for (int64_t n : {4, 16, 64}) {
       const int64_t m = 301, k = 517;
       const Stored stored = MakeStored(dtype, size_t(m * k), rng, m);

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <mutex>
 #include <thread>
 #include <vector>
@@ -44,6 +45,23 @@ TEST(ThreadPool, IdleWorkersSleepAndWakeUp) {
   std::this_thread::sleep_for(std::chrono::milliseconds(50));  // Past the spin: asleep.
   pool.Run(4, [&](int) { n.fetch_add(1); });
   EXPECT_EQ(n.load(), 6);
+}
+
+// The join's slow path: the caller's own tasks end at once, a worker's outlast the caller's
+// spin, so Run sleeps until the worker wakes it.
+TEST(ThreadPool, CallerSleepsUntilAWorkersLongTaskEnds) {
+  ThreadPool pool(2);
+  for (int round = 0; round < 5; ++round) {
+    const std::thread::id caller = std::this_thread::get_id();
+    std::atomic<int> done{0};
+    pool.Run(4, [&](int) {
+      if (std::this_thread::get_id() != caller) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      }
+      done.fetch_add(1);
+    });
+    EXPECT_EQ(done.load(), 4) << "round " << round;
+  }
 }
 
 TEST(ParallelFor, EmptyRunsInline) {
