@@ -331,13 +331,20 @@ bool UsesBf16Panel(const WeightMatrix& a) {
   return a.dtype == DType::kBF16 && GemmRoundsBf16Activations();
 }
 
+// Room for `count` values in `storage` from a 64-byte boundary (the panels' aligned loads);
+// returns that boundary.
+template <typename T>
+T* Aligned64(std::vector<T>& storage, int64_t count) {
+  storage.resize(size_t(count) + 64 / sizeof(T));
+  T* p = storage.data();
+  while (reinterpret_cast<uintptr_t>(p) % 64 != 0) ++p;
+  return p;
+}
+
 // The calling thread's panel storage for k x n, 64-byte aligned (kept across calls).
 uint16_t* Bf16Panel(int64_t k, int64_t n) {
   thread_local std::vector<uint16_t> storage;
-  storage.resize(size_t(gemm_avx512::PackedPanelBf16Elements(k, n) + 32));
-  uint16_t* pb = storage.data();
-  while (reinterpret_cast<uintptr_t>(pb) % 64 != 0) ++pb;
-  return pb;
+  return Aligned64(storage, gemm_avx512::PackedPanelBf16Elements(k, n));
 }
 
 void MultiplyBf16Panel(const WeightMatrix& a, const uint16_t* pb, int64_t n, const GemmOut& out,
@@ -369,15 +376,13 @@ I8Panel MakeI8Panel(int64_t k, int64_t n) {
   thread_local std::vector<uint8_t> bytes;
   thread_local std::vector<float> floats;
   thread_local std::vector<int32_t> zeros;
-  bytes.resize(size_t(gemm_avx512::PackedPanelI8Bytes(k, n) + 64));
-  floats.resize(size_t(4 * npad + 16));
-  zeros.resize(size_t(npad + 16));
-  auto align = [](auto* p) {
-    while (reinterpret_cast<uintptr_t>(p) % 64 != 0) ++p;
-    return p;
-  };
-  float* f = align(floats.data());
-  return I8Panel{align(bytes.data()), f, f + npad, f + 2 * npad, f + 3 * npad, align(zeros.data())};
+  float* f = Aligned64(floats, 4 * npad);
+  return I8Panel{Aligned64(bytes, gemm_avx512::PackedPanelI8Bytes(k, n)),
+                 f,
+                 f + npad,
+                 f + 2 * npad,
+                 f + 3 * npad,
+                 Aligned64(zeros, npad)};
 }
 
 // Each column's code from its range (lo/hi over [0, n)); past n: scale 1, zero 0.
@@ -444,9 +449,7 @@ bool GemmConvColumns(const WeightMatrix& a, const ConvColumns& columns, const Ge
   const uint16_t* masks = valid.data();  // Tasks run on other threads: not the thread_local.
   if (broadcast) {
     thread_local std::vector<float> storage;
-    storage.resize(size_t(gemm_avx512::PackedPanelFloats(k, n) + 16));
-    float* pb = storage.data();
-    while (reinterpret_cast<uintptr_t>(pb) % 64 != 0) ++pb;
+    float* pb = Aligned64(storage, gemm_avx512::PackedPanelFloats(k, n));
     ParallelRanges(parallel, k, 2 * kMinPanelPairsPerThread, [&](int64_t r0, int64_t r1) {
       gemm_avx512::PackConvPanel(columns.x, n, columns.kernel, columns.pad, k, masks, r0, r1, pb);
     });

@@ -314,6 +314,18 @@ inline __attribute__((always_inline)) __m512 TileBase(const float* c, __mmask16 
 // pb: kc rows of 64 floats (one 64-column strip of the packed B panel, zero-padded past n).
 // A's value for row r and step kk is pa[r * sr + kk * sk]: the pack (sr = kc, sk = 1) or f32
 // weights in place (sr = lda, sk = 1), which broadcasts straight from the weight rows.
+// A float tile's accumulators from TileBase: c's MR rows of 16 * NV columns (the last vector
+// masked by `last`).
+template <int MR, int NV>
+inline __attribute__((always_inline)) void StartTile(__m512 (&acc)[MR][NV], const float* c,
+                                                     int64_t ldc, __mmask16 last, const float* bias,
+                                                     bool accumulate) {
+  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
+    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
+        TileBase(c + r * ldc + 16 * v, v == NV - 1 ? last : __mmask16(0xffff), bias, r, accumulate);
+  }
+}
+
 // c's rows start from TileBase(bias, accumulate).
 template <int MR, int NV>
 void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const float* pb, float* c,
@@ -321,10 +333,7 @@ void BroadcastTile(const float* pa, int64_t sr, int64_t sk, int64_t kc, const fl
   const float* rows[MR];
   _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) rows[r] = pa + r * sr;
   __m512 acc[MR][NV];
-  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
-        TileBase(c + r * ldc + 16 * v, v == NV - 1 ? last : __mmask16(0xffff), bias, r, accumulate);
-  }
+  StartTile(acc, c, ldc, last, bias, accumulate);
   for (int64_t kk = 0; kk < kc; ++kk) {
     __m512 bv[NV];
     _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) bv[v] =
@@ -477,10 +486,7 @@ DIFFCLONE_BF16_TARGET void PanelTileBf16(const uint16_t* a, int64_t lda, int64_t
                                          const uint16_t* pb, float* c, int64_t ldc, __mmask16 last,
                                          const float* bias, bool accumulate) {
   __m512 acc[MR][NV];
-  _Pragma("GCC unroll 32") for (int r = 0; r < MR; ++r) {
-    _Pragma("GCC unroll 32") for (int v = 0; v < NV; ++v) acc[r][v] =
-        TileBase(c + r * ldc + 16 * v, v == NV - 1 ? last : __mmask16(0xffff), bias, r, accumulate);
-  }
+  StartTile(acc, c, ldc, last, bias, accumulate);
   const int64_t full = odd ? pairs - 1 : pairs;
   int32_t pair[MR];
   for (int64_t p = 0; p < full; ++p) {

@@ -100,7 +100,7 @@ void ThreadPool::Run(int n, const std::function<void(int)>& fn) {
     wake_.notify_all();
   }
   Drain(job);
-  // The last task may still run on a worker; it signals by attached_, not remaining.
+  // The last task may still run on a worker, which wakes a sleeping caller once it detaches.
   CallerWaitFor([&] { return job.remaining.load() == 0; });
   job_.store(nullptr);  // No worker attaches to this job from here on.
   CallerWaitFor([&] { return attached_.load() == 0; });
