@@ -3,7 +3,8 @@
 # rollouts from each seed range, in several sampler settings, with the smoothness of what the
 # policy returned (the largest joint change between consecutive chunk rows: median, p99, max)
 # and of the commanded targets, with the share of ticks on which they were beyond a Franka limit
-# (unfiltered). JSON per row and seed range in OUT_DIR, the table on stdout.
+# (unfiltered), and how far each episode's first target lies from its start pose. JSON per row
+# and seed range in OUT_DIR, the table on stdout.
 #   scripts/eval_pour.sh [OUT_DIR]      (default build/results)
 # Environment: MODEL (models/pour.bin), EPISODES (25), SEEDS ("0 500"), PORT (50071),
 #   ROWS (names from the list below; default all but `default`, the model's own settings,
@@ -71,10 +72,15 @@ def over_limits(r):
     return f"{100 * m['limit_exceeded_ticks'] / m['ticks']:.2f}%"
 
 
+def start_offset(r):
+    z = r.get("start_offset")  # Per episode: the first chunk's jump from the arm.
+    return "-" if not z or not z["count"] else f"{z['p50']:.3f} / {z['max']:.3f}"
+
+
 print("| row | seeds | mean reward | success | all poured | Act p50 / p95 ms "
       "| chunk row step p50 / p99 / max rad | target step p50 / p99 / max rad "
-      "| ticks over Franka limits |")
-print("|---|---|---|---|---|---|---|---|---|")
+      "| ticks over Franka limits | first target from the start pose p50 / max rad |")
+print("|---|---|---|---|---|---|---|---|---|---|")
 for name in rows:
     paths = glob.glob(f"{out}/{name}_s*.json")
     for path in sorted(paths, key=lambda p: int(p.rsplit("_s", 1)[1][:-len(".json")])):
@@ -85,5 +91,5 @@ for name in rows:
         print(f"| {name} | {first}-{first + r['rollouts'] - 1} | {r['mean_reward']:.2f} "
               f"| {100 * r['success_rate']:.0f}% | {100 * r['full_rate']:.0f}% | {latency} "
               f"| {steps(r, 'chunk_row_step')} | {steps(r, 'target_step')} "
-              f"| {over_limits(r)} |")
+              f"| {over_limits(r)} | {start_offset(r)} |")
 PY

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces models/pour.bin from nothing but this repository, on the CPU (docs/training.md):
 #   1. the simulation's expert records demonstrations (seeds 1000-1199, never evaluated on);
+#   1b. with STARTS=N, the expert also records the first 96 steps of N more episodes (seeds
+#      20000 on), whose whole chunks join the U-Net's training split: many more start poses;
 #   2. the visual encoder (ResNet-18 at base width 32, spatial-softmax keypoints) is trained on
 #      their frames, frozen, and embeds every frame;
 #   3. DiffClone's U-Net is trained on the embeddings and joint positions (the shipped recipe:
@@ -11,7 +13,7 @@
 # was. Finished stages are kept (demos/, encoder/), the U-Net continues from
 # WORK_DIR/diffclone/train_state.pth (written every 500 steps and on SIGINT/SIGTERM) to the
 # same result as one sitting.
-# Environment: EPISODES (200), ENCODER_EPOCHS (2), STEPS (U-Net steps, 10000),
+# Environment: EPISODES (200), STARTS (0), ENCODER_EPOCHS (2), STEPS (U-Net steps, 10000),
 #   RECIPE (shipped | original: DiffClone's z-scores, absolute targets, raw weights | dct: the
 #   shipped one with the chunk's DCT coefficients as the U-Net's rows, docs/training.md).
 set -euo pipefail
@@ -40,9 +42,26 @@ if [[ ! -f $work/encoder/encoder_report.json ]]; then  # Written last.
     --objective tank --width 32 --keypoints 32 --resize 128 --crop 128 \
     --epochs "${ENCODER_EPOCHS:-2}" --frame-stride 2 --batch-size 64 --threads 2
 fi
+starts=()
+if (( ${STARTS:-0} > 0 )); then
+  if [[ ! -f $work/starts/dataset.json ]]; then
+    rm -rf "$work/starts"
+    build/sim_client/diffclone_sim record --episodes "$STARTS" --seed 20000 --horizon 96 \
+      --frame_every 4 --out "$work/starts"
+  fi
+  # The embeddings are the encoder's: made again whenever the encoder is newer.
+  if [[ ! -d $work/starts_embeddings || $work/encoder/encoder.pth -nt $work/starts_embeddings ]]; then
+    rm -rf "$work/starts_embeddings" "$work/starts_embeddings.tmp"
+    "$py" model/python/train/embed_demos.py --encoder "$work/encoder" --demos "$work/starts" \
+      --out "$work/starts_embeddings.tmp" --threads 2
+    mv "$work/starts_embeddings.tmp" "$work/starts_embeddings"
+  fi
+  starts=(--start-demos "$work/starts" --start-embeddings "$work/starts_embeddings")
+fi
 "$py" model/python/train/train_diffclone.py --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/diffclone" --down-dims 64,128,256 \
-  --step-embed-dim 64 --max-steps "${STEPS:-10000}" --threads 1 "${recipe[@]}" --resume
+  --step-embed-dim 64 --max-steps "${STEPS:-10000}" --threads 1 "${recipe[@]}" "${starts[@]}" \
+  --resume
 if [[ ! -f $work/diffclone/Agent.pth || $work/diffclone/train_state.pth -nt $work/diffclone/Agent.pth ]]; then
   echo "train_pour.sh: the U-Net stopped before its last step; rerun to continue" >&2
   exit 1

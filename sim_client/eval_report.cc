@@ -35,7 +35,7 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
   EvalSummary s;
   s.rollouts = static_cast<int>(results.size());
   if (results.empty()) return s;
-  std::vector<double> latencies, row_steps, target_steps;
+  std::vector<double> latencies, row_steps, target_steps, start_offsets;
   MotionStats commanded;
   s.min_length = results.front().length;
   for (const EpisodeResult& r : results) {
@@ -52,11 +52,16 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
     // Start (a motion at rest at the episode's start pose) cuts the motion, so one episode's
     // end is not differentiated into the next one's start.
     commanded.Start(r.start);
+    if (!r.targets.empty()) {
+      start_offsets.push_back(LargestJointChange(std::span<const double>(r.targets.front()),
+                                                 std::span<const double>(r.start)));
+    }
     for (const ArmPose& target : r.targets) commanded.Add(target);
   }
   s.commanded = commanded.Summarize();
   s.chunk_row_step = SizesOf(row_steps);
   s.target_step = SizesOf(target_steps);
+  s.start_offset = SizesOf(start_offsets);
   s.mean_reward /= s.rollouts;
   s.success_rate /= s.rollouts;
   s.full_rate /= s.rollouts;
@@ -116,6 +121,7 @@ nlohmann::json ToJson(const std::vector<EpisodeResult>& results, const EvalSumma
   json["act_latency_ms"] = {{"p50", s.latency_p50_ms}, {"p95", s.latency_p95_ms}};
   json["chunk_row_step"] = ToJson(s.chunk_row_step);
   json["target_step"] = ToJson(s.target_step);
+  json["start_offset"] = ToJson(s.start_offset);
   json["commanded_motion"] = ToJson(s.commanded);
   // (The fleet's JSON has ticks of its own; here they are the motion's.)
   json["commanded_motion"]["ticks"] = s.commanded.ticks;

@@ -33,6 +33,10 @@ struct EvalSummary {
   // Smoothness: the largest joint change between consecutive rows of the chunks as the server
   // returned them (none for a local driver), and of the commanded targets tick to tick.
   StepSizes chunk_row_step, target_step;
+  // Per episode, how far the first commanded target lies from the start pose (the largest
+  // joint difference, rad): whether the policy's first chunk starts where the arm is, which a
+  // filter otherwise spends the episode's first ticks catching up with.
+  StepSizes start_offset;
   // The commanded targets, unfiltered, against the Franka Panda's limits: what a safety filter
   // would have to change (the first chunk's jump from the start pose included).
   MotionSummary commanded;

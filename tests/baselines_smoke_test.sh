@@ -16,9 +16,16 @@ source "$src/tests/smoke_server.sh"
   --out "$work/demos"
 "$py" "$src/model/python/train/train_encoder.py" --demos "$work/demos" --out "$work/encoder" \
   --objective tank --width 8 --keypoints 4 --resize 64 --crop 64 --epochs 2 --batch-size 32
+# BC also trains on a recording of one episode's start (3 whole 16-step chunks in 40 steps).
+"$build/sim_client/diffclone_sim" record --episodes 1 --seed 650 --horizon 40 --frame_every 10 \
+  --out "$work/starts"
+"$py" "$src/model/python/train/embed_demos.py" --encoder "$work/encoder" --demos "$work/starts" \
+  --out "$work/starts_embeddings" --threads 1
 "$py" "$src/model/python/train/train_bc.py" --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/bc" --hidden-dims 32,32 \
-  --max-steps 100 --warmup-steps 10 --batch-size 32 --threads 1
+  --max-steps 100 --warmup-steps 10 --batch-size 32 --threads 1 \
+  --start-demos "$work/starts" --start-embeddings "$work/starts_embeddings" | tee "$work/bc.log"
+grep -q "and 1 start recordings (3 samples)" "$work/bc.log" || { echo "BC left out the start recording"; exit 1; }
 "$py" "$src/model/python/train/build_vinn.py" --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/vinn" --k 3 --report-k 1,3 --threads 1
 for f in bc/bc.pth bc/loss.png bc/train_log.json vinn/vinn.pth vinn/vinn_log.json; do

@@ -255,6 +255,11 @@ TEST(EvalReport, JudgesTheCommandedMotionAgainstTheFrankaLimits) {
   EXPECT_EQ(json["commanded_motion"]["ticks"], 40);
   EXPECT_EQ(json["commanded_motion"]["acceleration_exceeded_ticks"], 5);
   EXPECT_THAT(FormatTable("test", s), HasSubstr(" | 7 (17.50%) |\n"));
+  // Where each episode's first target lies from its start pose: 0.0505 rad (joint 3), 0.0005.
+  EXPECT_EQ(s.start_offset.count, 2);
+  EXPECT_NEAR(s.start_offset.max, 0.0505, 1e-12);
+  EXPECT_NEAR(s.start_offset.p50, 0.0005, 1e-12);
+  EXPECT_NEAR(json["start_offset"]["max"].get<double>(), 0.0505, 1e-12);
   // Nothing recorded (a robot's summary): no figure, not a clean one.
   EXPECT_THAT(FormatTable("test", Summarize({EpisodeResult{}})), HasSubstr(" | - |\n"));
 }

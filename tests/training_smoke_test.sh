@@ -83,7 +83,15 @@ PY
 
 # The frequency representation (--actions dct) through the same hand-offs: a short run,
 # exported, served beside the first (its own task name) and asked with an inpainting prefix.
-"${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 > "$work/dct.log"
+# It also trains on two recordings of episodes' starts, embedded with the frozen encoder: 30
+# steps with a frame every 10 hold two whole 16-step chunks each (frames 0 and 10).
+"$build/sim_client/diffclone_sim" record --episodes 2 --seed 700 --horizon 30 --frame_every 10 \
+  --out "$work/starts"
+"$py" "$src/model/python/train/embed_demos.py" --encoder "$work/encoder" --demos "$work/starts" \
+  --out "$work/starts_embeddings" --threads 1
+"${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 --start-demos "$work/starts" \
+  --start-embeddings "$work/starts_embeddings" > "$work/dct.log"
+grep -q "and 2 start recordings (4 samples)" "$work/dct.log" || { cat "$work/dct.log"; exit 1; }
 "$py" "$src/model/python/export.py" --agent "$work/dct/Agent.pth" \
   --stats "$work/dct/policy_stats.pkl" --config "$work/dct/hydra.yaml" \
   --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 --out "$work/dct.bin" \

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from diffclone_ref import pipeline
-from train import common, samples
+from train import common, demos, samples
 
 
 class EmaTest(unittest.TestCase):
@@ -96,6 +96,28 @@ class StartsTest(unittest.TestCase):
         # Off by default: the same array, nothing added.
         self.assertIs(samples.with_starts_repeated(train_idx, rows, 0, 3), train_idx)
         self.assertIs(samples.with_starts_repeated(train_idx, rows, 2, 1), train_idx)
+
+    def test_a_recording_cut_short_keeps_only_its_whole_chunks(self):
+        # A start recording (record --horizon 10) ends mid-episode: its last frame's chunk would
+        # need steps 8-11, and padding them with step 9's target would teach a stop.
+        steps = 10
+        t = demos.Trajectory(
+            name="start", joints=np.arange(steps * 7, dtype=np.float32).reshape(steps, 7),
+            actions=100 + np.arange(steps * 7, dtype=np.float32).reshape(steps, 7),
+            rewards=np.zeros(steps, np.float32), frame_steps=np.array([0, 4, 8]),
+            frame_paths=[], embeddings=np.array([[1.0], [2.0], [3.0]], np.float32))
+        obs, labels = samples.build_samples([t], horizon=4, whole_chunks=True)
+        self.assertEqual(obs.shape, (2, 8))
+        np.testing.assert_array_equal(obs[:, 7], [1.0, 2.0])  # Frames 0 and 1's embeddings.
+        np.testing.assert_array_equal(obs[1, :7], t.joints[4])
+        np.testing.assert_array_equal(labels[1], t.actions[4:8].reshape(-1))
+        np.testing.assert_array_equal(samples.frame_rows([t], 4, whole_chunks=True), [0, 1])
+        # A whole episode pads (the original's rule), every frame a sample.
+        obs, labels = samples.build_samples([t], horizon=4)
+        self.assertEqual(len(obs), 3)
+        np.testing.assert_array_equal(labels[2], t.actions[[8, 9, 9, 9]].reshape(-1))
+        with self.assertRaisesRegex(demos.DemoError, "whole 16-step chunk"):
+            samples.build_samples([t], horizon=16, whole_chunks=True)
 
 
 if __name__ == "__main__":

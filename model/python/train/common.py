@@ -2,6 +2,8 @@
 learning-rate schedule and the loss plot."""
 import math
 
+import numpy as np
+
 from . import demos as demos_lib
 from . import samples as samples_lib
 
@@ -39,6 +41,21 @@ def add_recipe_args(p):
 def check_recipe_args(p, args):
     if args.ema_power < 0:
         p.error(f"--ema-power {args.ema_power} must be >= 0")
+    if len(args.start_demos) != len(args.start_embeddings):
+        p.error(f"--start-demos has {len(args.start_demos)} directories, --start-embeddings "
+                f"{len(args.start_embeddings)}: give each recording its embeddings")
+
+
+def add_start_args(p):
+    """--start-demos and --start-embeddings (part of the recipe: check_recipe_args checks them)."""
+    p.add_argument("--start-demos", nargs="+", default=[], metavar="DIR",
+                   help="recordings of episodes' starts only (diffclone_sim record --horizon H "
+                   "on seeds of their own): their whole chunks join the training split (not "
+                   "the validation split, not filtered by reward), so the policy sees many "
+                   "more of the reset's start poses than the demonstrations hold")
+    p.add_argument("--start-embeddings", nargs="+", default=[], metavar="DIR",
+                   help="each --start-demos recording's embeddings (embed_demos.py with the "
+                   "encoder of --embeddings), in the same order")
 
 
 def label_stats(args, obs, labels):
@@ -72,6 +89,32 @@ def load_samples(args):
         raise demos_lib.DemoError(f"no trajectory has a final reward above {args.min_reward}")
     obs, labels = samples_lib.build_samples(kept, args.horizon)
     return kept, trajs, obs, labels
+
+
+def with_start_samples(args, obs, labels, train_idx):
+    """The samples of args.start_demos (recordings of episodes' starts, `diffclone_sim record
+    --horizon H`, each paired with its embeddings from embed_demos.py) appended to obs and
+    labels and to the training split: every frame whose chunk the recording holds whole, none
+    filtered by reward (a start has not poured yet). -> (obs, labels, train_idx, the start
+    trajectories, their samples' frame numbers); unchanged without --start-demos."""
+    if not args.start_demos:
+        return obs, labels, train_idx, [], np.zeros(0, np.int64)
+    s_obs, s_labels, trajs = [obs], [labels], []
+    for demos, emb in zip(args.start_demos, args.start_embeddings):
+        t, _ = demos_lib.load_sim_demos(demos)
+        samples_lib.attach_embeddings(t, emb)
+        o, l = samples_lib.build_samples(t, args.horizon, whole_chunks=True)
+        if o.shape[1] != obs.shape[1] or l.shape[1] != labels.shape[1]:
+            raise demos_lib.DemoError(
+                f"{demos}: samples of {o.shape[1]} inputs and {l.shape[1]} labels; the "
+                f"demonstrations' have {obs.shape[1]} and {labels.shape[1]}")
+        s_obs.append(o)
+        s_labels.append(l)
+        trajs += t
+    n = len(obs)
+    obs, labels = np.concatenate(s_obs), np.concatenate(s_labels)
+    train_idx = np.concatenate([train_idx, np.arange(n, len(obs))])
+    return obs, labels, train_idx, trajs, samples_lib.frame_rows(trajs, args.horizon, True)
 
 
 def cosine_with_warmup(step, total, warmup):

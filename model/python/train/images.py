@@ -35,3 +35,28 @@ _STD = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
 def normalize_uint8(batch):
     """uint8 [B, 3, H, W] -> the normalized float32 encoder input."""
     return (batch.float() / 255.0 - _MEAN) / _STD
+
+
+def embed_frames(net, frames, batch_size=256):
+    """uint8 frames [N, 3, H, W] -> float32 embeddings [N, D] of `net` in eval mode, no grad."""
+    net.eval()
+    out = None
+    with torch.no_grad():
+        for i in range(0, len(frames), batch_size):
+            e = net(normalize_uint8(frames[i:i + batch_size])).numpy()
+            if out is None:
+                out = np.empty((len(frames), e.shape[1]), np.float32)
+            out[i:i + len(e)] = e
+    return out if out is not None else np.empty((0, 0), np.float32)
+
+
+def save_embeddings(trajs, emb, directory):
+    """Writes DIRECTORY/<trajectory name>.npy, one row per frame, splitting `emb` (every
+    trajectory's frames in order) as samples.attach_embeddings reads it back."""
+    import os
+    os.makedirs(directory, exist_ok=True)
+    at = 0
+    for t in trajs:
+        n = len(t.frame_paths)
+        np.save(os.path.join(directory, t.name + ".npy"), emb[at:at + n])
+        at += n

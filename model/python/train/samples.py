@@ -27,21 +27,33 @@ def chunk(actions, s, horizon):
     return actions[idx]
 
 
-def build_samples(trajs, horizon):
-    """(obs [N, joint_dim + E], labels [N, horizon * action_dim]) over every frame."""
+def _sampled_frames(t, horizon, whole_chunks):
+    """(frame number, step) of each of t's samples: every frame, or with `whole_chunks` only
+    those whose chunk ends inside the recording (a recording cut short is not an episode's
+    end, so padding its chunks with the last action would teach a stop that never happened)."""
+    return [(row, s) for row, s in enumerate(t.frame_steps)
+            if not whole_chunks or s + horizon <= len(t.actions)]
+
+
+def build_samples(trajs, horizon, whole_chunks=False):
+    """(obs [N, joint_dim + E], labels [N, horizon * action_dim]) over every frame (with
+    `whole_chunks`, every frame whose chunk the recording holds whole)."""
     obs, labels = [], []
     for t in trajs:
         if t.embeddings is None:
             raise DemoError(f"{t.name}: no embeddings (run the encoder first)")
-        for row, s in enumerate(t.frame_steps):
+        for row, s in _sampled_frames(t, horizon, whole_chunks):
             obs.append(np.concatenate([t.joints[s], t.embeddings[row]]))
             labels.append(chunk(t.actions, s, horizon).reshape(-1))
+    if not obs:
+        raise DemoError(f"no frame of {len(trajs)} trajectories has a whole {horizon}-step chunk")
     return np.stack(obs).astype(np.float32), np.stack(labels).astype(np.float32)
 
 
-def frame_rows(trajs):
+def frame_rows(trajs, horizon=0, whole_chunks=False):
     """Each sample's frame number within its trajectory, in build_samples' order."""
-    return np.concatenate([np.arange(len(t.frame_steps)) for t in trajs])
+    return np.array([row for t in trajs for row, _ in _sampled_frames(t, horizon, whole_chunks)],
+                    np.int64)
 
 
 def with_starts_repeated(train_idx, rows, start_frames, weight):

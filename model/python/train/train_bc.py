@@ -5,7 +5,8 @@ normalized action chunk (actions[s : s + horizon], padded with the last action),
 layers, MSE. Same data handling as DiffClone: trajectories filtered by final reward, mean/std
 normalization from the training split, Adam with weight decay, a cosine schedule with warm-up,
 an 80/20 random split, seeded; and the same recipe departures where they apply
-(--normalization minmax, --ema-power: the EMA's weights are the checkpoint's model).
+(--normalization minmax, --ema-power: the EMA's weights are the checkpoint's model,
+--start-demos: recordings of more episodes' starts in the training split).
 
 Writes a checkpoint that model/python/export.py --bc converts to a .bin:
   OUT/bc.pth          {'kind': 'bc_mlp', 'hidden_dims', 'joint_dim', 'embedding_dim',
@@ -37,6 +38,7 @@ def parse_args(argv):
     common.add_data_args(p)
     common.add_optim_args(p)
     common.add_recipe_args(p)
+    common.add_start_args(p)
     p.add_argument("--hidden-dims", default="512,512", help="hidden layer widths (default 512,512)")
     args = p.parse_args(argv)
     common.check_recipe_args(p, args)
@@ -63,15 +65,22 @@ def main(argv=None):
         sys.exit(f"train_bc.py: {e}")
     joint_dim = kept[0].joints.shape[1]
     action_dim = kept[0].actions.shape[1]
-    n = len(obs)
-    order = rng.permutation(n)
-    n_val = int(round(args.val_fraction * n))
+    n_demo = len(obs)
+    order = rng.permutation(n_demo)
+    n_val = int(round(args.val_fraction * n_demo))
     val_idx, train_idx = order[:n_val], order[n_val:]
+    try:
+        obs, labels, train_idx, start_trajs, _ = common.with_start_samples(
+            args, obs, labels, train_idx)
+    except demos_lib.DemoError as e:
+        sys.exit(f"train_bc.py: {e}")
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
-    print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward}); "
-          f"{len(train_idx)} training and {n_val} validation samples; obs dim {obs.shape[1]} "
+    print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward})"
+          + (f" and {len(start_trajs)} start recordings ({len(obs) - n_demo} samples)"
+             if start_trajs else "")
+          + f"; {len(train_idx)} training and {n_val} validation samples; obs dim {obs.shape[1]} "
           f"(joints {joint_dim} + embedding {obs.shape[1] - joint_dim}), chunk {labels.shape[1]}",
           flush=True)
 
@@ -125,7 +134,7 @@ def main(argv=None):
         "training": {"steps": step, "batch_size": args.batch_size,
                      "warmup_steps": args.warmup_steps, "seed": args.seed,
                      "normalization": args.normalization, "ema_updates": ema.updates if ema else 0,
-                     "trajectories": len(kept), "samples": int(n)},
+                     "trajectories": len(kept), "samples": int(len(obs))},
     }
     torch.save(checkpoint, os.path.join(args.out, "bc.pth"))
     with open(os.path.join(args.out, "train_log.json"), "w", encoding="utf-8") as f:

@@ -11,7 +11,8 @@ rows' DCT-II coefficients, each normalized on its own) or dct_relative (the same
 relative to the observed joints), --ema-power
 (an EMA of the weights, exported instead of them), --prediction sample (the U-Net predicts
 the clean chunk, x0, instead of the noise), --start-frames/--start-weight (each trajectory's
-first frames drawn more often).
+first frames drawn more often), --start-demos/--start-embeddings (recordings of many more
+episodes' starts, training split only).
 
 Writes the original's checkpoint layout, which model/python/export.py converts to a .bin:
   OUT/Agent.pth         {'epoch', 'optimizer', 'decoder': {inp_mean, inp_std, out_mean, out_std,
@@ -49,6 +50,7 @@ def parse_args(argv):
     common.add_data_args(p)
     common.add_optim_args(p)
     common.add_recipe_args(p)
+    common.add_start_args(p)
     p.add_argument("--down-dims", default="256,512,1024", help="U-Net widths (DiffClone's default)")
     p.add_argument("--step-embed-dim", type=int, default=256)
     p.add_argument("--kernel-size", type=int, default=5)
@@ -99,10 +101,17 @@ def main(argv=None):
         kept, trajs, obs, labels = common.load_samples(args)
     except demos_lib.DemoError as e:
         sys.exit(f"train_diffclone.py: {e}")
-    n = len(obs)
-    order = rng.permutation(n)
-    n_val = int(round(args.val_fraction * n))
+    n_demo = len(obs)
+    order = rng.permutation(n_demo)
+    n_val = int(round(args.val_fraction * n_demo))
     val_idx, train_idx = order[:n_val], order[n_val:]
+    try:
+        obs, labels, train_idx, start_trajs, start_rows = common.with_start_samples(
+            args, obs, labels, train_idx)
+    except demos_lib.DemoError as e:
+        sys.exit(f"train_diffclone.py: {e}")
+    rows = np.concatenate([samples_lib.frame_rows(kept), start_rows])
+    n = len(obs)
     action_dim = kept[0].actions.shape[1]
     if args.actions in pipeline.RELATIVE_LAYOUTS:
         if action_dim > kept[0].joints.shape[1]:
@@ -119,12 +128,14 @@ def main(argv=None):
     starts_drawn_more = args.start_frames > 0 and args.start_weight > 1
     if starts_drawn_more:
         train_idx = samples_lib.with_starts_repeated(
-            train_idx, samples_lib.frame_rows(kept), args.start_frames, args.start_weight)
+            train_idx, rows, args.start_frames, args.start_weight)
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
-    print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward}); "
-          f"{distinct} training ({len(train_idx)} drawn an epoch) and {n_val} validation "
+    print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward})"
+          + (f" and {len(start_trajs)} start recordings ({n - n_demo} samples)"
+             if start_trajs else "")
+          + f"; {distinct} training ({len(train_idx)} drawn an epoch) and {n_val} validation "
           f"samples; obs dim {obs.shape[1]}",
           flush=True)
 
@@ -190,6 +201,7 @@ def main(argv=None):
                          "warmup_steps": args.warmup_steps, "seed": args.seed,
                          "ema_power": args.ema_power, "start_frames": args.start_frames,
                          "start_weight": args.start_weight,
+                         "start_recordings": len(start_trajs), "start_samples": n - n_demo,
                          "trajectories": len(kept), "samples": n, "seconds": round(seconds, 1)}}
         with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
             yaml.safe_dump(config, f, sort_keys=False)
@@ -208,6 +220,9 @@ def main(argv=None):
     if args.prediction != "epsilon":  # (States saved before the flag existed stay resumable.)
         fingerprint["prediction"] = args.prediction
     fingerprint["samples"] = n
+    if args.start_demos:  # (Only then: older states stay resumable.)
+        fingerprint["start_demos"] = args.start_demos
+        fingerprint["start_embeddings"] = args.start_embeddings
     if starts_drawn_more:  # (Only then: older states stay resumable.)
         fingerprint["start_frames"], fingerprint["start_weight"] = args.start_frames, args.start_weight
     try:

@@ -176,23 +176,15 @@ def main(argv=None):
                 print(f"epoch {epoch} step {step}/{total} loss {np.mean(losses[-50:]):.4f} "
                       f"{rate:.2f} steps/s {(total - step) / rate / 60:.1f} min left", flush=True)
 
-    net.eval()
-    emb = np.empty((len(paths), dim), np.float32)
-    with torch.no_grad():
-        for i in range(0, len(paths), 256):
-            emb[i:i + 256] = net(images.normalize_uint8(frames[i:i + 256])).numpy()
+    emb = images.embed_frames(net, frames)
     probe_cm = probe(emb[~is_probe], tank[~is_probe], emb[is_probe], tank[is_probe])
     spread_cm = float(np.mean(np.linalg.norm(tank[is_probe] - tank[~is_probe].mean(0), axis=1)) * 100)
     print(f"linear probe, held-out trajectories: tank position error {probe_cm:.2f} cm "
           f"(predicting the mean: {spread_cm:.2f} cm)", flush=True)
 
-    os.makedirs(os.path.join(args.out, "embeddings"), exist_ok=True)
+    os.makedirs(args.out, exist_ok=True)
     torch.save(net.state_dict(), os.path.join(args.out, "encoder.pth"))
-    at = 0
-    for t in trajs:
-        n = len(t.frame_paths)
-        np.save(os.path.join(args.out, "embeddings", t.name + ".npy"), emb[at:at + n])
-        at += n
+    images.save_embeddings(trajs, emb, os.path.join(args.out, "embeddings"))
     report = {"objective": args.objective, "arch": args.arch, "width": args.width,
               "keypoints": args.keypoints, "resize": args.resize, "crop": args.crop,
               "epochs": args.epochs, "steps": step, "frames": len(paths),
