@@ -10,7 +10,7 @@
 #   4. the checkpoints are exported to one f16 weights file.
 #   scripts/train_pour.sh [WORK_DIR] [OUT.bin]     (defaults: build/train_pour, models/pour.bin)
 # Resumable: rerun the same command after a stop (Ctrl-C, a reboot) and it goes on where it
-# was. Finished stages are kept (demos/, encoder/), the U-Net continues from
+# was. Finished stages are kept (demos/, encoder/, starts_N/ and its embeddings), the U-Net continues from
 # WORK_DIR/diffclone/train_state.pth (written every 500 steps and on SIGINT/SIGTERM) to the
 # same result as one sitting.
 # Environment: EPISODES (200), STARTS (0), ENCODER_EPOCHS (2), STEPS (U-Net steps, 10000),
@@ -44,19 +44,21 @@ if [[ ! -f $work/encoder/encoder_report.json ]]; then  # Written last.
 fi
 starts=()
 if (( ${STARTS:-0} > 0 )); then
-  if [[ ! -f $work/starts/dataset.json ]]; then
-    rm -rf "$work/starts"
+  st=$work/starts_$STARTS  # One folder per count: another STARTS records its own.
+  if [[ ! -f $st/dataset.json ]]; then
+    rm -rf "$st"
     build/sim_client/diffclone_sim record --episodes "$STARTS" --seed 20000 --horizon 96 \
-      --frame_every 4 --out "$work/starts"
+      --frame_every 4 --out "$st"
   fi
-  # The embeddings are the encoder's: made again whenever the encoder is newer.
-  if [[ ! -d $work/starts_embeddings || $work/encoder/encoder.pth -nt $work/starts_embeddings ]]; then
-    rm -rf "$work/starts_embeddings" "$work/starts_embeddings.tmp"
-    "$py" model/python/train/embed_demos.py --encoder "$work/encoder" --demos "$work/starts" \
-      --out "$work/starts_embeddings.tmp" --threads 2
-    mv "$work/starts_embeddings.tmp" "$work/starts_embeddings"
+  # The embeddings are the encoder's and the recording's: made again when either is newer.
+  if [[ ! -d ${st}_embeddings || $work/encoder/encoder.pth -nt ${st}_embeddings ||
+        $st/dataset.json -nt ${st}_embeddings ]]; then
+    rm -rf "${st}_embeddings" "${st}_embeddings.tmp"
+    "$py" model/python/train/embed_demos.py --encoder "$work/encoder" --demos "$st" \
+      --out "${st}_embeddings.tmp" --threads 2
+    mv "${st}_embeddings.tmp" "${st}_embeddings"
   fi
-  starts=(--start-demos "$work/starts" --start-embeddings "$work/starts_embeddings")
+  starts=(--start-demos "$st" --start-embeddings "${st}_embeddings")
 fi
 "$py" model/python/train/train_diffclone.py --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/diffclone" --down-dims 64,128,256 \

@@ -53,8 +53,7 @@ EvalSummary Summarize(const std::vector<EpisodeResult>& results) {
     // end is not differentiated into the next one's start.
     commanded.Start(r.start);
     if (!r.targets.empty()) {
-      start_offsets.push_back(LargestJointChange(std::span<const double>(r.targets.front()),
-                                                 std::span<const double>(r.start)));
+      start_offsets.push_back(LargestJointChange(r.targets.front(), r.start));
     }
     for (const ArmPose& target : r.targets) commanded.Add(target);
   }

@@ -25,7 +25,7 @@ source "$src/tests/smoke_server.sh"
   --embeddings "$work/encoder/embeddings" --out "$work/bc" --hidden-dims 32,32 \
   --max-steps 100 --warmup-steps 10 --batch-size 32 --threads 1 \
   --start-demos "$work/starts" --start-embeddings "$work/starts_embeddings" | tee "$work/bc.log"
-grep -q "and 1 start recordings (3 samples)" "$work/bc.log" || { echo "BC left out the start recording"; exit 1; }
+grep -q "and 1 start episodes (3 samples)" "$work/bc.log" || { echo "BC left out the start recording"; exit 1; }
 "$py" "$src/model/python/train/build_vinn.py" --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --out "$work/vinn" --k 3 --report-k 1,3 --threads 1
 for f in bc/bc.pth bc/loss.png bc/train_log.json vinn/vinn.pth vinn/vinn_log.json; do

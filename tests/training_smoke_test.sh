@@ -91,7 +91,7 @@ PY
   --out "$work/starts_embeddings" --threads 1
 "${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 --start-demos "$work/starts" \
   --start-embeddings "$work/starts_embeddings" > "$work/dct.log"
-grep -q "and 2 start recordings (4 samples)" "$work/dct.log" || { cat "$work/dct.log"; exit 1; }
+grep -q "and 2 start episodes (4 samples)" "$work/dct.log" || { cat "$work/dct.log"; exit 1; }
 "$py" "$src/model/python/export.py" --agent "$work/dct/Agent.pth" \
   --stats "$work/dct/policy_stats.pkl" --config "$work/dct/hydra.yaml" \
   --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 --out "$work/dct.bin" \

@@ -120,5 +120,19 @@ class StartsTest(unittest.TestCase):
             samples.build_samples([t], horizon=16, whole_chunks=True)
 
 
+class JointInputScaleTest(unittest.TestCase):
+    def test_the_joints_normalized_inputs_grow_by_the_scale(self):
+        obs = np.random.default_rng(0).normal(size=(50, 9)).astype(np.float32)
+        stats = samples.min_max_stats(obs, obs[:, :4])
+        scaled = samples.with_joint_inputs_scaled(stats, joint_dim=7, scale=8.0)
+        before = (obs - stats["inp_mean"]) / stats["inp_std"]
+        after = (obs - scaled["inp_mean"]) / scaled["inp_std"]
+        np.testing.assert_allclose(after[:, :7], 8 * before[:, :7], rtol=1e-6)
+        np.testing.assert_array_equal(after[:, 7:], before[:, 7:])  # The embedding's: as before.
+        np.testing.assert_array_equal(scaled["out_std"], stats["out_std"])
+        self.assertFalse(np.shares_memory(scaled["inp_std"], stats["inp_std"]))
+        self.assertIs(samples.with_joint_inputs_scaled(stats, 7, 1.0), stats)
+
+
 if __name__ == "__main__":
     unittest.main()

@@ -52,7 +52,8 @@ def add_start_args(p):
                    help="recordings of episodes' starts only (diffclone_sim record --horizon H "
                    "on seeds of their own): their whole chunks join the training split (not "
                    "the validation split, not filtered by reward), so the policy sees many "
-                   "more of the reset's start poses than the demonstrations hold")
+                   "more of the reset's start poses than the demonstrations hold (with "
+                   "--start-frames/--start-weight their first frames are drawn more often too)")
     p.add_argument("--start-embeddings", nargs="+", default=[], metavar="DIR",
                    help="each --start-demos recording's embeddings (embed_demos.py with the "
                    "encoder of --embeddings), in the same order")
@@ -103,7 +104,10 @@ def with_start_samples(args, obs, labels, train_idx):
     for demos, emb in zip(args.start_demos, args.start_embeddings):
         t, _ = demos_lib.load_sim_demos(demos)
         samples_lib.attach_embeddings(t, emb)
-        o, l = samples_lib.build_samples(t, args.horizon, whole_chunks=True)
+        try:
+            o, l = samples_lib.build_samples(t, args.horizon, whole_chunks=True)
+        except demos_lib.DemoError as e:
+            raise demos_lib.DemoError(f"{demos}: {e}") from None
         if o.shape[1] != obs.shape[1] or l.shape[1] != labels.shape[1]:
             raise demos_lib.DemoError(
                 f"{demos}: samples of {o.shape[1]} inputs and {l.shape[1]} labels; the "
@@ -114,7 +118,8 @@ def with_start_samples(args, obs, labels, train_idx):
     n = len(obs)
     obs, labels = np.concatenate(s_obs), np.concatenate(s_labels)
     train_idx = np.concatenate([train_idx, np.arange(n, len(obs))])
-    return obs, labels, train_idx, trajs, samples_lib.frame_rows(trajs, args.horizon, True)
+    return obs, labels, train_idx, trajs, samples_lib.frame_rows(trajs, args.horizon,
+                                                                 whole_chunks=True)
 
 
 def cosine_with_warmup(step, total, warmup):
@@ -202,7 +207,6 @@ def fit(model, opt, lr_sched, loss_on, train_idx, args, total, validate=None, em
     import signal
     import time
 
-    import numpy as np
     import torch
 
     log = {"train": [], "val": []}

@@ -3,6 +3,8 @@ torchvision Resize(short side, PIL bilinear with antialiasing) + CenterCrop + To
 ImageNet normalization. Training must see exactly what serving computes, so this is the one
 place that turns frames into encoder inputs.
 """
+import os
+
 import numpy as np
 import torch
 from PIL import Image
@@ -53,7 +55,6 @@ def embed_frames(net, frames, batch_size=256):
 def save_embeddings(trajs, emb, directory):
     """Writes DIRECTORY/<trajectory name>.npy, one row per frame, splitting `emb` (every
     trajectory's frames in order) as samples.attach_embeddings reads it back."""
-    import os
     os.makedirs(directory, exist_ok=True)
     at = 0
     for t in trajs:

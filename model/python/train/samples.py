@@ -1,5 +1,6 @@
 """Training samples from trajectories: input = joints and image embedding at step s, label =
-actions[s : s + horizon], padded with the last action past the end (the original's rule)."""
+actions[s : s + horizon], padded with the last action past the end (the original's rule; a
+recording cut short keeps only the frames whose chunk it holds whole, `whole_chunks`)."""
 import os
 
 import numpy as np
@@ -46,12 +47,16 @@ def build_samples(trajs, horizon, whole_chunks=False):
             obs.append(np.concatenate([t.joints[s], t.embeddings[row]]))
             labels.append(chunk(t.actions, s, horizon).reshape(-1))
     if not obs:
-        raise DemoError(f"no frame of {len(trajs)} trajectories has a whole {horizon}-step chunk")
+        raise DemoError(f"no frame of {len(trajs)} trajectories has a whole {horizon}-step chunk"
+                        if whole_chunks else f"{len(trajs)} trajectories have no frames")
     return np.stack(obs).astype(np.float32), np.stack(labels).astype(np.float32)
 
 
-def frame_rows(trajs, horizon=0, whole_chunks=False):
-    """Each sample's frame number within its trajectory, in build_samples' order."""
+def frame_rows(trajs, horizon=None, whole_chunks=False):
+    """Each sample's frame number within its trajectory, in the order of build_samples given
+    the same horizon and whole_chunks (horizon only matters, and is needed, with whole_chunks)."""
+    if whole_chunks and horizon is None:
+        raise ValueError("frame_rows: whole_chunks needs the horizon")
     return np.array([row for t in trajs for row, _ in _sampled_frames(t, horizon, whole_chunks)],
                     np.int64)
 
@@ -84,6 +89,19 @@ def min_max_stats(obs, labels, min_half_range=1e-3):
     inp_mid, inp_half = mid_half(obs)
     out_mid, out_half = mid_half(labels)
     return {"inp_mean": inp_mid, "inp_std": inp_half, "out_mean": out_mid, "out_std": out_half}
+
+
+def with_joint_inputs_scaled(stats, joint_dim, scale):
+    """stats with the first joint_dim inputs' std divided by `scale`: their normalized values
+    (obs - inp_mean) / inp_std are `scale` times larger, a larger share of the U-Net's
+    conditioning against the image embedding. The weights file carries the stats, so the
+    server applies the same scaling. scale 1: stats unchanged (the same object)."""
+    if scale == 1.0:
+        return stats
+    out = dict(stats)
+    out["inp_std"] = np.array(stats["inp_std"], copy=True)
+    out["inp_std"][:joint_dim] = out["inp_std"][:joint_dim] / scale
+    return out
 
 
 def to_increments(labels, horizon):

@@ -5,7 +5,7 @@ normalized action chunk (actions[s : s + horizon], padded with the last action),
 layers, MSE. Same data handling as DiffClone: trajectories filtered by final reward, mean/std
 normalization from the training split, Adam with weight decay, a cosine schedule with warm-up,
 an 80/20 random split, seeded; and the same recipe departures where they apply
-(--normalization minmax, --ema-power: the EMA's weights are the checkpoint's model,
+(--normalization minmax; --ema-power: the EMA's weights are the checkpoint's model;
 --start-demos: recordings of more episodes' starts in the training split).
 
 Writes a checkpoint that model/python/export.py --bc converts to a .bin:
@@ -78,7 +78,7 @@ def main(argv=None):
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward})"
-          + (f" and {len(start_trajs)} start recordings ({len(obs) - n_demo} samples)"
+          + (f" and {len(start_trajs)} start episodes ({len(obs) - n_demo} samples)"
              if start_trajs else "")
           + f"; {len(train_idx)} training and {n_val} validation samples; obs dim {obs.shape[1]} "
           f"(joints {joint_dim} + embedding {obs.shape[1] - joint_dim}), chunk {labels.shape[1]}",

@@ -76,6 +76,10 @@ def parse_args(argv):
                    help="draw each training sample among a trajectory's first --start-frames "
                    "frames this many times as often as the others (1: all alike); an epoch "
                    "then has more steps, so a run bounded by --epochs runs longer")
+    p.add_argument("--joint-input-scale", type=float, default=1.0,
+                   help="the joint positions' normalized inputs are this many times larger "
+                   "(their inp_std divided by it, which the weights file carries): a larger "
+                   "share of the conditioning for the joints against the image embedding")
     p.add_argument("--checkpoint-every", type=int, default=500,
                    help="write OUT/train_state.pth every N steps (0: only on stop/signal)")
     p.add_argument("--resume", action="store_true",
@@ -84,6 +88,8 @@ def parse_args(argv):
                    help="stop after this many steps, keeping the state for --resume (0: run on)")
     args = p.parse_args(argv)
     common.check_recipe_args(p, args)
+    if not (args.joint_input_scale > 0):
+        p.error(f"--joint-input-scale {args.joint_input_scale} must be > 0")
     if args.start_frames < 0 or args.start_weight < 1:
         p.error(f"--start-frames {args.start_frames} must be >= 0 and --start-weight "
                 f"{args.start_weight} >= 1")
@@ -123,6 +129,8 @@ def main(argv=None):
     elif args.actions in pipeline.DCT_LAYOUTS:
         labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
+    stats = samples_lib.with_joint_inputs_scaled(stats, kept[0].joints.shape[1],
+                                                 args.joint_input_scale)
     # (After the stats: repeating samples draws them more often, not onto another range.)
     distinct = len(train_idx)
     starts_drawn_more = args.start_frames > 0 and args.start_weight > 1
@@ -133,7 +141,7 @@ def main(argv=None):
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward})"
-          + (f" and {len(start_trajs)} start recordings ({n - n_demo} samples)"
+          + (f" and {len(start_trajs)} start episodes ({n - n_demo} samples)"
              if start_trajs else "")
           + f"; {distinct} training ({len(train_idx)} drawn an epoch) and {n_val} validation "
           f"samples; obs dim {obs.shape[1]}",
@@ -201,7 +209,8 @@ def main(argv=None):
                          "warmup_steps": args.warmup_steps, "seed": args.seed,
                          "ema_power": args.ema_power, "start_frames": args.start_frames,
                          "start_weight": args.start_weight,
-                         "start_recordings": len(start_trajs), "start_samples": n - n_demo,
+                         "joint_input_scale": args.joint_input_scale,
+                         "start_episodes": len(start_trajs), "start_samples": n - n_demo,
                          "trajectories": len(kept), "samples": n, "seconds": round(seconds, 1)}}
         with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
             yaml.safe_dump(config, f, sort_keys=False)
@@ -220,6 +229,8 @@ def main(argv=None):
     if args.prediction != "epsilon":  # (States saved before the flag existed stay resumable.)
         fingerprint["prediction"] = args.prediction
     fingerprint["samples"] = n
+    if args.joint_input_scale != 1.0:
+        fingerprint["joint_input_scale"] = args.joint_input_scale
     if args.start_demos:  # (Only then: older states stay resumable.)
         fingerprint["start_demos"] = args.start_demos
         fingerprint["start_embeddings"] = args.start_embeddings
