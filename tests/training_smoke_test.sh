@@ -92,6 +92,10 @@ PY
 "${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 --start-demos "$work/starts" \
   --start-embeddings "$work/starts_embeddings" > "$work/dct.log"
 grep -q "and 2 start episodes (4 samples)" "$work/dct.log" || { cat "$work/dct.log"; exit 1; }
+# The first-chunk probe reads the run as export.py does and samples its first frames.
+"$py" "$src/model/python/tools/first_chunk_probe.py" "$work/dct" --demos "$work/demos" \
+  --embeddings "$work/encoder/embeddings" --frames 0 | tee "$work/probe.log"
+grep -q "^frame 0 (3 trajectories): row 0 from its label" "$work/probe.log"
 "$py" "$src/model/python/export.py" --agent "$work/dct/Agent.pth" \
   --stats "$work/dct/policy_stats.pkl" --config "$work/dct/hydra.yaml" \
   --encoder "$work/encoder/encoder.pth" --resize 64 --crop 64 --out "$work/dct.bin" \
