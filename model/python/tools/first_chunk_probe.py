@@ -12,32 +12,31 @@ predicts from the rest of the observation; docs/results.md, "More start poses").
 """
 import argparse
 import os
-import pickle
 import sys
 
 import numpy as np
 import torch
-import yaml
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
-from diffclone_ref import pipeline, safe_load, unet as unet_lib  # noqa: E402
+from diffclone_ref import checkpoints, pipeline, run_config, unet as unet_lib  # noqa: E402
 from train import demos as demos_lib  # noqa: E402
 from train import samples as samples_lib  # noqa: E402
 
 
 def load_run(run, agent_path):
-    cfg = yaml.safe_load(open(os.path.join(run, "hydra.yaml"), encoding="utf-8"))
-    agent = safe_load.load_torch_file(agent_path or os.path.join(run, "Agent.pth"))
-    with open(os.path.join(run, "policy_stats.pkl"), "rb") as f:
-        stats = {k: torch.as_tensor(v).float() for k, v in pickle.load(f).items()}
-    a, u = cfg["agent"], cfg["agent"]["unet"]
+    """The run's U-Net (its EMA where there is one, as export.py exports), config and stats,
+    read with the exporter's own checkpoint readers."""
+    agent_path = agent_path or os.path.join(run, "Agent.pth")
+    cfg = run_config.load(os.path.join(run, "hydra.yaml"))
+    stats = checkpoints.load_stats(os.path.join(run, "policy_stats.pkl"))
+    weights, _ = checkpoints.load_ema(agent_path)
+    if weights is None:
+        weights = checkpoints.load_decoder(agent_path)
+    a = cfg["agent"]
     action_dim = a["out_dim"] // a["H"]
-    net = unet_lib.ConditionalUnet1D(
-        input_dim=action_dim, global_cond_dim=a["in_dim"],
-        diffusion_step_embed_dim=u["diffusion_step_embed_dim"], down_dims=u["down_dims"],
-        kernel_size=u["kernel_size"], n_groups=u["n_groups"], cond_predict_scale=True)
-    weights = agent.get("ema", agent["decoder"])  # The EMA where there is one, as exported.
+    net = unet_lib.ConditionalUnet1D(input_dim=action_dim, global_cond_dim=a["in_dim"],
+                                     **run_config.unet_settings(cfg))
     net.load_state_dict({k[len("model."):]: v for k, v in weights.items()
                          if k.startswith("model.")})
     net.eval()
