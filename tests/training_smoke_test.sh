@@ -84,14 +84,16 @@ PY
 # The frequency representation (--actions dct) through the same hand-offs: a short run,
 # exported, served beside the first (its own task name) and asked with an inpainting prefix.
 # It also trains on two recordings of episodes' starts, embedded with the frozen encoder: 30
-# steps with a frame every 10 hold two whole 16-step chunks each (frames 0 and 10).
+# steps with a frame every 10 hold two whole 16-step chunks each (frames 0 and 10), and with
+# the starts' joints and chunks shifted together (--start-shift).
 "$build/sim_client/diffclone_sim" record --episodes 2 --seed 700 --horizon 30 --frame_every 10 \
   --out "$work/starts"
 "$py" "$src/model/python/train/embed_demos.py" --encoder "$work/encoder" --demos "$work/starts" \
   --out "$work/starts_embeddings" --threads 1
 "${train[@]/relative/dct}" --out "$work/dct" --max-steps 40 --start-demos "$work/starts" \
-  --start-embeddings "$work/starts_embeddings" > "$work/dct.log"
+  --start-embeddings "$work/starts_embeddings" --start-frames 2 --start-shift 0.2 > "$work/dct.log"
 grep -q "and 2 start episodes (4 samples)" "$work/dct.log" || { cat "$work/dct.log"; exit 1; }
+grep -q "start_shift: 0.2" "$work/dct/hydra.yaml" || { cat "$work/dct/hydra.yaml"; exit 1; }
 # The first-chunk probe reads the run as export.py does and samples its first frames.
 "$py" "$src/model/python/tools/first_chunk_probe.py" "$work/dct" --demos "$work/demos" \
   --embeddings "$work/encoder/embeddings" --frames 0 | tee "$work/probe.log"

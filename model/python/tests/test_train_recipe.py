@@ -134,5 +134,43 @@ class JointInputScaleTest(unittest.TestCase):
         self.assertIs(samples.with_joint_inputs_scaled(stats, 7, 1.0), stats)
 
 
+class StartShiftTest(unittest.TestCase):
+    def test_a_shift_moves_the_joints_and_every_target_of_the_chunk_together(self):
+        rng = np.random.default_rng(1)
+        horizon, joints, emb = 6, 3, 2
+        targets = rng.normal(size=(40, horizon * joints))
+        obs = np.concatenate([targets[:, :joints] + 0.01 * rng.normal(size=(40, joints)),
+                              rng.normal(size=(40, emb))], axis=1)
+        delta = np.array([0.3, -0.2, 0.1])
+        for layout in pipeline.ACTION_LAYOUTS:
+            with self.subTest(layout=layout):
+                labels = targets
+                if layout in pipeline.RELATIVE_LAYOUTS:
+                    labels = samples.relative_to_joints(labels, obs, horizon)
+                if layout == "increments":
+                    labels = samples.to_increments(labels, horizon)
+                elif layout in pipeline.DCT_LAYOUTS:
+                    labels = samples.to_dct(labels, horizon)
+                stats = samples.min_max_stats(obs, labels)
+                obs_shift, label_shift = samples.shift_directions(stats, layout, horizon,
+                                                                  joints, joints)
+                obs_n = (obs - stats["inp_mean"]) / stats["inp_std"] + delta @ obs_shift
+                lab_n = (labels - stats["out_mean"]) / stats["out_std"] + delta @ label_shift
+                moved_obs = obs_n * stats["inp_std"] + stats["inp_mean"]
+                np.testing.assert_allclose(moved_obs[:, :joints], obs[:, :joints] + delta,
+                                           atol=1e-5)
+                np.testing.assert_allclose(moved_obs[:, joints:], obs[:, joints:], atol=1e-5)
+                moved = pipeline.to_targets(
+                    torch.from_numpy(lab_n * stats["out_std"] + stats["out_mean"]).reshape(
+                        40, horizon, joints), torch.from_numpy(moved_obs), layout)
+                np.testing.assert_allclose(moved.numpy(),
+                                           targets.reshape(40, horizon, joints) + delta,
+                                           atol=1e-5)
+
+    def test_a_joint_that_never_moves_is_never_shifted(self):
+        joints = np.array([[0.0, 1.0, 0.0], [2.0, 1.2, 0.0], [1.0, 1.1, 0.0]])
+        np.testing.assert_allclose(samples.shift_amplitudes(joints, 0.3), [0.3, 0.05, 0.0])
+
+
 if __name__ == "__main__":
     unittest.main()

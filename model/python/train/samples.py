@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from diffclone_ref.pipeline import dct_matrix
+from diffclone_ref.pipeline import DCT_LAYOUTS, RELATIVE_LAYOUTS, dct_matrix
 
 from .demos import DemoError
 
@@ -102,6 +102,37 @@ def with_joint_inputs_scaled(stats, joint_dim, scale):
     out["inp_std"] = np.array(stats["inp_std"], copy=True)
     out["inp_std"][:joint_dim] = out["inp_std"][:joint_dim] / scale
     return out
+
+
+def shift_directions(stats, layout, horizon, joint_dim, action_dim):
+    """What moving the arm by 1 rad on joint j, and the whole chunk with it, does to a sample in
+    the normalized space the U-Net sees: (obs_shift [joint_dim, obs_dim], label_shift
+    [joint_dim, horizon * action_dim]), both linear in the move. Start-shift augmentation adds
+    delta @ these: the same image with joints and chunk moved together, so the chunk's place
+    at the arm can only be read from the joints. Actions past joint_dim (a gripper) stay;
+    with a layout relative to the joints the label does not change at all."""
+    obs_dim = len(stats["inp_std"])
+    moves = np.zeros((joint_dim, obs_dim))
+    moves[:, :joint_dim] = np.eye(joint_dim)
+    chunks = np.zeros((joint_dim, horizon, action_dim))
+    for j in range(min(joint_dim, action_dim)):
+        chunks[j, :, j] = 1.0
+    labels = chunks.reshape(joint_dim, -1)
+    if layout in RELATIVE_LAYOUTS:
+        labels = relative_to_joints(labels, moves, horizon)
+    if layout == "increments":
+        labels = to_increments(labels, horizon)
+    elif layout in DCT_LAYOUTS:
+        labels = to_dct(labels, horizon)
+    return ((moves / np.asarray(stats["inp_std"], np.float64)).astype(np.float32),
+            (labels / np.asarray(stats["out_std"], np.float64)).astype(np.float32))
+
+
+def shift_amplitudes(joints, rad):
+    """Per joint, how far start-shift augmentation may move it: `rad`, but never more than a
+    quarter of the joint's range in the data (joints [N, joint_dim]), so a joint that never
+    moves (a wrist held at 0) is never moved onto values no observation has."""
+    return np.minimum(rad, (joints.max(0) - joints.min(0)) / 4).astype(np.float32)
 
 
 def to_increments(labels, horizon):

@@ -70,12 +70,19 @@ def parse_args(argv):
                    "dct_relative: the same of the targets relative to the observed joints, so "
                    "a chunk starts where the arm is")
     p.add_argument("--start-frames", type=int, default=0,
-                   help="with --start-weight: how many of each trajectory's first frames count "
-                   "as its start (0: none)")
+                   help="with --start-weight or --start-shift: how many of each trajectory's "
+                   "first frames count as its start (0: none)")
     p.add_argument("--start-weight", type=int, default=1,
                    help="draw each training sample among a trajectory's first --start-frames "
                    "frames this many times as often as the others (1: all alike); an epoch "
                    "then has more steps, so a run bounded by --epochs runs longer")
+    p.add_argument("--start-shift", type=float, default=0.0, metavar="RAD",
+                   help="with --start-frames: each drawn sample among a trajectory's first "
+                   "--start-frames frames has, with probability 1/2, its joint inputs and every "
+                   "row of its chunk moved together by the same offset per joint, uniform in "
+                   "+-RAD (at most a quarter of the joint's range in the data), the image "
+                   "unchanged, so that where the first chunk starts can only be read from the "
+                   "joints (0: off)")
     p.add_argument("--joint-input-scale", type=float, default=1.0,
                    help="the joint positions' normalized inputs are this many times larger "
                    "(their inp_std divided by it, which the weights file carries): a larger "
@@ -90,6 +97,8 @@ def parse_args(argv):
     common.check_recipe_args(p, args)
     if not (args.joint_input_scale > 0):
         p.error(f"--joint-input-scale {args.joint_input_scale} must be > 0")
+    if not (args.start_shift >= 0) or (args.start_shift > 0 and args.start_frames == 0):
+        p.error(f"--start-shift {args.start_shift} must be >= 0, and needs --start-frames")
     if args.start_frames < 0 or args.start_weight < 1:
         p.error(f"--start-frames {args.start_frames} must be >= 0 and --start-weight "
                 f"{args.start_weight} >= 1")
@@ -140,6 +149,13 @@ def main(argv=None):
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
+    joint_dim = kept[0].joints.shape[1]
+    if args.start_shift > 0:
+        obs_shift, label_shift = (torch.from_numpy(d) for d in samples_lib.shift_directions(
+            stats, args.actions, args.horizon, joint_dim, action_dim))
+        shift = torch.from_numpy(samples_lib.shift_amplitudes(obs[train_idx, :joint_dim],
+                                                              args.start_shift))
+        at_start = torch.from_numpy(rows < args.start_frames)
     print(f"{len(kept)}/{len(trajs)} trajectories kept (final reward > {args.min_reward})"
           + (f" and {len(start_trajs)} start episodes ({n - n_demo} samples)"
              if start_trajs else "")
@@ -175,9 +191,16 @@ def main(argv=None):
     print(f"U-Net {down_dims}, {n_params / 1e6:.2f}M parameters; {total} steps "
           f"({steps_per_epoch} per epoch, batch {args.batch_size})", flush=True)
 
-    def loss_on(idx, gen=None, net=model):
+    def loss_on(idx, gen=None, net=model, augment=True):
         x0 = lab_n[idx]
         cond = obs_n[idx]
+        if args.start_shift > 0 and augment:
+            # Half the start samples moved: the same image, joints and chunk together.
+            moved = at_start[idx] & (torch.rand(len(idx), generator=gen) < 0.5)
+            delta = (2 * torch.rand(len(idx), joint_dim, generator=gen) - 1) * shift
+            delta = delta * moved[:, None]
+            cond = cond + delta @ obs_shift
+            x0 = x0 + (delta @ label_shift).view_as(x0)
         t = torch.randint(0, n_train_t, (len(idx),), generator=gen)
         eps = torch.randn(x0.shape, generator=gen)
         a = abar[t].view(-1, 1, 1)
@@ -189,7 +212,7 @@ def main(argv=None):
         if not n_val:
             return None
         gen = torch.Generator().manual_seed(1234)  # The same noise each time: comparable.
-        vl = [loss_on(torch.from_numpy(val_idx[i:i + 512]), gen, net).item() * len(val_idx[i:i + 512])
+        vl = [loss_on(torch.from_numpy(val_idx[i:i + 512]), gen, net, augment=False).item() * len(val_idx[i:i + 512])
               for i in range(0, n_val, 512)]
         return sum(vl) / n_val
 
@@ -210,6 +233,7 @@ def main(argv=None):
                          "ema_power": args.ema_power, "start_frames": args.start_frames,
                          "start_weight": args.start_weight,
                          "joint_input_scale": args.joint_input_scale,
+                         "start_shift": args.start_shift,
                          "start_episodes": len(start_trajs), "start_samples": n - n_demo,
                          "trajectories": len(kept), "samples": n, "seconds": round(seconds, 1)}}
         with open(os.path.join(args.out, "hydra.yaml"), "w", encoding="utf-8") as f:
@@ -234,6 +258,8 @@ def main(argv=None):
     if args.start_demos:  # (Only then: older states stay resumable.)
         fingerprint["start_demos"] = args.start_demos
         fingerprint["start_embeddings"] = args.start_embeddings
+    if args.start_shift > 0:  # (Only then: older states stay resumable.)
+        fingerprint["start_frames"], fingerprint["start_shift"] = args.start_frames, args.start_shift
     if starts_drawn_more:  # (Only then: older states stay resumable.)
         fingerprint["start_frames"], fingerprint["start_weight"] = args.start_frames, args.start_weight
     try:
