@@ -136,14 +136,22 @@ class JointInputScaleTest(unittest.TestCase):
 
 class StartShiftTest(unittest.TestCase):
     def test_a_shift_moves_the_joints_and_every_target_of_the_chunk_together(self):
+        self.check_shift(joints=3, actions=3, stats_of=samples.min_max_stats, scale=1.0)
+        # A gripper action past the joints stays (relative layouts need an action per joint and
+        # none past them); z-scores; joint inputs scaled up.
+        self.check_shift(joints=3, actions=4, stats_of=samples.mean_std_stats, scale=8.0)
+
+    def check_shift(self, joints, actions, stats_of, scale):
         rng = np.random.default_rng(1)
-        horizon, joints, emb = 6, 3, 2
-        targets = rng.normal(size=(40, horizon * joints))
+        horizon, emb = 6, 2
+        targets = rng.normal(size=(40, horizon * actions))
         obs = np.concatenate([targets[:, :joints] + 0.01 * rng.normal(size=(40, joints)),
                               rng.normal(size=(40, emb))], axis=1)
         delta = np.array([0.3, -0.2, 0.1])
         for layout in pipeline.ACTION_LAYOUTS:
-            with self.subTest(layout=layout):
+            if actions > joints and layout in pipeline.RELATIVE_LAYOUTS:
+                continue
+            with self.subTest(layout=layout, actions=actions):
                 labels = targets
                 if layout in pipeline.RELATIVE_LAYOUTS:
                     labels = samples.relative_to_joints(labels, obs, horizon)
@@ -151,9 +159,9 @@ class StartShiftTest(unittest.TestCase):
                     labels = samples.to_increments(labels, horizon)
                 elif layout in pipeline.DCT_LAYOUTS:
                     labels = samples.to_dct(labels, horizon)
-                stats = samples.min_max_stats(obs, labels)
+                stats = samples.with_joint_inputs_scaled(stats_of(obs, labels), joints, scale)
                 obs_shift, label_shift = samples.shift_directions(stats, layout, horizon,
-                                                                  joints, joints)
+                                                                  joints, actions)
                 obs_n = (obs - stats["inp_mean"]) / stats["inp_std"] + delta @ obs_shift
                 lab_n = (labels - stats["out_mean"]) / stats["out_std"] + delta @ label_shift
                 moved_obs = obs_n * stats["inp_std"] + stats["inp_mean"]
@@ -162,10 +170,10 @@ class StartShiftTest(unittest.TestCase):
                 np.testing.assert_allclose(moved_obs[:, joints:], obs[:, joints:], atol=1e-5)
                 moved = pipeline.to_targets(
                     torch.from_numpy(lab_n * stats["out_std"] + stats["out_mean"]).reshape(
-                        40, horizon, joints), torch.from_numpy(moved_obs), layout)
-                np.testing.assert_allclose(moved.numpy(),
-                                           targets.reshape(40, horizon, joints) + delta,
-                                           atol=1e-5)
+                        40, horizon, actions), torch.from_numpy(moved_obs), layout)
+                want = targets.reshape(40, horizon, actions).copy()
+                want[:, :, :joints] += delta
+                np.testing.assert_allclose(moved.numpy(), want, atol=1e-5)
 
     def test_a_joint_that_never_moves_is_never_shifted(self):
         joints = np.array([[0.0, 1.0, 0.0], [2.0, 1.2, 0.0], [1.0, 1.1, 0.0]])

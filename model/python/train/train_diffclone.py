@@ -97,8 +97,10 @@ def parse_args(argv):
     common.check_recipe_args(p, args)
     if not (args.joint_input_scale > 0):
         p.error(f"--joint-input-scale {args.joint_input_scale} must be > 0")
-    if not (args.start_shift >= 0) or (args.start_shift > 0 and args.start_frames == 0):
-        p.error(f"--start-shift {args.start_shift} must be >= 0, and needs --start-frames")
+    if not (args.start_shift >= 0):
+        p.error(f"--start-shift {args.start_shift} must be >= 0")
+    if args.start_shift > 0 and args.start_frames == 0:
+        p.error("--start-shift needs --start-frames (which frames are a trajectory's start)")
     if args.start_frames < 0 or args.start_weight < 1:
         p.error(f"--start-frames {args.start_frames} must be >= 0 and --start-weight "
                 f"{args.start_weight} >= 1")
@@ -175,7 +177,8 @@ def main(argv=None):
     # labels are z-scores: a quarter of the pouring labels lie beyond 1, and the clamp cut off
     # every reach further than one standard deviation from the mean. Clamp at the training
     # labels' own range instead; it still stops a diverging sample.
-    # (Min-max labels of the training split lie in [-1, 1]; validation ones may lie a little past.)
+    # (Min-max labels of the training split lie in [-1, 1]; validation ones may lie a little past,
+    # and so may --start-shift's moved ones, at a start pose near the edge of a joint's range.)
     sched["clip_sample_range"] = (1.0 if args.normalization == "minmax"
                                   else float(np.ceil(np.abs(lab_n.numpy()).max())))
     abar = schedulers.alphas_cumprod_for(sched).float()
