@@ -10,7 +10,7 @@
 #     bench/fleet_bench.sh     the server's two batching modes, one after the other, in one run
 # Environment: MODEL (models/pour.bin), EPISODES (per robot, 2), SEED (0), ROBOTS ("1 2 4 8"),
 # SAMPLERS ("ddim:10 ddpm:50"), CONTINUATIONS ("none blend inpaint"), LATENCIES (extra ms at
-# N = 1, "0 100 300"), MOTION_LIMITS (velocity), FLEET_FLAGS (more diffclone_sim fleet flags),
+# N = 1, "0 100 300"), MOTION_LIMITS (franka, as diffclone_sim; velocity: the old filter), FLEET_FLAGS (more diffclone_sim fleet flags),
 # BATCHING (the server's --batching modes, "step"; several: one server each, the runs named
 # after the mode), SERVER_FLAGS, PORT (50181).
 set -euo pipefail
@@ -23,7 +23,7 @@ robots=${ROBOTS:-1 2 4 8}
 samplers=${SAMPLERS:-ddim:10 ddpm:50}
 continuations=${CONTINUATIONS:-none blend inpaint}
 latencies=${LATENCIES:-0 100 300}
-limits=${MOTION_LIMITS:-velocity}
+limits=${MOTION_LIMITS:-franka}
 port=${PORT:-50181}
 batchings=${BATCHING:-step}
 mkdir -p "$out"
