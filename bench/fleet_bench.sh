@@ -10,9 +10,9 @@
 #     bench/fleet_bench.sh     the server's two batching modes, one after the other, in one run
 # Environment: MODEL (models/pour.bin), EPISODES (per robot, 2), SEED (0), ROBOTS ("1 2 4 8"),
 # SAMPLERS ("ddim:10 ddpm:50"), CONTINUATIONS ("none blend inpaint"), LATENCIES (extra ms at
-# N = 1, "0 100 300"), MOTION_LIMITS (franka, as diffclone_sim; velocity: the old filter), FLEET_FLAGS (more diffclone_sim fleet flags),
-# BATCHING (the server's --batching modes, "step"; several: one server each, the runs named
-# after the mode), SERVER_FLAGS, PORT (50181).
+# N = 1, "0 100 300"), MOTION_LIMITS (franka, as diffclone_sim; velocity: the old filter),
+# FLEET_FLAGS (more diffclone_sim fleet flags), BATCHING (the server's --batching modes,
+# "step"; several: one server each, the runs named after the mode), SERVER_FLAGS, PORT (50181).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-build/fleet_bench}
