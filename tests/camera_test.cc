@@ -14,7 +14,6 @@
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
-#include <unistd.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/videoio.hpp>
 
@@ -23,6 +22,7 @@
 #include "client/camera/camera_source.h"
 #include "client/camera/camera_spec.h"
 #include "client/camera/image_codec.h"
+#include "tests/test_util.h"
 
 namespace diffclone::camera {
 namespace {
@@ -63,15 +63,6 @@ int ColorIndex(const RgbFrame& f) {
 
 class CameraTest : public ::testing::Test {
  protected:
-  void SetUp() override {
-    dir_ = fs::temp_directory_path() /
-           ("camera_test_" + std::to_string(::getpid()) + "_" +
-            ::testing::UnitTest::GetInstance()->current_test_info()->name());
-    fs::remove_all(dir_);
-    fs::create_directories(dir_);
-  }
-  void TearDown() override { fs::remove_all(dir_); }
-
   // An MJPG .avi of `frames` solid frames, frame i in kColors[i].
   std::string MakeVideo(int frames, double fps = 30, int width = 64, int height = 48) {
     const std::string path = (dir_ / "video.avi").string();
@@ -100,7 +91,8 @@ class CameraTest : public ::testing::Test {
     return folder.string();
   }
 
-  fs::path dir_;
+  const diffclone::testing::TempDir temp_;
+  const fs::path dir_ = temp_.path();
 };
 
 // Frames until `source` reports an error or `enough` frames have been seen; each is checked

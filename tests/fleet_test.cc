@@ -1,7 +1,6 @@
 // The fleet harness (sim_client/fleet.h, `diffclone_sim fleet`) against a real policy server on
 // loopback with the tiny test model, on real MuJoCo, rendering with OSMesa (see sim_eval_test's
 // note on EGL under LeakSanitizer). The episodes are short (kHorizon ticks, 1.5 s of real time).
-#include <unistd.h>
 
 #include <cmath>
 #include <filesystem>
@@ -213,8 +212,8 @@ TEST_F(FleetTest, SlowerPlayHidesALatencyLongerThanTheHorizon) {
 // and robot r's episode e on seed S + r * K + e.
 TEST_F(FleetTest, TheProgramWritesTheJson) {
   StartServer(/*batch_alone=*/false);
-  const fs::path json_path =
-      fs::temp_directory_path() / absl::StrCat("fleet_test_", getpid(), ".json");
+  const diffclone::testing::TempDir dir;
+  const fs::path json_path = dir / "fleet.json";
   const diffclone::testing::ProgramResult run = diffclone::testing::RunProgram(absl::StrCat(
       diffclone::testing::BinaryPath("sim_client/diffclone_sim"), " fleet --server ",
       diffclone::testing::LoopbackTarget(server_->port()),

@@ -2,8 +2,6 @@
 // only; min_max is what Diffusion Policy's own checkpoints carry).
 #include "model/normalizer.h"
 
-#include <filesystem>
-
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
@@ -42,10 +40,7 @@ class NormalizerTest : public ::testing::Test {
   absl::StatusOr<Normalizer> Load(
       const nlohmann::json& meta,
       const std::vector<std::pair<std::string, std::vector<float>>>& t) {
-    path_ = (std::filesystem::temp_directory_path() /
-             ("normalizer_test_" + std::to_string(::getpid()) + ".bin"))
-                .string();
-    testing::WriteFile(path_, testing::BuildWeightsFile(meta, t));
+    path_ = dir_.Write("normalizer.bin", testing::BuildWeightsFile(meta, t));
     absl::StatusOr<std::unique_ptr<WeightsFile>> file = WeightsFile::Open(path_);
     if (!file.ok()) return file.status();
     file_ = *std::move(file);
@@ -53,7 +48,7 @@ class NormalizerTest : public ::testing::Test {
     if (!config.ok()) return config.status();
     return Normalizer::Load(*file_, *config);
   }
-  void TearDown() override { std::filesystem::remove(path_); }
+  testing::TempDir dir_;
   std::string path_;
   std::unique_ptr<WeightsFile> file_;
 };

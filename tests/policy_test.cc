@@ -320,13 +320,8 @@ TEST(Policy, ActionLayoutsTurnTheSampleIntoTargets) {
   auto load_as = [&](const std::string& actions) {
     nlohmann::json meta = testing::WeightsMetadata(bytes);
     meta["layout"]["actions"] = actions;
-    const std::string path = (std::filesystem::temp_directory_path() /
-                              absl::StrCat("policy_test_", actions, "_", ::getpid(), ".bin"))
-                                 .string();
-    testing::WriteFile(path, testing::WithWeightsMetadata(bytes, meta));
-    absl::StatusOr<std::unique_ptr<Policy>> policy = Policy::Load(path);
-    std::filesystem::remove(path);
-    return policy;
+    const testing::TempDir dir;
+    return Policy::Load(dir.Write(actions + ".bin", testing::WithWeightsMetadata(bytes, meta)));
   };
   absl::StatusOr<std::unique_ptr<Policy>> absolute = Policy::Load(dir + "/model.bin");
   absl::StatusOr<std::unique_ptr<Policy>> relative = load_as("relative");
@@ -446,15 +441,13 @@ class InconsistentWeights : public ::testing::Test {
     bytes_ = testing::ReadFile(testing::FixtureDir("tiny") + "/model.bin");
     ASSERT_FALSE(bytes_.empty());
     meta_ = testing::WeightsMetadata(bytes_);
-    path_ = (std::filesystem::temp_directory_path() /
-             ("policy_test_" + std::to_string(::getpid()) + ".bin"))
-                .string();
+    path_ = dir_ / "policy.bin";
   }
-  void TearDown() override { std::filesystem::remove(path_); }
   absl::Status Load(const nlohmann::json& meta) {
     testing::WriteFile(path_, testing::WithWeightsMetadata(bytes_, meta));
     return Policy::Load(path_).status();
   }
+  testing::TempDir dir_;
   std::string bytes_, path_;
   nlohmann::json meta_;
 };
@@ -535,8 +528,8 @@ TEST(DiffcloneInfer, MatchesTheReferenceWithInjectedNoise) {
   const NpyArray noise = testing::LoadNpy(dir + "/ref/ddim_noise.npy");
   const NpyArray expected = testing::LoadNpy(dir + "/ref/ddim_actions.npy");
   const LayoutConfig& layout = (*policy)->config().layout;
-  const std::string tmp =
-      std::filesystem::temp_directory_path().string() + "/infer_" + std::to_string(::getpid());
+  const testing::TempDir tmp_dir;
+  const std::string tmp = tmp_dir / "infer";
   // Sample 0: joints from the observation, embedding and x_T as .npy files.
   ASSERT_TRUE(
       WriteNpy(tmp + "_e.npy", obs.f32.data() + layout.joint_dim, {layout.embedding_dim}).ok());

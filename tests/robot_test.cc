@@ -41,15 +41,6 @@ using diffclone::testing::PourModel;
 using diffclone::testing::TinyModel;
 using diffclone::testing::WaitFor;
 
-std::string TempDir(const std::string& name) {
-  const std::string dir =
-      (fs::temp_directory_path() / absl::StrCat("diffclone_robot_test_", name, "_", ::getpid()))
-          .string();
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  return dir;
-}
-
 std::unique_ptr<server::PolicyServer> StartPolicy(const std::string& weights, int port = 0) {
   server::ServerOptions options = diffclone::testing::TestServerOptions({weights});
   options.port = port;
@@ -521,7 +512,8 @@ class RobotLoopTest : public ::testing::Test {
 
 TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
   Bridge bridge;
-  const std::string dir = TempDir("session");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto log = SessionLog::Create(dir, /*frames=*/true);
   ASSERT_TRUE(log.ok());
   std::unique_ptr<client::ControlStream> stream = policy_->OpenControl();
@@ -576,7 +568,8 @@ TEST_F(RobotLoopTest, DrivesTheSimulatedPandaAndRecordsTheSession) {
 
 TEST_F(RobotLoopTest, ADryRunSendsNoTargets) {
   Bridge bridge;
-  const std::string dir = TempDir("dry");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto log = SessionLog::Create(dir, false);
   ASSERT_TRUE(log.ok());
   RobotLoopOptions options = Options(absl::Milliseconds(800));
@@ -806,7 +799,8 @@ TEST(RobotPourFull, DiffcloneRobotPoursTheSimulatedPandaWithTheShippedModel) {
   std::unique_ptr<server::PolicyServer> server = StartPolicy(PourModel());
   ASSERT_NE(server, nullptr);
   Bridge bridge({.first_seed = 0, .episodes = 2});
-  const std::string dir = TempDir("pour");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto [rc, out] =
       RunCommand(absl::StrCat(RobotBinary(), " run --server 127.0.0.1:", server->port(),
                               " --bridge 127.0.0.1:", bridge.port, " --sessions 2 --policy_seed 0",
@@ -858,7 +852,8 @@ TEST(RobotPourFull, DiffcloneRobotPoursTheSimulatedPandaWithTheShippedModel) {
 TEST(RobotPourFull, ReplayOfExpertDemonstrationsMatchesTheRecordedActions) {
   std::unique_ptr<server::PolicyServer> server = StartPolicy(PourModel());
   ASSERT_NE(server, nullptr);
-  const std::string dir = TempDir("replay_pour");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto [rc, out] =
       RunCommand(absl::StrCat(SimBinary(), " record --episodes 1 --seed 5000",
                               " --frame_every 20 --backend osmesa --out ", dir, "/demos"));
@@ -876,7 +871,8 @@ TEST(RobotPourFull, ReplayOfExpertDemonstrationsMatchesTheRecordedActions) {
 }
 
 TEST_F(RobotLoopTest, ReplayReportsTheActionErrorOfARecordedDataset) {
-  const std::string dir = TempDir("replay");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto [rc, out] = RunCommand(absl::StrCat(SimBinary(), " record --episodes 1 --seed 7",
                                            " --horizon 120 --frame_every 10 --backend osmesa",
                                            " --out ", dir, "/demos"));
@@ -899,7 +895,8 @@ TEST_F(RobotLoopTest, ReplayReportsTheActionErrorOfARecordedDataset) {
 // paths it names relative to itself), replays; the pickle itself is refused with the command that
 // converts it.
 TEST_F(RobotLoopTest, ReplayReadsConvertedTotoPickles) {
-  const std::string dir = TempDir("replay_toto");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   const std::string pickle = absl::StrCat(DIFFCLONE_SOURCE_DIR, "/tests/data/toto/toto_replay.pkl");
   auto [rc, out] = RunCommand(absl::StrCat(DIFFCLONE_PYTHON, " ", DIFFCLONE_SOURCE_DIR,
                                            "/model/python/train/toto_to_sim.py ", pickle, " --out ",
@@ -922,7 +919,8 @@ TEST_F(RobotLoopTest, ReplayReadsConvertedTotoPickles) {
 // resized on the client before it is sent.
 TEST_F(RobotLoopTest, TheProgramRunsWithACameraOfItsOwn) {
   Bridge bridge;
-  const std::string dir = TempDir("camera");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string& dir = temp_dir.path();
   auto [rc, out] = RunCommand(
       absl::StrCat(RobotBinary(), " run --server 127.0.0.1:", server_->port(),
                    " --bridge 127.0.0.1:", bridge.port, " --camera ", DIFFCLONE_SOURCE_DIR,

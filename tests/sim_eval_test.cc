@@ -1,6 +1,5 @@
 // The expert, the recorder, the evaluation report and the closed loop through a real policy
 // server on loopback (the exported tiny parity model), all on real MuJoCo and real files.
-#include <unistd.h>
 
 #include <cmath>
 #include <cstdlib>
@@ -85,13 +84,6 @@ RenderedView RenderedEnv() {
     if (made.ok()) r.renderer = *std::move(made);
   }
   return {r.env.get(), r.renderer.get()};
-}
-
-std::string TempDir(const std::string& name) {
-  const fs::path dir =
-      fs::temp_directory_path() / absl::StrCat("sim_eval_test_", getpid(), "_", name);
-  fs::remove_all(dir);
-  return dir.string();
 }
 
 TEST(ArmIk, ReachesWhatForwardKinematicsGives) {
@@ -269,7 +261,8 @@ TEST(DemoRecorder, WritesTheTrajectoriesTheExpertDrove) {
   ASSERT_NE(renderer, nullptr);
   auto driver = MakeExpert(*env);
   ASSERT_NE(driver, nullptr);
-  const std::string dir = TempDir("record");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string dir = temp_dir / "record";  // Made by the program.
   auto recorder = DemoRecorder::Create(renderer, {.dir = dir, .frame_every = 10});
   ASSERT_TRUE(recorder.ok()) << recorder.status();
   for (int i = 0; i < 2; ++i) {
@@ -510,7 +503,8 @@ TEST(PourModel, PoursCompletelyAndSmoothlyThroughTheServerOnFixedSeeds) {
 std::string SimBinary() { return diffclone::testing::BinaryPath("sim_client/diffclone_sim"); }
 
 TEST(DiffcloneSim, ExpertEvalWritesTheTableAndJson) {
-  const std::string dir = TempDir("cli");
+  const diffclone::testing::TempDir temp_dir;
+  const std::string dir = temp_dir / "cli";  // Made by the program.
   fs::create_directories(dir);
   const std::string json = dir + "/eval.json";
   const auto [rc, out] = diffclone::testing::RunProgram(

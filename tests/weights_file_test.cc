@@ -3,7 +3,6 @@
 #include "model/weights_file.h"
 
 #include <cstring>
-#include <filesystem>
 #include <fstream>
 #include <functional>
 #include <iterator>
@@ -28,16 +27,10 @@ class WeightsFileTest : public ::testing::Test {
     source_ = testing::FixtureDir("tiny") + "/model.bin";
     bytes_ = testing::ReadFile(source_);
     ASSERT_GT(bytes_.size(), 64u) << "fixture missing: " << source_;
-    dir_ = std::filesystem::temp_directory_path() /
-           ("weights_file_test_" + std::to_string(::getpid()));
-    std::filesystem::create_directories(dir_);
   }
-  void TearDown() override { std::filesystem::remove_all(dir_); }
 
   std::string Write(const std::string& name, const std::string& bytes) {
-    const std::string path = (dir_ / name).string();
-    testing::WriteFile(path, bytes);
-    return path;
+    return dir_.Write(name, bytes);
   }
 
   absl::Status OpenStatus(const std::string& bytes) {
@@ -57,7 +50,7 @@ class WeightsFileTest : public ::testing::Test {
 
   std::string source_;
   std::string bytes_;
-  std::filesystem::path dir_;
+  testing::TempDir dir_;
 };
 
 TEST_F(WeightsFileTest, OpensTheExportedFileAndParsesItsConfig) {
@@ -75,7 +68,7 @@ TEST_F(WeightsFileTest, OpensTheExportedFileAndParsesItsConfig) {
 }
 
 TEST_F(WeightsFileTest, MissingFileNamesThePath) {
-  absl::Status s = WeightsFile::Open((dir_ / "nope.bin").string()).status();
+  absl::Status s = WeightsFile::Open(dir_ / "nope.bin").status();
   EXPECT_EQ(s.code(), absl::StatusCode::kNotFound);
   EXPECT_THAT(s.message(), HasSubstr("nope.bin"));
 }
@@ -329,10 +322,8 @@ TEST(HostileWeightsFile, EveryMetadataFieldFailsCleanly) {
                                      json(nullptr),
                                      json::array(),
                                      json::object({{"a", 1}})};
-  const std::filesystem::path dir =
-      std::filesystem::temp_directory_path() / ("weights_hostile_" + std::to_string(::getpid()));
-  std::filesystem::create_directories(dir);
-  const std::string path = (dir / "hostile.bin").string();
+  const testing::TempDir dir;
+  const std::string path = dir / "hostile.bin";
   int loads = 0, parsed = 0;
   for (const char* file : {"model_spatial.bin", "model_bc.bin", "model_vinn.bin"}) {
     const std::string bytes = testing::ReadFile(testing::FixtureDir("tiny") + "/" + file);
@@ -388,7 +379,6 @@ TEST(HostileWeightsFile, EveryMetadataFieldFailsCleanly) {
       load(m, field.to_string() + " removed");
     }
   }
-  std::filesystem::remove_all(dir);
   // Enough of the cases reach the loader for this to test it, not just the parser.
   EXPECT_GT(loads, 300) << loads;
   EXPECT_GT(parsed, 300) << parsed;
