@@ -54,13 +54,8 @@ class ActionsTest(unittest.TestCase):
         is model/normalizer.cc), is the targets again."""
         want = self.labels.reshape(6, 4, 7)
         obs = torch.from_numpy(self.obs)
-        for actions, learned in (
-                ("absolute", self.labels),
-                ("relative", samples.relative_to_joints(self.labels, self.obs, 4)),
-                ("increments", samples.to_increments(self.labels, 4)),
-                ("dct", samples.to_dct(self.labels, 4)),
-                ("dct_relative", samples.to_dct(
-                    samples.relative_to_joints(self.labels, self.obs, 4), 4))):
+        for actions in pipeline.ACTION_LAYOUTS:
+            learned = samples.to_layout(self.labels, self.obs, actions, 4)
             got = pipeline.to_targets(torch.from_numpy(learned.reshape(6, 4, 7)), obs, actions)
             np.testing.assert_allclose(got.numpy(), want, atol=1e-5, err_msg=actions)
 
@@ -152,13 +147,7 @@ class StartShiftTest(unittest.TestCase):
             if actions > joints and layout in pipeline.RELATIVE_LAYOUTS:
                 continue
             with self.subTest(layout=layout, actions=actions):
-                labels = targets
-                if layout in pipeline.RELATIVE_LAYOUTS:
-                    labels = samples.relative_to_joints(labels, obs, horizon)
-                if layout == "increments":
-                    labels = samples.to_increments(labels, horizon)
-                elif layout in pipeline.DCT_LAYOUTS:
-                    labels = samples.to_dct(labels, horizon)
+                labels = samples.to_layout(targets, obs, layout, horizon)
                 stats = samples.with_joint_inputs_scaled(stats_of(obs, labels), joints, scale)
                 obs_shift, label_shift = samples.shift_directions(stats, layout, horizon,
                                                                   joints, actions)

@@ -117,13 +117,7 @@ def shift_directions(stats, layout, horizon, joint_dim, action_dim):
     chunks = np.zeros((joint_dim, horizon, action_dim))
     for j in range(min(joint_dim, action_dim)):
         chunks[j, :, j] = 1.0
-    labels = chunks.reshape(joint_dim, -1)
-    if layout in RELATIVE_LAYOUTS:
-        labels = relative_to_joints(labels, moves, horizon)
-    if layout == "increments":
-        labels = to_increments(labels, horizon)
-    elif layout in DCT_LAYOUTS:
-        labels = to_dct(labels, horizon)
+    labels = to_layout(chunks.reshape(joint_dim, -1), moves, layout, horizon)
     return ((moves / np.asarray(stats["inp_std"], np.float64)).astype(np.float32),
             (labels / np.asarray(stats["out_std"], np.float64)).astype(np.float32))
 
@@ -133,6 +127,19 @@ def shift_amplitudes(joints, rad):
     quarter of the joint's range in the data (joints [N, joint_dim]), so a joint that never
     moves (a wrist held at 0) is never moved onto values no observation has."""
     return np.minimum(rad, (joints.max(0) - joints.min(0)) / 4).astype(np.float32)
+
+
+def to_layout(labels, obs, layout, horizon):
+    """Labels [N, horizon * A] of absolute joint targets -> what a model of layout.actions
+    `layout` learns (pipeline.to_targets undoes it): relative to the observed joints obs[:, :A]
+    for the relative layouts, then as increments or DCT-II coefficients."""
+    if layout in RELATIVE_LAYOUTS:
+        labels = relative_to_joints(labels, obs, horizon)
+    if layout == "increments":
+        return to_increments(labels, horizon)
+    if layout in DCT_LAYOUTS:
+        return to_dct(labels, horizon)
+    return labels
 
 
 def to_increments(labels, horizon):

@@ -130,18 +130,13 @@ def main(argv=None):
     rows = np.concatenate([samples_lib.frame_rows(kept), start_rows])
     n = len(obs)
     action_dim = kept[0].actions.shape[1]
-    if args.actions in pipeline.RELATIVE_LAYOUTS:
-        if action_dim > kept[0].joints.shape[1]:
-            sys.exit(f"train_diffclone.py: --actions {args.actions} needs an action per joint; "
-                     f"the actions have {action_dim} values, the joints {kept[0].joints.shape[1]}")
-        labels = samples_lib.relative_to_joints(labels, obs, args.horizon)
-    if args.actions == "increments":
-        labels = samples_lib.to_increments(labels, args.horizon)
-    elif args.actions in pipeline.DCT_LAYOUTS:
-        labels = samples_lib.to_dct(labels, args.horizon).astype(np.float32)
+    joint_dim = kept[0].joints.shape[1]
+    if args.actions in pipeline.RELATIVE_LAYOUTS and action_dim > joint_dim:
+        sys.exit(f"train_diffclone.py: --actions {args.actions} needs an action per joint; "
+                 f"the actions have {action_dim} values, the joints {joint_dim}")
+    labels = samples_lib.to_layout(labels, obs, args.actions, args.horizon).astype(np.float32)
     stats = common.label_stats(args, obs[train_idx], labels[train_idx])
-    stats = samples_lib.with_joint_inputs_scaled(stats, kept[0].joints.shape[1],
-                                                 args.joint_input_scale)
+    stats = samples_lib.with_joint_inputs_scaled(stats, joint_dim, args.joint_input_scale)
     # (After the stats: repeating samples draws them more often, not onto another range.)
     distinct = len(train_idx)
     starts_drawn_more = args.start_frames > 0 and args.start_weight > 1
@@ -151,7 +146,6 @@ def main(argv=None):
     obs_n = torch.from_numpy(((obs - stats["inp_mean"]) / stats["inp_std"]).astype(np.float32))
     lab_n = torch.from_numpy(((labels - stats["out_mean"]) / stats["out_std"]).astype(np.float32))
     lab_n = lab_n.reshape(n, args.horizon, action_dim)
-    joint_dim = kept[0].joints.shape[1]
     if args.start_shift > 0:
         obs_shift, label_shift = (torch.from_numpy(d) for d in samples_lib.shift_directions(
             stats, args.actions, args.horizon, joint_dim, action_dim))
